@@ -1,0 +1,1 @@
+"""Back end: GTSAM pose graph over the front end's relative motions."""
