@@ -120,9 +120,12 @@ def normal_equations(Q: Tensor, residual: Tensor, weights: Tensor) -> tuple[Tens
     _check(Q.ndim == 4 and Q.shape[-2:] == (2, 6), f"Q must be (B, N, 2, 6), got {tuple(Q.shape)}")
     _check(residual.shape == Q.shape[:-1], f"residual must be {tuple(Q.shape[:-1])}, got {tuple(residual.shape)}")
     _check(weights.shape == Q.shape[:2], f"weights must be {tuple(Q.shape[:2])}, got {tuple(weights.shape)}")
-    Qw = Q * weights[..., None, None]
-    H = torch.einsum("bnki,bnkj->bij", Qw, Q)
-    g = torch.einsum("bnki,bnk->bi", Qw, residual)
+    b = Q.shape[0]
+    Qf = Q.reshape(b, -1, 6)  # (B, 2N, 6): BLAS matmuls, much faster than einsum on the CPU
+    Qw = Qf * weights.repeat_interleave(2, dim=1)[..., None]
+    Qw_t = Qw.transpose(1, 2)
+    H = Qw_t @ Qf
+    g = (Qw_t @ residual.reshape(b, -1, 1))[..., 0]
     return H, g
 
 

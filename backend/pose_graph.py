@@ -1,0 +1,380 @@
+"""GTSAM pose graph over camera poses: priors, relative-motion factors, LM optimisation, marginals.
+
+Conventions (see `cemslam.lie`):
+  * Every pose in and out is a numpy float64 (4, 4) rigid transform. ``T_world_cam`` maps camera
+    points to world points; ``T_i_j`` maps frame-j points into frame i, so ``T_world_j =
+    T_world_i @ T_i_j``. Translations are in metres, rotations in radians.
+  * Covariances passed in and returned are (6, 6) over a *right* perturbation with the twist ordered
+    ``[v, omega]`` (cemslam order): ``T_true = T_est @ se3_exp(delta)``, ``delta ~ N(0, cov_v_omega)``.
+    This is GTSAM's own convention for Pose3 (``retract`` is ``T @ Expmap(xi)``), except that GTSAM
+    orders the tangent ``[omega, v]``; the reordering is done only with `cov_to_gtsam_order`.
+  * `gtsam.Pose3` objects never leave this module.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+
+from cemslam.lie import cov_to_gtsam_order
+
+logger = logging.getLogger(__name__)
+
+_ROBUST_KERNELS = ("huber", "cauchy", "none")
+_RIGID_TOL = 1e-5  # max |R^T R - I| and |bottom row - [0 0 0 1]| accepted for a "rigid" 4x4
+_SYM_TOL = 1e-9  # relative asymmetry accepted in a covariance
+_PRIOR_KIND = "prior"
+
+
+@dataclass
+class PoseGraphConfig:
+    """Settings of `PoseGraph`.
+
+    Attributes:
+        robust_kernel: M-estimator wrapped around between-factors added with ``robust=True``:
+            ``"huber"``, ``"cauchy"`` or ``"none"`` (plain Gaussian). Priors are never robust.
+        robust_k: Kernel threshold on the *whitened* error (Mahalanobis units, i.e. sigmas);
+            1.345 gives Huber 95 % efficiency under Gaussian noise.
+        prior_sigma_rot_rad: Default standard deviation (radians) of each rotation component of a
+            prior when `PoseGraph.add_prior` gets no covariance.
+        prior_sigma_trans_m: Default standard deviation (metres) of each translation component of
+            such a prior.
+        max_iterations: Maximum number of Levenberg-Marquardt iterations.
+        relative_error_tol: LM stops when the relative decrease of the error falls below this.
+        absolute_error_tol: LM stops when the absolute decrease of the error falls below this.
+        min_sigma: Covariance floor: every covariance is symmetrised and its eigenvalues clipped to
+            at least ``min_sigma**2``, so a near-singular front-end covariance can't make the
+            information matrix infinite and break the solver. Same units as the sigmas (m / rad).
+    """
+
+    robust_kernel: str = "huber"
+    robust_k: float = 1.345
+    prior_sigma_rot_rad: float = 1e-4
+    prior_sigma_trans_m: float = 1e-4
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-6
+    absolute_error_tol: float = 1e-9
+    min_sigma: float = 1e-5
+
+    def __post_init__(self) -> None:
+        """Validate the settings.
+
+        Raises:
+            ValueError: If a value is of the wrong kind, non-finite or out of range.
+        """
+        if self.robust_kernel not in _ROBUST_KERNELS:
+            raise ValueError(f"robust_kernel must be one of {_ROBUST_KERNELS}, got {self.robust_kernel!r}")
+        for name in ("robust_k", "prior_sigma_rot_rad", "prior_sigma_trans_m", "min_sigma"):
+            _check_positive_float(name, getattr(self, name))
+        for name in ("relative_error_tol", "absolute_error_tol"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value!r}")
+        if (
+            isinstance(self.max_iterations, bool)
+            or not isinstance(self.max_iterations, (int, np.integer))
+            or self.max_iterations < 1
+        ):
+            raise ValueError(f"max_iterations must be an integer >= 1, got {self.max_iterations!r}")
+
+
+def _check_positive_float(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if value <= 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def _check_index(name: str, idx: object) -> int:
+    if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer, got {idx!r}")
+    if idx < 0:
+        raise ValueError(f"{name} must be >= 0, got {idx}")
+    return int(idx)
+
+
+def _check_transform(name: str, T: np.ndarray) -> np.ndarray:
+    """Validate a rigid (4, 4) transform and return it as float64 with an exactly orthonormal R."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"{name} must be a (4, 4) transform, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} contains non-finite values")
+    if np.max(np.abs(T[3] - np.array([0.0, 0.0, 0.0, 1.0]))) > _RIGID_TOL:
+        raise ValueError(f"{name} bottom row must be [0, 0, 0, 1], got {T[3]}")
+    R = T[:3, :3]
+    if np.max(np.abs(R.T @ R - np.eye(3))) > _RIGID_TOL or np.linalg.det(R) <= 0:
+        raise ValueError(f"{name} rotation block is not a proper rotation (orthonormal, det +1)")
+    U, _, Vt = np.linalg.svd(R)
+    out = np.eye(4)
+    out[:3, :3] = U @ Vt
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
+def _to_pose3(T: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3(T[:3, :3]), gtsam.Point3(*T[:3, 3]))
+
+
+def _from_pose3(pose: gtsam.Pose3) -> np.ndarray:
+    return np.array(pose.matrix(), dtype=np.float64)
+
+
+class PoseGraph:
+    """Pose graph of camera poses ``T_world_cam`` indexed by non-negative integers.
+
+    Poses are GTSAM variables ``X(idx)``. Factors are priors (absolute poses) and between-factors
+    (relative motions ``T_i_j``), each with a (6, 6) covariance in cemslam ``[v, omega]`` order over
+    a right perturbation. Every connected component of the graph needs at least one prior to fix
+    the gauge.
+
+    Attributes:
+        config: The settings.
+        last_stats: Statistics of the last `optimize` call (empty before): ``initial_error`` and
+            ``final_error`` (GTSAM graph error, 0.5 * sum of squared whitened residuals, robustified),
+            ``iterations`` (LM iterations), ``n_factors`` (dict kind -> count, priors under
+            ``"prior"``), ``n_poses``.
+    """
+
+    def __init__(self, config: PoseGraphConfig | None = None) -> None:
+        """Create an empty graph.
+
+        Args:
+            config: Settings; `PoseGraphConfig` defaults when None.
+        """
+        if config is None:
+            config = PoseGraphConfig()
+        if not isinstance(config, PoseGraphConfig):
+            raise ValueError(f"config must be a PoseGraphConfig, got {type(config).__name__}")
+        self.config = config
+        self.last_stats: dict[str, object] = {}
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._initial = gtsam.Values()
+        self._indices: set[int] = set()
+        self._kind_counts: Counter[str] = Counter()
+        self._edges: list[tuple[int, int]] = []
+        self._priored: set[int] = set()
+        self._result: gtsam.Values | None = None  # last optimised values; None once the graph changes
+        self._default_prior_cov = np.diag([config.prior_sigma_trans_m**2] * 3 + [config.prior_sigma_rot_rad**2] * 3)
+
+    # ------------------------------------------------------------------ building
+
+    def add_pose(self, idx: int, T_world_cam_init: np.ndarray) -> None:
+        """Add pose variable ``idx`` with its initial estimate.
+
+        Args:
+            idx: Pose index, integer >= 0, unique in the graph.
+            T_world_cam_init: (4, 4) float64 initial ``T_world_cam`` (camera -> world, metres).
+
+        Raises:
+            ValueError: If ``idx`` is invalid or already present, or the transform is not a finite
+                rigid (4, 4) matrix.
+        """
+        idx = _check_index("idx", idx)
+        if idx in self._indices:
+            raise ValueError(f"pose {idx} already exists")
+        T = _check_transform("T_world_cam_init", T_world_cam_init)
+        self._initial.insert(X(idx), _to_pose3(T))
+        self._indices.add(idx)
+        self._result = None
+
+    def add_prior(self, idx: int, T_world_cam: np.ndarray, cov_v_omega: np.ndarray | None = None) -> None:
+        """Add an absolute (non-robust) prior on pose ``idx``.
+
+        Args:
+            idx: Index of an existing pose.
+            T_world_cam: (4, 4) float64 prior mean of ``T_world_cam`` (camera -> world, metres).
+            cov_v_omega: (6, 6) covariance of the right perturbation ``delta`` in
+                ``T_true = T_world_cam @ se3_exp(delta)``, ``delta = [v (m), omega (rad)]``. None uses
+                ``diag(prior_sigma_trans_m**2 * 3, prior_sigma_rot_rad**2 * 3)`` from the config.
+
+        Raises:
+            ValueError: On an unknown pose, a non-rigid/non-finite transform or a bad covariance.
+        """
+        idx = self._check_known("idx", idx)
+        T = _check_transform("T_world_cam", T_world_cam)
+        cov = self._default_prior_cov if cov_v_omega is None else cov_v_omega
+        noise = self._noise_model(cov, robust=False, name="cov_v_omega")
+        self._graph.add(gtsam.PriorFactorPose3(X(idx), _to_pose3(T), noise))
+        self._kind_counts[_PRIOR_KIND] += 1
+        self._priored.add(idx)
+        self._result = None
+
+    def add_between(
+        self,
+        i: int,
+        j: int,
+        T_i_j: np.ndarray,
+        cov_v_omega: np.ndarray,
+        robust: bool = True,
+        kind: str = "odometry",
+    ) -> None:
+        """Add a relative-motion factor between poses ``i`` and ``j``.
+
+        The factor's residual is ``log(T_i_j^-1 @ T_world_i^-1 @ T_world_j)``.
+
+        Args:
+            i: Index of an existing pose (the reference frame).
+            j: Index of another existing pose.
+            T_i_j: (4, 4) float64 measured transform mapping frame-j points into frame i (metres).
+            cov_v_omega: (6, 6) covariance of the right perturbation ``delta`` in
+                ``T_i_j_true = T_i_j @ se3_exp(delta)``, ``delta = [v (m), omega (rad)]`` (cemslam
+                order). Floored to ``min_sigma**2`` eigenvalues.
+            robust: Wrap the noise model in the config's robust kernel (no effect with ``"none"``).
+            kind: Free label counted in ``last_stats["n_factors"]`` (``"odometry"``, ``"keyframe"``,
+                ``"loop"``, ...). ``"prior"`` is reserved.
+
+        Raises:
+            ValueError: On unknown or equal indices, a non-rigid/non-finite transform, a bad
+                covariance or a bad ``kind``.
+        """
+        i = self._check_known("i", i)
+        j = self._check_known("j", j)
+        if i == j:
+            raise ValueError(f"between-factor needs two different poses, got i == j == {i}")
+        if not isinstance(kind, str) or not kind or kind == _PRIOR_KIND:
+            raise ValueError(f"kind must be a non-empty string other than {_PRIOR_KIND!r}, got {kind!r}")
+        if not isinstance(robust, (bool, np.bool_)):
+            raise ValueError(f"robust must be a bool, got {robust!r}")
+        T = _check_transform("T_i_j", T_i_j)
+        noise = self._noise_model(cov_v_omega, robust=bool(robust), name="cov_v_omega")
+        self._graph.add(gtsam.BetweenFactorPose3(X(i), X(j), _to_pose3(T), noise))
+        self._kind_counts[kind] += 1
+        self._edges.append((i, j))
+        self._result = None
+
+    # ------------------------------------------------------------------ solving
+
+    def optimize(self) -> dict[int, np.ndarray]:
+        """Optimise all poses with Levenberg-Marquardt, starting from the initial estimates.
+
+        Always starts from the values given to `add_pose` (not from a previous optimum). Fills
+        `last_stats` and logs the errors and iteration count.
+
+        Returns:
+            Dict pose index -> optimised (4, 4) float64 ``T_world_cam``.
+
+        Raises:
+            ValueError: If the graph has no poses, or a connected component has no prior (gauge
+                freedom).
+        """
+        if not self._indices:
+            raise ValueError("the pose graph has no poses")
+        self._check_gauge()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(int(self.config.max_iterations))
+        params.setRelativeErrorTol(float(self.config.relative_error_tol))
+        params.setAbsoluteErrorTol(float(self.config.absolute_error_tol))
+        initial_error = float(self._graph.error(self._initial))
+        optimizer = gtsam.LevenbergMarquardtOptimizer(self._graph, self._initial, params)
+        result = optimizer.optimize()
+        final_error = float(self._graph.error(result))
+        iterations = int(optimizer.iterations())
+        self.last_stats = {
+            "initial_error": initial_error,
+            "final_error": final_error,
+            "iterations": iterations,
+            "n_factors": dict(self._kind_counts),
+            "n_poses": len(self._indices),
+        }
+        logger.info(
+            "pose graph: %d poses, factors %s; LM error %.6g -> %.6g in %d iterations",
+            len(self._indices),
+            dict(self._kind_counts),
+            initial_error,
+            final_error,
+            iterations,
+        )
+        if iterations >= self.config.max_iterations:
+            logger.warning("pose graph: LM stopped at max_iterations=%d", self.config.max_iterations)
+        self._result = result
+        return {idx: _from_pose3(result.atPose3(X(idx))) for idx in sorted(self._indices)}
+
+    def marginal_covariance(self, idx: int) -> np.ndarray:
+        """Marginal covariance of pose ``idx`` at the last optimum.
+
+        Args:
+            idx: Index of an existing pose.
+
+        Returns:
+            (6, 6) float64 covariance of the right perturbation ``delta`` in
+            ``T_world_cam_true = T_world_cam_opt @ se3_exp(delta)``, ``delta = [v (m), omega (rad)]``.
+
+        Raises:
+            ValueError: On an unknown pose index.
+            RuntimeError: If `optimize` has not been run since the graph last changed.
+        """
+        idx = self._check_known("idx", idx)
+        if self._result is None:
+            raise RuntimeError("call optimize() after the last change to the graph first")
+        marginals = gtsam.Marginals(self._graph, self._result)
+        cov_gtsam = np.asarray(marginals.marginalCovariance(X(idx)), dtype=np.float64)
+        # The [v, omega] <-> [omega, v] block swap is its own inverse, so the same function maps
+        # GTSAM's order back to cemslam's.
+        return cov_to_gtsam_order(cov_gtsam)
+
+    # ------------------------------------------------------------------ helpers
+
+    def _check_known(self, name: str, idx: object) -> int:
+        idx = _check_index(name, idx)
+        if idx not in self._indices:
+            raise ValueError(f"{name}={idx} is not a pose of the graph (add_pose it first)")
+        return idx
+
+    def _noise_model(self, cov_v_omega: np.ndarray, robust: bool, name: str) -> gtsam.noiseModel.Base:
+        """Floored GTSAM Gaussian (optionally robust) noise model from a [v, omega] covariance."""
+        cov = np.asarray(cov_v_omega, dtype=np.float64)
+        if cov.shape != (6, 6):
+            raise ValueError(f"{name} must be (6, 6), got shape {cov.shape}")
+        if not np.all(np.isfinite(cov)):
+            raise ValueError(f"{name} contains non-finite values")
+        scale = max(float(np.max(np.abs(cov))), 1e-300)
+        if np.max(np.abs(cov - cov.T)) > _SYM_TOL * scale:
+            raise ValueError(f"{name} is not symmetric")
+        cov = 0.5 * (cov + cov.T)
+        eigval, eigvec = np.linalg.eigh(cov)
+        if eigval[0] < -_SYM_TOL * scale:
+            raise ValueError(f"{name} is not positive semi-definite (min eigenvalue {eigval[0]:.3g})")
+        floor = self.config.min_sigma**2
+        if eigval[0] < floor:
+            logger.debug("%s: eigenvalues floored to %.3g (min was %.3g)", name, floor, eigval[0])
+        eigval = np.maximum(eigval, floor)
+        cov = (eigvec * eigval) @ eigvec.T
+        cov = 0.5 * (cov + cov.T)
+        base = gtsam.noiseModel.Gaussian.Covariance(cov_to_gtsam_order(cov))
+        if not robust or self.config.robust_kernel == "none":
+            return base
+        k = float(self.config.robust_k)
+        if self.config.robust_kernel == "huber":
+            estimator = gtsam.noiseModel.mEstimator.Huber.Create(k)
+        else:
+            estimator = gtsam.noiseModel.mEstimator.Cauchy.Create(k)
+        return gtsam.noiseModel.Robust.Create(estimator, base)
+
+    def _check_gauge(self) -> None:
+        """Raise ValueError unless every connected component of the graph holds a prior."""
+        parent = {idx: idx for idx in self._indices}
+
+        def find(a: int) -> int:
+            while parent[a] != a:
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            return a
+
+        for i, j in self._edges:
+            parent[find(i)] = find(j)
+        anchored = {find(idx) for idx in self._priored}
+        free = sorted(idx for idx in self._indices if find(idx) not in anchored)
+        if free:
+            shown = free[:10]
+            raise ValueError(
+                f"poses {shown}{'...' if len(free) > 10 else ''} are not connected to any prior "
+                "(gauge freedom); add_prior at least one pose of each connected component"
+            )

@@ -1,0 +1,150 @@
+"""Timestamped camera trajectories and TUM-format trajectory files.
+
+A TUM trajectory file has one pose per line, ``timestamp tx ty tz qx qy qz qw`` (seconds, metres,
+unit quaternion ``quat_xyzw``), describing ``T_world_cam`` (camera-to-world). Lines starting with ``#``
+and blank lines are ignored; fields may be separated by spaces, tabs or commas.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cemslam.errors import TrajectoryError
+from cemslam.lie import R_to_quat_xyzw, quat_xyzw_to_R
+
+logger = logging.getLogger(__name__)
+
+_SEPARATORS = re.compile(r"[,\s]+")
+
+
+@dataclass
+class Trajectory:
+    """A sequence of timestamped camera poses.
+
+    Attributes:
+        timestamps_s: (N,) float64 timestamps, seconds.
+        T_world_cam: (N, 4, 4) float64 camera-to-world transforms (translation in metres).
+    """
+
+    timestamps_s: np.ndarray
+    T_world_cam: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.timestamps_s = np.asarray(self.timestamps_s, dtype=np.float64)
+        self.T_world_cam = np.asarray(self.T_world_cam, dtype=np.float64)
+        if self.timestamps_s.ndim != 1:
+            raise ValueError(f"timestamps_s must be (N,), got shape {self.timestamps_s.shape}")
+        n = self.timestamps_s.shape[0]
+        if self.T_world_cam.shape != (n, 4, 4):
+            raise ValueError(
+                f"T_world_cam must be (N, 4, 4) with N = {n} (len(timestamps_s)), got shape {self.T_world_cam.shape}"
+            )
+
+    def __len__(self) -> int:
+        return int(self.timestamps_s.shape[0])
+
+    @property
+    def positions_xyz(self) -> np.ndarray:
+        """(N, 3) camera centres in the world frame, metres."""
+        return self.T_world_cam[:, :3, 3].copy()
+
+    def subset(self, indices: np.ndarray) -> Trajectory:
+        """A new trajectory holding the poses at ``indices`` ((K,) ints), in that order."""
+        idx = np.asarray(indices, dtype=np.int64)
+        return Trajectory(self.timestamps_s[idx].copy(), self.T_world_cam[idx].copy())
+
+    def sorted_by_time(self) -> Trajectory:
+        """A new trajectory sorted by timestamp (stable)."""
+        return self.subset(np.argsort(self.timestamps_s, kind="stable"))
+
+
+def _parse_pose(values: list[float]) -> tuple[float, np.ndarray]:
+    t, tx, ty, tz, qx, qy, qz, qw = values
+    T = np.eye(4)
+    T[:3, :3] = quat_xyzw_to_R(np.array([qx, qy, qz, qw]))
+    T[:3, 3] = (tx, ty, tz)
+    return t, T
+
+
+def read_tum(path: str | os.PathLike[str]) -> Trajectory:
+    """Read a TUM trajectory file (``timestamp tx ty tz qx qy qz qw`` per line).
+
+    Args:
+        path: file to read.
+
+    Returns:
+        The trajectory, sorted by timestamp; ``T_world_cam`` is (N, 4, 4) with metres, quaternions are
+        normalised.
+
+    Raises:
+        TrajectoryError: the file is missing or unreadable, a line is malformed (the message names the
+            file and the 1-based line number), or the file holds no pose.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError as e:
+        raise TrajectoryError(f"trajectory file not found: {p}") from e
+    except (OSError, UnicodeDecodeError) as e:
+        raise TrajectoryError(f"cannot read trajectory file {p}: {e}") from e
+
+    stamps: list[float] = []
+    poses: list[np.ndarray] = []
+    for line_no, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = [f for f in _SEPARATORS.split(line) if f]
+        if len(fields) != 8:
+            raise TrajectoryError(f"{p}:{line_no}: expected 8 fields 'timestamp tx ty tz qx qy qz qw', got {len(fields)}")
+        try:
+            values = [float(f) for f in fields]
+        except ValueError as e:
+            raise TrajectoryError(f"{p}:{line_no}: non-numeric field ({e})") from e
+        if not np.all(np.isfinite(values)):
+            raise TrajectoryError(f"{p}:{line_no}: non-finite value")
+        try:
+            t, T = _parse_pose(values)
+        except ValueError as e:
+            raise TrajectoryError(f"{p}:{line_no}: invalid quaternion ({e})") from e
+        stamps.append(t)
+        poses.append(T)
+
+    if not stamps:
+        raise TrajectoryError(f"trajectory file {p} holds no pose")
+    traj = Trajectory(np.asarray(stamps), np.stack(poses))
+    if np.any(np.diff(traj.timestamps_s) < 0):
+        logger.info("%s: timestamps not sorted, sorting %d poses", p, len(traj))
+        traj = traj.sorted_by_time()
+    logger.debug("read %d poses from %s", len(traj), p)
+    return traj
+
+
+def write_tum(path: str | os.PathLike[str], traj: Trajectory, header: str | None = None) -> None:
+    """Write a trajectory as a TUM file.
+
+    Timestamps are written with ``%.6f`` (microseconds), translations (metres) and quaternions with
+    ``%.9f``; quaternions are ``quat_xyzw`` with ``w >= 0``.
+
+    Args:
+        path: file to write (parent folders are created).
+        traj: the trajectory; ``T_world_cam`` (N, 4, 4).
+        header: optional comment text; each of its lines is written prefixed with ``# ``.
+    """
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    lines: list[str] = []
+    if header:
+        lines.extend(f"# {h}".rstrip() for h in header.splitlines())
+    for t, T in zip(traj.timestamps_s, traj.T_world_cam, strict=True):
+        q = R_to_quat_xyzw(T[:3, :3])
+        x, y, z = T[:3, 3]
+        lines.append(f"{t:.6f} {x:.9f} {y:.9f} {z:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
+    p.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    logger.debug("wrote %d poses to %s", len(traj), p)

@@ -1,0 +1,306 @@
+"""Two-frame RGB-D odometry: dense flow -> robust motion-field WLS -> iterative rigid refinement.
+
+The continuous motion field is first order, so one ``MF†`` fit leaves a second-order error. The
+refinement is Gauss-Newton on the exact rigid reprojection: warp the reference points with the current
+estimate (exact SE(3) with depth), take the residual between the observed flow target and the warped
+pixel, and fit a twist to it with ``MF†`` at the warped points (``Q`` there is exactly the Jacobian of the
+projection under a left perturbation, see `cemslam.frontend.motion_field`). The first iteration from the
+identity is the paper's ``MF†(rho, U, w)``. Weights are IRLS (Huber or Cauchy), masked by depth validity,
+image borders and, optionally, agreement with the current frame's depth.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from cemslam.frontend import motion_field as mf
+from cemslam.frontend.flow_classical import ClassicalFlow, ClassicalFlowConfig
+from cemslam.lie import se3_exp, se3_inv
+
+log = logging.getLogger(__name__)
+
+_ROBUST = ("huber", "cauchy", "none")
+
+
+@dataclass
+class OdometryConfig:
+    """Settings of the two-frame front end."""
+
+    scale: float = 0.5
+    """Working resolution as a fraction of the input images (0.5: 640x480 -> 320x240)."""
+    flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
+    """Flow source settings."""
+    pixel_stride: int = 2
+    """Use every n-th pixel (in x and y) of the working image in the WLS."""
+    min_depth_m: float = 0.1
+    """Reference depths below this are ignored, metres."""
+    max_depth_m: float = 6.0
+    """Reference depths above this are ignored, metres."""
+    border_px: int = 4
+    """Pixels this close to the border (working resolution), or whose flow leaves it, are ignored."""
+    robust: str = "huber"
+    """IRLS kernel on the flow residual norm: ``huber`` | ``cauchy`` | ``none``."""
+    robust_k_px: float = 1.0
+    """Kernel width, pixels at working resolution."""
+    max_iterations: int = 15
+    """Gauss-Newton iterations at most."""
+    tol: float = 1e-7
+    """Stop when the update's norm (metres + radians) is below this."""
+    depth_check: bool = True
+    """Drop points whose warped depth disagrees with the current frame's depth (occlusion, motion)."""
+    depth_check_abs_m: float = 0.05
+    depth_check_rel: float = 0.05
+    """Depth disagreement accepted: ``abs + rel * depth``, metres."""
+    min_points: int = 200
+    """Fewer usable points than this flags the estimate as failed."""
+    min_inlier_ratio: float = 0.3
+    """A smaller fraction of points within ``3 robust_k_px`` flags the estimate as failed."""
+    max_condition: float = 1e8
+    """A larger condition number of the (equilibrated) normal matrix flags the estimate as failed."""
+    cov_inflation: float = 1.0
+    """Factor applied to ``sigma^2 (Q^T W Q)^-1`` (pixel errors are correlated, so the raw value is optimistic)."""
+
+    def __post_init__(self) -> None:
+        if not 0.05 <= self.scale <= 1.0:
+            raise ValueError(f"frontend.scale must be in [0.05, 1], got {self.scale}")
+        if self.pixel_stride < 1:
+            raise ValueError(f"frontend.pixel_stride must be >= 1, got {self.pixel_stride}")
+        if self.robust not in _ROBUST:
+            raise ValueError(f"frontend.robust must be one of {_ROBUST}, got {self.robust!r}")
+        if self.robust_k_px <= 0 or self.max_iterations < 1 or self.cov_inflation <= 0:
+            raise ValueError("frontend.robust_k_px and frontend.cov_inflation must be > 0, max_iterations >= 1")
+        if not 0 < self.min_depth_m < self.max_depth_m:
+            raise ValueError("need 0 < frontend.min_depth_m < frontend.max_depth_m")
+
+
+@dataclass
+class PreparedFrame:
+    """A frame at working resolution, ready to be tracked (made by `RgbdOdometry.prepare`)."""
+
+    gray: np.ndarray
+    """(h, w) uint8."""
+    depth_m: np.ndarray
+    """(h, w) float32 metres, 0 = invalid."""
+    intrinsics: np.ndarray
+    """(4,) ``fx, fy, cx, cy`` at working resolution, pixels."""
+    index: int = -1
+    timestamp_s: float = 0.0
+
+
+@dataclass
+class TrackingQuality:
+    """Diagnostics of one two-frame estimate."""
+
+    n_points: int = 0
+    inlier_ratio: float = 0.0
+    rms_residual_px: float = float("nan")
+    condition_number: float = float("inf")
+    iterations: int = 0
+    converged: bool = False
+    ok: bool = False
+    reason: str = ""
+
+
+@dataclass
+class Odometry:
+    """Relative camera motion between a reference and a current frame."""
+
+    T_ref_cur: np.ndarray
+    """(4, 4) maps current-camera points into the reference camera."""
+    cov_v_omega: np.ndarray
+    """(6, 6) covariance of ``delta`` in ``T_true = T_ref_cur @ exp(delta)``, order ``[v, omega]`` (m, rad)."""
+    quality: TrackingQuality
+
+
+def downsample_depth(depth_m: np.ndarray, factor: int, max_spread_m: float = 0.1) -> np.ndarray:
+    """Block-average valid depths over ``factor x factor`` blocks; blocks straddling an edge become invalid.
+
+    Args:
+        depth_m: (H, W) metres, 0 = invalid.
+        factor: integer block size.
+        max_spread_m: blocks whose valid depths span more than this are set to 0.
+
+    Returns:
+        (H // factor, W // factor) float32 metres.
+    """
+    h, w = (depth_m.shape[0] // factor) * factor, (depth_m.shape[1] // factor) * factor
+    blocks = depth_m[:h, :w].reshape(h // factor, factor, w // factor, factor).transpose(0, 2, 1, 3)
+    blocks = blocks.reshape(h // factor, w // factor, factor * factor)
+    valid = blocks > 0
+    n = valid.sum(-1)
+    mean = np.where(n > 0, blocks.sum(-1) / np.maximum(n, 1), 0.0)
+    hi = np.where(valid, blocks, -np.inf).max(-1)
+    lo = np.where(valid, blocks, np.inf).min(-1)
+    bad = (n < valid.shape[-1] // 2 + 1) | (hi - lo > max_spread_m)
+    return np.where(bad, 0.0, mean).astype(np.float32)
+
+
+def _robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
+    if kind == "huber":
+        return np.where(err <= k, 1.0, k / np.maximum(err, 1e-12))
+    if kind == "cauchy":
+        return 1.0 / (1.0 + (err / k) ** 2)
+    return np.ones_like(err)
+
+
+class RgbdOdometry:
+    """The classical front end: `prepare` each frame once, then `track` any pair of prepared frames."""
+
+    def __init__(self, config: OdometryConfig | None = None) -> None:
+        self.config = config or OdometryConfig()
+        self.flow = ClassicalFlow(self.config.flow)
+
+    def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
+                timestamp_s: float = 0.0) -> PreparedFrame:
+        """Convert a full-resolution frame to the working resolution.
+
+        Args:
+            rgb: (H, W, 3) uint8 RGB.
+            depth_m: (H, W) float32 metres, 0 = invalid.
+            intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
+        """
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+        if depth_m.shape != rgb.shape[:2]:
+            raise ValueError(f"depth_m must be {rgb.shape[:2]}, got {depth_m.shape}")
+        K = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
+        if K.shape != (4,):
+            raise ValueError(f"intrinsics must be (4,) fx, fy, cx, cy, got {K.shape}")
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        s = self.config.scale
+        inv = 1.0 / s
+        if abs(inv - round(inv)) < 1e-9 and round(inv) > 1:
+            f = int(round(inv))
+            depth = downsample_depth(depth_m, f)
+            h, w = depth.shape
+            gray = cv2.resize(gray[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
+        elif s < 1.0:
+            h, w = round(rgb.shape[0] * s), round(rgb.shape[1] * s)
+            gray = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
+            depth = cv2.resize(depth_m, (w, h), interpolation=cv2.INTER_NEAREST)
+        else:
+            depth = depth_m.astype(np.float32, copy=False)
+            h, w = depth.shape
+        sx, sy = w / rgb.shape[1], h / rgb.shape[0]
+        Ks = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5])
+        return PreparedFrame(gray, depth, Ks, index, timestamp_s)
+
+    def track(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray | None = None) -> Odometry:
+        """Estimate the camera motion from ``ref`` to ``cur``.
+
+        Args:
+            ref, cur: prepared frames of one size.
+            T_ref_cur_init: (4, 4) initial guess (identity if None), e.g. from a motion model.
+
+        Returns:
+            `Odometry` with ``T_ref_cur``, its covariance and a `TrackingQuality` (``ok`` False on failure:
+            the pose is then the initial guess with a large covariance).
+        """
+        if ref.gray.shape != cur.gray.shape:
+            raise ValueError(f"frames differ in size: {ref.gray.shape} vs {cur.gray.shape}")
+        flow = self.flow(ref.gray, cur.gray)
+        return self.track_with_flow(ref, cur, flow, T_ref_cur_init)
+
+    def track_with_flow(self, ref: PreparedFrame, cur: PreparedFrame, flow: np.ndarray,
+                        T_ref_cur_init: np.ndarray | None = None) -> Odometry:
+        """`track` with a given flow (any flow source).
+
+        Args:
+            flow: (h, w, 2) float32 pixels at working resolution, from ``ref`` to ``cur``.
+        """
+        cfg = self.config
+        h, w = ref.gray.shape
+        if flow.shape != (h, w, 2):
+            raise ValueError(f"flow must be ({h}, {w}, 2), got {flow.shape}")
+        T_init = np.eye(4) if T_ref_cur_init is None else np.asarray(T_ref_cur_init, dtype=np.float64)
+        if T_init.shape != (4, 4):
+            raise ValueError(f"T_ref_cur_init must be (4, 4), got {T_init.shape}")
+        fx, fy, cx, cy = ref.intrinsics
+        st, b = cfg.pixel_stride, cfg.border_px
+        vs, us = np.mgrid[b: h - b: st, b: w - b: st]
+        us, vs = us.ravel(), vs.ravel()
+        Z = ref.depth_m[vs, us].astype(np.float64)
+        fl = flow[vs, us].astype(np.float64)
+        u_obs, v_obs = us + fl[:, 0], vs + fl[:, 1]
+        keep = (
+            (Z > cfg.min_depth_m) & (Z < cfg.max_depth_m)
+            & (u_obs >= b) & (u_obs <= w - 1 - b) & (v_obs >= b) & (v_obs <= h - 1 - b)
+            & np.isfinite(u_obs) & np.isfinite(v_obs)
+        )
+        us, vs, Z, u_obs, v_obs = us[keep], vs[keep], Z[keep], u_obs[keep], v_obs[keep]
+        n = us.size
+        fail_cov = np.diag([1.0, 1.0, 1.0, 0.3, 0.3, 0.3]) ** 2
+        if n < cfg.min_points:
+            q = TrackingQuality(n_points=n, reason=f"only {n} points with valid depth and flow")
+            return Odometry(T_init, fail_cov, q)
+        P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
+        obs = np.stack([u_obs, v_obs], axis=1)
+        Zcur = cur.depth_m[np.rint(v_obs).astype(np.int64), np.rint(u_obs).astype(np.int64)].astype(np.float64)
+        Kt = torch.from_numpy(ref.intrinsics[None].copy())
+        T = se3_inv(T_init)  # T_cur_ref: the scene motion in the camera frame
+        converged = False
+        it = 0
+        H = torch.eye(6, dtype=torch.float64)[None]
+        w_all = np.zeros(n)
+        r = np.zeros((n, 2))
+        for it in range(1, cfg.max_iterations + 1):  # noqa: B007 (used after the loop)
+            P1 = P @ T[:3, :3].T + T[:3, 3]
+            z1 = P1[:, 2]
+            front = z1 > 1e-3
+            z1s = np.where(front, z1, 1.0)
+            x1 = fx * P1[:, 0] / z1s
+            y1 = fy * P1[:, 1] / z1s
+            r = obs - np.stack([x1 + cx, y1 + cy], axis=1)
+            err = np.linalg.norm(r, axis=1)
+            w_all = _robust_weights(err, cfg.robust, cfg.robust_k_px) * front
+            if cfg.depth_check:
+                bad = (Zcur > 0) & (np.abs(Zcur - z1) > cfg.depth_check_abs_m + cfg.depth_check_rel * z1)
+                w_all = np.where(bad, 0.0, w_all)
+            Q = mf.motion_field_matrix(
+                torch.from_numpy(x1[None]), torch.from_numpy(y1[None]), torch.from_numpy((1.0 / z1s)[None]), Kt
+            )
+            H, g = mf.normal_equations(Q, torch.from_numpy(r[None]), torch.from_numpy(w_all[None]))
+            if float(w_all.sum()) < 6:
+                break
+            delta = mf.solve_normal_equations(H, g)[0].numpy()
+            T = se3_exp(delta) @ T
+            if float(np.linalg.norm(delta)) < cfg.tol:
+                converged = True
+                break
+        # Statistics at the final estimate (one more residual evaluation).
+        P1 = P @ T[:3, :3].T + T[:3, 3]
+        z1 = np.where(P1[:, 2] > 1e-3, P1[:, 2], 1.0)
+        r = obs - np.stack([fx * P1[:, 0] / z1 + cx, fy * P1[:, 1] / z1 + cy], axis=1)
+        err = np.linalg.norm(r, axis=1)
+        wsum = float(w_all.sum())
+        Hn = H[0].numpy()
+        d = 1.0 / np.sqrt(np.maximum(np.diag(Hn), 1e-300))
+        cond = float(np.linalg.cond(Hn * d[:, None] * d[None, :])) if wsum >= 6 else float("inf")
+        inlier_ratio = float(np.mean((err < 3 * cfg.robust_k_px) & (w_all > 0)))
+        q = TrackingQuality(
+            n_points=n,
+            inlier_ratio=inlier_ratio,
+            rms_residual_px=float(np.sqrt(np.sum(w_all * err**2) / max(wsum, 1e-12))),
+            condition_number=cond,
+            iterations=it,
+            converged=converged,
+        )
+        if wsum < 6 or not np.isfinite(cond) or cond > cfg.max_condition:
+            q.reason = f"degenerate geometry (condition number {cond:.3g})"
+            return Odometry(T_init, fail_cov, q)
+        if inlier_ratio < cfg.min_inlier_ratio:
+            q.reason = f"inlier ratio {inlier_ratio:.2f} < {cfg.min_inlier_ratio}"
+            return Odometry(se3_inv(T), fail_cov, q)
+        q.ok = True
+        cov = mf.twist_covariance(
+            H, torch.tensor([float(np.sum(w_all * err**2))]), torch.tensor([wsum], dtype=torch.float64)
+        )[0].numpy()
+        cov = 0.5 * (cov + cov.T) * cfg.cov_inflation
+        # The covariance is of the left perturbation of T_cur_ref; for T_ref_cur = inv(T_cur_ref) that is
+        # the right perturbation with the opposite sign, so the same matrix.
+        return Odometry(se3_inv(T), cov, q)

@@ -1,0 +1,85 @@
+"""Tests for cemslam.trajectory: TUM file reading and writing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cemslam.errors import TrajectoryError
+from cemslam.lie import se3_exp
+from cemslam.trajectory import Trajectory, read_tum, write_tum
+
+
+def _random_trajectory(n: int, seed: int = 0) -> Trajectory:
+    rng = np.random.default_rng(seed)
+    stamps = 1.3e9 + np.arange(n) / 30.0
+    poses = np.stack([se3_exp(rng.normal(scale=[1.0, 1.0, 1.0, 1.5, 1.5, 1.5])) for _ in range(n)])
+    return Trajectory(stamps, poses)
+
+
+def test_round_trip(tmp_path: Path) -> None:
+    traj = _random_trajectory(50)
+    path = tmp_path / "sub" / "traj.txt"
+    write_tum(path, traj, header="estimated\ncemslam test")
+    text = path.read_text().splitlines()
+    assert text[0] == "# estimated" and text[1] == "# cemslam test"
+    back = read_tum(path)
+    assert len(back) == len(traj)
+    np.testing.assert_allclose(back.timestamps_s, traj.timestamps_s, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(back.T_world_cam, traj.T_world_cam, atol=1e-8, rtol=0)
+    # Quaternions are written with w >= 0.
+    qw = np.array([float(line.split()[7]) for line in text[2:]])
+    assert np.all(qw >= 0)
+
+
+def test_comments_blank_lines_commas_and_sorting(tmp_path: Path) -> None:
+    path = tmp_path / "gt.txt"
+    path.write_text(
+        "# ground truth\n"
+        "# timestamp tx ty tz qx qy qz qw\n"
+        "\n"
+        "2.0, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0\n"
+        "   # indented comment\n"
+        "1.0 0.5 0.0 0.0 0 0 0.7071068 0.7071068\n"
+        "3.0\t0 0 0 0 0 0 2\n"  # unnormalised quaternion
+    )
+    traj = read_tum(path)
+    assert len(traj) == 3
+    np.testing.assert_allclose(traj.timestamps_s, [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(traj.positions_xyz[1], [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(traj.T_world_cam[0, :3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-6)
+    np.testing.assert_allclose(traj.T_world_cam[2], np.eye(4))
+
+
+@pytest.mark.parametrize(
+    "bad_line",
+    ["1.0 0 0 0 0 0 1", "1.0 0 0 0 0 0 0 1 5", "1.0 0 0 x 0 0 0 1", "1.0 0 0 0 0 0 0 0", "1.0 0 nan 0 0 0 0 1"],
+)
+def test_malformed_line_names_file_and_line(tmp_path: Path, bad_line: str) -> None:
+    path = tmp_path / "bad.txt"
+    path.write_text("# header\n0.0 0 0 0 0 0 0 1\n\n" + bad_line + "\n")
+    with pytest.raises(TrajectoryError, match=r"bad\.txt:4") as info:
+        read_tum(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_and_empty_files(tmp_path: Path) -> None:
+    with pytest.raises(TrajectoryError, match="not found"):
+        read_tum(tmp_path / "nope.txt")
+    empty = tmp_path / "empty.txt"
+    empty.write_text("# only a comment\n\n")
+    with pytest.raises(TrajectoryError, match="no pose"):
+        read_tum(empty)
+
+
+def test_trajectory_validation() -> None:
+    with pytest.raises(ValueError, match="T_world_cam"):
+        Trajectory(np.zeros(3), np.zeros((2, 4, 4)))
+    with pytest.raises(ValueError, match="timestamps_s"):
+        Trajectory(np.zeros((3, 1)), np.zeros((3, 4, 4)))
+    traj = Trajectory(np.arange(2.0), np.stack([np.eye(4)] * 2))
+    assert len(traj) == 2
+    assert traj.positions_xyz.shape == (2, 3)
+    assert traj.T_world_cam.dtype == np.float64
