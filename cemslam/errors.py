@@ -25,3 +25,7 @@ class TrajectoryError(CemslamError):
 
 class TrackingError(CemslamError):
     """The front end could not estimate a motion (too few valid pixels, degenerate geometry)."""
+
+
+class SynthError(CemslamError):
+    """A synthetic sequence cannot be generated (output folder not empty, scene does not fit the config)."""

@@ -1,0 +1,135 @@
+"""Command line: ``cemslam run``, ``cemslam eval``, ``cemslam synth``.
+
+Heavy libraries (torch, gtsam, open3d) are imported inside the commands so ``--help`` is instant.
+Known problems (`CemslamError`) print one line and exit 1; anything else is a bug and shows a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from cemslam.errors import CemslamError
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, help="TOML file overriding the defaults (see configs/)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one setting, e.g. --set frontend.flow.preset=fast (repeatable)")
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from cemslam.config import load_config
+    from cemslam.pipeline import run_sequence
+
+    overrides = list(args.overrides)
+    if args.intrinsics:
+        overrides.append("dataset.intrinsics=" + "[" + ",".join(args.intrinsics.replace(",", " ").split()) + "]")
+    if args.max_frames is not None:
+        overrides.append(f"dataset.max_frames={args.max_frames}")
+    config = load_config(args.config, overrides)
+    result = run_sequence(
+        args.sequence, args.out, config,
+        progress=None if args.quiet else (lambda total: tqdm(total=total, unit="frame", desc="tracking")),
+    )
+    r = result.report
+    print(f"{r['n_frames']} frames, {r['keyframes']} keyframes, {r['timing']['fps']:.1f} frames/s; "
+          f"outputs in {result.out_dir}")
+    if r["metrics"]:
+        for name in ("raw", "optimized"):
+            m = r["metrics"][name]
+            print(f"  {name:9s} ATE {m['ate']['rmse']:.4f} m   RPE/frame {m['rpe_per_frame']['trans_m']['rmse']:.4f} m "
+                  f"{m['rpe_per_frame']['rot_deg']['rmse']:.3f} deg")
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    import json
+
+    from cemslam.metrics import evaluate, format_metrics_table
+    from cemslam.trajectory import read_tum
+
+    est = read_tum(args.estimate)
+    gt = read_tum(args.groundtruth)
+    res = evaluate(est, gt, align=args.align, delta=args.delta, delta_unit=args.delta_unit, max_diff_s=args.max_diff)
+    print(f"{res['n_matched']} of {res['n_est']} poses matched ground truth (max difference {args.max_diff} s); "
+          f"ATE alignment: {args.align}")
+    print(format_metrics_table({args.estimate.name: res}))
+    if "rpe" in res:
+        r = res["rpe"]
+        print(f"RPE (delta {r['delta']} {r['delta_unit']}): trans RMSE {r['trans_m']['rmse']:.6f} m, "
+              f"rot RMSE {r['rot_deg']['rmse']:.4f} deg over {r['n_pairs']} pairs")
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from cemslam.synth import SynthConfig, generate_sequence
+
+    cfg = SynthConfig(n_frames=args.frames, width=args.width, height=args.height, seed=args.seed,
+                      moving_objects=args.moving_objects)
+    out = generate_sequence(args.out, cfg, overwrite=args.overwrite)
+    print(f"wrote {args.frames} synthetic frames to {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cemslam", description="RGB-D visual odometry and SLAM (CeMNet + GTSAM)")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="track a TUM RGB-D folder; write raw/optimized trajectories and a report")
+    p.add_argument("sequence", type=Path, help="TUM RGB-D folder (rgb.txt, depth.txt, rgb/, depth/, calibration.txt)")
+    p.add_argument("--out", type=Path, required=True, help="output folder (created if needed)")
+    p.add_argument("--intrinsics", help="'fx fy cx cy' in pixels (instead of calibration.txt)")
+    p.add_argument("--max-frames", type=int, help="use only the first N frames")
+    p.add_argument("--frontend", choices=["classical"], default="classical", help="flow source of the front end")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("eval", help="ATE and RPE of a TUM trajectory against ground truth")
+    p.add_argument("estimate", type=Path)
+    p.add_argument("groundtruth", type=Path)
+    p.add_argument("--align", choices=["se3", "sim3", "none"], default="se3", help="ATE alignment (default se3)")
+    p.add_argument("--delta", type=float, default=1, help="RPE pair distance (default 1)")
+    p.add_argument("--delta-unit", choices=["f", "s"], default="f", help="frames or seconds (default f)")
+    p.add_argument("--max-diff", type=float, default=0.02, help="timestamp association tolerance, s")
+    p.add_argument("--json", type=Path, help="also write the metrics as JSON")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("synth", help="render a synthetic RGB-D sequence with exact ground truth (TUM layout)")
+    p.add_argument("out", type=Path)
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--moving-objects", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=_cmd_synth)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``cemslam`` console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args))
+    except CemslamError as e:
+        print(f"cemslam: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("cemslam: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

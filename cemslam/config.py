@@ -1,0 +1,225 @@
+"""Run configuration: dataclasses with defaults in code, overridden by a TOML file, then by ``--set``.
+
+Each component owns its config dataclass (`DatasetConfig`, `OdometryConfig`, `PoseGraphConfig`); this
+module composes them into `Config`, merges overrides with type checks, and writes the resolved config.
+Keys are dotted paths: ``frontend.flow.preset``, ``backend.robust_k``, ``keyframes.max_translation_m``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cemslam.backend.pose_graph import PoseGraphConfig
+from cemslam.datasets import DatasetConfig
+from cemslam.errors import ConfigError
+from cemslam.frontend.odometry import OdometryConfig
+
+
+@dataclass
+class KeyframeConfig:
+    """When the pipeline starts a new keyframe (the reference that later frames are also tracked from)."""
+
+    enabled: bool = True
+    """Track each frame from the current keyframe as well as from its predecessor."""
+    max_translation_m: float = 0.08
+    """New keyframe once the camera is this far from the keyframe, metres."""
+    max_rotation_deg: float = 6.0
+    """New keyframe once the camera has turned this much from the keyframe, degrees."""
+    max_frames: int = 12
+    """New keyframe after this many frames at most."""
+    min_inlier_ratio: float = 0.5
+    """New keyframe when tracking from the keyframe has fewer inliers than this."""
+
+    def __post_init__(self) -> None:
+        if self.max_translation_m <= 0 or self.max_rotation_deg <= 0 or self.max_frames < 2:
+            raise ValueError("keyframes.max_translation_m/max_rotation_deg must be > 0 and max_frames >= 2")
+
+
+@dataclass
+class EvalConfig:
+    """How estimates are compared with ground truth."""
+
+    align: str = "se3"
+    """ATE alignment: ``se3`` (rigid, the default), ``sim3`` (with scale) or ``none``."""
+    max_diff_s: float = 0.02
+    """Largest estimate/ground-truth timestamp difference, seconds."""
+
+    def __post_init__(self) -> None:
+        if self.align not in ("se3", "sim3", "none"):
+            raise ValueError(f"eval.align must be se3, sim3 or none, got {self.align!r}")
+
+
+@dataclass
+class OutputConfig:
+    """What a run writes besides trajectories and reports."""
+
+    plot: bool = True
+    """Write ``trajectory.png``."""
+
+
+@dataclass
+class Config:
+    """Everything a run needs."""
+
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    frontend: OdometryConfig = field(default_factory=OdometryConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    backend: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Check/convert a TOML value to the annotated type ``tp``."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, key)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"{key}: bad value {value!r}")
+    if origin is list:
+        (inner,) = typing.get_args(tp) or (Any,)
+        if isinstance(value, str):
+            value = value.replace(",", " ").split()
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        return [_coerce(v, inner, key) for v in value]
+    if tp is Any:
+        return value
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        raise ConfigError(f"{key}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int | str):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        try:
+            return int(value)
+        except ValueError:
+            raise ConfigError(f"{key}: expected an integer, got {value!r}") from None
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float | str):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        try:
+            return float(value)
+        except ValueError:
+            raise ConfigError(f"{key}: expected a number, got {value!r}") from None
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported config type {tp}")
+
+
+def _merge(obj: Any, data: dict[str, Any], prefix: str) -> Any:
+    """A copy of dataclass ``obj`` with ``data`` merged in (recursively), validated by ``__post_init__``."""
+    hints = typing.get_type_hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
+    changes: dict[str, Any] = {}
+    for k, v in data.items():
+        key = f"{prefix}{k}"
+        if k not in names:
+            known = ', '.join(sorted(names))
+            raise ConfigError(f"unknown config key {key!r} (known under {prefix or 'top level'}: {known})")
+        current = getattr(obj, k)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(v, dict):
+                raise ConfigError(f"{key}: expected a table of settings, got {v!r}")
+            changes[k] = _merge(current, v, f"{key}.")
+        else:
+            changes[k] = _coerce(v, hints[k], key)
+    try:
+        return dataclasses.replace(obj, **changes)
+    except ValueError as e:
+        raise ConfigError(f"invalid configuration: {e}") from None
+
+
+def parse_override(item: str) -> dict[str, Any]:
+    """``"a.b.c=value"`` -> ``{"a": {"b": {"c": value}}}``; the value is read as TOML, else as a string."""
+    if "=" not in item:
+        raise ConfigError(f"--set expects key=value, got {item!r}")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set: bad key in {item!r}")
+    try:
+        value: Any = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    out: dict[str, Any] = {}
+    node = out
+    parts = key.split(".")
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    node[parts[-1]] = value
+    return out
+
+
+def load_config(path: Path | str | None = None, overrides: list[str] | None = None, base: Config | None = None) -> Config:
+    """Defaults, then the TOML file at ``path`` (if any), then each ``key=value`` override in order.
+
+    Raises:
+        ConfigError: unreadable file, unknown key, wrong type or invalid value.
+    """
+    cfg = base or Config()
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"{p}: config file not found")
+        try:
+            data = tomllib.loads(p.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise ConfigError(f"{p}: invalid TOML ({e})") from None
+        cfg = _merge(cfg, data, "")
+    for item in overrides or []:
+        cfg = _merge(cfg, parse_override(item), "")
+    return cfg
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def config_to_toml(cfg: Any) -> str:
+    """The resolved config as TOML text (``None`` values are omitted: they mean "use the default")."""
+    lines: list[str] = []
+
+    def table(obj: Any, name: str) -> None:
+        scalars = [(f.name, getattr(obj, f.name)) for f in dataclasses.fields(obj)]
+        subs = [(k, v) for k, v in scalars if dataclasses.is_dataclass(v)]
+        plain = [(k, v) for k, v in scalars if not dataclasses.is_dataclass(v) and v is not None]
+        if name and plain:
+            lines.append(f"[{name}]")
+        for k, v in plain:
+            lines.append(f"{k} = {_toml_value(v)}")
+        if plain:
+            lines.append("")
+        for k, v in subs:
+            table(v, f"{name}.{k}" if name else k)
+
+    table(cfg, "")
+    return "\n".join(lines).rstrip() + "\n"

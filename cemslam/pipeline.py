@@ -1,0 +1,238 @@
+"""The run: TUM folder -> front end (frame-to-frame and keyframe-to-frame) -> pose graph -> outputs.
+
+This is the only module that knows both the front end and the back end.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cemslam import __version__
+from cemslam.backend.pose_graph import PoseGraph
+from cemslam.config import Config, config_to_toml
+from cemslam.datasets import TumSequence
+from cemslam.errors import CemslamError
+from cemslam.frontend.odometry import Odometry, PreparedFrame, RgbdOdometry
+from cemslam.lie import rotation_angle_deg
+from cemslam.metrics import ate, evaluate
+from cemslam.report import markdown_report, plot_top_view, write_json
+from cemslam.trajectory import Trajectory, read_tum, write_tum
+
+log = logging.getLogger(__name__)
+
+OUTPUT_FILES = {
+    "trajectory_raw.tum": "chained frame-to-frame front-end motions (TUM: timestamp tx ty tz qx qy qz qw, T_world_cam)",
+    "trajectory_optimized.tum": "pose-graph optimized trajectory (TUM, T_world_cam)",
+    "report.json": "metrics, timing and statistics, machine-readable",
+    "report.md": "this summary",
+    "trajectory.png": "top view of raw, optimized and ground-truth positions",
+    "config.toml": "the resolved configuration of the run",
+}
+
+
+@dataclass
+class Edge:
+    """A relative-motion measurement between two frames."""
+
+    i: int
+    j: int
+    odometry: Odometry
+    kind: str
+
+
+@dataclass
+class RunResult:
+    """What `run_sequence` produced."""
+
+    out_dir: Path
+    raw: Trajectory
+    optimized: Trajectory
+    report: dict[str, Any]
+    files: list[Path] = field(default_factory=list)
+
+
+def _motion_size(T: np.ndarray) -> tuple[float, float]:
+    return float(np.linalg.norm(T[:3, 3])), rotation_angle_deg(T[:3, :3])
+
+
+class Tracker:
+    """Streams frames through the front end and builds the pose graph (raw chain + keyframe edges).
+
+    Holds only the previous frame and the current keyframe in memory.
+    """
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.odometry = RgbdOdometry(config.frontend)
+        self.graph = PoseGraph(config.backend)
+        self.timestamps_s: list[float] = []
+        self.T_world_raw: list[np.ndarray] = []
+        self.T_world_est: list[np.ndarray] = []
+        self.edges: list[Edge] = []
+        self.keyframe_indices: list[int] = []
+        self.failures = 0
+        self._prev: PreparedFrame | None = None
+        self._kf: PreparedFrame | None = None
+        self._T_kf_prev = np.eye(4)
+        self._motion = np.eye(4)
+
+    def add_frame(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, timestamp_s: float) -> None:
+        """Track one frame (full resolution arrays, see `RgbdOdometry.prepare`)."""
+        i = len(self.timestamps_s)
+        cur = self.odometry.prepare(rgb, depth_m, intrinsics, i, timestamp_s)
+        self.timestamps_s.append(timestamp_s)
+        if self._prev is None:
+            self.T_world_raw.append(np.eye(4))
+            self.T_world_est.append(np.eye(4))
+            self.graph.add_pose(0, np.eye(4))
+            self.graph.add_prior(0, np.eye(4))
+            self._prev = self._kf = cur
+            self.keyframe_indices.append(0)
+            return
+        kcfg = self.config.keyframes
+        odo = self.odometry.track(self._prev, cur, self._motion)
+        if not odo.quality.ok:
+            self.failures += 1
+            log.warning("frame %d: frame-to-frame tracking failed (%s); using the motion model", i, odo.quality.reason)
+        self.edges.append(Edge(i - 1, i, odo, "odometry"))
+        self.T_world_raw.append(self.T_world_raw[-1] @ odo.T_ref_cur)
+        kf = self._kf if self._kf is not None else self._prev
+        kf_idx = kf.index
+        T_kf_cur = self._T_kf_prev @ odo.T_ref_cur
+        kf_inliers = odo.quality.inlier_ratio
+        if kcfg.enabled and kf_idx != i - 1:
+            kodo = self.odometry.track(kf, cur, T_kf_cur)
+            kf_inliers = kodo.quality.inlier_ratio
+            if kodo.quality.ok:
+                self.edges.append(Edge(kf_idx, i, kodo, "keyframe"))
+                T_kf_cur = kodo.T_ref_cur
+            else:
+                log.info("frame %d: keyframe tracking from %d failed (%s)", i, kf_idx, kodo.quality.reason)
+        T_world_cur = self.T_world_est[kf_idx] @ T_kf_cur
+        self.T_world_est.append(T_world_cur)
+        self.graph.add_pose(i, T_world_cur)
+        for e in self.edges[-2:]:
+            if e.j == i:
+                self.graph.add_between(e.i, e.j, e.odometry.T_ref_cur, e.odometry.cov_v_omega, kind=e.kind)
+        self._motion = odo.T_ref_cur if odo.quality.ok else self._motion
+        dist, ang = _motion_size(T_kf_cur)
+        if (not kcfg.enabled or dist > kcfg.max_translation_m or ang > kcfg.max_rotation_deg
+                or i - kf_idx >= kcfg.max_frames or kf_inliers < kcfg.min_inlier_ratio):
+            self._kf = cur
+            self._T_kf_prev = np.eye(4)
+            self.keyframe_indices.append(i)
+        else:
+            self._T_kf_prev = T_kf_cur
+        self._prev = cur
+
+
+def _atomic_outputs(out_dir: Path) -> Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=".cemslam-partial-", dir=out_dir))
+
+
+def run_sequence(
+    sequence_dir: Path | str,
+    out_dir: Path | str,
+    config: Config,
+    progress: Callable[[int], Any] | None = None,
+) -> RunResult:
+    """Run the whole pipeline on a TUM RGB-D folder and write every output to ``out_dir``.
+
+    Files are first written to a hidden staging folder inside ``out_dir`` and moved into place only
+    when everything has succeeded, so a failed run leaves no partial outputs.
+
+    Args:
+        progress: optional callable that receives the number of frames (``total``) and returns an object
+            with ``update(n)`` and ``close()`` (e.g. ``lambda total: tqdm(total=total)``).
+
+    Raises:
+        CemslamError: bad input (see `TumSequence`), or an empty sequence.
+    """
+    sequence_dir, out_dir = Path(sequence_dir), Path(out_dir)
+    seq = TumSequence(sequence_dir, config.dataset)
+    K = seq.intrinsics.as_array()
+    n = len(seq)
+    if n < 2:
+        raise CemslamError(f"{sequence_dir}: need at least 2 frames, found {n}")
+    gt = read_tum(seq.groundtruth_path) if seq.groundtruth_path is not None else None
+    log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", sequence_dir, n, *K)
+    tracker = Tracker(config)
+    bar = progress(n) if progress is not None else None
+    t0 = time.perf_counter()
+    try:
+        for frame in seq:
+            tracker.add_frame(frame.rgb, frame.depth_m, K, frame.timestamp_s)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    t_front = time.perf_counter() - t0
+    optimized_dict = tracker.graph.optimize()
+    t_total = time.perf_counter() - t0
+    ts = np.asarray(tracker.timestamps_s)
+    raw = Trajectory(ts, np.stack(tracker.T_world_raw))
+    optimized = Trajectory(ts, np.stack([optimized_dict[i] for i in range(n)]))
+    quality = [e.odometry.quality for e in tracker.edges if e.kind == "odometry"]
+    stats = tracker.graph.last_stats
+    report: dict[str, Any] = {
+        "cemslam_version": __version__,
+        "sequence": str(sequence_dir),
+        "n_frames": n,
+        "keyframes": len(tracker.keyframe_indices),
+        "timing": {
+            "total_s": t_total,
+            "frontend_s": t_front,
+            "backend_s": t_total - t_front,
+            "fps": n / t_total,
+            "note": "wall clock of the whole run (reading, front end, pose graph), excluding evaluation and writing",
+        },
+        "frontend": {
+            "name": f"classical (DIS {config.frontend.flow.preset} flow + motion-field IRLS)",
+            "failures": tracker.failures,
+            "mean_inlier_ratio": float(np.mean([q.inlier_ratio for q in quality])),
+            "mean_iterations": float(np.mean([q.iterations for q in quality])),
+            "mean_rms_residual_px": float(np.nanmean([q.rms_residual_px for q in quality])),
+            "keyframe_edges": sum(e.kind == "keyframe" for e in tracker.edges),
+        },
+        "backend": {k: v for k, v in stats.items()},
+        "metrics": None,
+        "files": dict(OUTPUT_FILES),
+    }
+    stage = _atomic_outputs(out_dir)
+    try:
+        write_tum(stage / "trajectory_raw.tum", raw, header="cemslam raw front-end trajectory, T_world_cam")
+        write_tum(stage / "trajectory_optimized.tum", optimized, header="cemslam optimized trajectory, T_world_cam")
+        (stage / "config.toml").write_text(config_to_toml(config))
+        T_align = None
+        if gt is not None:
+            ec = config.eval
+            report["metrics"] = {
+                "raw": evaluate(raw, gt, align=ec.align, max_diff_s=ec.max_diff_s),
+                "optimized": evaluate(optimized, gt, align=ec.align, max_diff_s=ec.max_diff_s),
+            }
+            T_align = ate(optimized, gt, align=ec.align, max_diff_s=ec.max_diff_s).T_gt_est_alignment
+        if config.output.plot:
+            plot_top_view(stage / "trajectory.png", raw, optimized, gt, T_align)
+        else:
+            report["files"].pop("trajectory.png")
+        write_json(stage / "report.json", report)
+        (stage / "report.md").write_text(markdown_report(report))
+        files = []
+        for name in report["files"]:
+            os.replace(stage / name, out_dir / name)
+            files.append(out_dir / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return RunResult(out_dir, raw, optimized, report, files)

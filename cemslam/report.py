@@ -1,0 +1,104 @@
+"""Run reports: ``report.json``, ``report.md`` and the top-view ``trajectory.png``."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cemslam.metrics import format_metrics_table
+from cemslam.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+
+def write_json(path: Path, report: dict[str, Any]) -> None:
+    """Write ``report`` as indented JSON (numpy scalars converted)."""
+
+    def default(o: Any) -> Any:
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, Path):
+            return str(o)
+        raise TypeError(f"not JSON serialisable: {type(o)}")
+
+    path.write_text(json.dumps(report, indent=2, default=default) + "\n")
+
+
+def markdown_report(report: dict[str, Any]) -> str:
+    """A human-readable summary of a run's ``report`` dict."""
+    lines = [f"# cemslam run: {report['sequence']}", ""]
+    t = report["timing"]
+    lines += [
+        f"- frames: {report['n_frames']} ({report['keyframes']} keyframes)",
+        f"- speed: {t['fps']:.2f} frames/s over the whole run ({t['total_s']:.1f} s; "
+        f"front end {t['frontend_s']:.1f} s, back end {t['backend_s']:.2f} s)",
+        f"- front end: {report['frontend']['name']}, tracking failures {report['frontend']['failures']}, "
+        f"mean inlier ratio {report['frontend']['mean_inlier_ratio']:.3f}",
+        f"- pose graph: {report['backend']['n_poses']} poses, factors {report['backend']['n_factors']}, "
+        f"error {report['backend']['initial_error']:.4g} -> {report['backend']['final_error']:.4g} "
+        f"in {report['backend']['iterations']} iterations",
+        "",
+    ]
+    metrics = report.get("metrics")
+    if metrics:
+        align = metrics["raw"]["ate"]["align"]
+        lines += [
+            f"## Accuracy against ground truth (ATE alignment: {align}; RPE per frame and per 1 s)",
+            "",
+            format_metrics_table(metrics),
+            "",
+        ]
+    else:
+        lines += ["No ground truth (groundtruth.txt) in the sequence: no accuracy metrics.", ""]
+    lines += ["## Files", ""] + [f"- `{name}`: {desc}" for name, desc in report["files"].items()] + [""]
+    return "\n".join(lines)
+
+
+def plot_top_view(
+    path: Path, raw: Trajectory, optimized: Trajectory, gt: Trajectory | None, T_gt_est: np.ndarray | None
+) -> None:
+    """Top view of raw, optimized and (if given) ground-truth positions.
+
+    Args:
+        T_gt_est: (4, 4) alignment (from ATE) applied to both estimates so they overlay the ground truth.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def xyz(tr: Trajectory) -> np.ndarray:
+        p = tr.positions_xyz
+        if T_gt_est is not None:
+            p = p @ T_gt_est[:3, :3].T + T_gt_est[:3, 3]
+        return p
+
+    series = [("raw (front end)", xyz(raw), "tab:orange"), ("optimized", xyz(optimized), "tab:blue")]
+    ref = series[1][1]
+    # Top view: drop the axis along which the reference moves least (usually the vertical one).
+    spread = np.ptp(ref, axis=0)
+    axes = [int(a) for a in np.argsort(spread)[::-1][:2]]
+    names = "xyz"
+    fig, ax = plt.subplots(figsize=(6.5, 6.0), dpi=110)
+    if gt is not None:
+        # Only the part of the ground truth that the run covers.
+        span = (gt.timestamps_s >= raw.timestamps_s[0] - 0.05) & (gt.timestamps_s <= raw.timestamps_s[-1] + 0.05)
+        g = gt.positions_xyz[span] if span.sum() >= 2 else gt.positions_xyz
+        ax.plot(g[:, axes[0]], g[:, axes[1]], color="black", lw=1.4, label="ground truth")
+    for label, p, color in series:
+        ax.plot(p[:, axes[0]], p[:, axes[1]], color=color, lw=1.1, label=label)
+    ax.set_xlabel(f"{names[axes[0]]} [m]")
+    ax.set_ylabel(f"{names[axes[1]]} [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best")
+    ax.set_title("Top view" + (" (estimates aligned to ground truth)" if T_gt_est is not None else ""))
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
