@@ -64,6 +64,21 @@ class OutputConfig:
 
 
 @dataclass
+class RuntimeConfig:
+    """Process-wide settings applied by the pipeline."""
+
+    torch_threads: int = 1
+    """Threads for torch's CPU kernels. The front end's small solves are fastest single-threaded; more
+    threads here fight OpenCV's pool for the same cores."""
+    opencv_threads: int = 1
+    """Threads for OpenCV (0: OpenCV's default)."""
+
+    def __post_init__(self) -> None:
+        if self.torch_threads < 1 or self.opencv_threads < 0:
+            raise ValueError("runtime.torch_threads must be >= 1 and runtime.opencv_threads >= 0")
+
+
+@dataclass
 class Config:
     """Everything a run needs."""
 
@@ -73,6 +88,7 @@ class Config:
     backend: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
 
 def _coerce(value: Any, tp: Any, key: str) -> Any:

@@ -136,6 +136,15 @@ class Tracker:
         self._prev = cur
 
 
+def apply_runtime(config: Config) -> None:
+    """Apply `RuntimeConfig` (thread counts) to torch and OpenCV."""
+    import cv2
+    import torch
+
+    torch.set_num_threads(config.runtime.torch_threads)
+    cv2.setNumThreads(config.runtime.opencv_threads)
+
+
 def _atomic_outputs(out_dir: Path) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     return Path(tempfile.mkdtemp(prefix=".cemslam-partial-", dir=out_dir))
@@ -160,6 +169,7 @@ def run_sequence(
         CemslamError: bad input (see `TumSequence`), or an empty sequence.
     """
     sequence_dir, out_dir = Path(sequence_dir), Path(out_dir)
+    apply_runtime(config)
     seq = TumSequence(sequence_dir, config.dataset)
     K = seq.intrinsics.as_array()
     n = len(seq)

@@ -31,8 +31,9 @@ _ROBUST = ("huber", "cauchy", "none")
 class OdometryConfig:
     """Settings of the two-frame front end."""
 
-    scale: float = 0.5
-    """Working resolution as a fraction of the input images (0.5: 640x480 -> 320x240)."""
+    max_width: int = 320
+    """Working resolution: images wider than this are shrunk by the integer factor ``round(W / max_width)``
+    (640x480 -> 320x240; 320x240 stays as it is)."""
     flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
     """Flow source settings."""
     pixel_stride: int = 2
@@ -62,12 +63,22 @@ class OdometryConfig:
     """A smaller fraction of points within ``3 robust_k_px`` flags the estimate as failed."""
     max_condition: float = 1e8
     """A larger condition number of the (equilibrated) normal matrix flags the estimate as failed."""
+    photometric_iterations: int = 8
+    """Final refinement on the residual flow measured by brightness constancy (0: off): after warping
+    with the flow-based estimate the remaining flow is sub-pixel, where the optical-flow constraint
+    ``grad(I1) . u = -(I1(warp) - I0)`` measures it better than a dense matcher. Each iteration fits a twist
+    to that constraint with the same motion-field matrix ``Q``."""
+    photometric_huber_k: float = 1.345
+    """Huber width on the intensity (and depth) residuals, in robust standard deviations (MAD scale)."""
+    depth_term: bool = True
+    """Add the current frame's depth to the refinement: residual ``D_cur(warp(x)) - Z_warped(x)`` with the
+    same motion-field Jacobian (as in hybrid RGB-D odometry). Each term is whitened by its robust scale."""
     cov_inflation: float = 1.0
     """Factor applied to ``sigma^2 (Q^T W Q)^-1`` (pixel errors are correlated, so the raw value is optimistic)."""
 
     def __post_init__(self) -> None:
-        if not 0.05 <= self.scale <= 1.0:
-            raise ValueError(f"frontend.scale must be in [0.05, 1], got {self.scale}")
+        if self.max_width < 32:
+            raise ValueError(f"frontend.max_width must be >= 32, got {self.max_width}")
         if self.pixel_stride < 1:
             raise ValueError(f"frontend.pixel_stride must be >= 1, got {self.pixel_stride}")
         if self.robust not in _ROBUST:
@@ -90,6 +101,14 @@ class PreparedFrame:
     """(4,) ``fx, fy, cx, cy`` at working resolution, pixels."""
     index: int = -1
     timestamp_s: float = 0.0
+    gray_f32: np.ndarray | None = field(default=None, repr=False)
+    """(h, w) float32 grey levels (0-255)."""
+    grad: np.ndarray | None = field(default=None, repr=False)
+    """(h, w, 2) float32 image gradient (d/du, d/dv), grey levels per pixel."""
+    depth_grad: np.ndarray | None = field(default=None, repr=False)
+    """(h, w, 2) float32 depth gradient, metres per pixel."""
+    depth_grad_valid: np.ndarray | None = field(default=None, repr=False)
+    """(h, w) float32, 1 where ``depth_m`` and ``depth_grad`` can be interpolated."""
 
 
 @dataclass
@@ -140,6 +159,24 @@ def downsample_depth(depth_m: np.ndarray, factor: int, max_spread_m: float = 0.1
     return np.where(bad, 0.0, mean).astype(np.float32)
 
 
+def _gradient(img: np.ndarray) -> np.ndarray:
+    """(h, w) float32 -> (h, w, 2) central-difference (Sobel) gradient ``(d/du, d/dv)`` per pixel."""
+    return np.stack(
+        [cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8), cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)],
+        axis=-1,
+    )
+
+
+def _huber(r: np.ndarray, k: float) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
+
+
+def _robust_scale(r: np.ndarray) -> float:
+    """MAD-based standard deviation of residuals ``r``."""
+    return 1.4826 * float(np.median(np.abs(r - np.median(r)))) + 1e-9
+
+
 def _robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
     if kind == "huber":
         return np.where(err <= k, 1.0, k / np.maximum(err, 1e-12))
@@ -172,23 +209,23 @@ class RgbdOdometry:
         if K.shape != (4,):
             raise ValueError(f"intrinsics must be (4,) fx, fy, cx, cy, got {K.shape}")
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        s = self.config.scale
-        inv = 1.0 / s
-        if abs(inv - round(inv)) < 1e-9 and round(inv) > 1:
-            f = int(round(inv))
+        f = max(1, round(rgb.shape[1] / self.config.max_width))
+        if f > 1:
             depth = downsample_depth(depth_m, f)
             h, w = depth.shape
             gray = cv2.resize(gray[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
-        elif s < 1.0:
-            h, w = round(rgb.shape[0] * s), round(rgb.shape[1] * s)
-            gray = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
-            depth = cv2.resize(depth_m, (w, h), interpolation=cv2.INTER_NEAREST)
         else:
             depth = depth_m.astype(np.float32, copy=False)
             h, w = depth.shape
         sx, sy = w / rgb.shape[1], h / rgb.shape[0]
         Ks = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5])
-        return PreparedFrame(gray, depth, Ks, index, timestamp_s)
+        gray_f32 = gray.astype(np.float32)
+        grad = _gradient(gray_f32)
+        depth_grad = _gradient(depth)
+        # Depth gradients are only trusted where the whole 3x3 neighbourhood is valid and smooth.
+        valid = cv2.erode((depth > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        valid &= np.abs(depth_grad).max(-1) < 0.05 * np.maximum(depth, 0.1)
+        return PreparedFrame(gray, depth, Ks, index, timestamp_s, gray_f32, grad, depth_grad, valid.astype(np.float32))
 
     def track(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray | None = None) -> Odometry:
         """Estimate the camera motion from ``ref`` to ``cur``.
@@ -297,6 +334,8 @@ class RgbdOdometry:
             q.reason = f"inlier ratio {inlier_ratio:.2f} < {cfg.min_inlier_ratio}"
             return Odometry(se3_inv(T), fail_cov, q)
         q.ok = True
+        if cfg.photometric_iterations > 0 and ref.gray_f32 is not None and cur.gray_f32 is not None:
+            T = self._refine_photometric(ref, cur, P, us, vs, T)
         cov = mf.twist_covariance(
             H, torch.tensor([float(np.sum(w_all * err**2))]), torch.tensor([wsum], dtype=torch.float64)
         )[0].numpy()
@@ -304,3 +343,67 @@ class RgbdOdometry:
         # The covariance is of the left perturbation of T_cur_ref; for T_ref_cur = inv(T_cur_ref) that is
         # the right perturbation with the opposite sign, so the same matrix.
         return Odometry(se3_inv(T), cov, q)
+
+    def _refine_photometric(self, ref: PreparedFrame, cur: PreparedFrame, P: np.ndarray, us: np.ndarray,
+                            vs: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """Gauss-Newton on ``I_cur(warp(x)) - I_ref(x)`` with ``J = grad(I_cur) . Q`` (see `OdometryConfig`).
+
+        Args:
+            P: (N, 3) reference points, metres; us, vs: (N,) their pixels; T: (4, 4) ``T_cur_ref`` estimate.
+
+        Returns:
+            The refined ``T_cur_ref``; the input if the refinement does not lower the robust cost.
+        """
+        cfg = self.config
+        fx, fy, cx, cy = ref.intrinsics
+        h, w = ref.gray.shape
+        assert ref.gray_f32 is not None and cur.gray_f32 is not None and cur.grad is not None
+        use_depth = cfg.depth_term and cur.depth_grad is not None and cur.depth_grad_valid is not None
+        I0 = ref.gray_f32[vs, us].astype(np.float64)
+        Kt = torch.from_numpy(ref.intrinsics[None].copy())
+        T_start = T
+        b = float(cfg.border_px)
+        for _ in range(cfg.photometric_iterations):
+            P1 = P @ T[:3, :3].T + T[:3, 3]
+            z1 = P1[:, 2]
+            front = z1 > 1e-3
+            z1s = np.where(front, z1, 1.0)
+            x1, y1 = fx * P1[:, 0] / z1s, fy * P1[:, 1] / z1s
+            mu = (x1 + cx).astype(np.float32).reshape(-1, 1)
+            mv = (y1 + cy).astype(np.float32).reshape(-1, 1)
+            inside = front & (mu[:, 0] >= b) & (mu[:, 0] <= w - 1 - b) & (mv[:, 0] >= b) & (mv[:, 0] <= h - 1 - b)
+            I1 = cv2.remap(cur.gray_f32, mu, mv, cv2.INTER_LINEAR)[:, 0].astype(np.float64)
+            g = cv2.remap(cur.grad, mu, mv, cv2.INTER_LINEAR).reshape(-1, 2).astype(np.float64)
+            r = I1 - I0
+            if int(inside.sum()) < cfg.min_points:
+                return T_start
+            sigma = _robust_scale(r[inside])
+            wts = _huber(r / sigma, cfg.photometric_huber_k) * inside / sigma**2
+            Q = mf.motion_field_matrix(
+                torch.from_numpy(x1[None]), torch.from_numpy(y1[None]), torch.from_numpy((1.0 / z1s)[None]), Kt
+            )[0].numpy()
+            J = np.einsum("nk,nkj->nj", g, Q)  # (N, 6): d I_cur(warp) / d delta
+            Jw = J * wts[:, None]
+            H = Jw.T @ J
+            rhs = -(Jw.T @ r)
+            if use_depth:
+                D1 = cv2.remap(cur.depth_m, mu, mv, cv2.INTER_LINEAR)[:, 0].astype(np.float64)
+                dg = cv2.remap(cur.depth_grad, mu, mv, cv2.INTER_LINEAR).reshape(-1, 2).astype(np.float64)
+                ok = inside & (cv2.remap(cur.depth_grad_valid, mu, mv, cv2.INTER_NEAREST)[:, 0] > 0)
+                if int(ok.sum()) >= cfg.min_points:
+                    rd = D1 - z1
+                    sd = _robust_scale(rd[ok])
+                    wd = _huber(rd / sd, cfg.photometric_huber_k) * ok / sd**2
+                    # d Z_warped / d delta for P1 -> P1 + v + omega x P1.
+                    dz = np.zeros((z1.size, 6))
+                    dz[:, 2], dz[:, 3], dz[:, 4] = 1.0, P1[:, 1], -P1[:, 0]
+                    Jd = np.einsum("nk,nkj->nj", dg, Q) - dz
+                    Jdw = Jd * wd[:, None]
+                    H += Jdw.T @ Jd
+                    rhs -= Jdw.T @ rd
+            d = 1.0 / np.sqrt(np.maximum(np.diag(H), 1e-300))
+            delta = d * np.linalg.solve(H * d[:, None] * d[None, :], d * rhs)
+            T = se3_exp(delta) @ T
+            if float(np.linalg.norm(delta)) < cfg.tol:
+                break
+        return T
