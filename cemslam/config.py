@@ -35,6 +35,9 @@ class KeyframeConfig:
     """New keyframe after this many frames at most."""
     min_inlier_ratio: float = 0.5
     """New keyframe when tracking from the keyframe has fewer inliers than this."""
+    use_flow: bool = False
+    """Compute flow for keyframe edges too; by default they are refined (photometric + depth) from the
+    chained frame-to-frame estimate, which is already within the refinement's reach and costs no flow."""
 
     def __post_init__(self) -> None:
         if self.max_translation_m <= 0 or self.max_rotation_deg <= 0 or self.max_frames < 2:

@@ -111,7 +111,10 @@ class Tracker:
         T_kf_cur = self._T_kf_prev @ odo.T_ref_cur
         kf_inliers = odo.quality.inlier_ratio
         if kcfg.enabled and kf_idx != i - 1:
-            kodo = self.odometry.track(kf, cur, T_kf_cur)
+            if kcfg.use_flow:
+                kodo = self.odometry.track(kf, cur, T_kf_cur)
+            else:
+                kodo = self.odometry.refine(kf, cur, T_kf_cur)
             kf_inliers = kodo.quality.inlier_ratio
             if kodo.quality.ok:
                 self.edges.append(Edge(kf_idx, i, kodo, "keyframe"))

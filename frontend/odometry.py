@@ -36,7 +36,7 @@ class OdometryConfig:
     (640x480 -> 320x240; 320x240 stays as it is)."""
     flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
     """Flow source settings."""
-    pixel_stride: int = 2
+    pixel_stride: int = 3
     """Use every n-th pixel (in x and y) of the working image in the WLS."""
     min_depth_m: float = 0.1
     """Reference depths below this are ignored, metres."""
@@ -50,7 +50,7 @@ class OdometryConfig:
     """Kernel width, pixels at working resolution."""
     max_iterations: int = 15
     """Gauss-Newton iterations at most."""
-    tol: float = 1e-7
+    tol: float = 1e-5
     """Stop when the update's norm (metres + radians) is below this."""
     depth_check: bool = True
     """Drop points whose warped depth disagrees with the current frame's depth (occlusion, motion)."""
@@ -147,15 +147,17 @@ def downsample_depth(depth_m: np.ndarray, factor: int, max_spread_m: float = 0.1
     Returns:
         (H // factor, W // factor) float32 metres.
     """
-    h, w = (depth_m.shape[0] // factor) * factor, (depth_m.shape[1] // factor) * factor
-    blocks = depth_m[:h, :w].reshape(h // factor, factor, w // factor, factor).transpose(0, 2, 1, 3)
-    blocks = blocks.reshape(h // factor, w // factor, factor * factor)
-    valid = blocks > 0
-    n = valid.sum(-1)
-    mean = np.where(n > 0, blocks.sum(-1) / np.maximum(n, 1), 0.0)
-    hi = np.where(valid, blocks, -np.inf).max(-1)
-    lo = np.where(valid, blocks, np.inf).min(-1)
-    bad = (n < valid.shape[-1] // 2 + 1) | (hi - lo > max_spread_m)
+    h, w = depth_m.shape[0] // factor, depth_m.shape[1] // factor
+    d = np.ascontiguousarray(depth_m[: h * factor, : w * factor], dtype=np.float32)
+    valid = (d > 0).astype(np.float32)
+    total = cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA)
+    frac = cv2.resize(valid, (w, h), interpolation=cv2.INTER_AREA)
+    mean = total / np.maximum(frac, 1e-6)
+    kernel = np.ones((factor, factor), np.uint8)
+    anchor = (0, 0)
+    hi = cv2.dilate(d, kernel, anchor=anchor)[::factor, ::factor]
+    lo = cv2.erode(np.where(d > 0, d, np.float32(1e6)), kernel, anchor=anchor)[::factor, ::factor]
+    bad = (frac <= 0.5) | (hi - lo > max_spread_m)
     return np.where(bad, 0.0, mean).astype(np.float32)
 
 
@@ -173,7 +175,8 @@ def _huber(r: np.ndarray, k: float) -> np.ndarray:
 
 
 def _robust_scale(r: np.ndarray) -> float:
-    """MAD-based standard deviation of residuals ``r``."""
+    """MAD-based standard deviation of residuals ``r`` (from at most ~4000 evenly spaced samples)."""
+    r = r[:: max(1, r.size // 4000)]
     return 1.4826 * float(np.median(np.abs(r - np.median(r)))) + 1e-9
 
 
@@ -191,6 +194,7 @@ class RgbdOdometry:
     def __init__(self, config: OdometryConfig | None = None) -> None:
         self.config = config or OdometryConfig()
         self.flow = ClassicalFlow(self.config.flow)
+        self._last_inside_ratio = 0.0
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
                 timestamp_s: float = 0.0) -> PreparedFrame:
@@ -334,8 +338,13 @@ class RgbdOdometry:
             q.reason = f"inlier ratio {inlier_ratio:.2f} < {cfg.min_inlier_ratio}"
             return Odometry(se3_inv(T), fail_cov, q)
         q.ok = True
-        if cfg.photometric_iterations > 0 and ref.gray_f32 is not None and cur.gray_f32 is not None:
-            T = self._refine_photometric(ref, cur, P, us, vs, T)
+        if cfg.photometric_iterations > 0:
+            refined = self._refine_photometric(ref, cur, P, us, vs, T)
+            if refined is not None:
+                T, H_ref, n_it = refined
+                q.iterations += n_it
+                return Odometry(se3_inv(T), self._covariance_from_information(H_ref), q)
+            log.debug("photometric refinement skipped (too few points inside the image)")
         cov = mf.twist_covariance(
             H, torch.tensor([float(np.sum(w_all * err**2))]), torch.tensor([wsum], dtype=torch.float64)
         )[0].numpy()
@@ -344,15 +353,57 @@ class RgbdOdometry:
         # the right perturbation with the opposite sign, so the same matrix.
         return Odometry(se3_inv(T), cov, q)
 
+    def _covariance_from_information(self, H: np.ndarray) -> np.ndarray:
+        """``H^-1`` (whitened normal matrix -> covariance), symmetrised and inflated by ``cov_inflation``."""
+        d = 1.0 / np.sqrt(np.maximum(np.diag(H), 1e-300))
+        cov = d[:, None] * np.linalg.inv(H * d[:, None] * d[None, :]) * d[None, :]
+        return 0.5 * (cov + cov.T) * self.config.cov_inflation
+
+    def refine(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray) -> Odometry:
+        """Only the final (photometric + depth) refinement, from a good initial guess (no flow).
+
+        Used for keyframe-to-frame edges, whose initial guess is the chained frame-to-frame estimate.
+        ``quality.ok`` is False (with the initial guess returned) when too few points stay in view.
+        """
+        cfg = self.config
+        fx, fy, cx, cy = ref.intrinsics
+        h, w = ref.gray.shape
+        st, b = cfg.pixel_stride, cfg.border_px
+        vs, us = np.mgrid[b: h - b: st, b: w - b: st]
+        us, vs = us.ravel(), vs.ravel()
+        Z = ref.depth_m[vs, us].astype(np.float64)
+        keep = (Z > cfg.min_depth_m) & (Z < cfg.max_depth_m)
+        us, vs, Z = us[keep], vs[keep], Z[keep]
+        T_init = np.asarray(T_ref_cur_init, dtype=np.float64)
+        fail_cov = np.diag([1.0, 1.0, 1.0, 0.3, 0.3, 0.3]) ** 2
+        if us.size < cfg.min_points:
+            return Odometry(T_init, fail_cov, TrackingQuality(n_points=int(us.size), reason="too few valid depths"))
+        P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
+        refined = self._refine_photometric(ref, cur, P, us, vs, se3_inv(T_init), max(cfg.photometric_iterations, 1))
+        if refined is None:
+            return Odometry(T_init, fail_cov, TrackingQuality(n_points=int(us.size), reason="too few points in view"))
+        T, H, n_it = refined
+        inside = self._last_inside_ratio
+        q = TrackingQuality(n_points=int(us.size), inlier_ratio=inside, iterations=n_it, converged=True,
+                            ok=inside >= cfg.min_inlier_ratio)
+        if not q.ok:
+            q.reason = f"only {inside:.2f} of the points stay in view"
+            return Odometry(T_init, fail_cov, q)
+        return Odometry(se3_inv(T), self._covariance_from_information(H), q)
+
     def _refine_photometric(self, ref: PreparedFrame, cur: PreparedFrame, P: np.ndarray, us: np.ndarray,
-                            vs: np.ndarray, T: np.ndarray) -> np.ndarray:
-        """Gauss-Newton on ``I_cur(warp(x)) - I_ref(x)`` with ``J = grad(I_cur) . Q`` (see `OdometryConfig`).
+                            vs: np.ndarray, T: np.ndarray, iterations: int | None = None
+                            ) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """Gauss-Newton on ``I_cur(warp(x)) - I_ref(x)`` with ``J = grad(I_cur) . Q`` (see `OdometryConfig`),
+        plus the depth residual when ``depth_term`` is on. Residuals are whitened by their robust scale, so
+        the returned normal matrix is an information matrix.
 
         Args:
             P: (N, 3) reference points, metres; us, vs: (N,) their pixels; T: (4, 4) ``T_cur_ref`` estimate.
 
         Returns:
-            The refined ``T_cur_ref``; the input if the refinement does not lower the robust cost.
+            ``(T_cur_ref, H (6, 6) information in [v, omega] order, iterations)``, or None when too few points
+            stay inside the current image.
         """
         cfg = self.config
         fx, fy, cx, cy = ref.intrinsics
@@ -361,9 +412,11 @@ class RgbdOdometry:
         use_depth = cfg.depth_term and cur.depth_grad is not None and cur.depth_grad_valid is not None
         I0 = ref.gray_f32[vs, us].astype(np.float64)
         Kt = torch.from_numpy(ref.intrinsics[None].copy())
-        T_start = T
         b = float(cfg.border_px)
-        for _ in range(cfg.photometric_iterations):
+        n_iter = cfg.photometric_iterations if iterations is None else iterations
+        H = np.eye(6)
+        it = 0
+        for it in range(1, n_iter + 1):  # noqa: B007 (reported after the loop)
             P1 = P @ T[:3, :3].T + T[:3, 3]
             z1 = P1[:, 2]
             front = z1 > 1e-3
@@ -376,7 +429,8 @@ class RgbdOdometry:
             g = cv2.remap(cur.grad, mu, mv, cv2.INTER_LINEAR).reshape(-1, 2).astype(np.float64)
             r = I1 - I0
             if int(inside.sum()) < cfg.min_points:
-                return T_start
+                return None
+            self._last_inside_ratio = float(inside.mean())
             sigma = _robust_scale(r[inside])
             wts = _huber(r / sigma, cfg.photometric_huber_k) * inside / sigma**2
             Q = mf.motion_field_matrix(
@@ -406,4 +460,4 @@ class RgbdOdometry:
             T = se3_exp(delta) @ T
             if float(np.linalg.norm(delta)) < cfg.tol:
                 break
-        return T
+        return T, H, it
