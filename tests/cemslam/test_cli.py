@@ -1,0 +1,125 @@
+"""CLI smoke tests on the bundled synthetic sample, and one-line errors on bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cemslam.cli import main
+from cemslam.trajectory import read_tum
+
+SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
+
+
+def _small_copy(dst: Path, n: int) -> Path:
+    """The first ``n`` frames of the sample, as a TUM folder of its own."""
+    dst.mkdir(parents=True)
+    for sub in ("rgb", "depth"):
+        (dst / sub).mkdir()
+        lines = [ln for ln in (SAMPLE / f"{sub}.txt").read_text().splitlines() if ln and not ln.startswith("#")][:n]
+        (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
+        for ln in lines:
+            name = ln.split()[1]
+            shutil.copy(SAMPLE / name, dst / name)
+    for name in ("groundtruth.txt", "calibration.txt"):
+        shutil.copy(SAMPLE / name, dst / name)
+    return dst
+
+
+def test_run_writes_every_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    rc = main(["run", str(SAMPLE), "--out", str(out), "--max-frames", "25", "-q"])
+    assert rc == 0
+    for name in ("trajectory_raw.tum", "trajectory_optimized.tum", "report.json", "report.md", "trajectory.png",
+                 "config.toml"):
+        assert (out / name).is_file(), name
+    assert not [p for p in out.iterdir() if p.name.startswith(".cemslam-partial")]
+    raw, opt = read_tum(out / "trajectory_raw.tum"), read_tum(out / "trajectory_optimized.tum")
+    assert len(raw) == len(opt) == 25
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_frames"] == 25 and report["timing"]["fps"] > 0
+    for name in ("raw", "optimized"):
+        m = report["metrics"][name]
+        assert m["n_matched"] == 25
+        # Synthetic frames with exact depth: millimetre-level per-frame error.
+        assert m["rpe_per_frame"]["trans_m"]["rmse"] < 0.002
+        assert m["rpe_per_frame"]["rot_deg"]["rmse"] < 0.1
+    assert report["backend"]["n_factors"]["keyframe"] > 0
+    assert "| metric | raw | optimized |" in (out / "report.md").read_text()
+    assert "frames/s" in capsys.readouterr().out
+
+
+def test_eval_matches_the_run_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    assert main(["run", str(SAMPLE), "--out", str(out), "--max-frames", "12", "-q", "--set", "output.plot=false"]) == 0
+    assert not (out / "trajectory.png").exists()
+    js = tmp_path / "m.json"
+    rc = main(["eval", str(out / "trajectory_raw.tum"), str(SAMPLE / "groundtruth.txt"), "--json", str(js)])
+    assert rc == 0
+    res = json.loads(js.read_text())
+    report = json.loads((out / "report.json").read_text())
+    assert res["ate"]["rmse"] == pytest.approx(report["metrics"]["raw"]["ate"]["rmse"], abs=1e-6)
+    assert "ATE rmse" in capsys.readouterr().out
+    rc = main(["eval", str(out / "trajectory_raw.tum"), str(SAMPLE / "groundtruth.txt"), "--delta", "3", "--delta-unit",
+               "f", "--align", "sim3"])
+    assert rc == 0
+    assert "delta 3" in capsys.readouterr().out
+
+
+def _run_err(args: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    rc = main(args)
+    err = capsys.readouterr().err.strip()
+    assert rc == 1
+    assert err.startswith("cemslam: error:") and "\n" not in err and "Traceback" not in err
+    return err
+
+
+def test_missing_folder_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    err = _run_err(["run", str(tmp_path / "nope"), "--out", str(tmp_path / "o")], capsys)
+    assert "nope" in err and "not found" in err
+
+
+def test_bad_calibration_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    seq = _small_copy(tmp_path / "seq", 4)
+    (seq / "calibration.txt").write_text("300 300 160\n")
+    err = _run_err(["run", str(seq), "--out", str(tmp_path / "o")], capsys)
+    assert "calibration.txt" in err
+    (seq / "calibration.txt").unlink()
+    err = _run_err(["run", str(seq), "--out", str(tmp_path / "o")], capsys)
+    assert "calibration.txt" in err and "--intrinsics" in err
+    # ...and --intrinsics fixes it.
+    assert main(["run", str(seq), "--out", str(tmp_path / "o"), "-q", "--intrinsics", "292.5 292.5 160 120"]) == 0
+
+
+def test_unreadable_image_mid_run_leaves_no_outputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    seq = _small_copy(tmp_path / "seq", 6)
+    bad = sorted((seq / "rgb").iterdir())[4]
+    bad.write_bytes(b"not an image")
+    out = tmp_path / "o"
+    err = _run_err(["run", str(seq), "--out", str(out), "-q"], capsys)
+    assert bad.name in err
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_no_timestamp_matches(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    seq = _small_copy(tmp_path / "seq", 4)
+    lines = (seq / "depth.txt").read_text().splitlines()
+    shifted = [f"{float(ln.split()[0]) + 100:.6f} {ln.split()[1]}" for ln in lines]
+    (seq / "depth.txt").write_text("\n".join(shifted) + "\n")
+    err = _run_err(["run", str(seq), "--out", str(tmp_path / "o")], capsys)
+    assert "no rgb.txt/depth.txt timestamps match" in err
+
+
+def test_bad_override_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    err = _run_err(["run", str(SAMPLE), "--out", str(tmp_path / "o"), "--set", "frontend.nonsense=1"], capsys)
+    assert "frontend.nonsense" in err
+
+
+def test_console_script_help() -> None:
+    res = subprocess.run([sys.executable, "-m", "cemslam.cli", "--help"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "run" in res.stdout and "eval" in res.stdout

@@ -1,0 +1,127 @@
+"""Two-frame odometry on the bundled synthetic sample (exact ground truth)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cemslam.datasets import TumSequence
+from cemslam.frontend.odometry import OdometryConfig, PreparedFrame, RgbdOdometry, downsample_depth
+from cemslam.lie import rotation_angle_deg, se3_exp, se3_inv
+from cemslam.trajectory import read_tum
+
+SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
+
+
+@pytest.fixture(scope="module")
+def sample() -> tuple[TumSequence, np.ndarray]:
+    seq = TumSequence(SAMPLE)
+    gt = read_tum(SAMPLE / "groundtruth.txt")
+    return seq, gt.T_world_cam
+
+
+def _prepared(odo: RgbdOdometry, seq: TumSequence, i: int) -> PreparedFrame:
+    f = seq.frame(i)
+    return odo.prepare(f.rgb, f.depth_m, f.intrinsics.as_array(), i, f.timestamp_s)
+
+
+def _errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    E = se3_inv(T_true) @ T_est
+    return float(np.linalg.norm(E[:3, 3])), rotation_angle_deg(E[:3, :3])
+
+
+def _exact_flow(ref: PreparedFrame, T_ref_cur: np.ndarray) -> np.ndarray:
+    h, w = ref.depth_m.shape
+    fx, fy, cx, cy = ref.intrinsics
+    v, u = np.mgrid[0:h, 0:w]
+    Z = np.where(ref.depth_m > 0, ref.depth_m, 1.0).astype(np.float64)
+    P = np.stack([(u - cx) * Z / fx, (v - cy) * Z / fy, Z], -1).reshape(-1, 3)
+    T = se3_inv(T_ref_cur)
+    P1 = P @ T[:3, :3].T + T[:3, 3]
+    flow = np.stack([fx * P1[:, 0] / P1[:, 2] + cx - u.ravel(), fy * P1[:, 1] / P1[:, 2] + cy - v.ravel()], -1)
+    return flow.reshape(h, w, 2).astype(np.float32)
+
+
+@pytest.mark.parametrize(("i", "j"), [(0, 1), (10, 11), (20, 23)])
+def test_track_recovers_ground_truth_motion(sample: tuple[TumSequence, np.ndarray], i: int, j: int) -> None:
+    seq, T_world_cam = sample
+    odo = RgbdOdometry()
+    ref, cur = _prepared(odo, seq, i), _prepared(odo, seq, j)
+    T_true = se3_inv(T_world_cam[i]) @ T_world_cam[j]
+    res = odo.track(ref, cur)
+    assert res.quality.ok, res.quality
+    dt, dr = _errors(res.T_ref_cur, T_true)
+    moved = float(np.linalg.norm(T_true[:3, 3]))
+    assert moved > 0.003  # the test is about a real motion
+    assert dt < 1e-3 and dr < 0.05, (dt, dr)
+    assert res.cov_v_omega.shape == (6, 6)
+    assert np.all(np.linalg.eigvalsh(res.cov_v_omega) > 0)
+
+
+def test_exact_flow_without_refinement_is_exact(sample: tuple[TumSequence, np.ndarray]) -> None:
+    """The Gauss-Newton iteration on the motion field converges to the exact rigid motion."""
+    seq, T_world_cam = sample
+    odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
+    ref, cur = _prepared(odo, seq, 5), _prepared(odo, seq, 9)
+    T_true = se3_inv(T_world_cam[5]) @ T_world_cam[9]
+    res = odo.track_with_flow(ref, cur, _exact_flow(ref, T_true))
+    dt, dr = _errors(res.T_ref_cur, T_true)
+    assert dt < 1e-6 and dr < 1e-5, (dt, dr)
+    # One MF† step alone (the first-order model) is clearly worse: the refinement matters.
+    one = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, max_iterations=1))
+    dt1, _ = _errors(one.track_with_flow(ref, cur, _exact_flow(ref, T_true)).T_ref_cur, T_true)
+    assert dt1 > 100 * dt
+
+
+def test_refine_converges_from_a_perturbed_guess(sample: tuple[TumSequence, np.ndarray]) -> None:
+    seq, T_world_cam = sample
+    odo = RgbdOdometry()
+    ref, cur = _prepared(odo, seq, 30), _prepared(odo, seq, 36)
+    T_true = se3_inv(T_world_cam[30]) @ T_world_cam[36]
+    T_init = T_true @ se3_exp(np.array([0.01, -0.008, 0.006, 0.004, -0.003, 0.002]))
+    res = odo.refine(ref, cur, T_init)
+    assert res.quality.ok
+    dt, dr = _errors(res.T_ref_cur, T_true)
+    dt0, _ = _errors(T_init, T_true)
+    assert dt < 1e-3 and dr < 0.05 and dt < 0.1 * dt0
+
+
+def test_no_depth_is_flagged_as_failure(sample: tuple[TumSequence, np.ndarray]) -> None:
+    seq, _ = sample
+    odo = RgbdOdometry()
+    f0, f1 = seq.frame(0), seq.frame(1)
+    K = f0.intrinsics.as_array()
+    ref = odo.prepare(f0.rgb, np.zeros_like(f0.depth_m), K)
+    cur = odo.prepare(f1.rgb, f1.depth_m, K)
+    guess = se3_exp(np.array([0.01, 0, 0, 0, 0, 0]))
+    res = odo.track(ref, cur, guess)
+    assert not res.quality.ok
+    assert "points" in res.quality.reason
+    assert np.allclose(res.T_ref_cur, guess)
+    assert np.all(np.diag(res.cov_v_omega) >= 0.09)
+
+
+def test_bad_inputs_raise_value_error(sample: tuple[TumSequence, np.ndarray]) -> None:
+    seq, _ = sample
+    odo = RgbdOdometry()
+    f = seq.frame(0)
+    with pytest.raises(ValueError, match="rgb"):
+        odo.prepare(f.rgb[..., 0], f.depth_m, f.intrinsics.as_array())
+    with pytest.raises(ValueError, match="depth_m"):
+        odo.prepare(f.rgb, f.depth_m[:-1], f.intrinsics.as_array())
+    ref = _prepared(odo, seq, 0)
+    with pytest.raises(ValueError, match="flow"):
+        odo.track_with_flow(ref, ref, np.zeros((3, 3, 2), np.float32))
+    with pytest.raises(ValueError):
+        OdometryConfig(robust="l3")
+
+
+def test_downsample_depth_blocks() -> None:
+    d = np.array(
+        [[1.0, 1.2, 2.0, 0.0], [1.0, 1.2, 0.0, 0.0], [3.0, 3.0, 1.0, 5.0], [3.0, 0.0, 1.0, 1.0]], np.float32
+    )
+    out = downsample_depth(d, 2, max_spread_m=0.5)
+    # block (0,0): mean 1.1; (0,1): 1 of 4 valid -> 0; (1,0): 3 of 4 valid, mean 3; (1,1): spread 4 m -> 0
+    assert np.allclose(out, [[1.1, 0.0], [3.0, 0.0]])
