@@ -73,8 +73,12 @@ class OdometryConfig:
     depth_term: bool = True
     """Add the current frame's depth to the refinement: residual ``D_cur(warp(x)) - Z_warped(x)`` with the
     same motion-field Jacobian (as in hybrid RGB-D odometry). Each term is whitened by its robust scale."""
-    cov_inflation: float = 1.0
-    """Factor applied to ``sigma^2 (Q^T W Q)^-1`` (pixel errors are correlated, so the raw value is optimistic)."""
+    cov_inflation: float = 3000.0
+    """Factor applied to the WLS covariance ``sigma^2 (Q^T W Q)^-1``. Pixel errors are spatially correlated
+    and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic:
+    on 7-Scenes frames 0-199 the median chi^2 of the frame-to-frame edges against ground truth was ~2e4
+    (a calibrated 6-DoF covariance gives ~5.3). 3000 brings real-data edges near calibration, which lets
+    the pose graph's Huber kernel work as intended (LM then converges in ~10 iterations, not 100)."""
 
     def __post_init__(self) -> None:
         if self.max_width < 32:
