@@ -75,10 +75,12 @@ class RuntimeConfig:
     threads here fight OpenCV's pool for the same cores."""
     opencv_threads: int = 1
     """Threads for OpenCV (0: OpenCV's default)."""
+    prefetch_frames: int = 3
+    """Frames read, prepared and given flow ahead of tracking by a worker thread (0: no worker)."""
 
     def __post_init__(self) -> None:
-        if self.torch_threads < 1 or self.opencv_threads < 0:
-            raise ValueError("runtime.torch_threads must be >= 1 and runtime.opencv_threads >= 0")
+        if self.torch_threads < 1 or self.opencv_threads < 0 or self.prefetch_frames < 0:
+            raise ValueError("runtime.torch_threads must be >= 1, opencv_threads and prefetch_frames >= 0")
 
 
 @dataclass

@@ -35,23 +35,25 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Axis-angle vector (3,), radians, of a rotation matrix (3, 3); inverse of `so3_exp`."""
     R = np.asarray(R, dtype=np.float64)
-    cos_theta = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    theta = float(np.arccos(cos_theta))
     vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    cos_theta = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    sin_theta = 0.5 * float(np.linalg.norm(vee))
+    # atan2 keeps full precision near 0 and near pi, where arccos alone loses it.
+    theta = float(np.arctan2(sin_theta, cos_theta))
     if theta < 1e-8:
         return 0.5 * vee
-    if np.pi - theta < 1e-6:
-        # Near pi: axis from the symmetric part.
-        B = 0.5 * (R + np.eye(3))
-        axis = np.sqrt(np.clip(np.diag(B), 0.0, None))
+    if np.pi - theta < 1e-3:
+        # Near pi, sin(theta) is tiny: the axis from the diagonal, a_i^2 = (R_ii - cos) / (1 - cos).
+        axis = np.sqrt(np.clip((np.diag(R) - cos_theta) / (1.0 - cos_theta), 0.0, None))
         k = int(np.argmax(axis))
-        axis[(k + 1) % 3] = np.copysign(axis[(k + 1) % 3], B[k, (k + 1) % 3])
-        axis[(k + 2) % 3] = np.copysign(axis[(k + 2) % 3], B[k, (k + 2) % 3])
-        axis /= np.linalg.norm(axis)
+        # Signs relative to the largest component from the symmetric part: R_ki + R_ik = 2 (1 - cos) a_k a_i.
+        for i in range(3):
+            if i != k:
+                axis[i] = np.copysign(axis[i], R[k, i] + R[i, k])
         if np.dot(axis, vee) < 0:
             axis = -axis
-        return theta * axis
-    return theta / (2.0 * np.sin(theta)) * vee
+        return theta * axis / np.linalg.norm(axis)
+    return theta / (2.0 * sin_theta) * vee
 
 
 def _left_jacobian(w: np.ndarray) -> np.ndarray:

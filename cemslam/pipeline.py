@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
 import shutil
 import tempfile
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,6 +24,7 @@ from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config, config_to_toml
 from cemslam.datasets import TumSequence
 from cemslam.errors import CemslamError
+from cemslam.frontend.flow_classical import ClassicalFlow
 from cemslam.frontend.odometry import Odometry, PreparedFrame, RgbdOdometry
 from cemslam.lie import rotation_angle_deg
 from cemslam.metrics import ate, evaluate
@@ -88,9 +91,20 @@ class Tracker:
 
     def add_frame(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, timestamp_s: float) -> None:
         """Track one frame (full resolution arrays, see `RgbdOdometry.prepare`)."""
+        cur = self.odometry.prepare(rgb, depth_m, intrinsics, len(self.timestamps_s), timestamp_s)
+        self.add_prepared(cur)
+
+    def add_prepared(self, cur: PreparedFrame, flow_from_prev: np.ndarray | None = None) -> None:
+        """Track one prepared frame.
+
+        Args:
+            cur: the frame (its ``index`` must be the number of frames added so far).
+            flow_from_prev: (h, w, 2) pixels, flow from the previous frame, if already computed.
+        """
         i = len(self.timestamps_s)
-        cur = self.odometry.prepare(rgb, depth_m, intrinsics, i, timestamp_s)
-        self.timestamps_s.append(timestamp_s)
+        if cur.index != i:
+            raise ValueError(f"frames must be added in order: expected index {i}, got {cur.index}")
+        self.timestamps_s.append(cur.timestamp_s)
         if self._prev is None:
             self.T_world_raw.append(np.eye(4))
             self.T_world_est.append(np.eye(4))
@@ -100,7 +114,10 @@ class Tracker:
             self.keyframe_indices.append(0)
             return
         kcfg = self.config.keyframes
-        odo = self.odometry.track(self._prev, cur, self._motion)
+        if flow_from_prev is None:
+            odo = self.odometry.track(self._prev, cur, self._motion)
+        else:
+            odo = self.odometry.track_with_flow(self._prev, cur, flow_from_prev, self._motion)
         if not odo.quality.ok:
             self.failures += 1
             log.warning("frame %d: frame-to-frame tracking failed (%s); using the motion model", i, odo.quality.reason)
@@ -137,6 +154,66 @@ class Tracker:
         else:
             self._T_kf_prev = T_kf_cur
         self._prev = cur
+
+
+_END = object()
+
+
+def prepared_stream(
+    seq: TumSequence, odometry: RgbdOdometry, intrinsics: np.ndarray, prefetch: int
+) -> Iterator[tuple[PreparedFrame, np.ndarray | None]]:
+    """Yield ``(prepared frame, flow from the previous frame or None)`` for every frame of ``seq``.
+
+    With ``prefetch > 0`` a worker thread reads, prepares and computes the flow of up to ``prefetch``
+    frames ahead (OpenCV releases the GIL, so this uses a second core while the main thread solves).
+    Errors in the worker (e.g. an unreadable image) are re-raised here, in order.
+    """
+    flow = ClassicalFlow(odometry.config.flow)
+
+    def produce() -> Iterator[tuple[PreparedFrame, np.ndarray | None]]:
+        prev: PreparedFrame | None = None
+        for frame in seq:
+            cur = odometry.prepare(frame.rgb, frame.depth_m, intrinsics, frame.index, frame.timestamp_s)
+            yield cur, (flow(prev.gray, cur.gray) if prev is not None else None)
+            prev = cur
+
+    if prefetch <= 0:
+        yield from produce()
+        return
+    q: queue.Queue[Any] = queue.Queue(maxsize=prefetch)
+    stop = threading.Event()
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for item in produce():
+                if not put(item):
+                    return
+            put(_END)
+        except BaseException as e:  # noqa: BLE001 (handed to the consumer, which re-raises it)
+            put(e)
+
+    worker = threading.Thread(target=work, name="cemslam-prefetch", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = q.get()
+            if item is _END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        worker.join(timeout=5.0)
 
 
 def apply_runtime(config: Config) -> None:
@@ -184,8 +261,8 @@ def run_sequence(
     bar = progress(n) if progress is not None else None
     t0 = time.perf_counter()
     try:
-        for frame in seq:
-            tracker.add_frame(frame.rgb, frame.depth_m, K, frame.timestamp_s)
+        for cur, flow in prepared_stream(seq, tracker.odometry, K, config.runtime.prefetch_frames):
+            tracker.add_prepared(cur, flow)
             if bar is not None:
                 bar.update(1)
     finally:

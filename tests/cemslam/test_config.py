@@ -1,0 +1,281 @@
+"""Tests for cemslam.config: defaults, TOML files, ``--set`` overrides, validation errors and TOML round trips."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from cemslam.config import Config, config_to_toml, load_config, parse_override
+from cemslam.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[2]
+REPO_CONFIGS = sorted((REPO / "configs").glob("*.toml"))
+
+
+def _write(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` and return it."""
+    path.write_text(text)
+    return path
+
+
+# --------------------------------------------------------------------------------------------------
+# Defaults and files
+
+
+def test_defaults_load() -> None:
+    """No file and no overrides gives the code defaults."""
+    cfg = load_config()
+    assert cfg == Config()
+    assert cfg.dataset.depth_scale == 5000.0
+    assert cfg.dataset.intrinsics is None
+    assert cfg.frontend.flow.preset == "medium"
+    assert cfg.eval.align == "se3"
+    assert cfg.keyframes.enabled is True
+
+
+def test_toml_file_overrides(tmp_path: Path) -> None:
+    """A TOML file changes only the keys it names; ints are accepted for floats."""
+    p = _write(
+        tmp_path / "run.toml",
+        """
+[dataset]
+depth_scale = 1000
+intrinsics = [517.3, 516.5, 318.6, 255.3]
+stride = 2
+
+[frontend.flow]
+preset = "fast"
+
+[keyframes]
+enabled = false
+
+[eval]
+align = "sim3"
+""",
+    )
+    cfg = load_config(p)
+    assert cfg.dataset.depth_scale == 1000.0 and isinstance(cfg.dataset.depth_scale, float)
+    assert cfg.dataset.intrinsics == [517.3, 516.5, 318.6, 255.3]
+    assert cfg.dataset.stride == 2
+    assert cfg.frontend.flow.preset == "fast"
+    assert cfg.keyframes.enabled is False
+    assert cfg.eval.align == "sim3"
+    # Untouched values keep their defaults.
+    d = Config()
+    assert cfg.dataset.max_time_diff_s == d.dataset.max_time_diff_s
+    assert cfg.frontend.flow.variational_iterations == d.frontend.flow.variational_iterations
+    assert cfg.backend == d.backend
+
+
+def test_base_config_is_used() -> None:
+    """``base`` replaces the code defaults as the starting point."""
+    base = load_config(overrides=["dataset.stride=3"])
+    cfg = load_config(overrides=["dataset.start=2"], base=base)
+    assert (cfg.dataset.stride, cfg.dataset.start) == (3, 2)
+
+
+# --------------------------------------------------------------------------------------------------
+# --set overrides
+
+
+@pytest.mark.parametrize(
+    ("item", "expected"),
+    [
+        ("frontend.flow.preset=fast", {"frontend": {"flow": {"preset": "fast"}}}),
+        ("dataset.stride=3", {"dataset": {"stride": 3}}),
+        ("dataset.depth_scale=1e3", {"dataset": {"depth_scale": 1000.0}}),
+        ("output.plot=false", {"output": {"plot": False}}),
+        ("dataset.intrinsics=[1,2,3,4]", {"dataset": {"intrinsics": [1, 2, 3, 4]}}),
+        ('eval.align="none"', {"eval": {"align": "none"}}),
+        (" eval.align = sim3 ", {"eval": {"align": "sim3"}}),
+        ("a.b=c=d", {"a": {"b": "c=d"}}),
+    ],
+)
+def test_parse_override(item: str, expected: dict) -> None:
+    """The value is read as TOML, else kept as a string; dotted keys nest."""
+    assert parse_override(item) == expected
+
+
+@pytest.mark.parametrize("item", ["no_equals", "=3", "a..b=1", ".a=1", "a.=1"])
+def test_parse_override_bad(item: str) -> None:
+    """Missing '=' or empty key parts raise ConfigError."""
+    with pytest.raises(ConfigError):
+        parse_override(item)
+
+
+def test_overrides_types() -> None:
+    """Nested keys, ints, floats, bools, lists and strings are applied with the right types."""
+    cfg = load_config(
+        overrides=[
+            "frontend.flow.preset=fast",
+            "frontend.max_width=160",
+            "keyframes.max_translation_m=0.1",
+            "keyframes.use_flow=true",
+            "output.plot=false",
+            "dataset.intrinsics=[1,2,3,4]",
+            "backend.robust_k=2",
+            "frontend.flow.variational_iterations=-1",
+        ]
+    )
+    assert cfg.frontend.flow.preset == "fast"
+    assert cfg.frontend.max_width == 160 and isinstance(cfg.frontend.max_width, int)
+    assert cfg.keyframes.max_translation_m == 0.1
+    assert cfg.keyframes.use_flow is True
+    assert cfg.output.plot is False
+    assert cfg.dataset.intrinsics == [1.0, 2.0, 3.0, 4.0]
+    assert all(isinstance(v, float) for v in cfg.dataset.intrinsics)
+    assert cfg.backend.robust_k == 2.0 and isinstance(cfg.backend.robust_k, float)
+
+
+def test_override_list_as_string() -> None:
+    """A list may be given as a space- or comma-separated string (as ``--intrinsics 'fx fy cx cy'``)."""
+    cfg = load_config(overrides=['dataset.intrinsics="517.3 516.5 318.6 255.3"'])
+    assert cfg.dataset.intrinsics == [517.3, 516.5, 318.6, 255.3]
+
+
+def test_later_overrides_win(tmp_path: Path) -> None:
+    """File, then overrides in order: the last one wins."""
+    p = _write(tmp_path / "c.toml", '[frontend.flow]\npreset = "fast"\n[dataset]\nstride = 4\n')
+    cfg = load_config(p, overrides=["frontend.flow.preset=ultrafast"])
+    assert cfg.frontend.flow.preset == "ultrafast"
+    assert cfg.dataset.stride == 4
+    cfg = load_config(p, overrides=["dataset.stride=2", "dataset.stride=5"])
+    assert cfg.dataset.stride == 5
+    assert cfg.frontend.flow.preset == "fast"
+
+
+# --------------------------------------------------------------------------------------------------
+# Errors
+
+
+@pytest.mark.parametrize("item", ["nope=1", "dataset.nope=1", "frontend.flow.nope=fast"])
+def test_unknown_key(item: str) -> None:
+    """An unknown key raises ConfigError naming the full dotted key."""
+    key = item.split("=")[0]
+    with pytest.raises(ConfigError, match=rf"unknown config key '{key}'"):
+        load_config(overrides=[item])
+
+
+def test_unknown_key_in_file(tmp_path: Path) -> None:
+    """An unknown key in a TOML file names the dotted key too."""
+    p = _write(tmp_path / "c.toml", "[frontend.flow]\npresett = 'fast'\n")
+    with pytest.raises(ConfigError, match="frontend.flow.presett"):
+        load_config(p)
+
+
+@pytest.mark.parametrize(
+    ("item", "pattern"),
+    [
+        ("dataset.depth_scale=abc", r"dataset\.depth_scale: expected a number"),
+        ("dataset.depth_scale=true", r"dataset\.depth_scale: expected a number"),
+        ("dataset.stride=2.5", r"dataset\.stride: expected an integer"),
+        ("dataset.stride=two", r"dataset\.stride: expected an integer"),
+        ("output.plot=1", r"output\.plot: expected true or false"),
+        ("output.plot=yes", r"output\.plot: expected true or false"),
+        ("eval.align=3", r"eval\.align: expected a string"),
+        ("dataset.intrinsics=[1,2,'x',4]", r"dataset\.intrinsics: expected a number"),
+        ("dataset.intrinsics=5", r"dataset\.intrinsics"),
+        ("frontend.flow=3", r"frontend\.flow: expected a table"),
+        ("dataset.start.x=1", r"dataset\.start: expected an integer"),
+    ],
+)
+def test_wrong_type(item: str, pattern: str) -> None:
+    """A value of the wrong type raises ConfigError naming the key."""
+    with pytest.raises(ConfigError, match=pattern):
+        load_config(overrides=[item])
+
+
+def test_wrong_type_in_file(tmp_path: Path) -> None:
+    """A string for a float in a TOML file raises ConfigError."""
+    p = _write(tmp_path / "c.toml", "[keyframes]\nmax_translation_m = 'far'\n")
+    with pytest.raises(ConfigError, match=r"keyframes\.max_translation_m"):
+        load_config(p)
+
+
+@pytest.mark.parametrize(
+    ("item", "pattern"),
+    [
+        ("frontend.robust=foo", "frontend.robust"),
+        ("frontend.flow.preset=slow", "preset"),
+        ("eval.align=affine", "eval.align"),
+        ("dataset.stride=0", "dataset"),
+        ("dataset.intrinsics=[1,2,3]", "dataset.intrinsics"),
+        ("keyframes.max_frames=1", "keyframes"),
+        ("runtime.torch_threads=0", "runtime.torch_threads"),
+    ],
+)
+def test_invalid_value_from_post_init(item: str, pattern: str) -> None:
+    """Values rejected by a dataclass __post_init__ become ConfigError."""
+    with pytest.raises(ConfigError, match=rf"invalid configuration: .*{pattern}"):
+        load_config(overrides=[item])
+
+
+def test_bad_toml_file(tmp_path: Path) -> None:
+    """Unparseable TOML raises ConfigError naming the file."""
+    p = _write(tmp_path / "broken.toml", "[dataset\nstride = \n")
+    with pytest.raises(ConfigError, match=r"broken\.toml: invalid TOML"):
+        load_config(p)
+
+
+def test_non_utf8_file(tmp_path: Path) -> None:
+    """A binary file raises ConfigError, not UnicodeDecodeError."""
+    p = tmp_path / "bin.toml"
+    p.write_bytes(b"\xff\xfe\x00garbage\x80")
+    with pytest.raises(ConfigError, match="bin.toml"):
+        load_config(p)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    """A missing config file raises ConfigError naming it."""
+    with pytest.raises(ConfigError, match=r"missing\.toml: config file not found"):
+        load_config(tmp_path / "missing.toml")
+
+
+# --------------------------------------------------------------------------------------------------
+# TOML output
+
+
+def test_config_to_toml_round_trip_defaults(tmp_path: Path) -> None:
+    """Defaults written and loaded back are equal; None values are omitted."""
+    text = config_to_toml(Config())
+    assert "intrinsics" not in text
+    assert tomllib.loads(text)["frontend"]["flow"]["preset"] == "medium"
+    p = _write(tmp_path / "resolved.toml", text)
+    assert load_config(p) == Config()
+
+
+def test_config_to_toml_round_trip_changed(tmp_path: Path) -> None:
+    """A non-default config (lists, bools, strings with quotes, tiny floats) survives a round trip."""
+    cfg = load_config(
+        overrides=[
+            "dataset.intrinsics=[517.3, 516.5, 318.6, 255.3]",
+            "dataset.max_frames=10",
+            "frontend.flow.preset=fast",
+            "frontend.tol=1e-12",
+            "keyframes.enabled=false",
+            "eval.align=none",
+            "backend.min_sigma=3.3e-7",
+        ]
+    )
+    p = _write(tmp_path / "resolved.toml", config_to_toml(cfg))
+    back = load_config(p)
+    assert back == cfg
+    assert back.dataset.intrinsics == [517.3, 516.5, 318.6, 255.3]
+    assert back.frontend.tol == 1e-12
+    # The text is valid TOML with a table per dataclass.
+    data = tomllib.loads(p.read_text())
+    assert set(data) == {f.name for f in dataclasses.fields(Config)}
+    assert data["keyframes"]["enabled"] is False
+
+
+def test_repo_configs_load(tmp_path: Path) -> None:
+    """Every shipped configs/*.toml loads and round-trips through config_to_toml."""
+    if not REPO_CONFIGS:
+        pytest.skip("no configs/*.toml in the repository")
+    for path in REPO_CONFIGS:
+        cfg = load_config(path)
+        assert isinstance(cfg, Config), path
+        assert load_config(_write(tmp_path / "rt.toml", config_to_toml(cfg))) == cfg, path
