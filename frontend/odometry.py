@@ -73,6 +73,13 @@ class OdometryConfig:
     depth_term: bool = True
     """Add the current frame's depth to the refinement: residual ``D_cur(warp(x)) - Z_warped(x)`` with the
     same motion-field Jacobian (as in hybrid RGB-D odometry). Each term is whitened by its robust scale."""
+    depth_weight: float = 4.0
+    """Relative weight of the (whitened) depth term against the photometric one. Measured on 7-Scenes
+    frames 200-399 (RPE m/frame): 0.5 -> 0.00501, 1 -> 0.00491, 2 -> 0.00480, 4 -> 0.00469, 8 -> 0.00463,
+    16 -> 0.00459; on all 600 frames larger weights also raised the drift per second (1: 0.031 m/s,
+    4: 0.036 m/s, 8: 0.038 m/s), so 4 is the compromise."""
+    esm_gradient: bool = False
+    """Use the mean of the reference and the warped current gradient (ESM) in the photometric Jacobian."""
     cov_inflation: float = 3000.0
     """Factor applied to the WLS covariance ``sigma^2 (Q^T W Q)^-1``. Pixel errors are spatially correlated
     and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic:
@@ -415,6 +422,7 @@ class RgbdOdometry:
         assert ref.gray_f32 is not None and cur.gray_f32 is not None and cur.grad is not None
         use_depth = cfg.depth_term and cur.depth_grad is not None and cur.depth_grad_valid is not None
         I0 = ref.gray_f32[vs, us].astype(np.float64)
+        g0 = ref.grad[vs, us].astype(np.float64) if cfg.esm_gradient and ref.grad is not None else None
         Kt = torch.from_numpy(ref.intrinsics[None].copy())
         b = float(cfg.border_px)
         n_iter = cfg.photometric_iterations if iterations is None else iterations
@@ -431,6 +439,8 @@ class RgbdOdometry:
             inside = front & (mu[:, 0] >= b) & (mu[:, 0] <= w - 1 - b) & (mv[:, 0] >= b) & (mv[:, 0] <= h - 1 - b)
             I1 = cv2.remap(cur.gray_f32, mu, mv, cv2.INTER_LINEAR)[:, 0].astype(np.float64)
             g = cv2.remap(cur.grad, mu, mv, cv2.INTER_LINEAR).reshape(-1, 2).astype(np.float64)
+            if g0 is not None:
+                g = 0.5 * (g + g0)
             r = I1 - I0
             if int(inside.sum()) < cfg.min_points:
                 return None
@@ -451,7 +461,7 @@ class RgbdOdometry:
                 if int(ok.sum()) >= cfg.min_points:
                     rd = D1 - z1
                     sd = _robust_scale(rd[ok])
-                    wd = _huber(rd / sd, cfg.photometric_huber_k) * ok / sd**2
+                    wd = cfg.depth_weight * _huber(rd / sd, cfg.photometric_huber_k) * ok / sd**2
                     # d Z_warped / d delta for P1 -> P1 + v + omega x P1.
                     dz = np.zeros((z1.size, 6))
                     dz[:, 2], dz[:, 3], dz[:, 4] = 1.0, P1[:, 1], -P1[:, 0]
