@@ -1,4 +1,4 @@
-"""Command line: ``cemslam run``, ``cemslam eval``, ``cemslam synth``.
+"""Command line: ``cemslam run``, ``cemslam eval``, ``cemslam synth``, ``cemslam train``.
 
 Heavy libraries (torch, gtsam, open3d) are imported inside the commands so ``--help`` is instant.
 Known problems (`CemslamError`) print one line and exit 1; anything else is a bug and shows a traceback.
@@ -29,6 +29,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     overrides = list(args.overrides)
     if args.intrinsics:
         overrides.append("dataset.intrinsics=" + "[" + ",".join(args.intrinsics.replace(",", " ").split()) + "]")
+    if args.frontend is not None:
+        overrides.insert(0, f"frontend.flow_source={args.frontend}")
     if args.max_frames is not None:
         overrides.append(f"dataset.max_frames={args.max_frames}")
     config = load_config(args.config, overrides)
@@ -78,6 +80,28 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    import os
+
+    from cemslam.train import load_train_config, train
+
+    overrides = list(args.overrides)
+    if args.model is not None:
+        overrides.append(f"model={args.model}")
+    if args.steps is not None:
+        overrides.append(f"steps={args.steps}")
+    if args.supervised_fraction is not None:
+        overrides.append(f"supervised_fraction={args.supervised_fraction}")
+    config = load_train_config(args.config, overrides)
+    result = train(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
+    if int(os.environ.get("RANK", "0")) == 0:
+        v = result["val"]
+        val = (f"; val RPE/frame {v['trans_rmse_m']:.4f} m {v['rot_rmse_deg']:.3f} deg over {v['n_pairs']} pairs"
+               if v else "")
+        print(f"trained {config.model} to step {result['step']}{val}; outputs in {result['out_dir']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cemslam", description="RGB-D visual odometry and SLAM (CeMNet + GTSAM)")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -88,7 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder (created if needed)")
     p.add_argument("--intrinsics", help="'fx fy cx cy' in pixels (instead of calibration.txt)")
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
-    p.add_argument("--frontend", choices=["classical"], default="classical", help="flow source of the front end")
+    p.add_argument("--frontend", choices=["classical", "cemnet"], default=None,
+                   help="flow source of the front end (default: classical, or the config's frontend.flow_source)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _add_config_args(p)
     p.set_defaults(func=_cmd_run)
@@ -112,6 +137,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--moving-objects", type=int, default=0)
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("train", help="train Net_OF (cemnet) or Net_POSE (posenet) on TUM folders")
+    p.add_argument("data", type=Path, nargs="+", help="TUM RGB-D folders (split by train_range / val_range)")
+    p.add_argument("--out", type=Path, required=True, help="run folder: checkpoint, metrics.csv, curves.png")
+    p.add_argument("--model", choices=["cemnet", "posenet"], help="network to train (default: cemnet)")
+    p.add_argument("--steps", type=int, help="total optimisation steps")
+    p.add_argument("--supervised-fraction", type=float, help="fraction of training frames with pose supervision")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint_last.pt")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--config", type=Path, help="TOML file of TrainConfig keys overriding the defaults")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one TrainConfig setting, e.g. --set batch_size=4 --set loss.mf=0.2 (repeatable)")
+    p.set_defaults(func=_cmd_train)
     return parser
 
 

@@ -24,8 +24,7 @@ from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config, config_to_toml
 from cemslam.datasets import TumSequence
 from cemslam.errors import CemslamError
-from cemslam.frontend.flow_classical import ClassicalFlow
-from cemslam.frontend.odometry import Odometry, PreparedFrame, RgbdOdometry
+from cemslam.frontend.odometry import Odometry, PreparedFrame, RgbdOdometry, make_flow
 from cemslam.lie import rotation_angle_deg
 from cemslam.metrics import ate, evaluate
 from cemslam.report import markdown_report, plot_top_view, write_json
@@ -168,13 +167,13 @@ def prepared_stream(
     frames ahead (OpenCV releases the GIL, so this uses a second core while the main thread solves).
     Errors in the worker (e.g. an unreadable image) are re-raised here, in order.
     """
-    flow = ClassicalFlow(odometry.config.flow)
+    flow = make_flow(odometry.config)
 
     def produce() -> Iterator[tuple[PreparedFrame, np.ndarray | None]]:
         prev: PreparedFrame | None = None
         for frame in seq:
             cur = odometry.prepare(frame.rgb, frame.depth_m, intrinsics, frame.index, frame.timestamp_s)
-            yield cur, (flow(prev.gray, cur.gray) if prev is not None else None)
+            yield cur, (flow(prev, cur) if prev is not None else None)
             prev = cur
 
     if prefetch <= 0:
@@ -223,6 +222,13 @@ def apply_runtime(config: Config) -> None:
 
     torch.set_num_threads(config.runtime.torch_threads)
     cv2.setNumThreads(config.runtime.opencv_threads)
+
+
+def _frontend_name(config: Config) -> str:
+    fc = config.frontend
+    flow = f"DIS {fc.flow.preset}" if fc.flow_source == "classical" else f"CeMNet Net_OF ({fc.checkpoint or 'bundled'})"
+    refine = " + photometric/depth refinement" if fc.photometric_iterations > 0 else ""
+    return f"{fc.flow_source}: {flow} flow -> motion-field IRLS{refine}"
 
 
 def _atomic_outputs(out_dir: Path) -> Path:
@@ -289,7 +295,7 @@ def run_sequence(
             "note": "wall clock of the whole run (reading, front end, pose graph), excluding evaluation and writing",
         },
         "frontend": {
-            "name": f"classical (DIS {config.frontend.flow.preset} flow + motion-field IRLS)",
+            "name": _frontend_name(config),
             "failures": tracker.failures,
             "mean_inlier_ratio": float(np.mean([q.inlier_ratio for q in quality])),
             "mean_iterations": float(np.mean([q.iterations for q in quality])),

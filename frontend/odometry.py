@@ -12,6 +12,7 @@ image borders and, optionally, agreement with the current frame's depth.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -34,8 +35,12 @@ class OdometryConfig:
     max_width: int = 320
     """Working resolution: images wider than this are shrunk by the integer factor ``round(W / max_width)``
     (640x480 -> 320x240; 320x240 stays as it is)."""
+    flow_source: str = "classical"
+    """Flow of the first stage: ``classical`` (OpenCV DIS) or ``cemnet`` (the learned Net_OF)."""
+    checkpoint: str = ""
+    """Net_OF checkpoint for ``flow_source = "cemnet"`` (empty: the one bundled with the package)."""
     flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
-    """Flow source settings."""
+    """Classical flow settings."""
     pixel_stride: int = 3
     """Use every n-th pixel (in x and y) of the working image in the WLS."""
     min_depth_m: float = 0.1
@@ -88,6 +93,8 @@ class OdometryConfig:
     the pose graph's Huber kernel work as intended (LM then converges in ~10 iterations, not 100)."""
 
     def __post_init__(self) -> None:
+        if self.flow_source not in ("classical", "cemnet"):
+            raise ValueError(f"frontend.flow_source must be classical or cemnet, got {self.flow_source!r}")
         if self.max_width < 32:
             raise ValueError(f"frontend.max_width must be >= 32, got {self.max_width}")
         if self.pixel_stride < 1:
@@ -112,6 +119,8 @@ class PreparedFrame:
     """(4,) ``fx, fy, cx, cy`` at working resolution, pixels."""
     index: int = -1
     timestamp_s: float = 0.0
+    rgb: np.ndarray | None = field(default=None, repr=False)
+    """(h, w, 3) uint8 RGB at working resolution (for learned flow)."""
     gray_f32: np.ndarray | None = field(default=None, repr=False)
     """(h, w) float32 grey levels (0-255)."""
     grad: np.ndarray | None = field(default=None, repr=False)
@@ -199,12 +208,33 @@ def _robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
     return np.ones_like(err)
 
 
+FlowFn = Callable[[PreparedFrame, PreparedFrame], np.ndarray]
+"""A flow source: ``(ref, cur) -> (h, w, 2) float32`` pixels at working resolution."""
+
+
+def make_flow(config: OdometryConfig) -> FlowFn:
+    """A new flow source of ``config.flow_source`` (one per thread: they hold per-instance buffers)."""
+    if config.flow_source == "cemnet":
+        from cemslam.frontend.flow_learned import LearnedFlow
+
+        net = LearnedFlow(config.checkpoint or None)
+
+        def learned(ref: PreparedFrame, cur: PreparedFrame) -> np.ndarray:
+            if ref.rgb is None or cur.rgb is None:
+                raise ValueError("learned flow needs PreparedFrame.rgb (made by RgbdOdometry.prepare)")
+            return net(ref.rgb, cur.rgb)
+
+        return learned
+    dis = ClassicalFlow(config.flow)
+    return lambda ref, cur: dis(ref.gray, cur.gray)
+
+
 class RgbdOdometry:
     """The classical front end: `prepare` each frame once, then `track` any pair of prepared frames."""
 
     def __init__(self, config: OdometryConfig | None = None) -> None:
         self.config = config or OdometryConfig()
-        self.flow = ClassicalFlow(self.config.flow)
+        self.flow = make_flow(self.config)
         self._last_inside_ratio = 0.0
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
@@ -240,7 +270,9 @@ class RgbdOdometry:
         # Depth gradients are only trusted where the whole 3x3 neighbourhood is valid and smooth.
         valid = cv2.erode((depth > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         valid &= np.abs(depth_grad).max(-1) < 0.05 * np.maximum(depth, 0.1)
-        return PreparedFrame(gray, depth, Ks, index, timestamp_s, gray_f32, grad, depth_grad, valid.astype(np.float32))
+        rgb_small = rgb if f == 1 else cv2.resize(rgb[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
+        return PreparedFrame(gray, depth, Ks, index, timestamp_s, rgb_small, gray_f32, grad, depth_grad,
+                             valid.astype(np.float32))
 
     def track(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray | None = None) -> Odometry:
         """Estimate the camera motion from ``ref`` to ``cur``.
@@ -255,7 +287,7 @@ class RgbdOdometry:
         """
         if ref.gray.shape != cur.gray.shape:
             raise ValueError(f"frames differ in size: {ref.gray.shape} vs {cur.gray.shape}")
-        flow = self.flow(ref.gray, cur.gray)
+        flow = self.flow(ref, cur)
         return self.track_with_flow(ref, cur, flow, T_ref_cur_init)
 
     def track_with_flow(self, ref: PreparedFrame, cur: PreparedFrame, flow: np.ndarray,

@@ -1,0 +1,679 @@
+"""Training of the CeMNet flow network (Net_OF, self-/semi-supervised) and the Net_POSE baseline on TUM folders.
+
+* `TrainConfig`: every setting, defaults in code, overridden by a TOML file and ``--set key=value`` (the
+  machinery of `cemslam.config`; the keys are the `TrainConfig` fields, e.g. ``batch_size=4``,
+  ``loss.mf=0.2``, ``flownet.levels=3``).
+* `PairDataset`: frame pairs ``(i, i + gap)`` of one or more sequences, resized to the training resolution.
+* `train`: the loop (Adam, fixed seeds, checkpoints with exact resume, validation RPE, ``metrics.csv``,
+  ``curves.png``, ``config.toml``), single process or DistributedDataParallel under ``torchrun``.
+
+Frame ranges (no train/val leakage): ``train_range`` and ``val_range`` are half-open ``[start, end)`` intervals
+of associated frame indices of *each* sequence, given as fractions of the sequence length
+(``range_unit = "fraction"``, the default: ``[0.0, 0.75]`` and ``[0.75, 1.0]``; the bound ``b`` becomes frame
+``round(b * N)``) or as frame indices (``range_unit = "frame"``, e.g. ``[0, 450]`` and ``[450, 600]``). A pair
+``(i, i + gap)`` belongs to a range only when both frames lie inside it, so no training pair touches a
+validation frame as long as the two ranges do not overlap (checked).
+
+Reproducibility: the model is initialised from ``seed``; the sample order of each epoch comes from a
+`DistributedSampler` seeded with ``seed`` and the epoch; the augmentation of step ``s`` from a generator
+seeded with ``(seed, s, rank)``. So a run resumed from ``checkpoint_last.pt`` continues exactly as the
+uninterrupted run would (same batches, same augmentation, same Adam state).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import logging
+import math
+import os
+import random
+import tomllib
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, Dataset
+
+from cemslam.association import associate
+from cemslam.datasets import DatasetConfig, TumSequence
+from cemslam.errors import ConfigError, DatasetError
+from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
+from cemslam.frontend.losses import LossWeights, cemnet_losses, loss_rot, loss_trans, pose_warp_loss
+from cemslam.frontend.motion_field import fit_twist
+from cemslam.frontend.pose_net import PoseNet, PoseNetConfig
+from cemslam.frontend.se3_torch import se3_exp, se3_inv, so3_angle
+from cemslam.trajectory import read_tum
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "checkpoint_last.pt"
+METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "rot", "smooth",
+                  "val_trans_rmse_m", "val_rot_rmse_deg", "val_pairs")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run needs (keys of ``--set`` and of the TOML file)."""
+
+    model: str = "cemnet"
+    """``cemnet`` (Net_OF flow network + ``MF†``, losses ``L_OF, L_MF, L_OP`` (+ supervised)) or ``posenet``
+    (Net_POSE direct twist regression, loss ``L_3DWARP`` (+ supervised))."""
+    width: int = 160
+    """Training image width, pixels (frames are resized, intrinsics scaled). For ``cemnet`` it must be
+    divisible by ``2**flownet.levels``."""
+    height: int = 128
+    """Training image height, pixels (same requirement as ``width``)."""
+    gaps: list[int] = field(default_factory=lambda: [1])
+    """Frame gaps of the training pairs ``(i, i + gap)`` (validation always uses gap 1: RPE per frame)."""
+    batch_size: int = 8
+    """Pairs per optimisation step *per process*."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    steps: int = 1000
+    """Total optimisation steps (a resumed run continues up to this number)."""
+    val_every: int = 100
+    """Validate every this many steps (and at the last step); 0: only at the last step."""
+    ckpt_every: int = 100
+    """Write ``checkpoint_last.pt`` every this many steps (and at the last step)."""
+    seed: int = 0
+    """Seed of the initialisation, the sample order, the augmentation and the supervised subset."""
+    supervised_fraction: float = 0.0
+    """Fraction in [0, 1] of the training reference frames (over all sequences with ground truth) whose
+    ground-truth relative pose feeds ``L_trans`` / ``L_rot``; ``round(f * n)`` frames, chosen from ``seed``."""
+    range_unit: str = "fraction"
+    """Unit of ``train_range`` / ``val_range``: ``fraction`` (of each sequence's length) or ``frame``."""
+    train_range: list[float] = field(default_factory=lambda: [0.0, 0.75])
+    """Half-open ``[start, end)`` frames of each sequence used for training (see the module docstring)."""
+    val_range: list[float] = field(default_factory=lambda: [0.75, 1.0])
+    """Half-open ``[start, end)`` frames of each sequence used for validation (disjoint from training)."""
+    val_max_pairs: int = 0
+    """Validate on at most this many (evenly spaced) validation pairs; 0: all."""
+    augment: bool = True
+    """Random brightness/contrast jitter, the same for both images of a pair."""
+    brightness: float = 0.1
+    """Brightness jitter: an offset uniform in ``[-brightness, brightness]`` (image units, [0, 1])."""
+    contrast: float = 0.1
+    """Contrast jitter: a gain uniform in ``[1 - contrast, 1 + contrast]`` about the image mean."""
+    loss: LossWeights = field(default_factory=LossWeights)
+    """Loss weights (``of, mf, op`` for cemnet; ``trans, rot`` supervised; posenet's ``L_3DWARP`` has weight 1)."""
+    flownet: FlowNetConfig = field(default_factory=FlowNetConfig)
+    """Net_OF hyper-parameters (``model = "cemnet"``)."""
+    posenet: PoseNetConfig = field(default_factory=PoseNetConfig)
+    """Net_POSE hyper-parameters (``model = "posenet"``)."""
+    dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    """How each sequence is read (depth scale, intrinsics override, start/max_frames/stride)."""
+    gt_max_diff_s: float = 0.02
+    """Largest frame/ground-truth timestamp difference, seconds."""
+    frame_cache: int = 64
+    """Decoded (resized) frames kept in each dataset's LRU cache."""
+    num_workers: int = 0
+    """DataLoader worker processes."""
+    device: str = "auto"
+    """``auto`` (CUDA when available, else CPU), ``cpu`` or ``cuda``."""
+    torch_threads: int = 0
+    """``torch.set_num_threads`` for the run; 0 leaves torch's default."""
+
+    def __post_init__(self) -> None:
+        if self.model not in ("cemnet", "posenet"):
+            raise ValueError(f"model must be cemnet or posenet, got {self.model!r}")
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"width and height must be >= 1, got {self.width}x{self.height}")
+        if self.model == "cemnet":
+            m = 2**self.flownet.levels
+            if self.width % m or self.height % m:
+                raise ValueError(
+                    f"width and height must be divisible by 2**flownet.levels = {m}, got {self.width}x{self.height}"
+                )
+        elif min(self.width, self.height) < 2**self.posenet.levels:
+            raise ValueError(f"width and height must be >= 2**posenet.levels = {2**self.posenet.levels}")
+        if not self.gaps or any(g < 1 for g in self.gaps):
+            raise ValueError(f"gaps must be a non-empty list of ints >= 1, got {self.gaps}")
+        if self.batch_size < 1 or self.steps < 0 or self.val_every < 0 or self.ckpt_every < 0:
+            raise ValueError("batch_size must be >= 1; steps, val_every and ckpt_every >= 0")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.supervised_fraction <= 1.0:
+            raise ValueError(f"supervised_fraction must be in [0, 1], got {self.supervised_fraction}")
+        if self.range_unit not in ("fraction", "frame"):
+            raise ValueError(f"range_unit must be fraction or frame, got {self.range_unit!r}")
+        for name in ("train_range", "val_range"):
+            r = getattr(self, name)
+            if len(r) != 2 or not 0 <= r[0] < r[1] or (self.range_unit == "fraction" and r[1] > 1.0):
+                raise ValueError(f"{name} must be [start, end) with 0 <= start < end (<= 1 for fractions), got {r}")
+        (a0, a1), (b0, b1) = self.train_range, self.val_range
+        if a0 < b1 and b0 < a1:
+            raise ValueError(f"train_range {self.train_range} and val_range {self.val_range} overlap")
+        if self.brightness < 0 or not 0 <= self.contrast < 1:
+            raise ValueError("brightness must be >= 0 and contrast in [0, 1)")
+        if self.frame_cache < 2 or self.num_workers < 0 or self.torch_threads < 0 or self.val_max_pairs < 0:
+            raise ValueError("frame_cache must be >= 2; num_workers, torch_threads, val_max_pairs >= 0")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+
+
+def load_train_config(
+    path: Path | str | None = None, overrides: list[str] | None = None, base: TrainConfig | None = None
+) -> TrainConfig:
+    """Defaults (or ``base``), then the TOML file at ``path``, then each ``key=value`` override (later wins).
+
+    Raises:
+        ConfigError: unreadable file, unknown key, wrong type or invalid value.
+    """
+    from cemslam.config import _merge, parse_override
+
+    def update(dst: dict[str, Any], src: dict[str, Any]) -> None:
+        for k, v in src.items():
+            if isinstance(v, dict) and isinstance(dst.get(k), dict):
+                update(dst[k], v)
+            else:
+                dst[k] = v
+
+    # File and overrides are combined first and validated once, so that interdependent keys (``range_unit``
+    # and the ranges) may be given in any order.
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"{p}: config file not found")
+        try:
+            update(data, tomllib.loads(p.read_text()))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise ConfigError(f"{p}: invalid TOML ({e})") from None
+    for item in overrides or []:
+        update(data, parse_override(item))
+    return _merge(base if base is not None else TrainConfig(), data, "")
+
+
+def resolve_range(rng: list[float], unit: str, n_frames: int) -> tuple[int, int]:
+    """Frame interval ``[start, end)`` (clipped to ``[0, n_frames]``) of a ``train_range``/``val_range``."""
+    if unit == "fraction":
+        start, end = round(rng[0] * n_frames), round(rng[1] * n_frames)
+    else:
+        start, end = int(rng[0]), int(rng[1])
+    return max(0, min(start, n_frames)), max(0, min(end, n_frames))
+
+
+def _resize_frame(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[
+        np.ndarray, np.ndarray, np.ndarray]:
+    """Resize rgb (area), depth (nearest) to ``width`` x ``height``; scale ``K = [fx, fy, cx, cy]`` (pixels)."""
+    h0, w0 = depth.shape
+    sx, sy = width / w0, height / h0
+    if (w0, h0) != (width, height):
+        rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR)
+        depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
+    K = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5], dtype=np.float64)
+    return rgb, depth, K
+
+
+class PairDataset(Dataset):
+    """Frame pairs ``(i, i + gap)`` of one or more TUM folders, resized to the training resolution.
+
+    Each item is a dict of tensors:
+
+    * ``rgb0``, ``rgb1``: (3, H, W) float32 in [0, 1];
+    * ``inv_depth0``, ``inv_depth1``: (1, H, W) float32, 1/metres, 0 where the depth is invalid;
+    * ``depth0``: (1, H, W) float32 metres (0 = invalid); ``depth_valid0``: (1, H, W) float32 0/1;
+    * ``intrinsics``: (4,) float32 ``fx, fy, cx, cy`` of the resized image, pixels;
+    * ``T_cur_ref``: (4, 4) float32 ground truth ``T_1_0 = T_world_cam1^-1 T_world_cam0`` (identity when unknown);
+    * ``has_gt``: bool; ``supervised``: bool (ground truth used by the supervised losses);
+    * ``seq``, ``i``, ``j``: int, the sequence and frame indices of the pair.
+
+    Frames are decoded lazily; the most recent ``cache_size`` decoded frames of each sequence are kept (LRU).
+
+    Args:
+        data_dirs: TUM folders.
+        width, height: output resolution, pixels.
+        frame_range: ``[start, end)`` per `resolve_range` (``unit``) applied to each sequence.
+        unit: ``fraction`` or ``frame``.
+        gaps: frame gaps.
+        dataset_config: how each folder is read.
+        supervised_fraction: fraction of reference frames (with ground truth) marked ``supervised``.
+        seed: seed of the supervised subset.
+        gt_max_diff_s: frame/ground-truth association tolerance, seconds.
+        cache_size: decoded frames kept per sequence.
+
+    Raises:
+        DatasetError: unreadable folders, or no pair at all in the range.
+    """
+
+    def __init__(
+        self,
+        data_dirs: list[Path | str],
+        width: int,
+        height: int,
+        frame_range: list[float],
+        unit: str = "fraction",
+        gaps: list[int] | tuple[int, ...] = (1,),
+        dataset_config: DatasetConfig | None = None,
+        supervised_fraction: float = 0.0,
+        seed: int = 0,
+        gt_max_diff_s: float = 0.02,
+        cache_size: int = 64,
+    ) -> None:
+        if not data_dirs:
+            raise DatasetError("no training data folders given")
+        self.width, self.height = int(width), int(height)
+        self.cache_size = int(cache_size)
+        self.sequences: list[TumSequence] = []
+        self._gt: list[np.ndarray | None] = []  # per sequence: (N, 4, 4) T_world_cam, NaN where unknown
+        pairs: list[tuple[int, int, int]] = []
+        self.ranges: list[tuple[int, int]] = []
+        for s, d in enumerate(data_dirs):
+            seq = TumSequence(d, dataset_config)
+            self.sequences.append(seq)
+            self._gt.append(self._load_gt(seq, gt_max_diff_s))
+            start, end = resolve_range(frame_range, unit, len(seq))
+            self.ranges.append((start, end))
+            for gap in gaps:
+                pairs.extend((s, i, i + gap) for i in range(start, end - gap))
+        if not pairs:
+            raise DatasetError(f"no frame pairs in range {frame_range} ({unit}) with gaps {list(gaps)} of {data_dirs}")
+        self.pairs = pairs
+        self._caches: list[OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]] = [
+            OrderedDict() for _ in self.sequences
+        ]
+        # Supervised subset: reference frames (with ground truth for the pair) chosen from the seed.
+        candidates = sorted({(s, i) for s, i, j in pairs if self._pair_gt(s, i, j) is not None})
+        k = round(supervised_fraction * len(candidates))
+        order = np.random.default_rng(seed).permutation(len(candidates))[:k]
+        self.supervised_frames: set[tuple[int, int]] = {candidates[int(t)] for t in order}
+
+    @staticmethod
+    def _load_gt(seq: TumSequence, max_diff_s: float) -> np.ndarray | None:
+        if seq.groundtruth_path is None:
+            return None
+        traj = read_tum(seq.groundtruth_path)
+        ia, ib = associate(seq.timestamps_s, traj.timestamps_s, max_diff_s)
+        out = np.full((len(seq), 4, 4), np.nan)
+        out[ia] = traj.T_world_cam[ib]
+        return out
+
+    def _pair_gt(self, s: int, i: int, j: int) -> np.ndarray | None:
+        gt = self._gt[s]
+        if gt is None or np.isnan(gt[i, 0, 0]) or np.isnan(gt[j, 0, 0]):
+            return None
+        T_w0, T_w1 = gt[i], gt[j]
+        R1t = T_w1[:3, :3].T
+        T_1w = np.eye(4)
+        T_1w[:3, :3], T_1w[:3, 3] = R1t, -R1t @ T_w1[:3, 3]
+        return T_1w @ T_w0
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def _frame(self, s: int, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        cache = self._caches[s]
+        if i in cache:
+            cache.move_to_end(i)
+            return cache[i]
+        f = self.sequences[s].frame(i)
+        item = _resize_frame(f.rgb, f.depth_m, f.intrinsics.as_array(), self.width, self.height)
+        cache[i] = item
+        while len(cache) > self.cache_size:
+            cache.popitem(last=False)
+        return item
+
+    def __getitem__(self, idx: int) -> dict[str, Any]:
+        s, i, j = self.pairs[idx]
+        rgb0, d0, K = self._frame(s, i)
+        rgb1, d1, _ = self._frame(s, j)
+
+        def img(a: np.ndarray) -> Tensor:
+            return torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1))).float() / 255.0
+
+        def inv(d: np.ndarray) -> Tensor:
+            d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+            return torch.from_numpy(np.where(d > 0, 1.0 / np.maximum(d, 1e-6), 0.0).astype(np.float32))[None]
+
+        T = self._pair_gt(s, i, j)
+        depth0 = torch.from_numpy(np.where(np.isfinite(d0) & (d0 > 0), d0, 0.0).astype(np.float32))[None]
+        return {
+            "rgb0": img(rgb0),
+            "rgb1": img(rgb1),
+            "inv_depth0": inv(d0),
+            "inv_depth1": inv(d1),
+            "depth0": depth0,
+            "depth_valid0": (depth0 > 0).float(),
+            "intrinsics": torch.from_numpy(K.astype(np.float32)),
+            "T_cur_ref": torch.from_numpy((T if T is not None else np.eye(4)).astype(np.float32)),
+            "has_gt": T is not None,
+            "supervised": T is not None and (s, i) in self.supervised_frames,
+            "seq": s,
+            "i": i,
+            "j": j,
+        }
+
+
+# ----------------------------------------------------------------------------------------------- helpers
+
+
+def _dist_info() -> tuple[int, int]:
+    """``(rank, world_size)`` from the torchrun environment (``(0, 1)`` otherwise)."""
+    return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def build_model(config: TrainConfig) -> nn.Module:
+    """The network of ``config.model`` (initialised from the current torch RNG state)."""
+    return FlowNet(config.flownet) if config.model == "cemnet" else PoseNet(config.posenet)
+
+
+def _augment(batch: dict[str, Any], config: TrainConfig, gen: torch.Generator) -> None:
+    """In-place brightness/contrast jitter of ``rgb0``/``rgb1`` (the same per pair), clamped to [0, 1]."""
+    b = batch["rgb0"].shape[0]
+    gain = 1.0 + (torch.rand(b, 1, 1, 1, generator=gen) * 2 - 1) * config.contrast
+    offset = (torch.rand(b, 1, 1, 1, generator=gen) * 2 - 1) * config.brightness
+    for k in ("rgb0", "rgb1"):
+        x = batch[k]
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        batch[k] = ((x - mean) * gain.to(x) + mean + offset.to(x)).clamp(0.0, 1.0)
+
+
+def _forward_twist(model: nn.Module, config: TrainConfig, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
+    """``(twist (B, 6), flow0 (B, 2, H, W) or None)`` predicted for a batch (twist: ``exp ≈ T_cur_ref``)."""
+    if config.model == "cemnet":
+        flows = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"])
+        flow = flows[0]
+        return fit_twist(batch["inv_depth0"], flow, batch["depth_valid0"], batch["intrinsics"]), flow
+    return model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"]), None
+
+
+def _losses(model: nn.Module, config: TrainConfig, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Loss terms (scalars) and ``"total"`` for a batch."""
+    sup = batch["supervised"].bool()
+    T_gt = batch["T_cur_ref"]
+    if config.model == "cemnet":
+        flows = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"])
+        out = cemnet_losses(batch["rgb0"], batch["rgb1"], flows[0], batch["inv_depth0"], batch["depth_valid0"],
+                            batch["intrinsics"], config.loss, T_gt=T_gt if bool(sup.any()) else None,
+                            supervised_mask=sup)
+        out.pop("twist", None)
+        return out
+    twist = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"])
+    T_pred = se3_exp(twist)
+    zero = twist.new_zeros(())
+    out = {"warp": pose_warp_loss(batch["rgb0"], batch["rgb1"], batch["depth0"], T_pred, batch["intrinsics"]),
+           "trans": zero, "rot": zero}
+    if bool(sup.any()):
+        out["trans"] = loss_trans(T_pred[sup], T_gt[sup])
+        out["rot"] = loss_rot(T_pred[sup], T_gt[sup])
+    total = out["warp"]
+    for name in ("trans", "rot"):
+        lam = getattr(config.loss, name)
+        if lam > 0:
+            total = total + lam * out[name]
+    out["total"] = total
+    return out
+
+
+def _to(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
+
+
+@torch.no_grad()
+def evaluate_rpe(model: nn.Module, config: TrainConfig, dataset: PairDataset, device: torch.device) -> dict[str, float]:
+    """Per-frame RPE of the predicted camera motion on the pairs of ``dataset`` that have ground truth.
+
+    Camera motion ``T_ref_cur = exp(twist)^-1`` is compared with the ground truth ``T_cur_ref^-1``:
+    ``E = T_ref_cur_gt^-1 T_ref_cur_pred``, translation error ``||t(E)||`` (m), rotation ``angle(E)`` (deg).
+
+    Returns:
+        ``{"trans_rmse_m", "rot_rmse_deg", "trans_mean_m", "rot_mean_deg", "n_pairs"}`` (NaN without pairs).
+    """
+    was_training = model.training
+    model.eval()
+    idx = [k for k in range(len(dataset)) if dataset._pair_gt(*dataset.pairs[k]) is not None]
+    if config.val_max_pairs and len(idx) > config.val_max_pairs:
+        idx = [idx[int(t)] for t in np.linspace(0, len(idx) - 1, config.val_max_pairs).round()]
+    errs_t: list[Tensor] = []
+    errs_r: list[Tensor] = []
+    for k in range(0, len(idx), config.batch_size):
+        items = [dataset[t] for t in idx[k : k + config.batch_size]]
+        batch = _to(torch.utils.data.default_collate(items), device)
+        twist, _ = _forward_twist(model, config, batch)
+        T_ref_cur = se3_inv(se3_exp(twist.double()))
+        T_ref_cur_gt = se3_inv(batch["T_cur_ref"].double())
+        E = se3_inv(T_ref_cur_gt) @ T_ref_cur
+        errs_t.append(torch.linalg.vector_norm(E[:, :3, 3], dim=-1).cpu())
+        errs_r.append(torch.rad2deg(so3_angle(E[:, :3, :3], eps=0.0)).cpu())
+    model.train(was_training)
+    if not errs_t:
+        nan = float("nan")
+        return {"trans_rmse_m": nan, "rot_rmse_deg": nan, "trans_mean_m": nan, "rot_mean_deg": nan, "n_pairs": 0}
+    et, er = torch.cat(errs_t), torch.cat(errs_r)
+    return {"trans_rmse_m": float(et.square().mean().sqrt()), "rot_rmse_deg": float(er.square().mean().sqrt()),
+            "trans_mean_m": float(et.mean()), "rot_mean_deg": float(er.mean()), "n_pairs": int(et.numel())}
+
+
+def _rng_states() -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
+
+
+def _set_rng_states(states: dict[str, Any]) -> None:
+    torch.set_rng_state(states["torch"])
+    np.random.set_state(states["numpy"])
+    random.setstate(states["python"])
+    if states.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+def _read_metrics(path: Path) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(METRIC_COLUMNS), extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in METRIC_COLUMNS})
+    tmp.replace(path)
+
+
+def plot_curves(rows: list[dict[str, Any]], path: Path) -> None:
+    """Training loss and validation RPE against the step, written to ``path`` (PNG, matplotlib Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def col(name: str) -> tuple[list[float], list[float]]:
+        xs, ys = [], []
+        for r in rows:
+            v = r.get(name, "")
+            if v not in ("", None) and math.isfinite(float(v)):
+                xs.append(float(r["step"]))
+                ys.append(float(v))
+        return xs, ys
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for name in ("total", "of", "mf", "op", "warp", "trans", "rot"):
+        xs, ys = col(name)
+        if xs and any(y != 0 for y in ys):
+            axes[0].plot(xs, ys, label=name)
+    axes[0].set(xlabel="step", ylabel="loss", title="training losses")
+    axes[0].legend(fontsize=7)
+    for ax, name, label in ((axes[1], "val_trans_rmse_m", "RPE trans RMSE (m)"),
+                            (axes[2], "val_rot_rmse_deg", "RPE rot RMSE (deg)")):
+        xs, ys = col(name)
+        ax.plot(xs, ys, "o-")
+        ax.set(xlabel="step", ylabel=label, title="validation (per frame)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------- train
+
+
+def train(
+    data_dirs: list[Path | str], out_dir: Path | str, config: TrainConfig | None = None, resume: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train ``config.model`` on the training pairs of ``data_dirs``; write checkpoints, metrics and plots.
+
+    Outputs in ``out_dir`` (rank 0 only): ``checkpoint_last.pt`` (model, optimizer, step, config, rng
+    states), ``metrics.csv`` (one row per step: losses; validation rows add the RPE), ``curves.png``,
+    ``config.toml``.
+
+    Under ``torchrun`` (``WORLD_SIZE > 1``) the model is wrapped in DistributedDataParallel over gloo, each
+    process draws ``batch_size`` pairs per step from a `DistributedSampler`, and only rank 0 validates and
+    writes files.
+
+    Args:
+        data_dirs: TUM folders (each split by ``train_range`` / ``val_range``).
+        out_dir: output folder (created).
+        config: settings; defaults to `TrainConfig()`.
+        resume: continue from ``out_dir/checkpoint_last.pt`` (step, weights, optimizer, rng states).
+        progress: show a tqdm bar (rank 0).
+
+    Returns:
+        ``{"step", "losses" (last step's terms), "val" (last validation, `evaluate_rpe`), "out_dir",
+        "checkpoint", "n_train_pairs", "n_val_pairs", "n_supervised_frames"}``.
+
+    Raises:
+        DatasetError: bad folders or empty ranges. ConfigError: resuming without a checkpoint, or with a
+        checkpoint of another model.
+    """
+    import torch.distributed as dist
+    from torch.nn.parallel import DistributedDataParallel
+    from torch.utils.data.distributed import DistributedSampler
+    from tqdm import tqdm
+
+    from cemslam.config import config_to_toml
+
+    config = config if config is not None else TrainConfig()
+    out = Path(out_dir)
+    rank, world = _dist_info()
+    distributed = world > 1
+    if distributed and not dist.is_initialized():
+        dist.init_process_group("gloo")
+    is_main = rank == 0
+    if config.torch_threads:
+        torch.set_num_threads(config.torch_threads)
+    if config.device == "auto":
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    else:
+        device = torch.device(config.device)
+    if distributed and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
+
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+    train_set = PairDataset(data_dirs, config.width, config.height, config.train_range, config.range_unit,
+                            config.gaps, config.dataset, config.supervised_fraction, config.seed,
+                            config.gt_max_diff_s, config.frame_cache)
+    val_set = PairDataset(data_dirs, config.width, config.height, config.val_range, config.range_unit, [1],
+                          config.dataset, 0.0, config.seed, config.gt_max_diff_s, config.frame_cache)
+    log.info("%d training pairs, %d validation pairs, %d supervised frames", len(train_set), len(val_set),
+             len(train_set.supervised_frames))
+
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    random.seed(config.seed)
+    model = build_model(config).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    step = 0
+    ckpt_path = out / CHECKPOINT_NAME
+    if resume:
+        if not ckpt_path.is_file():
+            raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
+        if ckpt["config"].get("model") != config.model:
+            raise ConfigError(f"{ckpt_path}: checkpoint is of model {ckpt['config'].get('model')!r}, not {config.model!r}")
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step = int(ckpt["step"])
+        _set_rng_states(ckpt["rng"])
+        log.info("resumed from %s at step %d", ckpt_path, step)
+    # Net_OF's confidence head takes no part in the losses: DDP must tolerate unused parameters.
+    net: nn.Module = model
+    if distributed:
+        net = DistributedDataParallel(model, find_unused_parameters=config.model == "cemnet")
+
+    metrics_path = out / "metrics.csv"
+    rows: list[dict[str, Any]] = []
+    if is_main:
+        (out / "config.toml").write_text(config_to_toml(config))
+        if resume:
+            rows = [r for r in _read_metrics(metrics_path) if int(r["step"]) <= step]
+
+    sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=config.seed)
+    per_rank = len(sampler)
+    bs = min(config.batch_size, per_rank)
+    batches_per_epoch = per_rank // bs
+
+    def save_checkpoint() -> None:
+        if not is_main:
+            return
+        state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+                 "config": dataclasses.asdict(config), "rng": _rng_states()}
+        tmp = ckpt_path.with_suffix(".pt.tmp")
+        torch.save(state, tmp)
+        tmp.replace(ckpt_path)
+
+    losses: dict[str, float] = {}
+    val: dict[str, float] = {}
+    bar = tqdm(total=config.steps, initial=step, desc=f"train {config.model}", unit="step",
+               disable=not (progress and is_main))
+    net.train()
+    while step < config.steps:
+        epoch, skip = divmod(step, batches_per_epoch)
+        sampler.set_epoch(epoch)
+        order = list(sampler)
+        batches = [order[k * bs : (k + 1) * bs] for k in range(batches_per_epoch)][skip:]
+        loader = DataLoader(train_set, batch_sampler=batches, num_workers=config.num_workers)
+        for batch in loader:
+            if step >= config.steps:
+                break
+            batch = _to(batch, device)
+            if config.augment:
+                gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step * 101 + rank)
+                _augment(batch, config, gen)
+            terms = _losses(net, config, batch)
+            optimizer.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            optimizer.step()
+            step += 1
+            losses = {k: float(v.detach()) for k, v in terms.items()}
+            row: dict[str, Any] = {"step": step, "epoch": epoch, **losses}
+            last = step == config.steps
+            if is_main and (last or (config.val_every and step % config.val_every == 0)):
+                val = evaluate_rpe(model, config, val_set, device)
+                row.update(val_trans_rmse_m=val["trans_rmse_m"], val_rot_rmse_deg=val["rot_rmse_deg"],
+                           val_pairs=val["n_pairs"])
+                log.info("step %d: val RPE %.4f m %.3f deg over %d pairs", step, val["trans_rmse_m"],
+                         val["rot_rmse_deg"], val["n_pairs"])
+            if is_main:
+                rows.append(row)
+            if last or (config.ckpt_every and step % config.ckpt_every == 0):
+                save_checkpoint()
+                if is_main:
+                    _write_metrics(metrics_path, rows)
+                    plot_curves(rows, out / "curves.png")
+                if distributed:
+                    dist.barrier()
+            bar.update(1)
+            bar.set_postfix(loss=f"{losses['total']:.4f}")
+    bar.close()
+    if is_main:
+        if not ckpt_path.is_file():
+            save_checkpoint()
+        _write_metrics(metrics_path, rows)
+        plot_curves(rows, out / "curves.png")
+    if distributed:
+        dist.barrier()
+        dist.destroy_process_group()
+    return {"step": step, "losses": losses, "val": val, "out_dir": str(out), "checkpoint": str(ckpt_path),
+            "n_train_pairs": len(train_set), "n_val_pairs": len(val_set),
+            "n_supervised_frames": len(train_set.supervised_frames)}
