@@ -162,6 +162,11 @@ class PoseGraph:
         self._edges: list[tuple[int, int]] = []
         self._priored: set[int] = set()
         self._result: gtsam.Values | None = None  # last optimised values; None once the graph changes
+        # ISAM2 sees only the factors and values added since its last update (GTSAM's incremental API);
+        # the full graph above is kept for batch LM and marginals.
+        self._isam: gtsam.ISAM2 | None = None
+        self._new_graph = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
         self._default_prior_cov = np.diag([config.prior_sigma_trans_m**2] * 3 + [config.prior_sigma_rot_rad**2] * 3)
 
     # ------------------------------------------------------------------ building
@@ -182,6 +187,7 @@ class PoseGraph:
             raise ValueError(f"pose {idx} already exists")
         T = _check_transform("T_world_cam_init", T_world_cam_init)
         self._initial.insert(X(idx), _to_pose3(T))
+        self._new_values.insert(X(idx), _to_pose3(T))
         self._indices.add(idx)
         self._result = None
 
@@ -202,7 +208,9 @@ class PoseGraph:
         T = _check_transform("T_world_cam", T_world_cam)
         cov = self._default_prior_cov if cov_v_omega is None else cov_v_omega
         noise = self._noise_model(cov, robust=False, name="cov_v_omega")
-        self._graph.add(gtsam.PriorFactorPose3(X(idx), _to_pose3(T), noise))
+        factor = gtsam.PriorFactorPose3(X(idx), _to_pose3(T), noise)
+        self._graph.add(factor)
+        self._new_graph.add(factor)
         self._kind_counts[_PRIOR_KIND] += 1
         self._priored.add(idx)
         self._result = None
@@ -245,7 +253,9 @@ class PoseGraph:
             raise ValueError(f"robust must be a bool, got {robust!r}")
         T = _check_transform("T_i_j", T_i_j)
         noise = self._noise_model(cov_v_omega, robust=bool(robust), name="cov_v_omega")
-        self._graph.add(gtsam.BetweenFactorPose3(X(i), X(j), _to_pose3(T), noise))
+        factor = gtsam.BetweenFactorPose3(X(i), X(j), _to_pose3(T), noise)
+        self._graph.add(factor)
+        self._new_graph.add(factor)
         self._kind_counts[kind] += 1
         self._edges.append((i, j))
         self._result = None
@@ -296,6 +306,46 @@ class PoseGraph:
             logger.warning("pose graph: LM stopped at max_iterations=%d", self.config.max_iterations)
         self._result = result
         return {idx: _from_pose3(result.atPose3(X(idx))) for idx in sorted(self._indices)}
+
+    def update_incremental(self) -> int:
+        """Feed the factors and poses added since the last call to ISAM2 (incremental smoothing).
+
+        Each call passes only the new factors and values, as GTSAM's ISAM2 expects. The first call must
+        include a prior (or GTSAM reports an indeterminant system).
+
+        Returns:
+            The number of new factors passed.
+        """
+        n_new = int(self._new_graph.size())
+        if n_new == 0 and self._new_values.size() == 0:
+            return 0
+        if self._isam is None:
+            params = gtsam.ISAM2Params()
+            params.setRelinearizeThreshold(0.01)
+            params.relinearizeSkip = 1
+            self._isam = gtsam.ISAM2(params)
+        self._isam.update(self._new_graph, self._new_values)
+        self._new_graph = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        return n_new
+
+    def incremental_estimate(self) -> dict[int, np.ndarray]:
+        """Current ISAM2 estimate of every pose passed to it so far (index -> (4, 4) ``T_world_cam``)."""
+        if self._isam is None:
+            return {}
+        est = self._isam.calculateEstimate()
+        return {idx: _from_pose3(est.atPose3(X(idx))) for idx in sorted(self._indices) if est.exists(X(idx))}
+
+    def incremental_pose(self, idx: int) -> np.ndarray:
+        """ISAM2 estimate of one pose (cheaper than `incremental_estimate`).
+
+        Raises:
+            ValueError: ``idx`` has not been passed to ISAM2 yet.
+        """
+        idx = self._check_known("idx", idx)
+        if self._isam is None or not self._isam.valueExists(X(idx)):
+            raise ValueError(f"pose {idx} is not in the incremental solution yet (call update_incremental)")
+        return _from_pose3(self._isam.calculateEstimatePose3(X(idx)))
 
     def marginal_covariance(self, idx: int) -> np.ndarray:
         """Marginal covariance of pose ``idx`` at the last optimum.

@@ -340,3 +340,40 @@ def test_optimize_and_marginals_preconditions() -> None:
     assert g.marginal_covariance(2).shape == (6, 6)
     with pytest.raises(ValueError, match="not a pose"):
         g.marginal_covariance(7)
+
+
+def test_isam2_incremental_matches_batch_lm() -> None:
+    """Poses and factors fed to ISAM2 a few at a time end where batch LM ends (a loop makes it non-trivial)."""
+    from cemslam.lie import se3_exp, se3_inv
+
+    rng = np.random.default_rng(3)
+    n = 16
+    truth = [np.eye(4)]
+    for _ in range(n - 1):
+        truth.append(truth[-1] @ se3_exp(np.array([0.1, 0.0, 0.02, 0.0, 0.2, 0.01])))
+    cov = np.diag([1e-4] * 3 + [1e-5] * 3)
+    graph = PoseGraph(PoseGraphConfig(robust_kernel="none"))
+    chained = np.eye(4)
+    for k in range(n):
+        if k == 0:
+            graph.add_pose(0, np.eye(4))
+            graph.add_prior(0, np.eye(4))
+            continue
+        meas = se3_inv(truth[k - 1]) @ truth[k] @ se3_exp(rng.normal(0, 0.01, 6))
+        chained = chained @ meas
+        graph.add_pose(k, chained)
+        graph.add_between(k - 1, k, meas, cov)
+        if k == n - 1:  # loop closure back to the start
+            graph.add_between(0, k, se3_inv(truth[0]) @ truth[k], cov, kind="loop")
+        if k % 3 == 0:
+            graph.update_incremental()
+    graph.update_incremental()
+    assert graph.update_incremental() == 0  # nothing new
+    incremental = graph.incremental_estimate()
+    batch = graph.optimize()
+    assert sorted(incremental) == list(range(n))
+    for k in range(n):
+        assert np.allclose(incremental[k], batch[k], atol=1e-3), k
+        assert np.allclose(graph.incremental_pose(k), incremental[k])
+    # The loop factor really moved the end pose away from the chained odometry.
+    assert np.linalg.norm(batch[n - 1][:3, 3] - chained[:3, 3]) > 0.01
