@@ -54,6 +54,10 @@ class PoseGraphConfig:
 
     robust_kernel: str = "huber"
     robust_k: float = 1.345
+    incremental: bool = True
+    """Run ISAM2 during the run (at every keyframe) so keyframe poses are re-anchored on the current optimum."""
+    final_batch: bool = True
+    """Finish with a batch Levenberg-Marquardt over the full graph (else the ISAM2 estimate is final)."""
     prior_sigma_rot_rad: float = 1e-4
     prior_sigma_trans_m: float = 1e-4
     max_iterations: int = 100
@@ -330,11 +334,23 @@ class PoseGraph:
         return n_new
 
     def incremental_estimate(self) -> dict[int, np.ndarray]:
-        """Current ISAM2 estimate of every pose passed to it so far (index -> (4, 4) ``T_world_cam``)."""
+        """Current ISAM2 estimate of every pose passed to it so far (index -> (4, 4) ``T_world_cam``).
+
+        Also fills `last_stats` (errors of the full graph at that estimate; ``iterations`` 0).
+        """
         if self._isam is None:
             return {}
         est = self._isam.calculateEstimate()
-        return {idx: _from_pose3(est.atPose3(X(idx))) for idx in sorted(self._indices) if est.exists(X(idx))}
+        out = {idx: _from_pose3(est.atPose3(X(idx))) for idx in sorted(self._indices) if est.exists(X(idx))}
+        complete = len(out) == len(self._indices)
+        self.last_stats = {
+            "initial_error": float(self._graph.error(self._initial)),
+            "final_error": float(self._graph.error(est)) if complete else float("nan"),
+            "iterations": 0,
+            "n_factors": dict(self._kind_counts),
+            "n_poses": len(self._indices),
+        }
+        return out
 
     def incremental_pose(self, idx: int) -> np.ndarray:
         """ISAM2 estimate of one pose (cheaper than `incremental_estimate`).

@@ -147,12 +147,27 @@ class Tracker:
         dist, ang = _motion_size(T_kf_cur)
         if (not kcfg.enabled or dist > kcfg.max_translation_m or ang > kcfg.max_rotation_deg
                 or i - kf_idx >= kcfg.max_frames or kf_inliers < kcfg.min_inlier_ratio):
-            self._kf = cur
-            self._T_kf_prev = np.eye(4)
-            self.keyframe_indices.append(i)
+            self._new_keyframe(cur)
         else:
             self._T_kf_prev = T_kf_cur
         self._prev = cur
+
+    def _new_keyframe(self, cur: PreparedFrame) -> None:
+        """Make ``cur`` the keyframe; update the incremental solution and re-anchor on it."""
+        i = cur.index
+        self._kf = cur
+        self._T_kf_prev = np.eye(4)
+        self.keyframe_indices.append(i)
+        if self.config.backend.incremental:
+            self.graph.update_incremental()
+            self.T_world_est[i] = self.graph.incremental_pose(i)
+
+    def finish(self) -> dict[int, np.ndarray]:
+        """Final optimisation: batch LM over the full graph, or the ISAM2 estimate."""
+        if self.config.backend.final_batch or not self.config.backend.incremental:
+            return self.graph.optimize()
+        self.graph.update_incremental()
+        return self.graph.incremental_estimate()
 
 
 _END = object()
@@ -275,7 +290,7 @@ def run_sequence(
         if bar is not None:
             bar.close()
     t_front = time.perf_counter() - t0
-    optimized_dict = tracker.graph.optimize()
+    optimized_dict = tracker.finish()
     t_total = time.perf_counter() - t0
     ts = np.asarray(tracker.timestamps_s)
     raw = Trajectory(ts, np.stack(tracker.T_world_raw))
