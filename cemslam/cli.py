@@ -35,7 +35,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         overrides.append(f"dataset.max_frames={args.max_frames}")
     config = load_config(args.config, overrides)
     result = run_sequence(
-        args.sequence, args.out, config,
+        args.sequence, args.out, config, map_path=args.map,
         progress=None if args.quiet else (lambda total: tqdm(total=total, unit="frame", desc="tracking")),
     )
     r = result.report
@@ -114,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
     p.add_argument("--frontend", choices=["classical", "cemnet"], default=None,
                    help="flow source of the front end (default: classical, or the config's frontend.flow_source)")
+    p.add_argument("--map", type=Path, help="also write a fused map (.ply; mesh or, with --set map.kind=points, points)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _add_config_args(p)
     p.set_defaults(func=_cmd_run)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cemslam.backend.loop_closure import LoopClosureConfig
 from cemslam.backend.pose_graph import PoseGraphConfig
 from cemslam.datasets import DatasetConfig
 from cemslam.errors import ConfigError
@@ -42,6 +43,20 @@ class KeyframeConfig:
     def __post_init__(self) -> None:
         if self.max_translation_m <= 0 or self.max_rotation_deg <= 0 or self.max_frames < 2:
             raise ValueError("keyframes.max_translation_m/max_rotation_deg must be > 0 and max_frames >= 2")
+
+
+@dataclass
+class LoopRefinementConfig:
+    """Dense verification of feature-based loop closures with the front end (flow + refinement)."""
+
+    enabled: bool = True
+    min_inlier_ratio: float = 0.6
+    """The dense estimate's inlier ratio must reach this."""
+    max_disagreement_m: float = 0.15
+    max_disagreement_deg: float = 8.0
+    """The dense pose may move this far from the PnP pose at most."""
+    cov_scale: float = 1.0
+    """Factor on the front end's covariance for loop edges."""
 
 
 @dataclass
@@ -84,6 +99,26 @@ class RuntimeConfig:
 
 
 @dataclass
+class MapConfig:
+    """The fused map written with ``cemslam run --map OUT.ply`` (optimized poses)."""
+
+    kind: str = "mesh"
+    """``mesh`` (TSDF fusion, Open3D) or ``points`` (voxel-downsampled point cloud, faster)."""
+    voxel_m: float = 0.01
+    """Voxel size, metres."""
+    frame_stride: int = 5
+    """Integrate every n-th frame."""
+    depth_trunc_m: float = 4.0
+    """Depths beyond this are ignored, metres."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("mesh", "points"):
+            raise ValueError(f"map.kind must be mesh or points, got {self.kind!r}")
+        if self.voxel_m <= 0 or self.frame_stride < 1 or self.depth_trunc_m <= 0:
+            raise ValueError("map.voxel_m and map.depth_trunc_m must be > 0, map.frame_stride >= 1")
+
+
+@dataclass
 class Config:
     """Everything a run needs."""
 
@@ -91,9 +126,12 @@ class Config:
     frontend: OdometryConfig = field(default_factory=OdometryConfig)
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     backend: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    loops: LoopClosureConfig = field(default_factory=LoopClosureConfig)
+    loop_refinement: LoopRefinementConfig = field(default_factory=LoopRefinementConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    map: MapConfig = field(default_factory=MapConfig)
 
 
 def _coerce(value: Any, tp: Any, key: str) -> Any:

@@ -5,6 +5,7 @@ This is the only module that knows both the front end and the back end.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import queue
@@ -20,12 +21,13 @@ from typing import Any
 import numpy as np
 
 from cemslam import __version__
+from cemslam.backend.loop_closure import LoopClosure, LoopClosureDetector
 from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config, config_to_toml
 from cemslam.datasets import TumSequence
 from cemslam.errors import CemslamError
 from cemslam.frontend.odometry import Odometry, PreparedFrame, RgbdOdometry, make_flow
-from cemslam.lie import rotation_angle_deg
+from cemslam.lie import rotation_angle_deg, se3_inv
 from cemslam.metrics import ate, evaluate
 from cemslam.report import markdown_report, plot_top_view, write_json
 from cemslam.trajectory import Trajectory, read_tum, write_tum
@@ -83,6 +85,8 @@ class Tracker:
         self.edges: list[Edge] = []
         self.keyframe_indices: list[int] = []
         self.failures = 0
+        self.loop_detector = LoopClosureDetector(config.loops) if config.loops.enabled else None
+        self.loops: list[LoopClosure] = []
         self._prev: PreparedFrame | None = None
         self._kf: PreparedFrame | None = None
         self._T_kf_prev = np.eye(4)
@@ -158,9 +162,51 @@ class Tracker:
         self._kf = cur
         self._T_kf_prev = np.eye(4)
         self.keyframe_indices.append(i)
-        if self.config.backend.incremental:
+        incremental = self.config.backend.incremental
+        if incremental:
             self.graph.update_incremental()
             self.T_world_est[i] = self.graph.incremental_pose(i)
+        if self.loop_detector is None:
+            return
+        record = self.loop_detector.add_keyframe(i, cur.gray, cur.depth_m, cur.intrinsics)
+        estimates = {k: (self.graph.incremental_pose(k) if incremental else self.T_world_est[k])
+                     for k in self.keyframe_indices}
+        closures = [c for c in (self._refine_loop(c, cur) for c in self.loop_detector.detect(record, estimates))
+                    if c is not None]
+        for c in closures:
+            self.graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop")
+            self.loops.append(c)
+        if closures and incremental:
+            self.graph.update_incremental()
+            self.T_world_est[i] = self.graph.incremental_pose(i)
+
+    def _refine_loop(self, closure: LoopClosure, cur: PreparedFrame) -> LoopClosure | None:
+        """Dense verification of a feature-based (PnP) closure with the front end, started from its pose.
+
+        Returns the closure with the front end's pose and covariance, or None when the dense estimate fails
+        or disagrees with the PnP pose by more than ``loops.max_translation_jump_m`` / ``max_rotation_jump_deg``.
+        """
+        assert self.loop_detector is not None
+        if not self.config.loop_refinement.enabled:
+            return closure
+        rec = self.loop_detector.keyframes[closure.i]
+        old = self.odometry.prepare_working(rec.gray, rec.depth_m, rec.intrinsics, closure.i)
+        res = self.odometry.track(old, cur, closure.T_i_j)
+        if not res.quality.ok or res.quality.inlier_ratio < self.config.loop_refinement.min_inlier_ratio:
+            log.debug("loop %d-%d rejected by dense verification: %s (inliers %.2f)", closure.i, closure.j,
+                      res.quality.reason or "low inlier ratio", res.quality.inlier_ratio)
+            return None
+        dist, ang = _motion_size(se3_inv(closure.T_i_j) @ res.T_ref_cur)
+        max_t = self.config.loop_refinement.max_disagreement_m
+        max_r = self.config.loop_refinement.max_disagreement_deg
+        if dist > max_t or ang > max_r:
+            log.debug("loop %d-%d rejected: dense and PnP poses differ by %.3f m, %.2f deg", closure.i, closure.j,
+                      dist, ang)
+            return None
+        log.info("loop closure %d <-> %d accepted (PnP %d inliers; dense inliers %.2f, moved %.3f m %.2f deg)",
+                 closure.i, closure.j, closure.n_inliers, res.quality.inlier_ratio, dist, ang)
+        return dataclasses.replace(closure, T_i_j=res.T_ref_cur,
+                                   cov_v_omega=res.cov_v_omega * self.config.loop_refinement.cov_scale)
 
     def finish(self) -> dict[int, np.ndarray]:
         """Final optimisation: batch LM over the full graph, or the ISAM2 estimate."""
@@ -251,11 +297,33 @@ def _atomic_outputs(out_dir: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix=".cemslam-partial-", dir=out_dir))
 
 
+def write_fused_map(seq: TumSequence, optimized: Trajectory, config: Config, path: Path) -> Path:
+    """Fuse every ``map.frame_stride``-th frame with its optimized pose into a mesh or point cloud (.ply)."""
+    from cemslam.backend.mapping import integrate_tsdf, point_cloud, write_map
+
+    mc = config.map
+    K = seq.intrinsics
+
+    def frames() -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        for i in range(0, len(seq), mc.frame_stride):
+            f = seq.frame(i)
+            yield f.rgb, f.depth_m, optimized.T_world_cam[i]
+
+    if mc.kind == "mesh":
+        geometry = integrate_tsdf(frames(), K.as_array(), K.width, K.height, voxel_m=mc.voxel_m,
+                                  sdf_trunc_m=4 * mc.voxel_m, depth_trunc_m=mc.depth_trunc_m)
+    else:
+        geometry = point_cloud(frames(), K.as_array(), K.width, K.height, voxel_m=mc.voxel_m,
+                               depth_trunc_m=mc.depth_trunc_m)
+    return write_map(path, geometry)
+
+
 def run_sequence(
     sequence_dir: Path | str,
     out_dir: Path | str,
     config: Config,
     progress: Callable[[int], Any] | None = None,
+    map_path: Path | str | None = None,
 ) -> RunResult:
     """Run the whole pipeline on a TUM RGB-D folder and write every output to ``out_dir``.
 
@@ -263,6 +331,7 @@ def run_sequence(
     when everything has succeeded, so a failed run leaves no partial outputs.
 
     Args:
+        map_path: also write a fused map (``.ply``, see `MapConfig`) with the optimized poses.
         progress: optional callable that receives the number of frames (``total``) and returns an object
             with ``update(n)`` and ``close()`` (e.g. ``lambda total: tqdm(total=total)``).
 
@@ -318,6 +387,11 @@ def run_sequence(
             "keyframe_edges": sum(e.kind == "keyframe" for e in tracker.edges),
         },
         "backend": {k: v for k, v in stats.items()},
+        "loop_closures": [
+            {"i": c.i, "j": c.j, "n_inliers": c.n_inliers, "inlier_ratio": c.inlier_ratio,
+             "rms_reproj_px": c.rms_reproj_px, "appearance_score": c.appearance_score}
+            for c in tracker.loops
+        ],
         "metrics": None,
         "files": dict(OUTPUT_FILES),
     }
@@ -346,4 +420,7 @@ def run_sequence(
             files.append(out_dir / name)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+    if map_path is not None:
+        files.append(write_fused_map(seq, optimized, config, Path(map_path)))
+        log.info("map written to %s", map_path)
     return RunResult(out_dir, raw, optimized, report, files)

@@ -43,6 +43,9 @@ def markdown_report(report: dict[str, Any]) -> str:
         f"- pose graph: {report['backend']['n_poses']} poses, factors {report['backend']['n_factors']}, "
         f"error {report['backend']['initial_error']:.4g} -> {report['backend']['final_error']:.4g} "
         f"in {report['backend']['iterations']} iterations",
+        f"- loop closures: {len(report.get('loop_closures', []))}"
+        + "".join(f"\n  - keyframe {c['i']} <-> {c['j']}: {c['n_inliers']} inliers, "
+                  f"{c['rms_reproj_px']:.2f} px rms" for c in report.get("loop_closures", [])),
         "",
     ]
     metrics = report.get("metrics")

@@ -264,15 +264,28 @@ class RgbdOdometry:
             h, w = depth.shape
         sx, sy = w / rgb.shape[1], h / rgb.shape[0]
         Ks = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5])
+        rgb_small = rgb if f == 1 else cv2.resize(rgb[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
+        return self.prepare_working(gray, depth, Ks, index, timestamp_s, rgb_small)
+
+    def prepare_working(self, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
+                        timestamp_s: float = 0.0, rgb: np.ndarray | None = None) -> PreparedFrame:
+        """A `PreparedFrame` from images already at working resolution (e.g. a stored keyframe).
+
+        Args:
+            gray: (h, w) uint8; depth_m: (h, w) float32 metres (0 = invalid); intrinsics: (4,) at that size.
+        """
+        if gray.ndim != 2 or gray.dtype != np.uint8 or depth_m.shape != gray.shape:
+            raise ValueError(f"need (h, w) uint8 gray and depth of the same size, got {gray.shape} {gray.dtype}, "
+                             f"{depth_m.shape}")
+        depth = depth_m.astype(np.float32, copy=False)
         gray_f32 = gray.astype(np.float32)
         grad = _gradient(gray_f32)
         depth_grad = _gradient(depth)
         # Depth gradients are only trusted where the whole 3x3 neighbourhood is valid and smooth.
         valid = cv2.erode((depth > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         valid &= np.abs(depth_grad).max(-1) < 0.05 * np.maximum(depth, 0.1)
-        rgb_small = rgb if f == 1 else cv2.resize(rgb[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
-        return PreparedFrame(gray, depth, Ks, index, timestamp_s, rgb_small, gray_f32, grad, depth_grad,
-                             valid.astype(np.float32))
+        return PreparedFrame(gray, depth, np.asarray(intrinsics, dtype=np.float64), index, timestamp_s, rgb, gray_f32,
+                             grad, depth_grad, valid.astype(np.float32))
 
     def track(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray | None = None) -> Odometry:
         """Estimate the camera motion from ``ref`` to ``cur``.

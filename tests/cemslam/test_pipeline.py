@@ -1,0 +1,67 @@
+"""End-to-end pipeline on synthetic sequences: loop closures only where the camera revisits, maps."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from cemslam.config import load_config
+from cemslam.pipeline import run_sequence
+from cemslam.trajectory import Trajectory, read_tum, write_tum
+
+SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
+
+
+def _there_and_back(dst: Path, n: int = 60) -> Path:
+    """The sample forward then backward (frame 2n-2-k shows frame k): the second half revisits the first."""
+    dst.mkdir(parents=True)
+    (dst / "rgb").mkdir()
+    (dst / "depth").mkdir()
+    gt = read_tum(SAMPLE / "groundtruth.txt")
+    names = {}
+    for sub in ("rgb", "depth"):
+        names[sub] = [ln.split()[1] for ln in (SAMPLE / f"{sub}.txt").read_text().splitlines()
+                      if ln and not ln.startswith("#")][:n]
+    order = list(range(n)) + list(range(n - 2, -1, -1))
+    t0 = float(gt.timestamps_s[0])
+    stamps = t0 + np.arange(len(order)) / 30.0
+    for sub in ("rgb", "depth"):
+        lines = []
+        for k, src in enumerate(order):
+            name = f"{sub}/{k:04d}{Path(names[sub][src]).suffix}"
+            shutil.copy(SAMPLE / names[sub][src], dst / name)
+            lines.append(f"{stamps[k]:.6f} {name}")
+        (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
+    write_tum(dst / "groundtruth.txt", Trajectory(stamps, gt.T_world_cam[order]))
+    shutil.copy(SAMPLE / "calibration.txt", dst / "calibration.txt")
+    return dst
+
+
+def test_revisit_gets_loop_closures(tmp_path: Path) -> None:
+    seq = _there_and_back(tmp_path / "seq")
+    result = run_sequence(seq, tmp_path / "out", load_config(None, ["output.plot=false"]))
+    loops = result.report["loop_closures"]
+    assert loops, "the camera comes back over its own path: expected loop closures"
+    assert all(c["j"] - c["i"] >= 30 for c in loops)
+    assert result.report["backend"]["n_factors"]["loop"] == len(loops)
+    m = result.report["metrics"]
+    assert m["optimized"]["ate"]["rmse"] <= m["raw"]["ate"]["rmse"] + 1e-4
+    saved = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert saved["loop_closures"] == loops
+
+
+def test_no_revisit_no_loop_closure_and_map(tmp_path: Path) -> None:
+    cfg = load_config(None, ["output.plot=false", "dataset.max_frames=25", "map.kind=points"])
+    result = run_sequence(SAMPLE, tmp_path / "out", cfg, map_path=tmp_path / "map.ply")
+    assert result.report["loop_closures"] == []
+    cloud = o3d.io.read_point_cloud(str(tmp_path / "map.ply"))
+    assert len(cloud.points) > 1000
+    pts = np.asarray(cloud.points)
+    gt = read_tum(SAMPLE / "groundtruth.txt")
+    # The first pose is the identity in the estimate: the map lies within a few metres of the camera.
+    assert np.all(np.linalg.norm(pts, axis=1) < 8.0)
+    assert len(gt) == 60
