@@ -70,8 +70,11 @@ def main() -> None:
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     rows: dict[str, dict[str, Any]] = {}
-    for item in args.model:
-        name, path = item.split("=", 1)
+    from cemslam.train import export_checkpoint
+
+    for n_model, item in enumerate(args.model):
+        name, src = item.split("=", 1)
+        path = str(export_checkpoint(src, args.out / f"model_{n_model}.pt"))
         rows[f"{name}: network alone"] = network_rpe(Path(path), args.sequence, args.start, args.frames)
         import torch
 

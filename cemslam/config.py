@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cemslam.backend.depth_fusion import DepthFusionConfig
 from cemslam.backend.loop_closure import LoopClosureConfig
 from cemslam.backend.pose_graph import PoseGraphConfig
 from cemslam.datasets import DatasetConfig
@@ -127,6 +128,7 @@ class Config:
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     backend: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     loops: LoopClosureConfig = field(default_factory=LoopClosureConfig)
+    depth_fusion: DepthFusionConfig = field(default_factory=DepthFusionConfig)
     loop_refinement: LoopRefinementConfig = field(default_factory=LoopRefinementConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     output: OutputConfig = field(default_factory=OutputConfig)

@@ -5,6 +5,7 @@ This is the only module that knows both the front end and the back end.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import os
@@ -21,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from cemslam import __version__
+from cemslam.backend.depth_fusion import KeyframeDepthFuser
 from cemslam.backend.loop_closure import LoopClosure, LoopClosureDetector
 from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config, config_to_toml
@@ -87,6 +89,8 @@ class Tracker:
         self.failures = 0
         self.loop_detector = LoopClosureDetector(config.loops) if config.loops.enabled else None
         self.loops: list[LoopClosure] = []
+        self._recent: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
+            maxlen=max(1, config.depth_fusion.max_neighbours))  # (depth_m, T_world_cam estimate) of past frames
         self._prev: PreparedFrame | None = None
         self._kf: PreparedFrame | None = None
         self._T_kf_prev = np.eye(4)
@@ -151,14 +155,33 @@ class Tracker:
         dist, ang = _motion_size(T_kf_cur)
         if (not kcfg.enabled or dist > kcfg.max_translation_m or ang > kcfg.max_rotation_deg
                 or i - kf_idx >= kcfg.max_frames or kf_inliers < kcfg.min_inlier_ratio):
-            self._new_keyframe(cur)
+            raw_depth = cur.depth_m
+            cur = self._new_keyframe(cur)
+            self._recent.append((raw_depth, T_world_cur))
         else:
             self._T_kf_prev = T_kf_cur
+            self._recent.append((cur.depth_m, T_world_cur))
         self._prev = cur
 
-    def _new_keyframe(self, cur: PreparedFrame) -> None:
-        """Make ``cur`` the keyframe; update the incremental solution and re-anchor on it."""
+    def _fuse_keyframe_depth(self, cur: PreparedFrame) -> PreparedFrame:
+        """``cur`` with its depth fused from the preceding frames (poses from the current estimates)."""
+        fcfg = self.config.depth_fusion
+        if not fcfg.enabled or not self._recent:
+            return cur
+        fuser = KeyframeDepthFuser(cur.depth_m, cur.intrinsics, fcfg)
+        T_world_kf = self.T_world_est[cur.index]
+        for depth, T_world_nb in reversed(self._recent):
+            fuser.add(depth, se3_inv(T_world_kf) @ T_world_nb)
+        fused, _ = fuser.fused()
+        return self.odometry.prepare_working(cur.gray, fused, cur.intrinsics, cur.index, cur.timestamp_s, cur.rgb)
+
+    def _new_keyframe(self, cur: PreparedFrame) -> PreparedFrame:
+        """Make ``cur`` the keyframe (depth fused from its predecessors); update the incremental solution.
+
+        Returns the keyframe as it will be tracked from (with fused depth).
+        """
         i = cur.index
+        cur = self._fuse_keyframe_depth(cur)
         self._kf = cur
         self._T_kf_prev = np.eye(4)
         self.keyframe_indices.append(i)
@@ -167,7 +190,7 @@ class Tracker:
             self.graph.update_incremental()
             self.T_world_est[i] = self.graph.incremental_pose(i)
         if self.loop_detector is None:
-            return
+            return cur
         record = self.loop_detector.add_keyframe(i, cur.gray, cur.depth_m, cur.intrinsics)
         estimates = {k: (self.graph.incremental_pose(k) if incremental else self.T_world_est[k])
                      for k in self.keyframe_indices}
@@ -179,6 +202,7 @@ class Tracker:
         if closures and incremental:
             self.graph.update_incremental()
             self.T_world_est[i] = self.graph.incremental_pose(i)
+        return cur
 
     def _refine_loop(self, closure: LoopClosure, cur: PreparedFrame) -> LoopClosure | None:
         """Dense verification of a feature-based (PnP) closure with the front end, started from its pose.

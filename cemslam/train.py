@@ -677,3 +677,27 @@ def train(
     return {"step": step, "losses": losses, "val": val, "out_dir": str(out), "checkpoint": str(ckpt_path),
             "n_train_pairs": len(train_set), "n_val_pairs": len(val_set),
             "n_supervised_frames": len(train_set.supervised_frames)}
+
+
+def export_checkpoint(src: Path | str, dst: Path | str) -> Path:
+    """Write the inference part of a training checkpoint (model weights, config, step) to ``dst``.
+
+    The result is what `cemslam.frontend.flow_learned.LearnedFlow` loads (``torch.load(weights_only=True)``),
+    without the optimizer and RNG states.
+
+    Raises:
+        ConfigError: ``src`` is missing or not a training checkpoint.
+    """
+    src, dst = Path(src), Path(dst)
+    if not src.is_file():
+        raise ConfigError(f"{src}: checkpoint not found")
+    state = torch.load(src, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or "model" not in state or "config" not in state:
+        raise ConfigError(f"{src}: not a cemslam training checkpoint")
+    out = {"model": {k: v.float() for k, v in state["model"].items()}, "config": state["config"],
+           "step": int(state.get("step", -1))}
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_suffix(dst.suffix + ".tmp")
+    torch.save(out, tmp)
+    tmp.replace(dst)
+    return dst

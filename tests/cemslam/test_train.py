@@ -183,3 +183,24 @@ def test_sequence_without_ground_truth_gives_identity(tmp_path: Path) -> None:
     item = d[0]
     assert not item["has_gt"] and not item["supervised"] and not d.supervised_frames
     torch.testing.assert_close(item["T_cur_ref"], torch.eye(4))
+
+
+def test_exported_checkpoint_drives_the_front_end(tmp_path: Path) -> None:
+    """train -> export -> `LearnedFlow` loads it safely (weights only) -> the pipeline runs with it."""
+    from cemslam.config import load_config
+    from cemslam.errors import ConfigError
+    from cemslam.frontend.flow_learned import LearnedFlow
+    from cemslam.pipeline import run_sequence
+    from cemslam.train import export_checkpoint
+
+    run = tmp_path / "run"
+    train([SAMPLE], run, _cfg("steps=2"), progress=False)
+    with pytest.raises(ConfigError):
+        LearnedFlow(run / "checkpoint_last.pt")  # training checkpoints carry RNG states: not weights-only
+    model = export_checkpoint(run / "checkpoint_last.pt", tmp_path / "cemnet.pt")
+    flow = LearnedFlow(model)
+    assert (flow.width, flow.height) == (64, 48)
+    cfg = load_config(None, ["frontend.flow_source=cemnet", f"frontend.checkpoint={model}", "dataset.max_frames=6",
+                             "output.plot=false"])
+    res = run_sequence(SAMPLE, tmp_path / "out", cfg)
+    assert "cemnet" in res.report["frontend"]["name"] and len(res.raw) == 6
