@@ -128,7 +128,9 @@ class Config:
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     backend: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     loops: LoopClosureConfig = field(default_factory=LoopClosureConfig)
-    depth_fusion: DepthFusionConfig = field(default_factory=DepthFusionConfig)
+    depth_fusion: DepthFusionConfig = field(default_factory=lambda: DepthFusionConfig(enabled=False))
+    """Off by default for runs: on 7-Scenes (600 frames) fusing keyframe depth raised ATE 0.0496 -> 0.0510 m
+    (raw) and 0.0443 -> 0.0476 m (optimized) at equal per-frame RPE (0.0048 m)."""
     loop_refinement: LoopRefinementConfig = field(default_factory=LoopRefinementConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
