@@ -58,6 +58,8 @@ class LoopRefinementConfig:
     """The dense pose may move this far from the PnP pose at most."""
     cov_scale: float = 1.0
     """Factor on the front end's covariance for loop edges."""
+    robust: bool = True
+    """Wrap loop edges in the back end's robust kernel."""
 
 
 @dataclass

@@ -197,7 +197,8 @@ class Tracker:
         closures = [c for c in (self._refine_loop(c, cur) for c in self.loop_detector.detect(record, estimates))
                     if c is not None]
         for c in closures:
-            self.graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop")
+            self.graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop",
+                                   robust=self.config.loop_refinement.robust)
             self.loops.append(c)
         if closures and incremental:
             self.graph.update_incremental()
