@@ -28,6 +28,7 @@ from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config, config_to_toml
 from cemslam.datasets import TumSequence
 from cemslam.errors import CemslamError
+from cemslam.frontend.flow_classical import ClassicalFlow
 from cemslam.frontend.odometry import Odometry, PreparedFrame, RgbdOdometry, make_flow
 from cemslam.lie import rotation_angle_deg, se3_inv
 from cemslam.metrics import ate, evaluate
@@ -89,6 +90,7 @@ class Tracker:
         self.failures = 0
         self.loop_detector = LoopClosureDetector(config.loops) if config.loops.enabled else None
         self.loops: list[LoopClosure] = []
+        self._loop_flow: ClassicalFlow | None = None
         self._recent: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
             maxlen=max(1, config.depth_fusion.max_neighbours))  # (depth_m, T_world_cam estimate) of past frames
         self._prev: PreparedFrame | None = None
@@ -216,7 +218,10 @@ class Tracker:
             return closure
         rec = self.loop_detector.keyframes[closure.i]
         old = self.odometry.prepare_working(rec.gray, rec.depth_m, rec.intrinsics, closure.i)
-        res = self.odometry.track(old, cur, closure.T_i_j)
+        # Loop verification always uses the classical flow: stored keyframes keep grey and depth only.
+        if self._loop_flow is None:
+            self._loop_flow = ClassicalFlow(self.config.frontend.flow)
+        res = self.odometry.track_with_flow(old, cur, self._loop_flow(old.gray, cur.gray), closure.T_i_j)
         if not res.quality.ok or res.quality.inlier_ratio < self.config.loop_refinement.min_inlier_ratio:
             log.debug("loop %d-%d rejected by dense verification: %s (inliers %.2f)", closure.i, closure.j,
                       res.quality.reason or "low inlier ratio", res.quality.inlier_ratio)

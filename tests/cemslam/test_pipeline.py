@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+import pytest
+import torch
 
 from cemslam.config import load_config
+from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
 from cemslam.pipeline import run_sequence
 from cemslam.trajectory import Trajectory, read_tum, write_tum
 
@@ -41,9 +45,21 @@ def _there_and_back(dst: Path, n: int = 60) -> Path:
     return dst
 
 
-def test_revisit_gets_loop_closures(tmp_path: Path) -> None:
+def _untrained_cemnet(path: Path) -> Path:
+    torch.manual_seed(0)
+    cfg = FlowNetConfig()
+    torch.save({"model": FlowNet(cfg).state_dict(), "step": 0,
+                "config": {"model": "cemnet", "flownet": dataclasses.asdict(cfg), "width": 160, "height": 128}}, path)
+    return path
+
+
+@pytest.mark.parametrize("flow_source", ["classical", "cemnet"])
+def test_revisit_gets_loop_closures(tmp_path: Path, flow_source: str) -> None:
     seq = _there_and_back(tmp_path / "seq")
-    result = run_sequence(seq, tmp_path / "out", load_config(None, ["output.plot=false"]))
+    overrides = ["output.plot=false"]
+    if flow_source == "cemnet":  # loop verification must work whatever the flow source (stored keyframes have no rgb)
+        overrides += ["frontend.flow_source=cemnet", f"frontend.checkpoint={_untrained_cemnet(tmp_path / 'c.pt')}"]
+    result = run_sequence(seq, tmp_path / "out", load_config(None, overrides))
     loops = result.report["loop_closures"]
     assert loops, "the camera comes back over its own path: expected loop closures"
     assert all(c["j"] - c["i"] >= 30 for c in loops)
