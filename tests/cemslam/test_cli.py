@@ -123,3 +123,18 @@ def test_bad_override_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
 def test_console_script_help() -> None:
     res = subprocess.run([sys.executable, "-m", "cemslam.cli", "--help"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and "run" in res.stdout and "eval" in res.stdout
+
+
+def test_run_with_the_bundled_cemnet_checkpoint(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    assert main(["run", str(SAMPLE), "--out", str(out), "--max-frames", "8", "-q", "--frontend", "cemnet",
+                 "--set", "output.plot=false"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["frontend"]["name"].startswith("cemnet")
+    assert report["metrics"]["raw"]["rpe_per_frame"]["trans_m"]["rmse"] < 0.005
+
+
+def test_missing_checkpoint_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    err = _run_err(["run", str(SAMPLE), "--out", str(tmp_path / "o"), "--frontend", "cemnet", "--set",
+                    f"frontend.checkpoint={tmp_path / 'none.pt'}"], capsys)
+    assert "none.pt" in err and "not found" in err
