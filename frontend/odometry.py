@@ -208,6 +208,9 @@ def _robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
     return np.ones_like(err)
 
 
+_FAIL_COV = np.diag([1.0, 1.0, 1.0, 0.3, 0.3, 0.3]) ** 2
+"""Covariance reported with a failed estimate ([v, omega]: 1 m, 0.3 rad): the graph all but ignores it."""
+
 FlowFn = Callable[[PreparedFrame, PreparedFrame], np.ndarray]
 """A flow source: ``(ref, cur) -> (h, w, 2) float32`` pixels at working resolution."""
 
@@ -318,20 +321,14 @@ class RgbdOdometry:
         if T_init.shape != (4, 4):
             raise ValueError(f"T_ref_cur_init must be (4, 4), got {T_init.shape}")
         fx, fy, cx, cy = ref.intrinsics
-        st, b = cfg.pixel_stride, cfg.border_px
-        vs, us = np.mgrid[b: h - b: st, b: w - b: st]
-        us, vs = us.ravel(), vs.ravel()
-        Z = ref.depth_m[vs, us].astype(np.float64)
+        b = cfg.border_px
+        us, vs, Z = self._sample_points(ref)
         fl = flow[vs, us].astype(np.float64)
         u_obs, v_obs = us + fl[:, 0], vs + fl[:, 1]
-        keep = (
-            (Z > cfg.min_depth_m) & (Z < cfg.max_depth_m)
-            & (u_obs >= b) & (u_obs <= w - 1 - b) & (v_obs >= b) & (v_obs <= h - 1 - b)
-            & np.isfinite(u_obs) & np.isfinite(v_obs)
-        )
+        keep = (u_obs >= b) & (u_obs <= w - 1 - b) & (v_obs >= b) & (v_obs <= h - 1 - b)
         us, vs, Z, u_obs, v_obs = us[keep], vs[keep], Z[keep], u_obs[keep], v_obs[keep]
         n = us.size
-        fail_cov = np.diag([1.0, 1.0, 1.0, 0.3, 0.3, 0.3]) ** 2
+        fail_cov = _FAIL_COV
         if n < cfg.min_points:
             q = TrackingQuality(n_points=n, reason=f"only {n} points with valid depth and flow")
             return Odometry(T_init, fail_cov, q)
@@ -409,6 +406,18 @@ class RgbdOdometry:
         # the right perturbation with the opposite sign, so the same matrix.
         return Odometry(se3_inv(T), cov, q)
 
+    def _sample_points(self, ref: PreparedFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixels ``(us, vs)`` (N,) int on the ``pixel_stride`` grid inside the border with a usable depth
+        ``Z`` (N,) float64 metres."""
+        cfg = self.config
+        h, w = ref.gray.shape
+        st, b = cfg.pixel_stride, cfg.border_px
+        vs, us = np.mgrid[b: h - b: st, b: w - b: st]
+        us, vs = us.ravel(), vs.ravel()
+        Z = ref.depth_m[vs, us].astype(np.float64)
+        keep = (Z > cfg.min_depth_m) & (Z < cfg.max_depth_m)
+        return us[keep], vs[keep], Z[keep]
+
     def _covariance_from_information(self, H: np.ndarray) -> np.ndarray:
         """``H^-1`` (whitened normal matrix -> covariance), symmetrised and inflated by ``cov_inflation``."""
         d = 1.0 / np.sqrt(np.maximum(np.diag(H), 1e-300))
@@ -423,15 +432,9 @@ class RgbdOdometry:
         """
         cfg = self.config
         fx, fy, cx, cy = ref.intrinsics
-        h, w = ref.gray.shape
-        st, b = cfg.pixel_stride, cfg.border_px
-        vs, us = np.mgrid[b: h - b: st, b: w - b: st]
-        us, vs = us.ravel(), vs.ravel()
-        Z = ref.depth_m[vs, us].astype(np.float64)
-        keep = (Z > cfg.min_depth_m) & (Z < cfg.max_depth_m)
-        us, vs, Z = us[keep], vs[keep], Z[keep]
+        us, vs, Z = self._sample_points(ref)
         T_init = np.asarray(T_ref_cur_init, dtype=np.float64)
-        fail_cov = np.diag([1.0, 1.0, 1.0, 0.3, 0.3, 0.3]) ** 2
+        fail_cov = _FAIL_COV
         if us.size < cfg.min_points:
             return Odometry(T_init, fail_cov, TrackingQuality(n_points=int(us.size), reason="too few valid depths"))
         P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
