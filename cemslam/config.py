@@ -82,6 +82,8 @@ class OutputConfig:
 
     plot: bool = True
     """Write ``trajectory.png``."""
+    keyframe_marginals: bool = True
+    """Report the marginal standard deviations of every keyframe pose (GTSAM ``Marginals``)."""
 
 
 @dataclass

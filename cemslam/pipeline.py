@@ -395,6 +395,11 @@ def run_sequence(
     raw = Trajectory(ts, np.stack(tracker.T_world_raw))
     optimized = Trajectory(ts, np.stack([optimized_dict[i] for i in range(n)]))
     quality = [e.odometry.quality for e in tracker.edges if e.kind == "odometry"]
+    marginals = []
+    if config.output.keyframe_marginals and (config.backend.final_batch or not config.backend.incremental):
+        for k in tracker.keyframe_indices:
+            sig = np.sqrt(np.clip(np.diag(tracker.graph.marginal_covariance(k)), 0.0, None))
+            marginals.append({"frame": k, "sigma_trans_m": sig[:3].tolist(), "sigma_rot_deg": np.degrees(sig[3:]).tolist()})
     stats = tracker.graph.last_stats
     report: dict[str, Any] = {
         "cemslam_version": __version__,
@@ -417,6 +422,7 @@ def run_sequence(
             "keyframe_edges": sum(e.kind == "keyframe" for e in tracker.edges),
         },
         "backend": {k: v for k, v in stats.items()},
+        "keyframe_marginals": marginals,
         "loop_closures": [
             {"i": c.i, "j": c.j, "n_inliers": c.n_inliers, "inlier_ratio": c.inlier_ratio,
              "rms_reproj_px": c.rms_reproj_px, "appearance_score": c.appearance_score}

@@ -43,6 +43,7 @@ def markdown_report(report: dict[str, Any]) -> str:
         f"- pose graph: {report['backend']['n_poses']} poses, factors {report['backend']['n_factors']}, "
         f"error {report['backend']['initial_error']:.4g} -> {report['backend']['final_error']:.4g} "
         f"in {report['backend']['iterations']} iterations",
+        _marginals_line(report.get("keyframe_marginals") or []),
         f"- loop closures: {len(report.get('loop_closures', []))}"
         + "".join(f"\n  - keyframe {c['i']} <-> {c['j']}: {c['n_inliers']} inliers, "
                   f"{c['rms_reproj_px']:.2f} px rms" for c in report.get("loop_closures", [])),
@@ -61,6 +62,14 @@ def markdown_report(report: dict[str, Any]) -> str:
         lines += ["No ground truth (groundtruth.txt) in the sequence: no accuracy metrics.", ""]
     lines += ["## Files", ""] + [f"- `{name}`: {desc}" for name, desc in report["files"].items()] + [""]
     return "\n".join(lines)
+
+
+def _marginals_line(marginals: list[dict[str, Any]]) -> str:
+    if not marginals:
+        return "- keyframe marginals: not computed"
+    worst = max(marginals, key=lambda m: float(np.linalg.norm(m["sigma_trans_m"])))
+    return (f"- keyframe marginals ({len(marginals)} keyframes, full list in report.json): largest position "
+            f"sigma {float(np.linalg.norm(worst['sigma_trans_m'])):.4f} m at frame {worst['frame']}")
 
 
 def plot_top_view(

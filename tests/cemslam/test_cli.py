@@ -50,6 +50,10 @@ def test_run_writes_every_output(tmp_path: Path, capsys: pytest.CaptureFixture[s
         assert m["rpe_per_frame"]["trans_m"]["rmse"] < 0.002
         assert m["rpe_per_frame"]["rot_deg"]["rmse"] < 0.1
     assert report["backend"]["n_factors"]["keyframe"] > 0
+    marg = report["keyframe_marginals"]
+    assert len(marg) == report["keyframes"] and marg[0]["frame"] == 0
+    # Uncertainty grows away from the prior on the first frame.
+    assert sum(marg[-1]["sigma_trans_m"]) > sum(marg[0]["sigma_trans_m"])
     assert "| metric | raw | optimized |" in (out / "report.md").read_text()
     assert "frames/s" in capsys.readouterr().out
 
