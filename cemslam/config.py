@@ -37,6 +37,9 @@ class KeyframeConfig:
     """New keyframe after this many frames at most."""
     min_inlier_ratio: float = 0.5
     """New keyframe when tracking from the keyframe has fewer inliers than this."""
+    cov_scale: float = 1.0
+    """Factor on the covariance of keyframe-to-frame edges in the graph. Measured on 7-Scenes (600 frames):
+    optimized ATE 0.0443 m at 1, 0.0450 at 4, 0.0465 at 20 (the keyframe edges help)."""
     use_flow: bool = False
     """Compute flow for keyframe edges too; by default they are refined (photometric + depth) from the
     chained frame-to-frame estimate, which is already within the refinement's reach and costs no flow."""

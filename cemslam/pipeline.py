@@ -152,7 +152,8 @@ class Tracker:
         self.graph.add_pose(i, T_world_cur)
         for e in self.edges[-2:]:
             if e.j == i:
-                self.graph.add_between(e.i, e.j, e.odometry.T_ref_cur, e.odometry.cov_v_omega, kind=e.kind)
+                scale = self.config.keyframes.cov_scale if e.kind == "keyframe" else 1.0
+                self.graph.add_between(e.i, e.j, e.odometry.T_ref_cur, e.odometry.cov_v_omega * scale, kind=e.kind)
         self._motion = odo.T_ref_cur if odo.quality.ok else self._motion
         dist, ang = _motion_size(T_kf_cur)
         if (not kcfg.enabled or dist > kcfg.max_translation_m or ang > kcfg.max_rotation_deg
