@@ -121,6 +121,8 @@ class Tracker:
             self.graph.add_prior(0, np.eye(4))
             self._prev = self._kf = cur
             self.keyframe_indices.append(0)
+            if self.loop_detector is not None:
+                self.loop_detector.add_keyframe(0, cur.gray, cur.depth_m, cur.intrinsics)
             return
         kcfg = self.config.keyframes
         if flow_from_prev is None:
