@@ -129,6 +129,8 @@ class PreparedFrame:
     """(h, w, 2) float32 depth gradient, metres per pixel."""
     depth_grad_valid: np.ndarray | None = field(default=None, repr=False)
     """(h, w) float32, 1 where ``depth_m`` and ``depth_grad`` can be interpolated."""
+    interp: np.ndarray | None = field(default=None, repr=False)
+    """(h, w, 6) float32 ``[grey, d/du, d/dv, depth, d/du, d/dv]``: what the refinement samples, in one lookup."""
 
 
 @dataclass
@@ -287,8 +289,9 @@ class RgbdOdometry:
         # Depth gradients are only trusted where the whole 3x3 neighbourhood is valid and smooth.
         valid = cv2.erode((depth > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         valid &= np.abs(depth_grad).max(-1) < 0.05 * np.maximum(depth, 0.1)
+        interp = np.ascontiguousarray(np.dstack([gray_f32, grad, depth, depth_grad]), dtype=np.float32)
         return PreparedFrame(gray, depth, np.asarray(intrinsics, dtype=np.float64), index, timestamp_s, rgb, gray_f32,
-                             grad, depth_grad, valid.astype(np.float32))
+                             grad, depth_grad, valid.astype(np.float32), interp)
 
     def track(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray | None = None) -> Odometry:
         """Estimate the camera motion from ``ref`` to ``cur``.
@@ -467,7 +470,8 @@ class RgbdOdometry:
         cfg = self.config
         fx, fy, cx, cy = ref.intrinsics
         h, w = ref.gray.shape
-        assert ref.gray_f32 is not None and cur.gray_f32 is not None and cur.grad is not None
+        if ref.gray_f32 is None or cur.interp is None:
+            raise ValueError("frames must come from RgbdOdometry.prepare / prepare_working")
         use_depth = cfg.depth_term and cur.depth_grad is not None and cur.depth_grad_valid is not None
         I0 = ref.gray_f32[vs, us].astype(np.float64)
         g0 = ref.grad[vs, us].astype(np.float64) if cfg.esm_gradient and ref.grad is not None else None
@@ -485,8 +489,9 @@ class RgbdOdometry:
             mu = (x1 + cx).astype(np.float32).reshape(-1, 1)
             mv = (y1 + cy).astype(np.float32).reshape(-1, 1)
             inside = front & (mu[:, 0] >= b) & (mu[:, 0] <= w - 1 - b) & (mv[:, 0] >= b) & (mv[:, 0] <= h - 1 - b)
-            I1 = cv2.remap(cur.gray_f32, mu, mv, cv2.INTER_LINEAR)[:, 0].astype(np.float64)
-            g = cv2.remap(cur.grad, mu, mv, cv2.INTER_LINEAR).reshape(-1, 2).astype(np.float64)
+            # One bilinear lookup for grey, its gradient, depth and its gradient (6 channels).
+            samples = cv2.remap(cur.interp, mu, mv, cv2.INTER_LINEAR)[:, 0].astype(np.float64)
+            I1, g = samples[:, 0], samples[:, 1:3]
             if g0 is not None:
                 g = 0.5 * (g + g0)
             r = I1 - I0
@@ -503,8 +508,7 @@ class RgbdOdometry:
             H = Jw.T @ J
             rhs = -(Jw.T @ r)
             if use_depth:
-                D1 = cv2.remap(cur.depth_m, mu, mv, cv2.INTER_LINEAR)[:, 0].astype(np.float64)
-                dg = cv2.remap(cur.depth_grad, mu, mv, cv2.INTER_LINEAR).reshape(-1, 2).astype(np.float64)
+                D1, dg = samples[:, 3], samples[:, 4:6]
                 ok = inside & (cv2.remap(cur.depth_grad_valid, mu, mv, cv2.INTER_NEAREST)[:, 0] > 0)
                 if int(ok.sum()) >= cfg.min_points:
                     rd = D1 - z1
