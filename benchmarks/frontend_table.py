@@ -41,6 +41,7 @@ def network_rpe(ckpt_path: Path, seq_dir: Path, start: int, frames: int) -> dict
     cfg = _merge(cfg, {"val_max_pairs": 0}, "")
     res = evaluate_rpe(model, cfg, ds, torch.device("cpu"))
     res["resolution"] = f"{cfg.width}x{cfg.height}"
+    res["model"] = cfg.model
     res["step"] = int(state.get("step", -1))
     return res
 
@@ -75,10 +76,9 @@ def main() -> None:
     for n_model, item in enumerate(args.model):
         name, src = item.split("=", 1)
         path = str(export_checkpoint(src, args.out / f"model_{n_model}.pt"))
-        rows[f"{name}: network alone"] = network_rpe(Path(path), args.sequence, args.start, args.frames)
-        import torch
-
-        if torch.load(path, map_location="cpu", weights_only=True)["config"]["model"] == "cemnet":
+        net_row = network_rpe(Path(path), args.sequence, args.start, args.frames)
+        rows[f"{name}: network alone"] = net_row
+        if net_row["model"] == "cemnet":
             for refine in (0, 8):
                 label = f"{name}: front end, MF† IRLS" + (" + refinement" if refine else "")
                 rows[label] = pipeline_rpe(

@@ -214,10 +214,9 @@ class Tracker:
         """Dense verification of a feature-based (PnP) closure with the front end, started from its pose.
 
         Returns the closure with the front end's pose and covariance, or None when the dense estimate fails
-        or disagrees with the PnP pose by more than ``loops.max_translation_jump_m`` / ``max_rotation_jump_deg``.
+        or disagrees with the PnP pose by more than ``loop_refinement.max_disagreement_m`` / ``_deg``.
         """
-        assert self.loop_detector is not None
-        if not self.config.loop_refinement.enabled:
+        if not self.config.loop_refinement.enabled or self.loop_detector is None:
             return closure
         rec = self.loop_detector.keyframes[closure.i]
         old = self.odometry.prepare_working(rec.gray, rec.depth_m, rec.intrinsics, closure.i)

@@ -240,7 +240,6 @@ class RgbdOdometry:
     def __init__(self, config: OdometryConfig | None = None) -> None:
         self.config = config or OdometryConfig()
         self.flow = make_flow(self.config)
-        self._last_inside_ratio = 0.0
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
                 timestamp_s: float = 0.0) -> PreparedFrame:
@@ -331,10 +330,9 @@ class RgbdOdometry:
         keep = (u_obs >= b) & (u_obs <= w - 1 - b) & (v_obs >= b) & (v_obs <= h - 1 - b)
         us, vs, Z, u_obs, v_obs = us[keep], vs[keep], Z[keep], u_obs[keep], v_obs[keep]
         n = us.size
-        fail_cov = _FAIL_COV
         if n < cfg.min_points:
             q = TrackingQuality(n_points=n, reason=f"only {n} points with valid depth and flow")
-            return Odometry(T_init, fail_cov, q)
+            return Odometry(T_init, _FAIL_COV.copy(), q)
         P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
         obs = np.stack([u_obs, v_obs], axis=1)
         Zcur = cur.depth_m[np.rint(v_obs).astype(np.int64), np.rint(u_obs).astype(np.int64)].astype(np.float64)
@@ -389,15 +387,15 @@ class RgbdOdometry:
         )
         if wsum < 6 or not np.isfinite(cond) or cond > cfg.max_condition:
             q.reason = f"degenerate geometry (condition number {cond:.3g})"
-            return Odometry(T_init, fail_cov, q)
+            return Odometry(T_init, _FAIL_COV.copy(), q)
         if inlier_ratio < cfg.min_inlier_ratio:
             q.reason = f"inlier ratio {inlier_ratio:.2f} < {cfg.min_inlier_ratio}"
-            return Odometry(se3_inv(T), fail_cov, q)
+            return Odometry(se3_inv(T), _FAIL_COV.copy(), q)
         q.ok = True
         if cfg.photometric_iterations > 0:
             refined = self._refine_photometric(ref, cur, P, us, vs, T)
             if refined is not None:
-                T, H_ref, n_it = refined
+                T, H_ref, n_it, _ = refined
                 q.iterations += n_it
                 return Odometry(se3_inv(T), self._covariance_from_information(H_ref), q)
             log.debug("photometric refinement skipped (too few points inside the image)")
@@ -437,25 +435,24 @@ class RgbdOdometry:
         fx, fy, cx, cy = ref.intrinsics
         us, vs, Z = self._sample_points(ref)
         T_init = np.asarray(T_ref_cur_init, dtype=np.float64)
-        fail_cov = _FAIL_COV
         if us.size < cfg.min_points:
-            return Odometry(T_init, fail_cov, TrackingQuality(n_points=int(us.size), reason="too few valid depths"))
+            return Odometry(T_init, _FAIL_COV.copy(), TrackingQuality(n_points=int(us.size), reason="too few valid depths"))
         P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
         refined = self._refine_photometric(ref, cur, P, us, vs, se3_inv(T_init), max(cfg.photometric_iterations, 1))
         if refined is None:
-            return Odometry(T_init, fail_cov, TrackingQuality(n_points=int(us.size), reason="too few points in view"))
-        T, H, n_it = refined
-        inside = self._last_inside_ratio
+            q = TrackingQuality(n_points=int(us.size), reason="too few points in view")
+            return Odometry(T_init, _FAIL_COV.copy(), q)
+        T, H, n_it, inside = refined
         q = TrackingQuality(n_points=int(us.size), inlier_ratio=inside, iterations=n_it, converged=True,
                             ok=inside >= cfg.min_inlier_ratio)
         if not q.ok:
             q.reason = f"only {inside:.2f} of the points stay in view"
-            return Odometry(T_init, fail_cov, q)
+            return Odometry(T_init, _FAIL_COV.copy(), q)
         return Odometry(se3_inv(T), self._covariance_from_information(H), q)
 
     def _refine_photometric(self, ref: PreparedFrame, cur: PreparedFrame, P: np.ndarray, us: np.ndarray,
                             vs: np.ndarray, T: np.ndarray, iterations: int | None = None
-                            ) -> tuple[np.ndarray, np.ndarray, int] | None:
+                            ) -> tuple[np.ndarray, np.ndarray, int, float] | None:
         """Gauss-Newton on ``I_cur(warp(x)) - I_ref(x)`` with ``J = grad(I_cur) . Q`` (see `OdometryConfig`),
         plus the depth residual when ``depth_term`` is on. Residuals are whitened by their robust scale, so
         the returned normal matrix is an information matrix.
@@ -464,8 +461,8 @@ class RgbdOdometry:
             P: (N, 3) reference points, metres; us, vs: (N,) their pixels; T: (4, 4) ``T_cur_ref`` estimate.
 
         Returns:
-            ``(T_cur_ref, H (6, 6) information in [v, omega] order, iterations)``, or None when too few points
-            stay inside the current image.
+            ``(T_cur_ref, H (6, 6) information in [v, omega] order, iterations, fraction of the points inside the
+            current image at the last iteration)``, or None when too few points stay inside it.
         """
         cfg = self.config
         fx, fy, cx, cy = ref.intrinsics
@@ -480,6 +477,7 @@ class RgbdOdometry:
         n_iter = cfg.photometric_iterations if iterations is None else iterations
         H = np.eye(6)
         it = 0
+        inside_ratio = 0.0
         for it in range(1, n_iter + 1):  # noqa: B007 (reported after the loop)
             P1 = P @ T[:3, :3].T + T[:3, 3]
             z1 = P1[:, 2]
@@ -497,7 +495,7 @@ class RgbdOdometry:
             r = I1 - I0
             if int(inside.sum()) < cfg.min_points:
                 return None
-            self._last_inside_ratio = float(inside.mean())
+            inside_ratio = float(inside.mean())
             sigma = _robust_scale(r[inside])
             wts = _huber(r / sigma, cfg.photometric_huber_k) * inside / sigma**2
             Q = mf.motion_field_matrix(
@@ -526,4 +524,4 @@ class RgbdOdometry:
             T = se3_exp(delta) @ T
             if float(np.linalg.norm(delta)) < cfg.tol:
                 break
-        return T, H, it
+        return T, H, it, inside_ratio
