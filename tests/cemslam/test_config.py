@@ -279,3 +279,11 @@ def test_repo_configs_load(tmp_path: Path) -> None:
         cfg = load_config(path)
         assert isinstance(cfg, Config), path
         assert load_config(_write(tmp_path / "rt.toml", config_to_toml(cfg))) == cfg, path
+
+
+def test_default_toml_matches_the_code_defaults() -> None:
+    """configs/default.toml documents every default: it must not drift from the dataclasses."""
+    from cemslam.config import Config, load_config
+
+    path = Path(__file__).resolve().parents[2] / "configs" / "default.toml"
+    assert load_config(path) == Config()
