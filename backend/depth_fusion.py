@@ -114,6 +114,8 @@ class KeyframeDepthFuser:
         keyframe_depth_m: (H, W) keyframe z-depth, metres; 0 or non-finite = no reading.
         intrinsics: (4,) ``[fx, fy, cx, cy]``, pixels, shared by keyframe and neighbours.
         config: `DepthFusionConfig`; defaults when None.
+        mask: optional (H, W) bool, True on keyframe pixels to leave out (e.g. moving objects): their
+            readings are dropped, and neighbour readings that land there are not fused either.
 
     Raises:
         ValueError: bad shapes, non-finite/non-positive focal lengths or an invalid config.
@@ -128,10 +130,18 @@ class KeyframeDepthFuser:
         keyframe_depth_m: np.ndarray,
         intrinsics: np.ndarray | tuple[float, ...] | list[float],
         config: DepthFusionConfig | None = None,
+        mask: np.ndarray | None = None,
     ) -> None:
         depth = np.asarray(keyframe_depth_m)
         if depth.ndim != 2 or depth.shape[0] < 1 or depth.shape[1] < 1 or not np.issubdtype(depth.dtype, np.number):
             raise ValueError(f"keyframe_depth_m must be a numeric (H, W) array, got shape {depth.shape}")
+        self._mask: np.ndarray | None = None
+        if mask is not None:
+            m = np.asarray(mask, dtype=bool)
+            if m.shape != depth.shape:
+                raise ValueError(f"mask must be {depth.shape}, got {m.shape}")
+            self._mask = m
+            depth = np.where(m, 0.0, depth)
         self.config = config if config is not None else DepthFusionConfig()
         if not isinstance(self.config, DepthFusionConfig):
             raise ValueError(f"config must be a DepthFusionConfig, got {type(self.config).__name__}")
@@ -170,11 +180,12 @@ class KeyframeDepthFuser:
         sigma = np.maximum(self.config.sigma_coeff * z**2 * np.abs(dz_dznb), self.config.min_sigma_m)
         return sigma**2
 
-    def add(self, neighbour_depth_m: np.ndarray, T_kf_nb: np.ndarray) -> bool:
+    def add(self, neighbour_depth_m: np.ndarray, T_kf_nb: np.ndarray, mask: np.ndarray | None = None) -> bool:
         """Warp a neighbour's depth map into the keyframe and fuse it.
 
         Args:
             neighbour_depth_m: (H, W) neighbour z-depth, metres; 0 or non-finite = no reading.
+            mask: optional (H, W) bool, True on neighbour pixels to leave out (e.g. moving objects).
             T_kf_nb: (4, 4) pose of the neighbour in the keyframe (maps neighbour-camera points to
                 keyframe-camera points, ``p_kf = T_kf_nb @ p_nb``), metres.
 
@@ -188,6 +199,10 @@ class KeyframeDepthFuser:
         d = np.asarray(neighbour_depth_m)
         if d.shape != (self._h, self._w) or not np.issubdtype(d.dtype, np.number):
             raise ValueError(f"neighbour_depth_m must be numeric with shape {(self._h, self._w)}, got {d.shape}")
+        if mask is not None:
+            if np.shape(mask) != d.shape:
+                raise ValueError(f"mask must be {d.shape}, got {np.shape(mask)}")
+            d = np.where(np.asarray(mask, dtype=bool), 0.0, d)
         T = _check_pose(T_kf_nb, "T_kf_nb")
         cfg = self.config
         if not cfg.enabled:
@@ -301,6 +316,9 @@ class KeyframeDepthFuser:
         idx, mu, var, _ = self._filled_holes()
         depth[idx] = mu
         std[idx] = np.sqrt(var)
+        if self._mask is not None:
+            depth[self._mask.ravel()] = 0.0
+            std[self._mask.ravel()] = 0.0
         shape = (self._h, self._w)
         return depth.reshape(shape).astype(np.float32), std.reshape(shape).astype(np.float32)
 

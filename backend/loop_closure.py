@@ -89,6 +89,17 @@ class LoopClosureConfig:
             the raw covariance gave squared Mahalanobis errors up to 31 (6 dof); x4 brings them under 8.
         cov_sigma_trans_m: Per-axis translation standard deviation of the ``"fixed"`` covariance, metres.
         cov_sigma_rot_rad: Per-axis rotation standard deviation of the ``"fixed"`` covariance, radians.
+        max_appearance_checks: Of the stored keyframes that pass the frame-gap and pose gates, only this
+            many (nearest in estimated pose first: distance in metres + angle / 45 deg) get an appearance
+            score, so the cost per keyframe stays bounded when a long run keeps revisiting a place; 0 scores
+            all of them.
+        keep_images: Keyframes (the most recent ones) whose grey and depth images stay in memory; older ones
+            keep only their ORB keypoints, descriptors and keypoint 3D points (all PnP verification needs),
+            about 50 KB instead of ~430 KB at 320x240. The pipeline re-reads the image of an older keyframe
+            when it verifies a loop with it densely. 0 keeps every image.
+        max_keyframes: At most this many keyframes are stored (0: no limit). Beyond it, the stored keyframe
+            whose estimated pose (at insertion) is nearest to another stored one's is dropped: the most
+            redundant place goes first, so the database covers the explored space with bounded memory.
     """
 
     enabled: bool = True
@@ -114,6 +125,9 @@ class LoopClosureConfig:
     cov_inflation: float = 4.0
     cov_sigma_trans_m: float = 0.02
     cov_sigma_rot_rad: float = 0.01
+    max_appearance_checks: int = 20
+    keep_images: int = 20
+    max_keyframes: int = 1000
 
     def __post_init__(self) -> None:
         """Validate the settings.
@@ -124,7 +138,8 @@ class LoopClosureConfig:
         if not isinstance(self.enabled, bool):
             raise ValueError(f"enabled must be a bool, got {self.enabled!r}")
         for name, low in (("n_features", 10), ("min_frame_gap", 1), ("max_candidates", 1), ("min_inliers", 6),
-                          ("ransac_iterations", 1)):  # fmt: skip
+                          ("ransac_iterations", 1), ("max_appearance_checks", 0), ("keep_images", 0),
+                          ("max_keyframes", 0)):  # fmt: skip
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
@@ -161,19 +176,31 @@ class KeyframeRecord:
 
     Attributes:
         index: Frame index in the sequence (monotonic in time).
-        gray: (H, W) uint8 grey image.
-        depth_m: (H, W) float32 z-depth, metres, 0 = invalid, registered to ``gray``.
+        gray: (H, W) uint8 grey image; None once dropped (``LoopClosureConfig.keep_images``).
+        depth_m: (H, W) float32 z-depth, metres, 0 = invalid, registered to ``gray``; None once dropped.
         intrinsics: (4,) float64 ``fx fy cx cy``, pixels.
-        keypoints_uv: (N, 2) float64 ORB keypoint positions ``(u, v)`` = (column, row), pixels.
+        keypoints_uv: (N, 2) ORB keypoint positions ``(u, v)`` = (column, row), pixels.
         descriptors: (N, 32) uint8 ORB descriptors (row k belongs to keypoint k); (0, 32) if none.
+        points_cam: (N, 3) float32 keypoints back-projected with ``depth_m`` (camera frame, metres), NaN
+            where the depth is unusable (see `LoopClosureConfig`); None: computed from ``depth_m`` on use.
+        T_world_kf: (4, 4) pose estimate when stored (for ``max_keyframes``), or None.
     """
 
     index: int
-    gray: np.ndarray
-    depth_m: np.ndarray
+    gray: np.ndarray | None
+    depth_m: np.ndarray | None
     intrinsics: np.ndarray
     keypoints_uv: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
     descriptors: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 32), dtype=np.uint8))
+    points_cam: np.ndarray | None = field(repr=False, default=None)
+    T_world_kf: np.ndarray | None = field(repr=False, default=None)
+
+    def drop_images(self) -> None:
+        """Free ``gray`` and ``depth_m`` (keeping the keypoints' 3D points, all PnP verification needs)."""
+        if self.depth_m is not None and self.points_cam is None:
+            self.points_cam = _keypoint_points(self, LoopClosureConfig())
+        self.gray = None
+        self.depth_m = None
 
 
 @dataclass
@@ -226,9 +253,10 @@ def _check_images(
 
 
 def make_keyframe(
-    index: int, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, n_features: int = 1000
+    index: int, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, n_features: int = 1000,
+    config: LoopClosureConfig | None = None,
 ) -> KeyframeRecord:
-    """Build a `KeyframeRecord` and compute its ORB features once.
+    """Build a `KeyframeRecord` and compute its ORB features (and, with ``config``, their 3D points) once.
 
     Args:
         index: Frame index (>= 0).
@@ -236,6 +264,8 @@ def make_keyframe(
         depth_m: (H, W) float z-depth, metres, 0 (or NaN) = invalid.
         intrinsics: (4,) ``fx fy cx cy``, pixels.
         n_features: ORB features to detect.
+        config: depth rules for the keypoints' 3D points (``points_cam``); None leaves them to be computed
+            on use.
 
     Returns:
         The record; ``gray``/``depth_m`` are copies, ``depth_m`` float32 with NaN/inf set to 0.
@@ -253,7 +283,19 @@ def make_keyframe(
         desc = np.zeros((0, 32), dtype=np.uint8)
     else:
         uv = np.array([kp.pt for kp in kps], dtype=np.float64).reshape(-1, 2)
-    return KeyframeRecord(int(index), gray.copy(), depth.copy(), K.copy(), uv, np.ascontiguousarray(desc))
+    rec = KeyframeRecord(int(index), gray.copy(), depth.copy(), K.copy(), uv.astype(np.float32),
+                         np.ascontiguousarray(desc))
+    if config is not None:
+        rec.points_cam = _keypoint_points(rec, config)
+    return rec
+
+
+def _keypoint_points(rec: KeyframeRecord, config: LoopClosureConfig) -> np.ndarray:
+    """(N, 3) float32 3D points of ``rec``'s keypoints (NaN where unusable), from its depth image."""
+    pts, valid = _backproject(rec, np.asarray(rec.keypoints_uv, dtype=np.float64), config)
+    pts = pts.astype(np.float32)
+    pts[~valid] = np.nan
+    return pts
 
 
 def _ratio_matches(desc_q: np.ndarray, desc_t: np.ndarray, ratio: float) -> dict[int, int]:
@@ -297,6 +339,8 @@ def _mutual_matches(old: KeyframeRecord, cur: KeyframeRecord, ratio: float) -> n
 
 def _backproject(old: KeyframeRecord, uv: np.ndarray, config: LoopClosureConfig) -> tuple[np.ndarray, np.ndarray]:
     """3D points (N, 3) in the old camera frame for keypoints ``uv`` (N, 2), and the (N,) validity mask."""
+    if old.depth_m is None:
+        raise ValueError(f"keyframe {old.index} has neither a depth image nor keypoint points")
     h, w = old.depth_m.shape
     col = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
     row = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
@@ -378,7 +422,10 @@ def verify_pair(
     for name, rec in (("old", old), ("cur", cur)):
         if not isinstance(rec, KeyframeRecord):
             raise ValueError(f"{name} must be a KeyframeRecord, got {type(rec).__name__}")
-        _check_images(rec.gray, rec.depth_m, rec.intrinsics)
+        if rec.gray is not None and rec.depth_m is not None:
+            _check_images(rec.gray, rec.depth_m, rec.intrinsics)
+        elif rec.points_cam is None and name == "old":
+            raise ValueError(f"old keyframe {rec.index} has neither images nor keypoint points")
         uv, desc = np.asarray(rec.keypoints_uv), np.asarray(rec.descriptors)
         if uv.ndim != 2 or uv.shape[1] != 2 or desc.shape != (len(uv), 32) or desc.dtype != np.uint8:
             raise ValueError(
@@ -392,9 +439,13 @@ def verify_pair(
     pairs = _mutual_matches(old, cur, cfg.ratio_test)
     if len(pairs) < cfg.min_inliers:
         return None, f"too few mutual matches: {len(pairs)} < {cfg.min_inliers}"
-    P_old, valid = _backproject(old, old.keypoints_uv[pairs[:, 0]], cfg)
+    if old.points_cam is not None:
+        P_old = old.points_cam[pairs[:, 0]].astype(np.float64)
+        valid = np.all(np.isfinite(P_old), axis=1)
+    else:
+        P_old, valid = _backproject(old, np.asarray(old.keypoints_uv[pairs[:, 0]], dtype=np.float64), cfg)
     P_old = P_old[valid]
-    uv_cur = cur.keypoints_uv[pairs[valid, 1]]
+    uv_cur = np.asarray(cur.keypoints_uv[pairs[valid, 1]], dtype=np.float64)
     n_corr = len(P_old)
     if n_corr < cfg.min_inliers:
         return None, f"too few matches with valid depth: {n_corr} < {cfg.min_inliers}"
@@ -474,6 +525,7 @@ class LoopClosureDetector:
     def __init__(self, config: LoopClosureConfig | None = None) -> None:
         self.config = config or LoopClosureConfig()
         self._keyframes: dict[int, KeyframeRecord] = {}
+        self._with_images: list[int] = []  # indices of the records that still hold images, oldest first
 
     @property
     def keyframes(self) -> dict[int, KeyframeRecord]:
@@ -483,14 +535,19 @@ class LoopClosureDetector:
     def __len__(self) -> int:
         return len(self._keyframes)
 
-    def add_keyframe(self, index: int, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray) -> KeyframeRecord:
-        """Store a keyframe and compute its ORB features.
+    def add_keyframe(self, index: int, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray,
+                     T_world_kf: np.ndarray | None = None) -> KeyframeRecord:
+        """Store a keyframe and compute its ORB features and their 3D points.
+
+        Keeps memory bounded by the config: images of all but the ``keep_images`` most recent keyframes
+        are dropped, and beyond ``max_keyframes`` the most redundant stored keyframe is forgotten.
 
         Args:
             index: Frame index (>= 0, not stored yet).
             gray: (H, W) uint8 grey image.
             depth_m: (H, W) float z-depth, metres, 0 = invalid.
             intrinsics: (4,) ``fx fy cx cy``, pixels.
+            T_world_kf: (4, 4) current pose estimate (used by ``max_keyframes``; None: never dropped first).
 
         Returns:
             The stored `KeyframeRecord`.
@@ -500,10 +557,39 @@ class LoopClosureDetector:
         """
         if isinstance(index, (int, np.integer)) and int(index) in self._keyframes:
             raise ValueError(f"keyframe {index} is already stored")
-        rec = make_keyframe(index, gray, depth_m, intrinsics, self.config.n_features)
+        rec = make_keyframe(index, gray, depth_m, intrinsics, self.config.n_features, self.config)
+        if T_world_kf is not None:
+            rec.T_world_kf = _check_pose("T_world_kf", T_world_kf).copy()
         self._keyframes[rec.index] = rec
+        self._with_images.append(rec.index)
+        keep = self.config.keep_images
+        while keep > 0 and len(self._with_images) > keep:
+            old = self._keyframes.get(self._with_images.pop(0))
+            if old is not None:
+                old.drop_images()
+        if 0 < self.config.max_keyframes < len(self._keyframes):
+            self._forget_most_redundant(rec.index)
         logger.debug("keyframe %d stored with %d ORB features", rec.index, len(rec.keypoints_uv))
         return rec
+
+    def _forget_most_redundant(self, protect: int) -> None:
+        """Drop the stored keyframe (other than ``protect``) nearest in pose to another stored keyframe."""
+        recs = [r for r in self._keyframes.values() if r.T_world_kf is not None and r.index != protect]
+        if len(recs) < 2:
+            victim = min(k for k in self._keyframes if k != protect)
+        else:
+            pos = np.stack([r.T_world_kf[:3, 3] for r in recs])
+            fwd = np.stack([r.T_world_kf[:3, 2] for r in recs])
+            dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+            ang = np.degrees(np.arccos(np.clip(fwd @ fwd.T, -1.0, 1.0)))
+            cost = dist + ang / 45.0
+            np.fill_diagonal(cost, np.inf)
+            a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
+            victim = max(recs[a].index, recs[b].index)  # of the redundant pair, keep the older view
+        del self._keyframes[victim]
+        if victim in self._with_images:
+            self._with_images.remove(victim)
+        logger.debug("keyframe %d forgotten by the loop detector (max_keyframes=%d)", victim, self.config.max_keyframes)
 
     def candidates(self, current: KeyframeRecord, T_world_kf_estimates: dict[int, np.ndarray]) -> list[tuple[int, float]]:
         """Candidate keyframes for ``current``: frame gap, pose-proximity and appearance gates.
@@ -526,25 +612,38 @@ class LoopClosureDetector:
             if current.index not in T_world_kf_estimates:
                 raise ValueError(f"T_world_kf_estimates has no estimate for the current keyframe {current.index}")
             T_w_cur = _check_pose(f"estimate {current.index}", T_world_kf_estimates[current.index])
+        old_idx = [idx for idx in self._keyframes if current.index - idx >= cfg.min_frame_gap]
+        near: list[tuple[float, int]] = []  # (pose distance, index) of the keyframes passing the pose gate
+        if T_w_cur is None:
+            near = [(0.0, idx) for idx in old_idx]
+        else:
+            missing = [idx for idx in old_idx if idx not in T_world_kf_estimates]
+            for idx in missing:
+                logger.debug("loop %d-%d rejected: no pose estimate for %d", idx, current.index, idx)
+            have = [idx for idx in old_idx if idx in T_world_kf_estimates]
+            if have:
+                T_old = np.stack([_check_pose(f"estimate {idx}", T_world_kf_estimates[idx]) for idx in have])
+                # Relative pose inv(T_old) @ T_cur, vectorised: distance of the centres, angle of R_old^T R_cur.
+                dist = np.linalg.norm(T_old[:, :3, 3] - T_w_cur[:3, 3], axis=1)
+                R_rel = np.einsum("nji,jk->nik", T_old[:, :3, :3], T_w_cur[:3, :3])
+                cos = np.clip((np.trace(R_rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+                ang = np.degrees(np.arccos(cos))
+                ok = np.ones(len(have), dtype=bool)
+                if cfg.max_distance_m > 0:
+                    ok &= dist <= cfg.max_distance_m
+                if cfg.max_angle_deg > 0:
+                    ok &= ang <= cfg.max_angle_deg
+                for k in np.flatnonzero(~ok):
+                    logger.debug("loop %d-%d rejected by the pose gate: estimated %.2f m, %.1f deg", have[k],
+                                 current.index, dist[k], ang[k])  # fmt: skip
+                near = sorted((float(dist[k] + ang[k] / 45.0), have[k]) for k in np.flatnonzero(ok))
+        if cfg.max_appearance_checks > 0 and len(near) > cfg.max_appearance_checks:
+            logger.debug("loop candidates of %d: %d pass the pose gate, the nearest %d are scored", current.index,
+                         len(near), cfg.max_appearance_checks)  # fmt: skip
+            near = near[: cfg.max_appearance_checks]
         scored: list[tuple[int, float]] = []
-        for idx, old in self._keyframes.items():
-            if current.index - idx < cfg.min_frame_gap:
-                continue
-            if T_w_cur is not None:
-                if idx not in T_world_kf_estimates:
-                    logger.debug("loop %d-%d rejected: no pose estimate for %d", idx, current.index, idx)
-                    continue
-                T_rel = se3_inv(_check_pose(f"estimate {idx}", T_world_kf_estimates[idx])) @ T_w_cur
-                dist = float(np.linalg.norm(T_rel[:3, 3]))
-                ang = rotation_angle_deg(T_rel[:3, :3])
-                if cfg.max_distance_m > 0 and dist > cfg.max_distance_m:
-                    logger.debug("loop %d-%d rejected: estimated distance %.2f m > %.2f m", idx, current.index, dist,
-                                 cfg.max_distance_m)  # fmt: skip
-                    continue
-                if cfg.max_angle_deg > 0 and ang > cfg.max_angle_deg:
-                    logger.debug("loop %d-%d rejected: estimated angle %.1f deg > %.1f deg", idx, current.index, ang,
-                                 cfg.max_angle_deg)  # fmt: skip
-                    continue
+        for _, idx in near:
+            old = self._keyframes[idx]
             score = appearance_score(old, current, cfg.ratio_test)
             if score < cfg.min_appearance_score:
                 logger.debug("loop %d-%d rejected: appearance score %.3f < %.3f", idx, current.index, score,

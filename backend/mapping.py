@@ -4,6 +4,8 @@ Frames are ``(rgb, depth_m, T_world_cam)`` tuples: ``rgb`` (H, W, 3) uint8 RGB o
 float z-depth in metres (0 / non-finite = no reading), ``T_world_cam`` (4, 4) camera-to-world
 (``p_world = T_world_cam @ p_cam``, see `cemslam.lie`). Camera convention: x right, y down, z forward,
 pixel ``(u, v)`` (integer centres) looks along ``[(u - cx) / fx, (v - cy) / fy, 1]`` (Open3D's too).
+A frame may carry a fourth element, ``mask`` (H, W) bool: True on pixels left out of the map (e.g. moving
+objects segmented by the front end).
 """
 
 from __future__ import annotations
@@ -41,11 +43,18 @@ def _check_common(
 
 
 def _check_frame(frame: object, i: int, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Validate one frame tuple; returns ``(rgb uint8 contiguous, depth float32 with 0 = invalid, T float64)``."""
+    """Validate one frame tuple; returns ``(rgb uint8 contiguous, depth float32 with 0 = invalid, T float64)``.
+
+    A 4-tuple's ``mask`` (H, W) bool zeroes the depth where it is True.
+    """
+    mask = None
     try:
-        rgb, depth, T = frame  # type: ignore[misc]
+        if isinstance(frame, tuple | list) and len(frame) == 4:
+            rgb, depth, T, mask = frame
+        else:
+            rgb, depth, T = frame  # type: ignore[misc]
     except (TypeError, ValueError):
-        raise ValueError(f"frame {i}: expected a (rgb, depth_m, T_world_cam) tuple") from None
+        raise ValueError(f"frame {i}: expected a (rgb, depth_m, T_world_cam[, mask]) tuple") from None
     rgb = np.asarray(rgb)
     depth = np.asarray(depth)
     T = np.asarray(T, dtype=np.float64)
@@ -57,6 +66,11 @@ def _check_frame(frame: object, i: int, width: int, height: int) -> tuple[np.nda
         raise ValueError(f"frame {i}: T_world_cam must be a finite (4, 4) homogeneous transform, got shape {T.shape}")
     d = depth.astype(np.float32)
     d[~np.isfinite(d) | (d < 0)] = 0.0
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != (height, width):
+            raise ValueError(f"frame {i}: mask must be ({height}, {width}), got {m.shape}")
+        d[m] = 0.0
     return np.ascontiguousarray(rgb), np.ascontiguousarray(d), T
 
 

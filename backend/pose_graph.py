@@ -9,13 +9,22 @@ Conventions (see `cemslam.lie`):
     This is GTSAM's own convention for Pose3 (``retract`` is ``T @ Expmap(xi)``), except that GTSAM
     orders the tangent ``[omega, v]``; the reordering is done only with `cov_to_gtsam_order`.
   * `gtsam.Pose3` objects never leave this module.
+
+Memory on long runs (``marginalize_frames``, the default): only keyframes are variables of the graph and of
+ISAM2. The poses added between two keyframes and their factors form a *segment*; when the later keyframe
+is declared (`PoseGraph.add_keyframe`) the segment is solved with the earlier keyframe fixed and replaced by
+one factor between the two keyframes (the segment's relative pose and its marginal covariance: exact for
+the linearised segment, whose inner poses have factors only inside it). The segment's measurements are kept
+in compact arrays (a few hundred bytes per frame, against ~19 KB per frame for a pose with its factors in
+GTSAM and ISAM2), and after the optimisation each segment is re-solved with both keyframes fixed at their
+optimised poses, which gives every frame's pose.
 """
 
 from __future__ import annotations
 
 import logging
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -58,6 +67,10 @@ class PoseGraphConfig:
     """Run ISAM2 during the run (at every keyframe) so keyframe poses are re-anchored on the current optimum."""
     final_batch: bool = True
     """Finish with a batch Levenberg-Marquardt over the full graph (else the ISAM2 estimate is final)."""
+    marginalize_frames: bool = True
+    """Only keyframes (`PoseGraph.add_keyframe`) are graph variables; the frames between two keyframes are
+    marginalised into one factor between them and recovered after the optimisation (bounded memory per
+    frame, see the module docstring). False: every pose is a variable of the graph and of ISAM2."""
     prior_sigma_rot_rad: float = 1e-4
     prior_sigma_trans_m: float = 1e-4
     max_iterations: int = 100
@@ -172,6 +185,13 @@ class PoseGraph:
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         self._default_prior_cov = np.diag([config.prior_sigma_trans_m**2] * 3 + [config.prior_sigma_rot_rad**2] * 3)
+        # Frame marginalisation (``marginalize_frames``): graph variables, poses and factors of the open
+        # segment, and the closed segments kept for recovering their frames' poses.
+        self._kept: set[int] = set()
+        self._pending: dict[int, np.ndarray] = {}
+        self._pending_factors: list[_Measurement] = []
+        self._segments: list[_Segment] = []
+        self._marginals: gtsam.Marginals | None = None
 
     # ------------------------------------------------------------------ building
 
@@ -190,10 +210,12 @@ class PoseGraph:
         if idx in self._indices:
             raise ValueError(f"pose {idx} already exists")
         T = _check_transform("T_world_cam_init", T_world_cam_init)
-        self._initial.insert(X(idx), _to_pose3(T))
-        self._new_values.insert(X(idx), _to_pose3(T))
         self._indices.add(idx)
         self._result = None
+        if self.config.marginalize_frames:
+            self._pending[idx] = T
+        else:
+            self._keep(idx, T)
 
     def add_prior(self, idx: int, T_world_cam: np.ndarray, cov_v_omega: np.ndarray | None = None) -> None:
         """Add an absolute (non-robust) prior on pose ``idx``.
@@ -210,6 +232,8 @@ class PoseGraph:
         """
         idx = self._check_known("idx", idx)
         T = _check_transform("T_world_cam", T_world_cam)
+        if idx in self._pending:
+            self.add_keyframe(idx)  # a pose with a prior is always a graph variable
         cov = self._default_prior_cov if cov_v_omega is None else cov_v_omega
         noise = self._noise_model(cov, robust=False, name="cov_v_omega")
         factor = gtsam.PriorFactorPose3(X(idx), _to_pose3(T), noise)
@@ -257,12 +281,60 @@ class PoseGraph:
             raise ValueError(f"robust must be a bool, got {robust!r}")
         T = _check_transform("T_i_j", T_i_j)
         noise = self._noise_model(cov_v_omega, robust=bool(robust), name="cov_v_omega")
-        factor = gtsam.BetweenFactorPose3(X(i), X(j), _to_pose3(T), noise)
-        self._graph.add(factor)
-        self._new_graph.add(factor)
         self._kind_counts[kind] += 1
-        self._edges.append((i, j))
         self._result = None
+        if i in self._pending or j in self._pending:
+            self._pending_factors.append(_Measurement(i, j, T, np.array(cov_v_omega, dtype=np.float64), bool(robust)))
+            return
+        self._add_factor(gtsam.BetweenFactorPose3(X(i), X(j), _to_pose3(T), noise), (i, j))
+
+    def add_keyframe(self, idx: int) -> None:
+        """Declare pose ``idx`` a keyframe: a variable of the graph (and of ISAM2 at the next update).
+
+        With ``marginalize_frames`` the poses added before ``idx`` since the previous keyframe (the open
+        segment) are marginalised into one factor between that keyframe and ``idx`` (see the module
+        docstring); without it, or when ``idx`` already is a variable, this does nothing. A segment that
+        does not hang from exactly one earlier keyframe is not marginalised: its poses all become
+        variables. Poses never covered by a keyframe become variables at the next `optimize` or
+        `update_incremental` (so a graph built without `add_keyframe` behaves as with every pose a variable).
+
+        Raises:
+            ValueError: ``idx`` is not a pose of the graph.
+        """
+        idx = self._check_known("idx", idx)
+        if idx not in self._pending:
+            return
+        seg_poses = sorted(p for p in self._pending if p <= idx)
+        inside = set(seg_poses)
+        factors = [f for f in self._pending_factors if f.i in inside or f.j in inside]
+        rest = [f for f in self._pending_factors if not (f.i in inside or f.j in inside)]
+        bases = {e for f in factors for e in (f.i, f.j) if e not in inside}
+        self._result = None
+        if len(bases) != 1 or not bases <= self._kept:
+            self._promote(seg_poses, factors)
+            self._pending_factors = rest
+            return
+        (base,) = bases
+        T_world_base = _from_pose3(self._initial.atPose3(X(base)))
+        T_base_world = se3_inv_np(T_world_base)
+        init = {p: T_base_world @ self._pending[p] for p in seg_poses}
+        if len(seg_poses) == 1 and len(factors) == 1 and factors[0].i == base:
+            f = factors[0]  # one factor from the keyframe: nothing to marginalise
+            T_rel, cov, local, robust = f.T, f.cov, {idx: f.T}, f.robust
+        else:
+            local, cov = self._solve_segment(base, init, factors, None, marginal_of=idx)
+            T_rel, robust = local[idx], any(f.robust for f in factors)
+        inner = [p for p in seg_poses if p != idx]
+        if inner:
+            self._segments.append(_Segment.make(base, idx, inner, [local[p] for p in inner], factors))
+        T_world_idx = self._pending[idx]  # the caller's initial estimate, as without marginalisation
+        for p in seg_poses:
+            del self._pending[p]
+        self._pending_factors = rest
+        self._keep(idx, T_world_idx)
+        noise = self._noise_model(cov, robust=robust, name="segment covariance")
+        self._add_factor(gtsam.BetweenFactorPose3(X(base), X(idx), _to_pose3(_check_transform("T", T_rel)), noise),
+                         (base, idx))
 
     # ------------------------------------------------------------------ solving
 
@@ -281,6 +353,7 @@ class PoseGraph:
         """
         if not self._indices:
             raise ValueError("the pose graph has no poses")
+        self._promote_pending()
         self._check_gauge()
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(int(self.config.max_iterations))
@@ -297,6 +370,7 @@ class PoseGraph:
             "iterations": iterations,
             "n_factors": dict(self._kind_counts),
             "n_poses": len(self._indices),
+            "n_graph_poses": len(self._kept),
         }
         logger.info(
             "pose graph: %d poses, factors %s; LM error %.6g -> %.6g in %d iterations",
@@ -309,7 +383,9 @@ class PoseGraph:
         if iterations >= self.config.max_iterations:
             logger.warning("pose graph: LM stopped at max_iterations=%d", self.config.max_iterations)
         self._result = result
-        return {idx: _from_pose3(result.atPose3(X(idx))) for idx in sorted(self._indices)}
+        self._marginals = None
+        kept = {idx: _from_pose3(result.atPose3(X(idx))) for idx in self._kept}
+        return self._recover(kept)
 
     def update_incremental(self) -> int:
         """Feed the factors and poses added since the last call to ISAM2 (incremental smoothing).
@@ -320,11 +396,16 @@ class PoseGraph:
         Returns:
             The number of new factors passed.
         """
+        self._promote_pending()
         n_new = int(self._new_graph.size())
         if n_new == 0 and self._new_values.size() == 0:
             return 0
         if self._isam is None:
             params = gtsam.ISAM2Params()
+            # QR, not the default Cholesky: with a weak factor next to stiff ones (a tracking-loss bridge,
+            # sigma ~0.5 m, beside front-end edges floored at min_sigma) Cholesky's Schur complements cancel
+            # catastrophically and ISAM2 reports an indeterminate system; QR works on the square root.
+            params.setFactorization("QR")
             params.setRelinearizeThreshold(0.01)
             params.relinearizeSkip = 1
             self._isam = gtsam.ISAM2(params)
@@ -341,16 +422,27 @@ class PoseGraph:
         if self._isam is None:
             return {}
         est = self._isam.calculateEstimate()
-        out = {idx: _from_pose3(est.atPose3(X(idx))) for idx in sorted(self._indices) if est.exists(X(idx))}
-        complete = len(out) == len(self._indices)
+        kept = {idx: _from_pose3(est.atPose3(X(idx))) for idx in self._kept if est.exists(X(idx))}
+        complete = len(kept) == len(self._kept)
         self.last_stats = {
             "initial_error": float(self._graph.error(self._initial)),
             "final_error": float(self._graph.error(est)) if complete else float("nan"),
             "iterations": 0,
             "n_factors": dict(self._kind_counts),
             "n_poses": len(self._indices),
+            "n_graph_poses": len(self._kept),
         }
-        return out
+        return self._recover(kept) if complete else kept
+
+    def incremental_poses(self, indices: list[int] | set[int] | dict[int, object]) -> dict[int, np.ndarray]:
+        """ISAM2 estimates of several poses from one ``calculateEstimate`` (index -> (4, 4) ``T_world_cam``).
+
+        Poses not (yet) in the incremental solution are left out.
+        """
+        if self._isam is None:
+            return {}
+        est = self._isam.calculateEstimate()
+        return {int(k): _from_pose3(est.atPose3(X(int(k)))) for k in indices if est.exists(X(int(k)))}
 
     def incremental_pose(self, idx: int) -> np.ndarray:
         """ISAM2 estimate of one pose (cheaper than `incremental_estimate`).
@@ -380,11 +472,97 @@ class PoseGraph:
         idx = self._check_known("idx", idx)
         if self._result is None:
             raise RuntimeError("call optimize() after the last change to the graph first")
-        marginals = gtsam.Marginals(self._graph, self._result)
-        cov_gtsam = np.asarray(marginals.marginalCovariance(X(idx)), dtype=np.float64)
+        if idx not in self._kept:
+            raise ValueError(f"pose {idx} was marginalised (backend.marginalize_frames): only keyframes have marginals")
+        if self._marginals is None:  # one factorisation for all queries at this optimum
+            self._marginals = gtsam.Marginals(self._graph, self._result)
+        cov_gtsam = np.asarray(self._marginals.marginalCovariance(X(idx)), dtype=np.float64)
         # The [v, omega] <-> [omega, v] block swap is its own inverse, so the same function maps
         # GTSAM's order back to cemslam's.
         return cov_to_gtsam_order(cov_gtsam)
+
+    # ------------------------------------------------------------------ marginalisation
+
+    def _keep(self, idx: int, T_world: np.ndarray) -> None:
+        """Make ``idx`` a graph variable with initial estimate ``T_world`` (4, 4)."""
+        self._initial.insert(X(idx), _to_pose3(T_world))
+        self._new_values.insert(X(idx), _to_pose3(T_world))
+        self._kept.add(idx)
+
+    def _add_factor(self, factor: gtsam.NonlinearFactor, edge: tuple[int, int]) -> None:
+        self._graph.add(factor)
+        self._new_graph.add(factor)
+        self._edges.append(edge)
+
+    def _promote(self, poses: list[int], factors: list[_Measurement]) -> None:
+        """Make pending ``poses`` graph variables and add their ``factors`` as they are."""
+        for p in poses:
+            self._keep(p, self._pending.pop(p))
+        for f in factors:
+            noise = self._noise_model(f.cov, robust=f.robust, name="cov_v_omega")
+            self._add_factor(gtsam.BetweenFactorPose3(X(f.i), X(f.j), _to_pose3(f.T), noise), (f.i, f.j))
+
+    def _solve_segment(self, base: int, init: dict[int, np.ndarray], factors: list[_Measurement],
+                       end: tuple[int, np.ndarray] | None, marginal_of: int | None = None
+                       ) -> tuple[dict[int, np.ndarray], np.ndarray | None]:
+        """Solve a segment in the frame of its base keyframe (fixed at the identity).
+
+        Args:
+            base: the keyframe the segment hangs from.
+            init: initial ``T_base_p`` (4, 4) of every other pose ``p`` of the segment.
+            factors: the segment's measurements.
+            end: ``(index, T_base_end)``: also fix that pose (recovery between two optimised keyframes).
+            marginal_of: also return the marginal covariance ([v, omega], right perturbation) of this pose.
+
+        Returns:
+            ``({p: T_base_p}, covariance or None)``.
+        """
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        fixed = gtsam.noiseModel.Isotropic.Sigma(6, _FIXED_SIGMA)
+        values.insert(X(base), gtsam.Pose3())
+        graph.add(gtsam.PriorFactorPose3(X(base), gtsam.Pose3(), fixed))
+        for p, T in init.items():
+            values.insert(X(p), _to_pose3(T))
+        if end is not None:
+            if end[0] not in init:
+                values.insert(X(end[0]), _to_pose3(end[1]))
+            graph.add(gtsam.PriorFactorPose3(X(end[0]), _to_pose3(end[1]), fixed))
+        for f in factors:
+            noise = self._noise_model(f.cov, robust=f.robust, name="cov_v_omega")
+            graph.add(gtsam.BetweenFactorPose3(X(f.i), X(f.j), _to_pose3(f.T), noise))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(int(self.config.max_iterations))
+        params.setRelativeErrorTol(float(self.config.relative_error_tol))
+        params.setAbsoluteErrorTol(float(self.config.absolute_error_tol))
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        poses = {p: _from_pose3(result.atPose3(X(p))) for p in init}
+        cov = None
+        if marginal_of is not None:
+            cov_g = np.asarray(gtsam.Marginals(graph, result).marginalCovariance(X(marginal_of)), dtype=np.float64)
+            cov = cov_to_gtsam_order(cov_g)
+            cov = 0.5 * (cov + cov.T)
+        return poses, cov
+
+    def _recover(self, kept: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """Every pose's ``T_world_cam`` from the keyframes' ``kept``: closed segments are re-solved between
+        their two keyframes, the open one (poses after the last keyframe) from its base."""
+        out = dict(kept)
+        for seg in self._segments:
+            if seg.base not in kept or seg.end not in kept:
+                continue
+            T_w_base = kept[seg.base]
+            T_base_end = se3_inv_np(T_w_base) @ kept[seg.end]
+            init = {int(p): seg.pose(k) for k, p in enumerate(seg.poses)}
+            local, _ = self._solve_segment(seg.base, init, seg.measurements(), (seg.end, T_base_end))
+            out.update({p: T_w_base @ T for p, T in local.items()})
+        return {idx: out[idx] for idx in sorted(out)}
+
+    def _promote_pending(self) -> None:
+        """Poses not marginalised by `add_keyframe` (e.g. the frames after the last keyframe) become variables."""
+        if self._pending:
+            self._promote(sorted(self._pending), self._pending_factors)
+            self._pending_factors = []
 
     # ------------------------------------------------------------------ helpers
 
@@ -426,7 +604,7 @@ class PoseGraph:
 
     def _check_gauge(self) -> None:
         """Raise ValueError unless every connected component of the graph holds a prior."""
-        parent = {idx: idx for idx in self._indices}
+        parent = {idx: idx for idx in self._kept}
 
         def find(a: int) -> int:
             while parent[a] != a:
@@ -437,10 +615,71 @@ class PoseGraph:
         for i, j in self._edges:
             parent[find(i)] = find(j)
         anchored = {find(idx) for idx in self._priored}
-        free = sorted(idx for idx in self._indices if find(idx) not in anchored)
+        free = sorted(idx for idx in self._kept if find(idx) not in anchored)
         if free:
             shown = free[:10]
             raise ValueError(
                 f"poses {shown}{'...' if len(free) > 10 else ''} are not connected to any prior "
                 "(gauge freedom); add_prior at least one pose of each connected component"
             )
+
+
+_FIXED_SIGMA = 1e-7
+"""Standard deviation (m / rad) of the priors that hold a segment's keyframes fixed in its local solve."""
+
+
+def se3_inv_np(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4, 4) transform."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+@dataclass
+class _Measurement:
+    """A between-factor kept outside GTSAM: ``T_i_j`` (4, 4) and its [v, omega] covariance (6, 6)."""
+
+    i: int
+    j: int
+    T: np.ndarray
+    cov: np.ndarray
+    robust: bool
+
+
+@dataclass
+class _Segment:
+    """The frames between two keyframes, in compact arrays: inner poses relative to ``base`` (their local
+    solution, the starting point of the recovery) and the measurements (float32 covariances)."""
+
+    base: int
+    end: int
+    poses: np.ndarray  # (m,) int64
+    T_base_p: np.ndarray = field(repr=False)  # (m, 3, 4) float32
+    ij: np.ndarray = field(repr=False)  # (e, 2) int64
+    T: np.ndarray = field(repr=False)  # (e, 3, 4) float64
+    cov: np.ndarray = field(repr=False)  # (e, 6, 6) float32
+    robust: np.ndarray = field(repr=False)  # (e,) bool
+
+    @staticmethod
+    def make(base: int, end: int, poses: list[int], T_base_p: list[np.ndarray], factors: list[_Measurement]) -> _Segment:
+        return _Segment(
+            base, end, np.asarray(poses, dtype=np.int64), np.stack([T[:3] for T in T_base_p]).astype(np.float32),
+            np.array([(f.i, f.j) for f in factors], dtype=np.int64), np.stack([f.T[:3] for f in factors]),
+            np.stack([f.cov for f in factors]).astype(np.float32), np.array([f.robust for f in factors]))
+
+    def pose(self, k: int) -> np.ndarray:
+        T = np.eye(4)
+        T[:3] = self.T_base_p[k]
+        U, _, Vt = np.linalg.svd(T[:3, :3])  # float32 storage: re-orthonormalise
+        T[:3, :3] = U @ Vt
+        return T
+
+    def measurements(self) -> list[_Measurement]:
+        out = []
+        for k in range(len(self.ij)):
+            T = np.eye(4)
+            T[:3] = self.T[k]
+            cov = self.cov[k].astype(np.float64)
+            out.append(_Measurement(int(self.ij[k, 0]), int(self.ij[k, 1]), T, 0.5 * (cov + cov.T), bool(self.robust[k])))
+        return out

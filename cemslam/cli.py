@@ -1,4 +1,4 @@
-"""Command line: ``cemslam run``, ``cemslam eval``, ``cemslam synth``, ``cemslam train``.
+"""Command line: ``cemslam run``, ``cemslam eval``, ``cemslam synth``, ``cemslam train``, ``cemslam bench``.
 
 Heavy libraries (torch, gtsam, open3d) are imported inside the commands so ``--help`` is instant.
 Known problems (`CemslamError`) print one line and exit 1; anything else is a bug and shows a traceback.
@@ -33,13 +33,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
         overrides.insert(0, f"frontend.flow_source={args.frontend}")
     if args.max_frames is not None:
         overrides.append(f"dataset.max_frames={args.max_frames}")
+    if args.rgb_only:
+        overrides.append("dataset.rgb_only=true")
+    if args.depth_checkpoint is not None:
+        overrides.append(f"mono_depth.checkpoint={str(args.depth_checkpoint)!r}")
     config = load_config(args.config, overrides)
     result = run_sequence(
         args.sequence, args.out, config, map_path=args.map,
         progress=None if args.quiet else (lambda total: tqdm(total=total, unit="frame", desc="tracking")),
     )
     r = result.report
-    print(f"{r['n_frames']} frames, {r['keyframes']} keyframes, {r['timing']['fps']:.1f} frames/s; "
+    gaps, skipped = r.get("tracking_gaps") or [], r.get("skipped_frames") or []
+    trouble = (f"; {len(gaps)} tracking gaps ({sum(g['n_frames'] for g in gaps)} frames bridged)" if gaps else "") + (
+        f"; {len(skipped)} unreadable frames skipped" if skipped else "")
+    print(f"{r['n_frames']} frames, {r['keyframes']} keyframes, {r['timing']['fps']:.1f} frames/s{trouble}; "
           f"outputs in {result.out_dir}")
     if r["metrics"]:
         for name in ("raw", "optimized"):
@@ -71,10 +78,27 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
+    from cemslam.errors import SynthError
     from cemslam.synth import SynthConfig, generate_sequence
 
-    cfg = SynthConfig(n_frames=args.frames, width=args.width, height=args.height, seed=args.seed,
-                      moving_objects=args.moving_objects)
+    extra: dict = {}
+    if args.moving_object_size is not None:
+        extra["moving_object_size_m"] = tuple(args.moving_object_size)
+    if args.moving_object_speed is not None:
+        extra["moving_object_speed_mps"] = args.moving_object_speed
+    if args.moving_object_freq is not None:
+        extra["moving_object_freq_hz"] = tuple(args.moving_object_freq)
+    if args.camera_speed is not None:
+        extra["mean_speed_mps"] = args.camera_speed
+    if args.blackout is not None:
+        extra["blackout"] = tuple(args.blackout)
+    if args.whip_pan is not None:
+        extra["whip_pan"] = tuple(args.whip_pan)
+    try:
+        cfg = SynthConfig(n_frames=args.frames, width=args.width, height=args.height, seed=args.seed,
+                          moving_objects=args.moving_objects, **extra)
+    except ValueError as e:  # a bad option value: one line, exit 1
+        raise SynthError(str(e)) from None
     out = generate_sequence(args.out, cfg, overwrite=args.overwrite)
     print(f"wrote {args.frames} synthetic frames to {out}")
     return 0
@@ -102,6 +126,48 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_depth(args: argparse.Namespace) -> int:
+    from cemslam.train_depth import load_depth_train_config, train_depth
+
+    overrides = list(args.overrides)
+    if args.steps is not None:
+        overrides.append(f"steps={args.steps}")
+    config = load_depth_train_config(args.config, overrides)
+    result = train_depth(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
+    v = result["val"]
+    val = (f"; val AbsRel {v['abs_rel']:.4f}, RMSE {v['rmse_m']:.4f} m, delta<1.25 {v['delta1']:.3f}"
+           if v else "")
+    print(f"trained depthnet to step {result['step']}{val}; inference checkpoint {result['exported']}")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from cemslam.bench import run_bench
+    from cemslam.errors import ConfigError
+
+    frontends = [f.strip() for f in args.frontends.split(",") if f.strip()]
+    try:
+        scaling_frames = [int(x) for x in args.scaling_frames.split(",")] if args.scaling_frames else None
+    except ValueError:
+        raise ConfigError(f"--scaling-frames expects comma-separated integers, got {args.scaling_frames!r}") from None
+    result = run_bench(args.sequences, args.out, frontends, args.max_frames, args.overrides, scaling=args.scaling,
+                       scaling_frames=scaling_frames, scaling_frontend=args.scaling_frontend,
+                       command="cemslam " + " ".join(sys.argv[1:]), progress=not args.quiet)
+    for seq in result["sequences"]:
+        print(seq["sequence"])
+        for r in seq["rows"]:
+            m = r["metrics"].get("optimized") or {}
+            rpe = m.get("rpe_frame_trans_m")
+            print(f"  {r['frontend']:14s} {r['fps']:6.1f} frames/s  peak RSS {r['peak_rss_mb']:6.0f} MB  "
+                  f"RPE/frame (optimized) {rpe if rpe is None else f'{rpe:.4f}'} m  loops {r['loop_closures']}")
+    if "scaling" in result:
+        s = result["scaling"]
+        print(f"scaling ({s['frontend']}): peak RSS change {s.get('peak_rss_change', float('nan')):+.1%} "
+              f"over the last step, time per frame ratio {s.get('time_per_frame_ratio', float('nan')):.2f}")
+    print(f"bench.json, bench.md and plots in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cemslam", description="RGB-D visual odometry and SLAM (CeMNet + GTSAM)")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -112,9 +178,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder (created if needed)")
     p.add_argument("--intrinsics", help="'fx fy cx cy' in pixels (instead of calibration.txt)")
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
-    p.add_argument("--frontend", choices=["classical", "cemnet"], default=None,
-                   help="flow source of the front end (default: classical, or the config's frontend.flow_source)")
+    p.add_argument("--frontend", choices=["classical", "cemnet", "cemnet2", "open3d_legacy", "open3d_tensor"], default=None,
+                   help="flow source of the front end (default: classical, or the config's frontend.flow_source; "
+                        "cemnet2: CeMNet^2, moving objects segmented out)")
     p.add_argument("--map", type=Path, help="also write a fused map (.ply; mesh or, with --set map.kind=points, points)")
+    p.add_argument("--rgb-only", action="store_true",
+                   help="colour only: ignore depth.txt/depth/ (may be absent) and predict depth with the depth network")
+    p.add_argument("--depth-checkpoint", type=Path,
+                   help="depth network for --rgb-only (default: the bundled one; see cemslam train-depth)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _add_config_args(p)
     p.set_defaults(func=_cmd_run)
@@ -136,13 +207,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--moving-objects", type=int, default=0)
+    p.add_argument("--moving-object-size", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
+                   help="half-extent range of the moving boxes, metres (default 0.1 0.22)")
+    p.add_argument("--moving-object-speed", type=float, default=None, help="mean speed of the moving boxes, m/s")
+    p.add_argument("--moving-object-freq", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
+                   help="frequency range of the moving boxes' paths, Hz (default 0.15 0.4)")
+    p.add_argument("--camera-speed", type=float, default=None, help="mean camera speed, m/s (default 0.45)")
+    p.add_argument("--blackout", type=int, nargs=2, metavar=("START", "END"), default=None,
+                   help="frames START..END-1 all black with zero depth (tracking-loss test)")
+    p.add_argument("--whip-pan", type=int, nargs=2, metavar=("START", "END"), default=None,
+                   help="frames START..END-1: a fast pan of up to 90 deg and back (tracking-loss test)")
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("train", help="train Net_OF (cemnet) or Net_POSE (posenet) on TUM folders")
     p.add_argument("data", type=Path, nargs="+", help="TUM RGB-D folders (split by train_range / val_range)")
     p.add_argument("--out", type=Path, required=True, help="run folder: checkpoint, metrics.csv, curves.png")
-    p.add_argument("--model", choices=["cemnet", "posenet"], help="network to train (default: cemnet)")
+    p.add_argument("--model", choices=["cemnet", "cemnet2", "posenet"],
+                   help="network to train (default: cemnet; cemnet2: two-layer static/dynamic CeMNet^2)")
     p.add_argument("--steps", type=int, help="total optimisation steps")
     p.add_argument("--supervised-fraction", type=float, help="fraction of training frames with pose supervision")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint_last.pt")
@@ -151,6 +233,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one TrainConfig setting, e.g. --set batch_size=4 --set loss.mf=0.2 (repeatable)")
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("train-depth", help="train the monocular depth network of the RGB-only mode on TUM folders")
+    p.add_argument("data", type=Path, nargs="+", help="TUM RGB-D folders (split by train_range / val_range)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="run folder: checkpoint_last.pt, depth_net.pt, metrics.csv, curves.png")
+    p.add_argument("--steps", type=int, help="total optimisation steps")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint_last.pt")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--config", type=Path, help="TOML file of DepthTrainConfig keys overriding the defaults")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one DepthTrainConfig setting, e.g. --set batch_size=4 (repeatable)")
+    p.set_defaults(func=_cmd_train_depth)
+
+    p = sub.add_parser("bench", help="accuracy, speed and memory of each front end (and the Open3D peers), one table")
+    p.add_argument("sequences", type=Path, nargs="*", help="TUM RGB-D folders")
+    p.add_argument("--out", type=Path, required=True, help="output folder: bench.json, bench.md, plots, runs/")
+    p.add_argument("--frontends", default="classical,cemnet,open3d_legacy,open3d_tensor",
+                   help="comma-separated front ends (default: classical,cemnet,open3d_legacy,open3d_tensor)")
+    p.add_argument("--max-frames", type=int, help="use only the first N frames of each sequence")
+    p.add_argument("--scaling", type=Path, metavar="LONG_SEQ",
+                   help="also run the scaling test on this long sequence (first 100, 1000, 10000 frames)")
+    p.add_argument("--scaling-frames", help="frame counts of the scaling run (default 100,1000,10000)")
+    p.add_argument("--scaling-frontend", default="classical", help="front end of the scaling run (default classical)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one setting for every run (repeatable)")
+    p.set_defaults(func=_cmd_bench)
     return parser
 
 
@@ -163,10 +272,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except CemslamError as e:
-        print(f"cemslam: error: {e}", file=sys.stderr)
+        # A run that stopped mid-way says where its partial trajectory went (see pipeline.PARTIAL_FILES).
+        partial = getattr(e, "partial_message", None)
+        print(f"cemslam: error: {e}" + (f" ({partial})" if partial else ""), file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print("cemslam: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        partial = getattr(e, "partial_message", None)
+        print("cemslam: interrupted" + (f": {partial}" if partial else ""), file=sys.stderr)
         return 130
 
 

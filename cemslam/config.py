@@ -21,6 +21,7 @@ from cemslam.backend.pose_graph import PoseGraphConfig
 from cemslam.datasets import DatasetConfig
 from cemslam.errors import ConfigError
 from cemslam.frontend.odometry import OdometryConfig
+from cemslam.frontend.odometry_open3d import Open3dOdometryConfig
 
 
 @dataclass
@@ -47,6 +48,35 @@ class KeyframeConfig:
     def __post_init__(self) -> None:
         if self.max_translation_m <= 0 or self.max_rotation_deg <= 0 or self.max_frames < 2:
             raise ValueError("keyframes.max_translation_m/max_rotation_deg must be > 0 and max_frames >= 2")
+
+
+@dataclass
+class TrackingLossConfig:
+    """What the pipeline does when the front end reports a failed pair (tracking loss).
+
+    A lost frame gets its pose from a weak bridging factor, the run goes on, the gap (frame range and
+    reason) is logged and listed in the report, and the first good pair after the gap re-anchors: its
+    reference frame becomes a new keyframe, so nothing is tracked across the gap.
+    """
+
+    bridge: str = "constant_velocity"
+    """Motion assumed over a lost pair: ``constant_velocity`` (the last good frame-to-frame motion) or
+    ``identity`` (camera still)."""
+    sigma_trans_m: float = 0.5
+    """Standard deviation of the bridging factor's translation, metres per lost frame."""
+    sigma_rot_deg: float = 30.0
+    """Standard deviation of the bridging factor's rotation, degrees per lost frame."""
+    min_image_std: float = 2.0
+    """A pair is lost when either grey image (working resolution) has a smaller standard deviation, grey
+    levels (0-255): an all-black or uniform frame gives zero flow, which would read as a still camera."""
+
+    def __post_init__(self) -> None:
+        if self.bridge not in ("constant_velocity", "identity"):
+            raise ValueError(f"tracking_loss.bridge must be constant_velocity or identity, got {self.bridge!r}")
+        if not (self.sigma_trans_m > 0 and 0 < self.sigma_rot_deg <= 90):
+            raise ValueError("tracking_loss.sigma_trans_m must be > 0 and sigma_rot_deg in (0, 90]")
+        if not self.min_image_std >= 0:
+            raise ValueError(f"tracking_loss.min_image_std must be >= 0, got {self.min_image_std}")
 
 
 @dataclass
@@ -127,12 +157,23 @@ class MapConfig:
 
 
 @dataclass
+class MonoDepthConfig:
+    """The monocular depth network of the RGB-only mode (``dataset.rgb_only = true``, ``cemslam run --rgb-only``)."""
+
+    checkpoint: str = ""
+    """Depth network checkpoint (``depth_net.pt`` from ``cemslam train-depth``); empty: the bundled one."""
+
+
+@dataclass
 class Config:
     """Everything a run needs."""
 
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     frontend: OdometryConfig = field(default_factory=OdometryConfig)
+    open3d: Open3dOdometryConfig = field(default_factory=Open3dOdometryConfig)
+    """Settings of the Open3D peers (``frontend.flow_source = "open3d_legacy"`` / ``"open3d_tensor"``)."""
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    tracking_loss: TrackingLossConfig = field(default_factory=TrackingLossConfig)
     backend: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     loops: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     depth_fusion: DepthFusionConfig = field(default_factory=lambda: DepthFusionConfig(enabled=False))
@@ -143,6 +184,8 @@ class Config:
     output: OutputConfig = field(default_factory=OutputConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     map: MapConfig = field(default_factory=MapConfig)
+    mono_depth: MonoDepthConfig = field(default_factory=MonoDepthConfig)
+    """Depth prediction replacing sensor depth everywhere when ``dataset.rgb_only`` is on."""
 
 
 def _coerce(value: Any, tp: Any, key: str) -> Any:

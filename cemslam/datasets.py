@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from cemslam.association import associate
-from cemslam.errors import CalibrationError, DatasetError
+from cemslam.errors import CalibrationError, DatasetError, FrameReadError
 
 log = logging.getLogger(__name__)
 
@@ -37,14 +37,26 @@ class DatasetConfig:
     """Number of frames to use (0: all)."""
     stride: int = 1
     """Use every n-th associated frame."""
+    rgb_only: bool = False
+    """Colour only: ``depth.txt`` and ``depth/`` are never read (they may be absent); frames carry
+    ``depth_m = None`` and every ``rgb.txt`` entry is a frame (``cemslam run --rgb-only`` predicts the depth)."""
+    skip_bad_frames: bool = True
+    """Skip a frame whose images are missing, truncated, unreadable or of the wrong size (with a warning;
+    listed under ``skipped_frames`` in the report) instead of stopping the run. Skipped frames get no pose:
+    the next good frame is tracked from the previous good one."""
+    max_consecutive_bad_frames: int = 10
+    """Stop the run (the trajectory so far is saved as partial) when this many frames in a row are bad."""
 
     def __post_init__(self) -> None:
-        if self.depth_scale <= 0:
-            raise ValueError(f"dataset.depth_scale must be > 0, got {self.depth_scale}")
-        if self.max_time_diff_s <= 0:
+        if not self.depth_scale > 0 or not np.isfinite(self.depth_scale):
+            raise ValueError(f"dataset.depth_scale must be a finite number > 0, got {self.depth_scale}")
+        if not self.max_time_diff_s > 0:
             raise ValueError(f"dataset.max_time_diff_s must be > 0, got {self.max_time_diff_s}")
         if self.start < 0 or self.max_frames < 0 or self.stride < 1:
             raise ValueError("dataset.start and dataset.max_frames must be >= 0 and dataset.stride >= 1")
+        if self.max_consecutive_bad_frames < 1:
+            raise ValueError(
+                f"dataset.max_consecutive_bad_frames must be >= 1, got {self.max_consecutive_bad_frames}")
         if self.intrinsics is not None and len(self.intrinsics) != 4:
             raise ValueError(f"dataset.intrinsics must be [fx, fy, cx, cy], got {self.intrinsics}")
 
@@ -87,53 +99,100 @@ class Frame:
     """RGB timestamp, seconds."""
     rgb: np.ndarray
     """(H, W, 3) uint8, RGB order."""
-    depth_m: np.ndarray
-    """(H, W) float32 metres, 0 where there is no reading."""
+    depth_m: np.ndarray | None
+    """(H, W) float32 metres, 0 where there is no reading; None when reading colour only (``rgb_only``)."""
     intrinsics: Intrinsics
     rgb_path: Path = field(repr=False, default=Path())
+
+
+def _read_text(path: Path, error: type[DatasetError] = DatasetError) -> str:
+    """The text of ``path``; ``error`` (one line naming the file) when it cannot be read or decoded."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise error(f"{path}: not a text file (byte {e.start} is not UTF-8); is this the right file?") from None
+    except OSError as e:
+        raise error(f"{path}: cannot read ({e.strerror or e})") from None
+
+
+def _shorten(line: str, n: int = 60) -> str:
+    return repr(line if len(line) <= n else line[:n] + "...")
 
 
 def read_list_file(path: Path) -> tuple[np.ndarray, list[str]]:
     """Read a TUM ``timestamp filename`` list.
 
+    Timestamps must be finite and strictly increasing (the order frames are tracked in); blank lines and
+    ``#`` comments are skipped; fields may be separated by spaces, tabs or commas.
+
     Returns:
         ``(timestamps_s (N,), filenames)``.
 
     Raises:
-        DatasetError: the file is missing, malformed or empty.
+        DatasetError: the file is missing, unreadable or empty; a line is malformed (the message names the
+            file and the 1-based line); a timestamp repeats or goes backwards.
     """
     if not path.is_file():
-        raise DatasetError(f"{path}: file not found")
+        raise DatasetError(f"{path}: file not found (a TUM folder needs rgb.txt and depth.txt, "
+                           "one 'timestamp filename' per line)")
     stamps: list[float] = []
     names: list[str] = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    line_of: list[int] = []
+    for lineno, line in enumerate(_read_text(path).splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
         parts = line.replace(",", " ").split()
         if len(parts) < 2:
-            raise DatasetError(f"{path}:{lineno}: expected 'timestamp filename', got {line!r}")
+            raise DatasetError(f"{path}:{lineno}: expected 'timestamp filename', got {_shorten(line)}")
         try:
-            stamps.append(float(parts[0]))
+            t = float(parts[0])
         except ValueError:
-            raise DatasetError(f"{path}:{lineno}: bad timestamp {parts[0]!r}") from None
+            raise DatasetError(f"{path}:{lineno}: bad timestamp {_shorten(parts[0], 30)} "
+                               "(expected seconds, e.g. 1305031102.175304)") from None
+        if not np.isfinite(t):
+            raise DatasetError(f"{path}:{lineno}: timestamp {parts[0]!r} is not a finite number")
+        if stamps and t == stamps[-1]:
+            raise DatasetError(f"{path}:{lineno}: timestamp {parts[0]} repeats line {line_of[-1]}; "
+                               "each timestamp must appear once (remove the duplicate line)")
+        if stamps and t < stamps[-1]:
+            raise DatasetError(f"{path}:{lineno}: timestamp {parts[0]} is earlier than {stamps[-1]:.6f} on line "
+                               f"{line_of[-1]}; the list must be sorted by time (e.g. sort -n)")
+        stamps.append(t)
         names.append(parts[1])
+        line_of.append(lineno)
     if not stamps:
-        raise DatasetError(f"{path}: no entries")
+        raise DatasetError(f"{path}: no entries (the file is empty or holds only comments); "
+                           "expected one 'timestamp filename' per line")
     return np.asarray(stamps, dtype=np.float64), names
+
+
+_MAX_DISTORTION = 14  # OpenCV's longest distortion vector
+
+
+def _matrix_hint(values: list[float]) -> str:
+    """A hint when ``values`` (row-major) look like a 3x3 camera matrix, else ''."""
+    if len(values) == 9 and values[1] == values[3] == values[6] == values[7] == 0 and values[8] == 1:
+        return (f" (this looks like a 3x3 camera matrix: write one line 'fx fy cx cy', here "
+                f"'{values[0]:g} {values[4]:g} {values[2]:g} {values[5]:g}')")
+    return ""
 
 
 def read_calibration(path: Path) -> tuple[float, float, float, float]:
     """Read ``fx fy cx cy`` (pixels) from the first non-comment line of a calibration file.
 
+    Up to 14 distortion coefficients may follow (as many as OpenCV's longest model); they are ignored
+    with a warning (the pinhole model has no distortion).
+
     Raises:
-        CalibrationError: missing file, wrong number of values, or non-positive focal lengths.
+        CalibrationError: missing or unreadable file, non-numeric or wrong number of values.
     """
     if not path.is_file():
         raise CalibrationError(
             f"{path}: file not found (give intrinsics with --intrinsics 'fx fy cx cy' or dataset.intrinsics)"
         )
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    lines = _read_text(path, CalibrationError).splitlines()
+    for lineno, line in enumerate(lines, start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -141,11 +200,28 @@ def read_calibration(path: Path) -> tuple[float, float, float, float]:
         try:
             values = [float(p) for p in parts]
         except ValueError:
-            raise CalibrationError(f"{path}:{lineno}: expected numbers 'fx fy cx cy', got {line!r}") from None
-        if len(values) < 4:
-            raise CalibrationError(f"{path}:{lineno}: expected 'fx fy cx cy', got {len(values)} values")
+            raise CalibrationError(
+                f"{path}:{lineno}: expected numbers 'fx fy cx cy', got {_shorten(line)}") from None
+        if len(values) == 3:  # maybe a 3x3 matrix over three lines
+            rest = [ln.replace(",", " ").split() for ln in lines[lineno: lineno + 2]]
+            try:
+                values9 = values + [float(v) for r in rest for v in r]
+            except ValueError:
+                values9 = values
+            hint = _matrix_hint(values9)
+            if hint:
+                raise CalibrationError(f"{path}:{lineno}: expected 'fx fy cx cy' on one line{hint}")
+        hint = _matrix_hint(values)
+        if hint:
+            raise CalibrationError(f"{path}:{lineno}: expected 'fx fy cx cy'{hint}")
+        if not 4 <= len(values) <= 4 + _MAX_DISTORTION:
+            raise CalibrationError(
+                f"{path}:{lineno}: expected 4 values 'fx fy cx cy' (optionally followed by up to "
+                f"{_MAX_DISTORTION} distortion coefficients), got {len(values)} values"
+            )
         if len(values) > 4:
-            log.warning("%s: ignoring %d values after fx fy cx cy (distortion is not modelled)", path, len(values) - 4)
+            log.warning("%s: ignoring %d distortion values after fx fy cx cy (distortion is not modelled)",
+                        path, len(values) - 4)
         return values[0], values[1], values[2], values[3]
     raise CalibrationError(f"{path}: no 'fx fy cx cy' line")
 
@@ -171,6 +247,10 @@ def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width: int, hei
 class TumSequence:
     """A TUM RGB-D folder. Frames are read from disk only when iterated or indexed.
 
+    Problems with the folder, the list files or the calibration are fatal (`DatasetError`,
+    `CalibrationError`, one line naming the file and line). Problems with one frame's images raise
+    `FrameReadError` (a `DatasetError`), which `frames` can skip.
+
     Args:
         root: the sequence folder.
         config: `DatasetConfig`.
@@ -185,8 +265,12 @@ class TumSequence:
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: sequence folder not found")
         rgb_t, rgb_names = read_list_file(self.root / "rgb.txt")
-        depth_t, depth_names = read_list_file(self.root / "depth.txt")
-        ia, ib = associate(rgb_t, depth_t, self.config.max_time_diff_s)
+        if self.config.rgb_only:  # colour only: depth.txt and depth/ are not touched, even when present
+            depth_t, depth_names = rgb_t, [""] * len(rgb_names)
+            ia = ib = np.arange(rgb_t.size)
+        else:
+            depth_t, depth_names = read_list_file(self.root / "depth.txt")
+            ia, ib = associate(rgb_t, depth_t, self.config.max_time_diff_s)
         if ia.size == 0:
             raise DatasetError(
                 f"{self.root}: no rgb.txt/depth.txt timestamps match within {self.config.max_time_diff_s} s"
@@ -206,16 +290,29 @@ class TumSequence:
         if not self.groundtruth_path.is_file():
             self.groundtruth_path = None
         self._intrinsics: Intrinsics | None = None
+        self.skipped: list[dict[str, float | int | str]] = []
+        """Frames `frames` skipped in its last pass: ``{"frame", "timestamp_s", "reason"}`` each."""
 
     def __len__(self) -> int:
         return len(self._rgb_paths)
 
     @property
     def intrinsics(self) -> Intrinsics:
-        """Intrinsics of the full-resolution images (from the config or ``calibration.txt``)."""
+        """Intrinsics of the full-resolution images (from the config or ``calibration.txt``).
+
+        The image size is that of the first readable colour image (bad leading frames are passed over,
+        up to ``max_consecutive_bad_frames``).
+        """
         if self._intrinsics is None:
-            first = self._read_rgb(self._rgb_paths[0])
-            h, w = first.shape[:2]
+            first_error: FrameReadError | None = None
+            for i in range(min(len(self), self.config.max_consecutive_bad_frames)):
+                try:
+                    h, w = self._read_rgb(self._rgb_paths[i], i).shape[:2]
+                    break
+                except FrameReadError as e:
+                    first_error = first_error or e
+            else:  # the loop ran at least once (a sequence has >= 1 frame), so first_error is set
+                raise DatasetError(f"{first_error} (no readable colour image among the first frames)")
             if self.config.intrinsics is not None:
                 fx, fy, cx, cy = (float(v) for v in self.config.intrinsics)
                 source = "dataset.intrinsics"
@@ -227,44 +324,102 @@ class TumSequence:
         return self._intrinsics
 
     @staticmethod
-    def _read_rgb(path: Path) -> np.ndarray:
+    def _read_bytes(path: Path, what: str, i: int) -> np.ndarray:
+        """The bytes of an image file as (N,) uint8; `FrameReadError` if missing, empty or truncated."""
         if not path.is_file():
-            raise DatasetError(f"{path}: image file not found")
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            raise FrameReadError(f"frame {i}: {path}: {what} file not found", i)
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            raise FrameReadError(f"frame {i}: {path}: cannot read {what} file ({e.strerror or e})", i) from None
+        if not data:
+            raise FrameReadError(f"frame {i}: {path}: empty {what} file", i)
+        # Decoders return partial images for truncated files (with a warning on stderr): check the end marker.
+        if data.startswith(b"\x89PNG\r\n\x1a\n") and b"IEND" not in data[-1024:]:
+            raise FrameReadError(f"frame {i}: {path}: truncated PNG ({len(data)} bytes, no IEND chunk)", i)
+        if data.startswith(b"\xff\xd8") and b"\xff\xd9" not in data[-4096:]:
+            raise FrameReadError(f"frame {i}: {path}: truncated JPEG ({len(data)} bytes, no end marker)", i)
+        return np.frombuffer(data, dtype=np.uint8)
+
+    @classmethod
+    def _read_rgb(cls, path: Path, i: int = -1) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image of frame ``i``; `FrameReadError` when it cannot be used."""
+        bgr = cv2.imdecode(cls._read_bytes(path, "image", i), cv2.IMREAD_COLOR)
         if bgr is None:
-            raise DatasetError(f"{path}: cannot read image (corrupt or unsupported format)")
+            raise FrameReadError(f"frame {i}: {path}: cannot read image (corrupt or unsupported format)", i)
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
-    def _read_depth(self, path: Path) -> np.ndarray:
-        if not path.is_file():
-            raise DatasetError(f"{path}: depth file not found")
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    def _read_depth(self, path: Path, i: int = -1) -> np.ndarray:
+        """(H, W) float32 depth of frame ``i``, metres; `FrameReadError` when it cannot be used."""
+        raw = cv2.imdecode(self._read_bytes(path, "depth", i), cv2.IMREAD_UNCHANGED)
         if raw is None:
-            raise DatasetError(f"{path}: cannot read depth image (corrupt or unsupported format)")
+            raise FrameReadError(f"frame {i}: {path}: cannot read depth image (corrupt or unsupported format)", i)
         if raw.ndim != 2:
-            raise DatasetError(f"{path}: depth must be a single-channel image, got shape {raw.shape}")
+            raise FrameReadError(f"frame {i}: {path}: depth must be a single-channel image, got shape {raw.shape}", i)
         if raw.dtype != np.uint16:
-            raise DatasetError(f"{path}: depth must be 16-bit (got {raw.dtype}); see the README's depth format")
+            raise FrameReadError(
+                f"frame {i}: {path}: depth must be 16-bit (got {raw.dtype}); see the README's depth format", i)
         return raw.astype(np.float32) / np.float32(self.config.depth_scale)
 
     def frame(self, i: int) -> Frame:
-        """Load frame ``i`` (0 <= i < len)."""
+        """Load frame ``i`` (0 <= i < len).
+
+        Raises:
+            FrameReadError: an image of this frame is missing, truncated, unreadable, in the wrong format,
+                or of another size than the sequence (see `frames` for skipping such frames).
+            CalibrationError: the intrinsics are missing or invalid.
+        """
         if not 0 <= i < len(self):
             raise IndexError(f"frame {i} out of range [0, {len(self)})")
-        rgb = self._read_rgb(self._rgb_paths[i])
-        depth = self._read_depth(self._depth_paths[i])
         K = self.intrinsics
+        rgb = self._read_rgb(self._rgb_paths[i], i)
         if rgb.shape[:2] != (K.height, K.width):
-            raise DatasetError(
-                f"{self._rgb_paths[i]}: image is {rgb.shape[1]}x{rgb.shape[0]}, the sequence is {K.width}x{K.height}"
+            raise FrameReadError(
+                f"frame {i}: {self._rgb_paths[i]}: image is {rgb.shape[1]}x{rgb.shape[0]}, the sequence is "
+                f"{K.width}x{K.height} (one sequence must keep one resolution and one calibration)", i
             )
-        if depth.shape != rgb.shape[:2]:
-            raise DatasetError(
-                f"{self._depth_paths[i]}: depth is {depth.shape[1]}x{depth.shape[0]} but its colour image "
-                f"{self._rgb_paths[i].name} is {rgb.shape[1]}x{rgb.shape[0]}"
+        depth = None if self.config.rgb_only else self._read_depth(self._depth_paths[i], i)
+        if depth is not None and depth.shape != rgb.shape[:2]:
+            raise FrameReadError(
+                f"frame {i}: {self._depth_paths[i]}: depth is {depth.shape[1]}x{depth.shape[0]} but its colour "
+                f"image {self._rgb_paths[i].name} is {rgb.shape[1]}x{rgb.shape[0]} (depth must be registered "
+                "to the colour image)", i
             )
         return Frame(i, float(self.timestamps_s[i]), rgb, depth, K, self._rgb_paths[i])
 
+    def frames(self, skip_bad: bool | None = None) -> Iterator[Frame]:
+        """Iterate over the frames, optionally skipping bad ones.
+
+        Args:
+            skip_bad: skip frames that raise `FrameReadError` (a warning each; recorded in `skipped`);
+                ``None``: ``config.skip_bad_frames``.
+
+        Raises:
+            FrameReadError: a bad frame when not skipping.
+            DatasetError: ``config.max_consecutive_bad_frames`` bad frames in a row.
+        """
+        skip = self.config.skip_bad_frames if skip_bad is None else skip_bad
+        self.skipped = []
+        run: list[FrameReadError] = []
+        for i in range(len(self)):
+            try:
+                fr = self.frame(i)
+            except FrameReadError as e:
+                if not skip:
+                    raise
+                run.append(e)
+                self.skipped.append({"frame": i, "timestamp_s": float(self.timestamps_s[i]), "reason": str(e)})
+                if len(run) >= self.config.max_consecutive_bad_frames:
+                    raise DatasetError(
+                        f"frames {run[0].frame}-{i}: {len(run)} bad frames in a row, stopping (last: {e}); fix or "
+                        "remove them from rgb.txt/depth.txt, or raise dataset.max_consecutive_bad_frames"
+                    ) from None
+                log.warning("skipping %s", e)
+                continue
+            run.clear()
+            yield fr
+
     def __iter__(self) -> Iterator[Frame]:
+        """Every frame in order; a bad frame raises `FrameReadError` (see `frames` to skip them)."""
         for i in range(len(self)):
             yield self.frame(i)

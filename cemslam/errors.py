@@ -11,6 +11,19 @@ class DatasetError(CemslamError):
     """A sequence folder, list file or image is missing, unreadable or inconsistent."""
 
 
+class FrameReadError(DatasetError):
+    """One frame cannot be used (missing, truncated or unreadable image, wrong size or depth format).
+
+    A run skips such a frame with a warning (``dataset.skip_bad_frames``) and stops only when
+    ``dataset.max_consecutive_bad_frames`` frames in a row are bad.
+    """
+
+    def __init__(self, message: str, frame: int = -1) -> None:
+        super().__init__(message)
+        self.frame = frame
+        """Position of the frame in the (strided) sequence, or -1."""
+
+
 class CalibrationError(CemslamError):
     """Intrinsics are missing or invalid."""
 
@@ -21,6 +34,10 @@ class ConfigError(CemslamError):
 
 class TrajectoryError(CemslamError):
     """A trajectory file is malformed, or two trajectories cannot be associated."""
+
+
+class OutputError(CemslamError):
+    """The output folder or a map path cannot be created or written."""
 
 
 class TrackingError(CemslamError):

@@ -44,6 +44,8 @@ def markdown_report(report: dict[str, Any]) -> str:
         f"error {report['backend']['initial_error']:.4g} -> {report['backend']['final_error']:.4g} "
         f"in {report['backend']['iterations']} iterations",
         _marginals_line(report.get("keyframe_marginals") or []),
+        _gaps_lines(report.get("tracking_gaps") or []),
+        _skipped_lines(report.get("skipped_frames") or []),
         f"- loop closures: {len(report.get('loop_closures', []))}"
         + "".join(f"\n  - keyframe {c['i']} <-> {c['j']}: {c['n_inliers']} inliers, "
                   f"{c['rms_reproj_px']:.2f} px rms" for c in report.get("loop_closures", [])),
@@ -58,10 +60,30 @@ def markdown_report(report: dict[str, Any]) -> str:
             format_metrics_table(metrics),
             "",
         ]
+    elif report.get("metrics_error"):
+        lines += [f"No accuracy metrics: {report['metrics_error']}", ""]
     else:
         lines += ["No ground truth (groundtruth.txt) in the sequence: no accuracy metrics.", ""]
     lines += ["## Files", ""] + [f"- `{name}`: {desc}" for name, desc in report["files"].items()] + [""]
     return "\n".join(lines)
+
+
+def _gaps_lines(gaps: list[dict[str, Any]]) -> str:
+    if not gaps:
+        return "- tracking gaps: none"
+    n = sum(g["n_frames"] for g in gaps)
+    return f"- tracking gaps: {len(gaps)} ({n} frames bridged by a weak motion-model factor)" + "".join(
+        f"\n  - frames {g['first_frame']}-{g['last_frame']} ({g['start_s']:.3f}-{g['end_s']:.3f} s, "
+        f"{g['bridge'].replace('_', ' ')}): {g['reason']}" for g in gaps)
+
+
+def _skipped_lines(skipped: list[dict[str, Any]]) -> str:
+    if not skipped:
+        return "- skipped frames: none"
+    shown = skipped[:20]
+    more = f"\n  - ... {len(skipped) - len(shown)} more in report.json" if len(skipped) > len(shown) else ""
+    return f"- skipped frames: {len(skipped)} (unusable images; no pose)" + "".join(
+        f"\n  - {s['reason']}" for s in shown) + more
 
 
 def _marginals_line(marginals: list[dict[str, Any]]) -> str:

@@ -96,12 +96,22 @@ class SynthConfig:
         n_static_objects: boxes and spheres placed in the room (about half boxes on the floor).
         moving_objects: independently moving textured boxes; writes ``mask/``, ``mask.txt``, ``objects.txt``.
         moving_object_speed_mps: mean speed of the moving boxes, m/s.
+        moving_object_size_m: (low, high) range of the moving boxes' half-extents, metres (each axis drawn
+            uniformly; larger boxes cover more of the image, e.g. for dynamic-scene training).
+        moving_object_freq_hz: (low, high) range of the moving boxes' sinusoid frequencies, Hz (higher: the
+            same speed within a smaller path, so fast boxes still fit in the room).
         depth_noise_m: Kinect-like noise: Gaussian with std ``depth_noise_m * z**2`` (std at 1 m), metres;
             0 writes exact (quantised) depth. Ground truth is never noisy.
         max_depth_m: depth beyond this is written as 0 (invalid), metres; at most 13.1 (uint16 range).
         supersample: colour samples per pixel along each axis (1 = one ray per pixel); depth always
             comes from the pixel-centre ray.
         start_time_s: timestamp of the first frame, seconds.
+        blackout: ``(start, end)``: frames ``start <= i < end`` are written all black with zero depth (a
+            covered lens), for tracking-loss tests; ground truth keeps the true poses. ``None``: no blackout.
+        whip_pan: ``(start, end)``: during frames ``start <= i < end`` the camera pans about its own
+            vertical axis away by up to ``whip_pan_deg`` and back (``sin^2`` profile; tens of degrees per
+            frame), then continues on its smooth path. ``None``: no whip pan.
+        whip_pan_deg: peak angle of the whip pan, degrees.
     """
 
     width: int = 320
@@ -122,10 +132,15 @@ class SynthConfig:
     n_static_objects: int = 6
     moving_objects: int = 0
     moving_object_speed_mps: float = 0.3
+    moving_object_size_m: tuple[float, float] = (0.1, 0.22)
+    moving_object_freq_hz: tuple[float, float] = (0.15, 0.4)
     depth_noise_m: float = 0.0
     max_depth_m: float = 6.5
     supersample: int = 1
     start_time_s: float = 1000000000.0
+    blackout: tuple[int, int] | None = None
+    whip_pan: tuple[int, int] | None = None
+    whip_pan_deg: float = 90.0
 
     def __post_init__(self) -> None:
         if self.fx is None:
@@ -137,6 +152,12 @@ class SynthConfig:
         if self.cy is None:
             self.cy = self.height / 2.0
         self.motion_freq_hz = (float(self.motion_freq_hz[0]), float(self.motion_freq_hz[1]))
+        for name in ("blackout", "whip_pan"):
+            v = getattr(self, name)
+            if v is not None:
+                setattr(self, name, tuple(int(x) if float(x).is_integer() else x for x in v))
+        self.moving_object_size_m = (float(self.moving_object_size_m[0]), float(self.moving_object_size_m[1]))
+        self.moving_object_freq_hz = (float(self.moving_object_freq_hz[0]), float(self.moving_object_freq_hz[1]))
         self.validate()
 
     def validate(self) -> None:
@@ -180,6 +201,12 @@ class SynthConfig:
                 raise ValueError(f"{name} must be a non-negative integer, got {v}")
         if not np.isfinite(self.moving_object_speed_mps) or self.moving_object_speed_mps < 0:
             raise ValueError(f"moving_object_speed_mps must be >= 0, got {self.moving_object_speed_mps}")
+        slo, shi = self.moving_object_size_m
+        if not (0 < slo <= shi <= 1.0):
+            raise ValueError(f"moving_object_size_m must satisfy 0 < low <= high <= 1, got {self.moving_object_size_m}")
+        flo, fhi = self.moving_object_freq_hz
+        if not (0 < flo <= fhi < 0.5 * self.fps):
+            raise ValueError(f"moving_object_freq_hz must satisfy 0 < low <= high < fps/2, got {self.moving_object_freq_hz}")
         if not np.isfinite(self.depth_noise_m) or self.depth_noise_m < 0:
             raise ValueError(f"depth_noise_m must be >= 0, got {self.depth_noise_m}")
         if not (0 < self.max_depth_m <= 65535 / DEPTH_SCALE):
@@ -188,6 +215,12 @@ class SynthConfig:
             raise ValueError(f"supersample must be an integer in 1..4, got {self.supersample}")
         if not np.isfinite(self.start_time_s) or self.start_time_s < 0:
             raise ValueError(f"start_time_s must be >= 0, got {self.start_time_s}")
+        for name in ("blackout", "whip_pan"):
+            v = getattr(self, name)
+            if v is not None and (len(v) != 2 or any(int(x) != x for x in v) or not 0 <= v[0] < v[1]):
+                raise ValueError(f"{name} must be None or (start, end) frames with 0 <= start < end, got {v}")
+        if not np.isfinite(self.whip_pan_deg) or not 0 < self.whip_pan_deg <= 180:
+            raise ValueError(f"whip_pan_deg must be in (0, 180], got {self.whip_pan_deg}")
 
     def intrinsics(self) -> tuple[float, float, float, float]:
         """``(fx, fy, cx, cy)``, pixels."""
@@ -468,9 +501,9 @@ def _build_scene(config: SynthConfig, rng: np.random.Generator, traj: _Trajector
     # Moving boxes first (they need the most free space), from their own random stream.
     mrng = np.random.default_rng(rng.integers(0, 2**63))
     for _ in range(int(config.moving_objects)):
-        half = np.array([mrng.uniform(0.1, 0.22), mrng.uniform(0.1, 0.22), mrng.uniform(0.1, 0.22)])
+        half = mrng.uniform(*config.moving_object_size_m, size=3)
         r = float(np.linalg.norm(half))
-        w = _random_wander(mrng, 2, 3, (0.15, 0.4))
+        w = _random_wander(mrng, 2, 3, config.moving_object_freq_hz)
         w.amp *= np.array([1.0, 1.0, 0.5])
         t = np.arange(0.0, _HORIZON_S, 1.0 / 30.0)
         speed = float(np.linalg.norm(w.rate(t), axis=1).mean())
@@ -830,6 +863,24 @@ def _pose_line(ts: float, T: np.ndarray, prefix: str = "") -> str:
     return f"{ts:.6f} {prefix}{vals}"
 
 
+def _apply_whip_pan(poses: np.ndarray, config: SynthConfig) -> np.ndarray:
+    """``poses`` (N, 4, 4) ``T_world_cam`` with the whip pan of ``config`` (if any) applied.
+
+    Frame ``i`` of the pan ``[s, e)`` is turned about the camera's y axis (down) by
+    ``whip_pan_deg * sin^2(pi * (i - s + 1) / (e - s + 1))``: away and back, zero outside the pan.
+    """
+    if config.whip_pan is None:
+        return poses
+    s, e = config.whip_pan
+    out = poses.copy()
+    for i in range(s, min(e, len(poses))):
+        a = np.radians(config.whip_pan_deg) * np.sin(np.pi * (i - s + 1) / (e - s + 1)) ** 2
+        c, sn = np.cos(a), np.sin(a)
+        R_y = np.array([[c, 0.0, sn], [0.0, 1.0, 0.0], [-sn, 0.0, c]])
+        out[i, :3, :3] = poses[i, :3, :3] @ R_y
+    return out
+
+
 def _check_target(out_dir: Path, overwrite: bool) -> None:
     if out_dir.exists() or out_dir.is_symlink():
         if not out_dir.is_dir():
@@ -852,6 +903,12 @@ def _readme(config: SynthConfig, n_objects: int) -> str:
         + (f" Gaussian noise std {config.depth_noise_m} * z^2 m added." if config.depth_noise_m > 0 else ""),
         "Pixel (u, v) (integer centres) looks along [(u - cx) / fx, (v - cy) / fy, 1]; calibration.txt = fx fy cx cy.",
     ]
+    if config.blackout is not None:
+        lines.append(f"Frames {config.blackout[0]} to {config.blackout[1] - 1} are all black with zero depth "
+                     "(blackout, for tracking-loss tests).")
+    if config.whip_pan is not None:
+        lines.append(f"Frames {config.whip_pan[0]} to {config.whip_pan[1] - 1}: whip pan up to "
+                     f"{config.whip_pan_deg} deg about the camera's vertical axis and back.")
     if config.moving_objects > 0:
         lines += [
             f"{config.moving_objects} boxes move independently: mask/ (8-bit PNG, 0 = static, k = moving",
@@ -910,7 +967,7 @@ def generate_sequence(out_dir: Path, config: SynthConfig, progress: bool = False
     rng = np.random.default_rng([int(config.seed), 0x5EED])
     traj = _Trajectory(config, np.random.default_rng([int(config.seed), 1]))
     times = np.arange(int(config.n_frames)) / float(config.fps)
-    poses = traj.poses(times)
+    poses = _apply_whip_pan(traj.poses(times), config)
     pos = poses[:, :3, 3]
     if np.any(pos < ROOM_MIN + _CAM_WALL_MARGIN_M) or np.any(pos > ROOM_MAX - _CAM_WALL_MARGIN_M):
         raise SynthError("the camera trajectory leaves the room; lower mean_speed_mps or raise motion_freq_hz")
@@ -939,6 +996,8 @@ def generate_sequence(out_dir: Path, config: SynthConfig, progress: bool = False
             # Frames are independent (own noise generator), so threads do not change the output.
             noise_rng = np.random.default_rng([int(config.seed), 3, i])
             bgr, depth, mask, obj_poses = renderer.render(poses[i], float(times[i]), noise_rng)
+            if config.blackout is not None and config.blackout[0] <= i < config.blackout[1]:
+                bgr, depth = np.zeros_like(bgr), np.zeros_like(depth)  # covered lens: nothing seen, no depth
             if not cv2.imwrite(str(tmp / "rgb" / f"{names[i]}.{ext}"), bgr, rgb_params):
                 raise SynthError(f"could not write rgb frame {i}")
             if not cv2.imwrite(str(tmp / "depth" / f"{names[i]}.png"), depth, png_params):

@@ -48,12 +48,13 @@ from cemslam.frontend.losses import LossWeights, cemnet_losses, loss_rot, loss_t
 from cemslam.frontend.motion_field import fit_twist
 from cemslam.frontend.pose_net import PoseNet, PoseNetConfig
 from cemslam.frontend.se3_torch import se3_exp, se3_inv, so3_angle
+from cemslam.frontend.segmentation import CeMNet2, SegNetConfig, cemnet2_losses
 from cemslam.trajectory import read_tum
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "checkpoint_last.pt"
-METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "rot", "smooth",
+METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "rot", "smooth", "area", "boot", "dyn_fraction",
                   "val_trans_rmse_m", "val_rot_rmse_deg", "val_pairs")
 
 
@@ -63,7 +64,8 @@ class TrainConfig:
 
     model: str = "cemnet"
     """``cemnet`` (Net_OF flow network + ``MF†``, losses ``L_OF, L_MF, L_OP`` (+ supervised)) or ``posenet``
-    (Net_POSE direct twist regression, loss ``L_3DWARP`` (+ supervised))."""
+    (Net_POSE direct twist regression, loss ``L_3DWARP`` (+ supervised)) or ``cemnet2`` (CeMNet^2: Net_OF +
+    Net_SEG static/dynamic layers, `cemslam.frontend.segmentation`; supervised losses on the static layer)."""
     width: int = 160
     """Training image width, pixels (frames are resized, intrinsics scaled). For ``cemnet`` it must be
     divisible by ``2**flownet.levels``."""
@@ -106,6 +108,23 @@ class TrainConfig:
     """Net_OF hyper-parameters (``model = "cemnet"``)."""
     posenet: PoseNetConfig = field(default_factory=PoseNetConfig)
     """Net_POSE hyper-parameters (``model = "posenet"``)."""
+    segnet: SegNetConfig = field(default_factory=SegNetConfig)
+    """Net_SEG hyper-parameters (``model = "cemnet2"``)."""
+    seg_area: float = 0.01
+    """``cemnet2``: weight of the area prior on the dynamic layer (keeps it the smaller layer; 0: off)."""
+    gumbel_tau: float = 1.0
+    """``cemnet2``: temperature of the straight-through Gumbel-softmax."""
+    seg_bootstrap: float = 1.0
+    """``cemnet2``: initial weight of the segmentation bootstrap (pseudo-labels from the robust single-motion
+    fit's outliers, `cemslam.frontend.segmentation.cemnet2_losses`), decayed linearly to 0 over
+    ``seg_bootstrap_steps``; 0: off."""
+    seg_bootstrap_steps: int = 300
+    """``cemnet2``: steps over which ``seg_bootstrap`` decays to 0."""
+    seg_bootstrap_px: float = 1.0
+    """``cemnet2``: pseudo-label threshold on the robust fit's flow residual, pixels (training resolution)."""
+    init_checkpoint: str = ""
+    """Initialise Net_OF (``cemnet``, ``cemnet2``) from this checkpoint's flow network before training
+    (``bundled``: the checkpoint shipped with the package); ignored when resuming."""
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     """How each sequence is read (depth scale, intrinsics override, start/max_frames/stride)."""
     gt_max_diff_s: float = 0.02
@@ -120,15 +139,17 @@ class TrainConfig:
     """``torch.set_num_threads`` for the run; 0 leaves torch's default."""
 
     def __post_init__(self) -> None:
-        if self.model not in ("cemnet", "posenet"):
-            raise ValueError(f"model must be cemnet or posenet, got {self.model!r}")
+        if self.model not in ("cemnet", "cemnet2", "posenet"):
+            raise ValueError(f"model must be cemnet, cemnet2 or posenet, got {self.model!r}")
         if self.width < 1 or self.height < 1:
             raise ValueError(f"width and height must be >= 1, got {self.width}x{self.height}")
-        if self.model == "cemnet":
+        if self.model in ("cemnet", "cemnet2"):
             m = 2**self.flownet.levels
+            if self.model == "cemnet2":
+                m = max(m, 2 ** (self.segnet.levels + 1))
             if self.width % m or self.height % m:
                 raise ValueError(
-                    f"width and height must be divisible by 2**flownet.levels = {m}, got {self.width}x{self.height}"
+                    f"width and height must be divisible by {m} (flownet/segnet levels), got {self.width}x{self.height}"
                 )
         elif min(self.width, self.height) < 2**self.posenet.levels:
             raise ValueError(f"width and height must be >= 2**posenet.levels = {2**self.posenet.levels}")
@@ -153,6 +174,8 @@ class TrainConfig:
             raise ValueError("brightness must be >= 0 and contrast in [0, 1)")
         if self.frame_cache < 2 or self.num_workers < 0 or self.torch_threads < 0 or self.val_max_pairs < 0:
             raise ValueError("frame_cache must be >= 2; num_workers, torch_threads, val_max_pairs >= 0")
+        if self.seg_area < 0 or not self.gumbel_tau > 0 or self.seg_bootstrap < 0 or self.seg_bootstrap_steps < 0:
+            raise ValueError("seg_area, seg_bootstrap, seg_bootstrap_steps must be >= 0 and gumbel_tau > 0")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
 
@@ -360,7 +383,35 @@ def _dist_info() -> tuple[int, int]:
 
 def build_model(config: TrainConfig) -> nn.Module:
     """The network of ``config.model`` (initialised from the current torch RNG state)."""
+    if config.model == "cemnet2":
+        return CeMNet2(config.flownet, config.segnet)
     return FlowNet(config.flownet) if config.model == "cemnet" else PoseNet(config.posenet)
+
+
+def init_flow_from_checkpoint(model: nn.Module, path: str) -> None:
+    """Load the Net_OF weights of checkpoint ``path`` (``bundled``: the shipped one) into ``model``.
+
+    Raises:
+        ConfigError: missing file, not a flow checkpoint, or a Net_OF of another shape.
+    """
+    from cemslam.frontend.flow_learned import BUNDLED_CHECKPOINT
+
+    p = BUNDLED_CHECKPOINT if path == "bundled" else Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: init_checkpoint not found")
+    state = torch.load(p, map_location="cpu", weights_only=False)
+    kind = state.get("config", {}).get("model") if isinstance(state, dict) else None
+    if kind not in ("cemnet", "cemnet2"):
+        raise ConfigError(f"{p}: not a CeMNet checkpoint (model {kind!r})")
+    weights = state["model"]
+    if kind == "cemnet2":
+        weights = {k[len("flownet."):]: v for k, v in weights.items() if k.startswith("flownet.")}
+    target = model.flownet if isinstance(model, CeMNet2) else model
+    try:
+        target.load_state_dict(weights)
+    except RuntimeError as e:
+        raise ConfigError(f"{p}: Net_OF shapes differ from flownet config ({str(e).splitlines()[0]})") from None
+    log.info("initialised Net_OF from %s (step %s)", p, state.get("step"))
 
 
 def _augment(batch: dict[str, Any], config: TrainConfig, gen: torch.Generator) -> None:
@@ -380,11 +431,15 @@ def _forward_twist(model: nn.Module, config: TrainConfig, batch: dict[str, Tenso
         flows = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"])
         flow = flows[0]
         return fit_twist(batch["inv_depth0"], flow, batch["depth_valid0"], batch["intrinsics"]), flow
+    if config.model == "cemnet2":
+        out = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"], batch["depth_valid0"],
+                    batch["intrinsics"], tau=config.gumbel_tau)
+        return out["twist_static"], out["flow"]
     return model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"]), None
 
 
-def _losses(model: nn.Module, config: TrainConfig, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Loss terms (scalars) and ``"total"`` for a batch."""
+def _losses(model: nn.Module, config: TrainConfig, batch: dict[str, Tensor], step: int = 0) -> dict[str, Tensor]:
+    """Loss terms (scalars) and ``"total"`` for a batch (``step``: the optimisation step, for schedules)."""
     sup = batch["supervised"].bool()
     T_gt = batch["T_cur_ref"]
     if config.model == "cemnet":
@@ -394,6 +449,14 @@ def _losses(model: nn.Module, config: TrainConfig, batch: dict[str, Tensor]) -> 
                             supervised_mask=sup)
         out.pop("twist", None)
         return out
+    if config.model == "cemnet2":
+        res = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"], batch["depth_valid0"],
+                    batch["intrinsics"], tau=config.gumbel_tau)
+        boot = config.seg_bootstrap * max(0.0, 1.0 - step / max(config.seg_bootstrap_steps, 1))
+        return cemnet2_losses(batch["rgb0"], batch["rgb1"], res, batch["depth_valid0"], config.loss,
+                              seg_area=config.seg_area, tau=config.gumbel_tau,
+                              T_gt=T_gt if bool(sup.any()) else None, supervised_mask=sup,
+                              bootstrap=boot, bootstrap_px=config.seg_bootstrap_px)
     twist = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"])
     T_pred = se3_exp(twist)
     zero = twist.new_zeros(())
@@ -596,10 +659,12 @@ def train(
         step = int(ckpt["step"])
         _set_rng_states(ckpt["rng"])
         log.info("resumed from %s at step %d", ckpt_path, step)
+    elif config.init_checkpoint and config.model in ("cemnet", "cemnet2"):
+        init_flow_from_checkpoint(model, config.init_checkpoint)
     # Net_OF's confidence head takes no part in the losses: DDP must tolerate unused parameters.
     net: nn.Module = model
     if distributed:
-        net = DistributedDataParallel(model, find_unused_parameters=config.model == "cemnet")
+        net = DistributedDataParallel(model, find_unused_parameters=config.model in ("cemnet", "cemnet2"))
 
     metrics_path = out / "metrics.csv"
     rows: list[dict[str, Any]] = []
@@ -640,7 +705,7 @@ def train(
             if config.augment:
                 gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step * 101 + rank)
                 _augment(batch, config, gen)
-            terms = _losses(net, config, batch)
+            terms = _losses(net, config, batch, step)
             optimizer.zero_grad(set_to_none=True)
             terms["total"].backward()
             optimizer.step()

@@ -66,8 +66,12 @@ class Trajectory:
 
 def _parse_pose(values: list[float]) -> tuple[float, np.ndarray]:
     t, tx, ty, tz, qx, qy, qz, qw = values
+    q = np.array([qx, qy, qz, qw])
+    big = float(np.max(np.abs(q)))
+    if big > 1e100:
+        q = q / big  # huge components (1e308) would overflow the norm and silently give the identity
     T = np.eye(4)
-    T[:3, :3] = quat_xyzw_to_R(np.array([qx, qy, qz, qw]))
+    T[:3, :3] = quat_xyzw_to_R(q)
     T[:3, 3] = (tx, ty, tz)
     return t, T
 

@@ -74,3 +74,97 @@ class LearnedFlow:
         flow[..., 0] *= w / self.width
         flow[..., 1] *= h / self.height
         return flow.astype(np.float32)
+
+
+BUNDLED_CEMNET2 = Path(__file__).resolve().parent / "models" / "cemnet2.pt"
+"""The CeMNet^2 (Net_OF + Net_SEG) checkpoint shipped inside the package (see README: how it was trained)."""
+
+
+class LearnedFlowSeg:
+    """Dense flow and a static/dynamic segmentation from a trained CeMNet^2 (`cemslam.frontend.segmentation`).
+
+    Like `LearnedFlow`, the networks run at the training resolution stored in the checkpoint; the flow is
+    resized back and rescaled to input pixels, the segmentation resized (nearest) to the input size. The
+    assignment is the deterministic argmax of Net_SEG's logits (no Gumbel noise).
+
+    Args:
+        checkpoint: a ``cemslam train --model cemnet2`` checkpoint (or one exported from it); None means
+            the bundled one.
+        device: torch device.
+
+    Raises:
+        ConfigError: the checkpoint is missing or is not a CeMNet^2 checkpoint.
+    """
+
+    def __init__(self, checkpoint: Path | str | None = None, device: str = "cpu") -> None:
+        from cemslam.frontend.segmentation import CeMNet2, SegNetConfig
+
+        path = Path(checkpoint) if checkpoint else BUNDLED_CEMNET2
+        if not path.is_file():
+            raise ConfigError(f"{path}: CeMNet^2 checkpoint not found")
+        try:
+            state = torch.load(path, map_location=device, weights_only=True)
+        except Exception as e:  # noqa: BLE001 (any unpickling problem means: not a checkpoint)
+            raise ConfigError(f"{path}: cannot read checkpoint ({e.__class__.__name__})") from None
+        cfg = state.get("config", {}) if isinstance(state, dict) else {}
+        if cfg.get("model") != "cemnet2" or "model" not in state:
+            raise ConfigError(f"{path}: not a CeMNet^2 (cemnet2) checkpoint")
+        self.net = CeMNet2(FlowNetConfig(**cfg["flownet"]), SegNetConfig(**cfg["segnet"]))
+        self.net.load_state_dict(state["model"])
+        self.net.eval().to(device)
+        self.width, self.height = int(cfg["width"]), int(cfg["height"])
+        self.device = device
+        self.path = path
+        log.info("loaded CeMNet^2 from %s (%dx%d, step %s)", path, self.width, self.height, state.get("step"))
+
+    def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
+        small = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(small).permute(2, 0, 1)[None].float().div_(255.0).to(self.device)
+
+    @torch.no_grad()
+    def predict(self, rgb0: np.ndarray, rgb1: np.ndarray, depth0_m: np.ndarray, intrinsics: np.ndarray
+                ) -> dict[str, np.ndarray]:
+        """Flow, dynamic mask and both layers' twists for a frame pair.
+
+        Args:
+            rgb0, rgb1: (H, W, 3) uint8 RGB images of one size.
+            depth0_m: (H, W) depth of ``rgb0``, metres (0 = invalid).
+            intrinsics: (4,) ``fx, fy, cx, cy`` of the input size, pixels.
+
+        Returns:
+            ``flow`` (H, W, 2) float32 input pixels; ``dynamic`` (H, W) bool (True: dynamic layer);
+            ``twist_static``, ``twist_dynamic`` (6,) ``[tau, omega]`` at the network resolution
+            (``exp(twist_static)`` is ``T_cur_ref``).
+        """
+        if rgb0.ndim != 3 or rgb0.shape[2] != 3 or rgb0.shape != rgb1.shape or rgb0.dtype != np.uint8:
+            raise ValueError(f"expected two (H, W, 3) uint8 images of one size, got {rgb0.shape}, {rgb1.shape}")
+        h, w = rgb0.shape[:2]
+        if depth0_m.shape != (h, w):
+            raise ValueError(f"depth0_m must be ({h}, {w}), got {depth0_m.shape}")
+        K = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
+        if K.shape != (4,):
+            raise ValueError(f"intrinsics must be (4,) fx, fy, cx, cy, got {K.shape}")
+        sx, sy = self.width / w, self.height / h
+        d = cv2.resize(np.where(np.isfinite(depth0_m), depth0_m, 0).astype(np.float32), (self.width, self.height),
+                       interpolation=cv2.INTER_NEAREST)
+        inv = torch.from_numpy(np.where(d > 0, 1.0 / np.maximum(d, 1e-6), 0.0).astype(np.float32))[None, None]
+        valid = (inv > 0).float()
+        Ks = torch.tensor([[K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5]],
+                          dtype=torch.float32)
+        out = self.net(self._tensor(rgb0), self._tensor(rgb1), inv.to(self.device), inv.to(self.device),
+                       valid.to(self.device), Ks.to(self.device), noise=False)
+        flow = out["flow"][0].permute(1, 2, 0).cpu().numpy()
+        flow = cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)
+        flow[..., 0] *= w / self.width
+        flow[..., 1] *= h / self.height
+        dyn = (out["seg"][0, 1] > 0.5).cpu().numpy().astype(np.uint8)
+        dyn = cv2.resize(dyn, (w, h), interpolation=cv2.INTER_NEAREST) > 0
+        return {"flow": flow.astype(np.float32), "dynamic": dyn,
+                "twist_static": out["twist_static"][0].double().cpu().numpy(),
+                "twist_dynamic": out["twist_dynamic"][0].double().cpu().numpy()}
+
+    def __call__(self, rgb0: np.ndarray, rgb1: np.ndarray, depth0_m: np.ndarray, intrinsics: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """``(flow (H, W, 2) float32 pixels, dynamic (H, W) bool)``; arguments as in `predict`."""
+        p = self.predict(rgb0, rgb1, depth0_m, intrinsics)
+        return p["flow"], p["dynamic"]

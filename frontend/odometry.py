@@ -36,13 +36,19 @@ class OdometryConfig:
     """Working resolution: images wider than this are shrunk by the integer factor ``round(W / max_width)``
     (640x480 -> 320x240; 320x240 stays as it is)."""
     flow_source: str = "classical"
-    """Flow of the first stage: ``classical`` (OpenCV DIS) or ``cemnet`` (the learned Net_OF)."""
+    """Flow of the first stage: ``classical`` (OpenCV DIS), ``cemnet`` (the learned Net_OF) or ``cemnet2``
+    (CeMNet^2: Net_OF + the static/dynamic Net_SEG; pixels of the dynamic layer are left out of the
+    estimate and reported as `Odometry.dynamic_mask`). ``open3d_legacy`` / ``open3d_tensor`` replace this
+    whole front end by Open3D's hybrid RGB-D odometry (the peers of `cemslam bench`, no flow; see
+    `cemslam.frontend.odometry_open3d`)."""
     checkpoint: str = ""
-    """Net_OF checkpoint for ``flow_source = "cemnet"`` (empty: the one bundled with the package)."""
+    """Checkpoint for ``flow_source = "cemnet"`` / ``"cemnet2"`` (empty: the one bundled with the package)."""
     flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
     """Classical flow settings."""
-    pixel_stride: int = 3
-    """Use every n-th pixel (in x and y) of the working image in the WLS."""
+    pixel_stride: int = 4
+    """Use every n-th pixel (in x and y) of the working image in the WLS. Measured on 7-Scenes (per-frame RPE,
+    m; frames 0-299 / 300-599): stride 2 -> 0.00391 / -, 3 -> 0.00392 / 0.00516, 4 -> 0.00389 / 0.00517,
+    5 -> - / 0.00516; the fits cost is proportional to the number of points (stride 4: ~4,000 at 320x240)."""
     min_depth_m: float = 0.1
     """Reference depths below this are ignored, metres."""
     max_depth_m: float = 6.0
@@ -55,7 +61,7 @@ class OdometryConfig:
     """Kernel width, pixels at working resolution."""
     max_iterations: int = 15
     """Gauss-Newton iterations at most."""
-    tol: float = 1e-5
+    tol: float = 1e-4
     """Stop when the update's norm (metres + radians) is below this."""
     depth_check: bool = True
     """Drop points whose warped depth disagrees with the current frame's depth (occlusion, motion)."""
@@ -85,6 +91,10 @@ class OdometryConfig:
     4: 0.036 m/s, 8: 0.038 m/s), so 4 is the compromise."""
     esm_gradient: bool = False
     """Use the mean of the reference and the warped current gradient (ESM) in the photometric Jacobian."""
+    refine_flow_inliers: bool = False
+    """Run the photometric/depth refinement on the flow stage's IRLS inliers only (flow residual below
+    ``3 robust_k_px`` and passing the depth check) instead of on every point: moving objects, which the flow
+    stage flags as outliers, then take no part in the refinement either (see the README's dynamic table)."""
     cov_inflation: float = 3000.0
     """Factor applied to the WLS covariance ``sigma^2 (Q^T W Q)^-1``. Pixel errors are spatially correlated
     and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic:
@@ -93,8 +103,9 @@ class OdometryConfig:
     the pose graph's Huber kernel work as intended (LM then converges in ~10 iterations, not 100)."""
 
     def __post_init__(self) -> None:
-        if self.flow_source not in ("classical", "cemnet"):
-            raise ValueError(f"frontend.flow_source must be classical or cemnet, got {self.flow_source!r}")
+        if self.flow_source not in ("classical", "cemnet", "cemnet2", "open3d_legacy", "open3d_tensor"):
+            raise ValueError("frontend.flow_source must be classical, cemnet, cemnet2, open3d_legacy or open3d_tensor, "
+                             f"got {self.flow_source!r}")
         if self.max_width < 32:
             raise ValueError(f"frontend.max_width must be >= 32, got {self.max_width}")
         if self.pixel_stride < 1:
@@ -130,7 +141,13 @@ class PreparedFrame:
     depth_grad_valid: np.ndarray | None = field(default=None, repr=False)
     """(h, w) float32, 1 where ``depth_m`` and ``depth_grad`` can be interpolated."""
     interp: np.ndarray | None = field(default=None, repr=False)
-    """(h, w, 6) float32 ``[grey, d/du, d/dv, depth, d/du, d/dv]``: what the refinement samples, in one lookup."""
+    """(h, w, 4) float32 ``[grey, d/du, d/dv, depth]``: what the refinement samples (OpenCV's remap is many times
+    faster on 4 channels than on 6)."""
+    interp_depth: np.ndarray | None = field(default=None, repr=False)
+    """(h, w, 4) float32 ``[depth d/du, depth d/dv, depth_grad_valid, 0]``: the refinement's depth-term lookup."""
+    dynamic_mask: np.ndarray | None = field(default=None, repr=False)
+    """(h, w) bool, True on pixels of independently moving objects (set by the pipeline from the
+    ``cemnet2`` front end); None when unknown."""
 
 
 @dataclass
@@ -156,6 +173,10 @@ class Odometry:
     cov_v_omega: np.ndarray
     """(6, 6) covariance of ``delta`` in ``T_true = T_ref_cur @ exp(delta)``, order ``[v, omega]`` (m, rad)."""
     quality: TrackingQuality
+    dynamic_mask: np.ndarray | None = None
+    """(h, w) bool at working resolution, True on the *current* frame's pixels of independently moving
+    objects (``cemnet2``: the dynamic layer of the reference frame carried along the flow); None when the
+    flow source does not segment."""
 
 
 def downsample_depth(depth_m: np.ndarray, factor: int, max_spread_m: float = 0.1) -> np.ndarray:
@@ -183,12 +204,10 @@ def downsample_depth(depth_m: np.ndarray, factor: int, max_spread_m: float = 0.1
     return np.where(bad, 0.0, mean).astype(np.float32)
 
 
-def _gradient(img: np.ndarray) -> np.ndarray:
-    """(h, w) float32 -> (h, w, 2) central-difference (Sobel) gradient ``(d/du, d/dv)`` per pixel."""
-    return np.stack(
-        [cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8), cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)],
-        axis=-1,
-    )
+def _sobel(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(h, w) float32 -> ``(d/du, d/dv)``, each (h, w) float32: the smoothed central-difference (Sobel) gradient."""
+    return cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8), cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+
 
 
 def _huber(r: np.ndarray, k: float) -> np.ndarray:
@@ -199,7 +218,9 @@ def _huber(r: np.ndarray, k: float) -> np.ndarray:
 def _robust_scale(r: np.ndarray) -> float:
     """MAD-based standard deviation of residuals ``r`` (from at most ~4000 evenly spaced samples)."""
     r = r[:: max(1, r.size // 4000)]
-    return 1.4826 * float(np.median(np.abs(r - np.median(r)))) + 1e-9
+    k = r.size // 2  # the (upper) median by one partial sort: several times faster than np.median
+    med = np.partition(r, k)[k]
+    return 1.4826 * float(np.partition(np.abs(r - med), k)[k]) + 1e-9
 
 
 def _robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
@@ -208,6 +229,41 @@ def _robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
     if kind == "cauchy":
         return 1.0 / (1.0 + (err / k) ** 2)
     return np.ones_like(err)
+
+
+def _solve_equilibrated(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Solve ``H x = g`` ((6, 6), (6,)) with Jacobi equilibration (the columns of ``Q`` differ in scale)."""
+    d = 1.0 / np.sqrt(np.maximum(np.diag(H), 1e-300))
+    return d * np.linalg.solve(H * d[:, None] * d[None, :], d * g)
+
+
+def warp_mask_forward(mask: np.ndarray, flow: np.ndarray, close_px: int = 5) -> np.ndarray:
+    """Carry a mask of the reference frame to the current frame along the flow (forward splat).
+
+    Every masked pixel ``p`` marks the current-frame pixel nearest to ``p + flow(p)``; a morphological
+    closing (``close_px`` square) fills the holes that the splat leaves where the region stretches.
+
+    Args:
+        mask: (h, w) bool on the reference frame.
+        flow: (h, w, 2) pixels, reference to current.
+        close_px: closing kernel size, pixels (0: none).
+
+    Returns:
+        (h, w) bool on the current frame.
+    """
+    h, w = mask.shape
+    if flow.shape != (h, w, 2):
+        raise ValueError(f"flow must be ({h}, {w}, 2), got {flow.shape}")
+    vs, us = np.nonzero(mask)
+    out = np.zeros((h, w), np.uint8)
+    if us.size:
+        u1 = np.rint(us + flow[vs, us, 0]).astype(np.int64)
+        v1 = np.rint(vs + flow[vs, us, 1]).astype(np.int64)
+        ok = (u1 >= 0) & (u1 < w) & (v1 >= 0) & (v1 < h)
+        out[v1[ok], u1[ok]] = 1
+    if close_px > 1:
+        out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, np.ones((close_px, close_px), np.uint8))
+    return out > 0
 
 
 _FAIL_COV = np.diag([1.0, 1.0, 1.0, 0.3, 0.3, 0.3]) ** 2
@@ -219,6 +275,20 @@ FlowFn = Callable[[PreparedFrame, PreparedFrame], np.ndarray]
 
 def make_flow(config: OdometryConfig) -> FlowFn:
     """A new flow source of ``config.flow_source`` (one per thread: they hold per-instance buffers)."""
+    if config.flow_source == "cemnet2":
+        from cemslam.frontend.flow_learned import LearnedFlowSeg
+
+        seg_net = LearnedFlowSeg(config.checkpoint or None)
+
+        def learned_seg(ref: PreparedFrame, cur: PreparedFrame) -> tuple[np.ndarray, np.ndarray]:
+            if ref.rgb is None or cur.rgb is None:
+                raise ValueError("learned flow needs PreparedFrame.rgb (made by RgbdOdometry.prepare)")
+            flow, dyn = seg_net(ref.rgb, cur.rgb, ref.depth_m, ref.intrinsics)
+            if ref.dynamic_mask is not None and ref.dynamic_mask.shape == dyn.shape:
+                dyn = dyn | ref.dynamic_mask  # e.g. a keyframe whose moving pixels have no depth left
+            return flow, dyn
+
+        return learned_seg  # type: ignore[return-value]  (flow plus the reference frame's dynamic mask)
     if config.flow_source == "cemnet":
         from cemslam.frontend.flow_learned import LearnedFlow
 
@@ -283,14 +353,18 @@ class RgbdOdometry:
                              f"{depth_m.shape}")
         depth = depth_m.astype(np.float32, copy=False)
         gray_f32 = gray.astype(np.float32)
-        grad = _gradient(gray_f32)
-        depth_grad = _gradient(depth)
+        gu, gv = _sobel(gray_f32)
+        du, dv = _sobel(depth)
         # Depth gradients are only trusted where the whole 3x3 neighbourhood is valid and smooth.
         valid = cv2.erode((depth > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-        valid &= np.abs(depth_grad).max(-1) < 0.05 * np.maximum(depth, 0.1)
-        interp = np.ascontiguousarray(np.dstack([gray_f32, grad, depth, depth_grad]), dtype=np.float32)
+        valid &= np.maximum(np.abs(du), np.abs(dv)) < 0.05 * np.maximum(depth, 0.1)
+        valid_f = valid.astype(np.float32)
+        # cv2.merge interleaves channels several times faster than np.dstack.
+        interp = cv2.merge([gray_f32, gu, gv, depth])
+        interp_depth = cv2.merge([du, dv, valid_f, np.zeros_like(valid_f)])
+        grad, depth_grad = interp[..., 1:3], interp_depth[..., 0:2]
         return PreparedFrame(gray, depth, np.asarray(intrinsics, dtype=np.float64), index, timestamp_s, rgb, gray_f32,
-                             grad, depth_grad, valid.astype(np.float32), interp)
+                             grad, depth_grad, valid_f, interp, interp_depth)
 
     def track(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray | None = None) -> Odometry:
         """Estimate the camera motion from ``ref`` to ``cur``.
@@ -305,16 +379,30 @@ class RgbdOdometry:
         """
         if ref.gray.shape != cur.gray.shape:
             raise ValueError(f"frames differ in size: {ref.gray.shape} vs {cur.gray.shape}")
-        flow = self.flow(ref, cur)
-        return self.track_with_flow(ref, cur, flow, T_ref_cur_init)
+        out = self.flow(ref, cur)
+        flow, dynamic = out if isinstance(out, tuple) else (out, None)
+        return self.track_with_flow(ref, cur, flow, T_ref_cur_init, dynamic_mask=dynamic)
 
     def track_with_flow(self, ref: PreparedFrame, cur: PreparedFrame, flow: np.ndarray,
-                        T_ref_cur_init: np.ndarray | None = None) -> Odometry:
+                        T_ref_cur_init: np.ndarray | None = None, dynamic_mask: np.ndarray | None = None) -> Odometry:
         """`track` with a given flow (any flow source).
 
         Args:
             flow: (h, w, 2) float32 pixels at working resolution, from ``ref`` to ``cur``.
+            dynamic_mask: optional (h, w) bool, True on ``ref`` pixels of moving objects: they take no part in
+                the estimate (flow stage and refinement); the result's ``dynamic_mask`` is this mask carried
+                to ``cur`` along the flow (`warp_mask_forward`).
         """
+        h, w = ref.gray.shape
+        if dynamic_mask is not None and dynamic_mask.shape != (h, w):
+            raise ValueError(f"dynamic_mask must be ({h}, {w}), got {dynamic_mask.shape}")
+        odo = self._track_with_flow(ref, cur, flow, T_ref_cur_init, dynamic_mask)
+        if dynamic_mask is not None:
+            odo.dynamic_mask = warp_mask_forward(dynamic_mask.astype(bool), flow)
+        return odo
+
+    def _track_with_flow(self, ref: PreparedFrame, cur: PreparedFrame, flow: np.ndarray,
+                         T_ref_cur_init: np.ndarray | None, dynamic_mask: np.ndarray | None) -> Odometry:
         cfg = self.config
         h, w = ref.gray.shape
         if flow.shape != (h, w, 2):
@@ -325,6 +413,9 @@ class RgbdOdometry:
         fx, fy, cx, cy = ref.intrinsics
         b = cfg.border_px
         us, vs, Z = self._sample_points(ref)
+        if dynamic_mask is not None:
+            static = ~dynamic_mask[vs, us].astype(bool)
+            us, vs, Z = us[static], vs[static], Z[static]
         fl = flow[vs, us].astype(np.float64)
         u_obs, v_obs = us + fl[:, 0], vs + fl[:, 1]
         keep = (u_obs >= b) & (u_obs <= w - 1 - b) & (v_obs >= b) & (v_obs <= h - 1 - b)
@@ -336,35 +427,34 @@ class RgbdOdometry:
         P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
         obs = np.stack([u_obs, v_obs], axis=1)
         Zcur = cur.depth_m[np.rint(v_obs).astype(np.int64), np.rint(u_obs).astype(np.int64)].astype(np.float64)
-        Kt = torch.from_numpy(ref.intrinsics[None].copy())
         T = se3_inv(T_init)  # T_cur_ref: the scene motion in the camera frame
         converged = False
         it = 0
-        H = torch.eye(6, dtype=torch.float64)[None]
+        H = np.eye(6)
         w_all = np.zeros(n)
         r = np.zeros((n, 2))
+        Pt = np.ascontiguousarray(P.T)  # (3, N): small matrix products are much faster this way round
+        obs_u, obs_v = u_obs - cx, v_obs - cy
         for it in range(1, cfg.max_iterations + 1):  # noqa: B007 (used after the loop)
-            P1 = P @ T[:3, :3].T + T[:3, 3]
-            z1 = P1[:, 2]
+            P1 = T[:3, :3] @ Pt + T[:3, 3:4]
+            z1 = P1[2]
             front = z1 > 1e-3
-            z1s = np.where(front, z1, 1.0)
-            x1 = fx * P1[:, 0] / z1s
-            y1 = fy * P1[:, 1] / z1s
-            r = obs - np.stack([x1 + cx, y1 + cy], axis=1)
-            err = np.linalg.norm(r, axis=1)
+            rho = 1.0 / np.where(front, z1, 1.0)
+            x1, y1 = fx * P1[0] * rho, fy * P1[1] * rho
+            ru, rv = obs_u - x1, obs_v - y1
+            err = np.sqrt(ru * ru + rv * rv)
             w_all = _robust_weights(err, cfg.robust, cfg.robust_k_px) * front
             if cfg.depth_check:
                 bad = (Zcur > 0) & (np.abs(Zcur - z1) > cfg.depth_check_abs_m + cfg.depth_check_rel * z1)
                 w_all = np.where(bad, 0.0, w_all)
-            Q = mf.motion_field_matrix(
-                torch.from_numpy(x1[None]), torch.from_numpy(y1[None]), torch.from_numpy((1.0 / z1s)[None]), Kt
-            )
-            H, g = mf.normal_equations(Q, torch.from_numpy(r[None]), torch.from_numpy(w_all[None]))
+            Qt = mf.motion_field_rows_np(x1, y1, rho, fx, fy)
+            Qw = Qt * w_all
+            H = Qw[0] @ Qt[0].T + Qw[1] @ Qt[1].T
             if float(w_all.sum()) < 6:
                 break
-            delta = mf.solve_normal_equations(H, g)[0].numpy()
+            delta = _solve_equilibrated(H, Qw[0] @ ru + Qw[1] @ rv)
             T = se3_exp(delta) @ T
-            if float(np.linalg.norm(delta)) < cfg.tol:
+            if float(np.sqrt(delta @ delta)) < cfg.tol:
                 converged = True
                 break
         # Statistics at the final estimate (one more residual evaluation).
@@ -373,7 +463,7 @@ class RgbdOdometry:
         r = obs - np.stack([fx * P1[:, 0] / z1 + cx, fy * P1[:, 1] / z1 + cy], axis=1)
         err = np.linalg.norm(r, axis=1)
         wsum = float(w_all.sum())
-        Hn = H[0].numpy()
+        Hn = H
         d = 1.0 / np.sqrt(np.maximum(np.diag(Hn), 1e-300))
         cond = float(np.linalg.cond(Hn * d[:, None] * d[None, :])) if wsum >= 6 else float("inf")
         inlier_ratio = float(np.mean((err < 3 * cfg.robust_k_px) & (w_all > 0)))
@@ -393,6 +483,10 @@ class RgbdOdometry:
             return Odometry(se3_inv(T), _FAIL_COV.copy(), q)
         q.ok = True
         if cfg.photometric_iterations > 0:
+            if cfg.refine_flow_inliers:
+                sel = (err < 3 * cfg.robust_k_px) & (w_all > 0)
+                if int(sel.sum()) >= cfg.min_points:
+                    P, us, vs = P[sel], us[sel], vs[sel]
             refined = self._refine_photometric(ref, cur, P, us, vs, T)
             if refined is not None:
                 T, H_ref, n_it, _ = refined
@@ -400,7 +494,8 @@ class RgbdOdometry:
                 return Odometry(se3_inv(T), self._covariance_from_information(H_ref), q)
             log.debug("photometric refinement skipped (too few points inside the image)")
         cov = mf.twist_covariance(
-            H, torch.tensor([float(np.sum(w_all * err**2))]), torch.tensor([wsum], dtype=torch.float64)
+            torch.from_numpy(H[None]), torch.tensor([float(np.sum(w_all * err**2))]),
+            torch.tensor([wsum], dtype=torch.float64),
         )[0].numpy()
         cov = 0.5 * (cov + cov.T) * cfg.cov_inflation
         # The covariance is of the left perturbation of T_cur_ref; for T_ref_cur = inv(T_cur_ref) that is
@@ -469,59 +564,63 @@ class RgbdOdometry:
         h, w = ref.gray.shape
         if ref.gray_f32 is None or cur.interp is None:
             raise ValueError("frames must come from RgbdOdometry.prepare / prepare_working")
-        use_depth = cfg.depth_term and cur.depth_grad is not None and cur.depth_grad_valid is not None
+        use_depth = cfg.depth_term and cur.interp_depth is not None
         I0 = ref.gray_f32[vs, us].astype(np.float64)
         g0 = ref.grad[vs, us].astype(np.float64) if cfg.esm_gradient and ref.grad is not None else None
-        Kt = torch.from_numpy(ref.intrinsics[None].copy())
         b = float(cfg.border_px)
         n_iter = cfg.photometric_iterations if iterations is None else iterations
+        Pt = np.ascontiguousarray(P.T)  # (3, N): small matrix products are much faster this way round
+        n = Pt.shape[1]
+        uv = np.empty((1, n, 2), np.float32)  # OpenCV map: one row of (u, v), the fastest remap layout
         H = np.eye(6)
         it = 0
         inside_ratio = 0.0
         for it in range(1, n_iter + 1):  # noqa: B007 (reported after the loop)
-            P1 = P @ T[:3, :3].T + T[:3, 3]
-            z1 = P1[:, 2]
+            P1 = T[:3, :3] @ Pt + T[:3, 3:4]
+            z1 = P1[2]
             front = z1 > 1e-3
             z1s = np.where(front, z1, 1.0)
-            x1, y1 = fx * P1[:, 0] / z1s, fy * P1[:, 1] / z1s
-            mu = (x1 + cx).astype(np.float32).reshape(-1, 1)
-            mv = (y1 + cy).astype(np.float32).reshape(-1, 1)
-            inside = front & (mu[:, 0] >= b) & (mu[:, 0] <= w - 1 - b) & (mv[:, 0] >= b) & (mv[:, 0] <= h - 1 - b)
-            # One bilinear lookup for grey, its gradient, depth and its gradient (6 channels).
-            samples = cv2.remap(cur.interp, mu, mv, cv2.INTER_LINEAR)[:, 0].astype(np.float64)
-            I1, g = samples[:, 0], samples[:, 1:3]
-            if g0 is not None:
-                g = 0.5 * (g + g0)
-            r = I1 - I0
-            if int(inside.sum()) < cfg.min_points:
+            rho = 1.0 / z1s
+            x1, y1 = fx * P1[0] * rho, fy * P1[1] * rho
+            uv[0, :, 0] = x1 + cx
+            uv[0, :, 1] = y1 + cy
+            mu, mv = uv[0, :, 0], uv[0, :, 1]
+            inside = front & (mu >= b) & (mu <= w - 1 - b) & (mv >= b) & (mv <= h - 1 - b)
+            n_inside = int(np.count_nonzero(inside))
+            if n_inside < cfg.min_points:
                 return None
-            inside_ratio = float(inside.mean())
+            inside_ratio = n_inside / n
+            # One bilinear lookup for grey, its gradient and depth.
+            samples = cv2.remap(cur.interp, uv, None, cv2.INTER_LINEAR)[0].T  # (4, N) float32
+            gx, gy = samples[1], samples[2]
+            if g0 is not None:
+                gx, gy = 0.5 * (gx + g0[:, 0]), 0.5 * (gy + g0[:, 1])
+            r = samples[0] - I0
             sigma = _robust_scale(r[inside])
             wts = _huber(r / sigma, cfg.photometric_huber_k) * inside / sigma**2
-            Q = mf.motion_field_matrix(
-                torch.from_numpy(x1[None]), torch.from_numpy(y1[None]), torch.from_numpy((1.0 / z1s)[None]), Kt
-            )[0].numpy()
-            J = np.einsum("nk,nkj->nj", g, Q)  # (N, 6): d I_cur(warp) / d delta
-            Jw = J * wts[:, None]
-            H = Jw.T @ J
-            rhs = -(Jw.T @ r)
+            Qt = mf.motion_field_rows_np(x1, y1, rho, fx, fy)
+            Jt = Qt[0] * gx + Qt[1] * gy  # (6, N): d I_cur(warp) / d delta
+            Jw = Jt * wts
+            H = Jw @ Jt.T
+            rhs = -(Jw @ r)
             if use_depth:
-                D1, dg = samples[:, 3], samples[:, 4:6]
-                ok = inside & (cv2.remap(cur.depth_grad_valid, mu, mv, cv2.INTER_NEAREST)[:, 0] > 0)
-                if int(ok.sum()) >= cfg.min_points:
-                    rd = D1 - z1
+                dsamp = cv2.remap(cur.interp_depth, uv, None, cv2.INTER_LINEAR)[0].T  # (4, N) float32
+                # Valid only where every bilinear neighbour is (the validity map is eroded, so depth is clean).
+                ok = inside & (dsamp[2] > 0.999)
+                if int(np.count_nonzero(ok)) >= cfg.min_points:
+                    rd = samples[3] - z1
                     sd = _robust_scale(rd[ok])
                     wd = cfg.depth_weight * _huber(rd / sd, cfg.photometric_huber_k) * ok / sd**2
-                    # d Z_warped / d delta for P1 -> P1 + v + omega x P1.
-                    dz = np.zeros((z1.size, 6))
-                    dz[:, 2], dz[:, 3], dz[:, 4] = 1.0, P1[:, 1], -P1[:, 0]
-                    Jd = np.einsum("nk,nkj->nj", dg, Q) - dz
-                    Jdw = Jd * wd[:, None]
-                    H += Jdw.T @ Jd
-                    rhs -= Jdw.T @ rd
-            d = 1.0 / np.sqrt(np.maximum(np.diag(H), 1e-300))
-            delta = d * np.linalg.solve(H * d[:, None] * d[None, :], d * rhs)
+                    Jd = Qt[0] * dsamp[0] + Qt[1] * dsamp[1]
+                    # minus d Z_warped / d delta for P1 -> P1 + v + omega x P1.
+                    Jd[2] -= 1.0
+                    Jd[3] -= P1[1]
+                    Jd[4] += P1[0]
+                    Jdw = Jd * wd
+                    H += Jdw @ Jd.T
+                    rhs -= Jdw @ rd
+            delta = _solve_equilibrated(H, rhs)
             T = se3_exp(delta) @ T
-            if float(np.linalg.norm(delta)) < cfg.tol:
+            if float(np.sqrt(delta @ delta)) < cfg.tol:
                 break
         return T, H, it, inside_ratio

@@ -100,14 +100,21 @@ def test_bad_calibration_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert main(["run", str(seq), "--out", str(tmp_path / "o"), "-q", "--intrinsics", "292.5 292.5 160 120"]) == 0
 
 
-def test_unreadable_image_mid_run_leaves_no_outputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_unreadable_image_mid_run_is_skipped(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     seq = _small_copy(tmp_path / "seq", 6)
     bad = sorted((seq / "rgb").iterdir())[4]
     bad.write_bytes(b"not an image")
     out = tmp_path / "o"
-    err = _run_err(["run", str(seq), "--out", str(out), "-q"], capsys)
-    assert bad.name in err
-    assert not out.exists() or not any(out.iterdir())
+    assert main(["run", str(seq), "--out", str(out), "-q", "--set", "output.plot=false"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_frames"] == 5 and len(read_tum(out / "trajectory_raw.tum")) == 5
+    (skipped,) = report["skipped_frames"]
+    assert skipped["frame"] == 4 and bad.name in skipped["reason"]
+    assert "skipped frames: 1" in (out / "report.md").read_text()
+    # With skipping off the bad frame stops the run: one line naming the file, exit 1.
+    err = _run_err(["run", str(seq), "--out", str(tmp_path / "o2"), "-q", "--set", "dataset.skip_bad_frames=false"],
+                   capsys)
+    assert bad.name in err and "partial trajectory" in err
 
 
 def test_no_timestamp_matches(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -190,8 +190,49 @@ def test_moving_objects_and_noise(tmp_path: Path) -> None:
         {"depth_noise_m": -0.1},
         {"max_depth_m": 20.0},
         {"fx": -5.0},
+        {"blackout": (5, 5)},
+        {"blackout": (-1, 3)},
+        {"whip_pan": (2,)},
+        {"whip_pan": (1.5, 4)},
+        {"whip_pan_deg": 0.0},
     ],
 )
 def test_bad_config(kwargs: dict[str, object]) -> None:
     with pytest.raises(ValueError):
         SynthConfig(**kwargs)  # type: ignore[arg-type]
+
+
+def test_blackout_and_whip_pan_only_touch_their_frames(tmp_path: Path, seq: Path) -> None:
+    """Frames 2-3 black with zero depth, a pan on frames 3-4; every other frame and pose equals the clean run."""
+    cfg = SynthConfig(**TINY, blackout=(2, 4), whip_pan=(3, 5), whip_pan_deg=60.0)
+    out = generate_sequence(tmp_path / "bw", cfg)
+    rgb, depth = _list(out / "rgb.txt"), _list(out / "depth.txt")
+    _, clean_poses = _poses(seq / "groundtruth.txt")
+    _, poses = _poses(out / "groundtruth.txt")
+    for i in range(TINY["n_frames"]):
+        img = cv2.imread(str(out / rgb[i][1]), cv2.IMREAD_UNCHANGED)
+        d = cv2.imread(str(out / depth[i][1]), cv2.IMREAD_UNCHANGED)
+        if i in (2, 3):
+            assert img.max() == 0 and d.max() == 0
+        else:
+            assert img.std() > 5 and (d > 0).mean() > 0.95
+        rel = se3_inv(clean_poses[i]) @ poses[i]
+        if i in (3, 4):  # turned about the camera's own y axis (pan), not moved
+            angle = np.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1)))
+            assert 30 < angle <= 60 and np.allclose(rel[:3, 3], 0, atol=1e-7)
+            assert abs(rel[1, 1] - 1) < 1e-7
+        else:
+            np.testing.assert_allclose(rel, np.eye(4), atol=1e-7)
+    assert "blackout" in (out / "README.txt").read_text()
+
+
+def test_cli_synth_blackout_and_bad_value(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cemslam.cli import main
+
+    assert main(["synth", str(tmp_path / "s"), "--frames", "3", "--width", "64", "--height", "48",
+                 "--blackout", "1", "2", "--whip-pan", "1", "3"]) == 0
+    d = cv2.imread(str(tmp_path / "s" / _list(tmp_path / "s" / "depth.txt")[1][1]), cv2.IMREAD_UNCHANGED)
+    assert d.max() == 0
+    assert main(["synth", str(tmp_path / "t"), "--frames", "3", "--blackout", "2", "1"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cemslam: error: blackout must be") and "\n" not in err

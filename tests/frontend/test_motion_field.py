@@ -148,3 +148,22 @@ def test_shape_errors_are_value_errors() -> None:
         mf.motion_field(torch.ones(1, 1, 4, 4), torch.zeros(1, 5), K)
     with pytest.raises(ValueError, match="flow"):
         mf.fit_twist(torch.ones(1, 1, 4, 4), torch.zeros(1, 2, 4, 3), torch.ones(1, 1, 4, 4), K)
+
+
+def test_numpy_rows_equal_torch_Q() -> None:
+    rng = np.random.default_rng(3)
+    n = 50
+    x, y = rng.uniform(-160, 160, n), rng.uniform(-120, 120, n)
+    rho = rng.uniform(0.2, 2.0, n)
+    gx, gy = rng.normal(size=n), rng.normal(size=n)
+    fx, fy = 290.0, 310.0
+    Q = mf.motion_field_matrix(torch.from_numpy(x[None]), torch.from_numpy(y[None]), torch.from_numpy(rho[None]),
+                               torch.tensor([[fx, fy, 160.0, 120.0]], dtype=torch.float64))[0].numpy()
+    Qt = mf.motion_field_rows_np(x, y, rho, fx, fy)
+    assert Qt.shape == (2, 6, n)
+    np.testing.assert_allclose(Qt.transpose(2, 0, 1), Q, rtol=1e-12, atol=1e-12)
+    # The chain rule of a per-pixel residual with gradient (gx, gy).
+    expected = np.einsum("nk,nkj->nj", np.stack([gx, gy], axis=1), Q)
+    np.testing.assert_allclose((Qt[0] * gx + Qt[1] * gy).T, expected, rtol=1e-12, atol=1e-9)
+    with pytest.raises(ValueError):
+        mf.motion_field_rows_np(x[:3], y, rho, fx, fy)

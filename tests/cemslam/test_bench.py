@@ -1,0 +1,65 @@
+"""Smoke test of ``cemslam bench`` (a few frames, two front ends incl. an Open3D peer) and its scaling run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from cemslam.cli import main
+
+SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
+
+
+def test_bench_smoke(tmp_path: Path) -> None:
+    out = tmp_path / "bench"
+    rc = main(["bench", str(SAMPLE), "--out", str(out), "--frontends", "classical,open3d_tensor", "--max-frames", "6",
+               "-q"])
+    assert rc == 0
+    res = json.loads((out / "bench.json").read_text())
+    assert res["machine"]["cores"] >= 1 and res["machine"]["cpu"]
+    assert {"python", "torch", "open3d", "gtsam"} <= set(res["machine"]["versions"])
+    (seq,) = res["sequences"]
+    rows = {r["frontend"]: r for r in seq["rows"]}
+    assert set(rows) == {"classical", "open3d_tensor"}
+    for r in rows.values():
+        assert r["n_frames"] == 6
+        assert r["fps"] > 0 and r["peak_rss_mb"] > 50
+        assert set(r["frame_ms"]) >= {"p50", "p90", "p99"}
+        assert r["frame_ms"]["p50"] <= r["frame_ms"]["p90"] <= r["frame_ms"]["p99"]
+        for kind in ("raw", "optimized"):
+            m = r["metrics"][kind]
+            assert {"rpe_frame_trans_m", "rpe_frame_rot_deg", "rpe_second_trans_m", "ate_m"} <= set(m)
+            assert 0 <= m["rpe_frame_trans_m"] < 0.05  # synthetic, exact ground truth
+    assert rows["open3d_tensor"]["ratios"]["fps_vs_open3d_tensor"] == 1.0
+    assert rows["classical"]["ratios"]["rpe_frame_trans_vs_open3d_legacy_raw"] is None  # peer not in this run
+    assert "open3d_tensor" in rows["open3d_tensor"]["name"]
+    for name in seq["plots"].values():
+        assert (out / name).stat().st_size > 0
+    md = (out / "bench.md").read_text()
+    assert "| classical | raw |" in md and "Machine:" in md
+
+
+def test_scaling_summary_and_plot(tmp_path: Path, monkeypatch) -> None:
+    """The scaling run's bookkeeping (children replaced by a fake with known numbers)."""
+    from cemslam import bench
+
+    def fake_child(seq: Path, out: Path, overrides: list[str], timeout_s: float | None = None) -> dict:
+        n = int(next(o for o in overrides if o.startswith("dataset.max_frames=")).split("=")[1])
+        return {"n_frames": n, "run_s": 0.01 * n, "timing": {"fps": 100.0, "frame_ms": {"p50": 10.0}},
+                "peak_rss_mb": 500.0 + 0.001 * n, "rss_after_imports_mb": 400.0, "keyframes": n // 10,
+                "loop_closures": 0}
+
+    monkeypatch.setattr(bench, "_run_child", fake_child)
+    sc = bench.run_scaling(SAMPLE, tmp_path, [1000, 100, 10000], "classical", [])
+    assert [r["n_frames"] for r in sc["rows"]] == [100, 1000, 10000]
+    assert abs(sc["peak_rss_change"] - 9.0 / 501.0) < 1e-9
+    assert abs(sc["time_per_frame_ratio"] - 1.0) < 1e-9
+    assert (tmp_path / "scaling.png").stat().st_size > 0
+    md = bench.markdown_table({"command": "x", "machine": bench.machine_info(), "load_start": [0.0], "load_end": [0.0],
+                               "sequences": [], "scaling": sc})
+    assert "| 10000 |" in md and "Scaling" in md
+
+
+def test_bench_rejects_unknown_frontend(tmp_path: Path, capsys) -> None:
+    assert main(["bench", str(SAMPLE), "--out", str(tmp_path / "b"), "--frontends", "classical,orbslam"]) == 1
+    assert "orbslam" in capsys.readouterr().err
