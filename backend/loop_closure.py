@@ -526,6 +526,7 @@ class LoopClosureDetector:
         self.config = config or LoopClosureConfig()
         self._keyframes: dict[int, KeyframeRecord] = {}
         self._with_images: list[int] = []  # indices of the records that still hold images, oldest first
+        self._nn: dict[int, tuple[float, int]] = {}  # index -> (place cost, index) of its nearest stored keyframe
 
     @property
     def keyframes(self) -> dict[int, KeyframeRecord]:
@@ -562,6 +563,8 @@ class LoopClosureDetector:
             rec.T_world_kf = _check_pose("T_world_kf", T_world_kf).copy()
         self._keyframes[rec.index] = rec
         self._with_images.append(rec.index)
+        if self.config.max_keyframes > 0:
+            self._track_place(rec)
         keep = self.config.keep_images
         while keep > 0 and len(self._with_images) > keep:
             old = self._keyframes.get(self._with_images.pop(0))
@@ -572,23 +575,51 @@ class LoopClosureDetector:
         logger.debug("keyframe %d stored with %d ORB features", rec.index, len(rec.keypoints_uv))
         return rec
 
+    def _place_cost(self, rec: KeyframeRecord, others: list[KeyframeRecord]) -> np.ndarray:
+        """Pose distance (metres + viewing-direction angle / 45 deg) of ``rec`` to each of ``others``."""
+        if rec.T_world_kf is None or not others:
+            return np.full(len(others), np.inf)
+        pos = np.stack([o.T_world_kf[:3, 3] if o.T_world_kf is not None else np.full(3, np.inf) for o in others])
+        fwd = np.stack([o.T_world_kf[:3, 2] if o.T_world_kf is not None else np.zeros(3) for o in others])
+        dist = np.linalg.norm(pos - rec.T_world_kf[:3, 3], axis=1)
+        ang = np.degrees(np.arccos(np.clip(fwd @ rec.T_world_kf[:3, 2], -1.0, 1.0)))
+        return np.where(np.isfinite(dist), dist + ang / 45.0, np.inf)
+
+    def _track_place(self, rec: KeyframeRecord) -> None:
+        """Update the nearest-neighbour place costs with the new record (O(stored) per keyframe)."""
+        others = [r for r in self._keyframes.values() if r.index != rec.index]
+        cost = self._place_cost(rec, others)
+        best = (np.inf, -1)
+        for o, c in zip(others, cost, strict=True):
+            if c < self._nn.get(o.index, (np.inf, -1))[0]:
+                self._nn[o.index] = (float(c), rec.index)
+            if c < best[0]:
+                best = (float(c), o.index)
+        self._nn[rec.index] = best
+
     def _forget_most_redundant(self, protect: int) -> None:
-        """Drop the stored keyframe (other than ``protect``) nearest in pose to another stored keyframe."""
-        recs = [r for r in self._keyframes.values() if r.T_world_kf is not None and r.index != protect]
-        if len(recs) < 2:
+        """Drop the stored keyframe (other than ``protect``) nearest in pose to another stored keyframe.
+
+        Of the nearest pair the newer one goes (the older view keeps the larger loops); records whose
+        nearest neighbour was dropped get theirs recomputed.
+        """
+        pairs = [(c, idx, nb) for idx, (c, nb) in self._nn.items() if idx != protect and idx in self._keyframes]
+        if not pairs or not np.isfinite(min(pairs)[0]):
             victim = min(k for k in self._keyframes if k != protect)
         else:
-            pos = np.stack([r.T_world_kf[:3, 3] for r in recs])
-            fwd = np.stack([r.T_world_kf[:3, 2] for r in recs])
-            dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-            ang = np.degrees(np.arccos(np.clip(fwd @ fwd.T, -1.0, 1.0)))
-            cost = dist + ang / 45.0
-            np.fill_diagonal(cost, np.inf)
-            a, b = np.unravel_index(int(np.argmin(cost)), cost.shape)
-            victim = max(recs[a].index, recs[b].index)  # of the redundant pair, keep the older view
+            c, a, b = min(pairs)
+            victim = a if b == protect or b not in self._keyframes else max(a, b)
         del self._keyframes[victim]
+        self._nn.pop(victim, None)
         if victim in self._with_images:
             self._with_images.remove(victim)
+        stale = [idx for idx, (_, nb) in self._nn.items() if nb == victim]
+        for idx in stale:
+            rec = self._keyframes[idx]
+            others = [r for r in self._keyframes.values() if r.index != idx]
+            cost = self._place_cost(rec, others)
+            k = int(np.argmin(cost)) if len(cost) else -1
+            self._nn[idx] = (float(cost[k]), others[k].index) if k >= 0 else (np.inf, -1)
         logger.debug("keyframe %d forgotten by the loop detector (max_keyframes=%d)", victim, self.config.max_keyframes)
 
     def candidates(self, current: KeyframeRecord, T_world_kf_estimates: dict[int, np.ndarray]) -> list[tuple[int, float]]:

@@ -1,15 +1,17 @@
 """Issue-8 table: the RGB-only mode (predicted depth) against RGB-D (sensor depth) on held-out frames.
 
     python benchmarks/rgb_only_table.py ../shared/data/7scenes_seq_a --start 450 --frames 150 \
-        --out out/rgb_only_table
+        --variant "depth term off=frontend.depth_term=false" \
+        --variant "no refinement=frontend.photometric_iterations=0" --out out/rgb_only_table
 
 Measures, on frames ``[start, start + frames)``:
 
 * the depth network's error against the sensor depth at full resolution (pooled over all valid sensor
   pixels): AbsRel, RMSE (m), delta < 1.25; also after a per-frame median scaling (the shape alone);
 * its speed on one thread: the network alone at its resolution, and the whole predictor (resize in and out);
-* per-frame RPE (raw front-end chain) and ATE (optimized) of the pipeline with sensor depth and with
-  ``dataset.rgb_only`` (predicted depth everywhere), for the classical and the CeMNet front end.
+* per-frame RPE (raw front-end chain) and ATE (raw and optimized) of the pipeline with sensor depth and with
+  ``dataset.rgb_only`` (predicted depth everywhere), for the classical and the CeMNet front end, with the
+  default configuration and with each ``--variant`` (config overrides, e.g. the depth term off).
 
 Prints a Markdown table and the JSON; writes ``table.md`` and ``results.json`` to ``--out``.
 """
@@ -94,7 +96,7 @@ def main() -> None:
     ap.add_argument("--frontend", action="append", choices=["classical", "cemnet"], default=None,
                     help="front ends to run (default: both)")
     ap.add_argument("--variant", action="append", default=[], metavar="LABEL=KEY=VALUE[;KEY=VALUE]",
-                    help="an extra RGB-only row per front end with these config overrides (repeatable)")
+                    help="extra RGB-D and RGB-only rows per front end with these config overrides (repeatable)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -104,13 +106,14 @@ def main() -> None:
     runs: dict[str, dict[str, Any]] = {}
     variants = [("", [])] + [(v.split("=", 1)[0], v.split("=", 1)[1].split(";")) for v in args.variant]
     for fe in frontends:
-        runs[f"{fe} RGB-D"] = pipeline_run(args.sequence, args.start, args.frames, [f"frontend.flow_source={fe}"],
-                                           args.out / f"{fe}_rgbd")
         for k, (label, sets) in enumerate(variants):
-            extra = [f"frontend.flow_source={fe}", "dataset.rgb_only=true",
-                     f"mono_depth.checkpoint='{args.depth_checkpoint}'", *sets]
-            name = f"{fe} RGB-only" + (f", {label}" if label else "")
-            runs[name] = pipeline_run(args.sequence, args.start, args.frames, extra, args.out / f"{fe}_rgb_only_{k}")
+            for mode in ("RGB-D", "RGB-only"):
+                extra = [f"frontend.flow_source={fe}", *sets]
+                if mode == "RGB-only":
+                    extra += ["dataset.rgb_only=true", f"mono_depth.checkpoint='{args.depth_checkpoint}'"]
+                name = f"{fe} {mode}" + (f", {label}" if label else "")
+                runs[name] = pipeline_run(args.sequence, args.start, args.frames, extra,
+                                          args.out / f"{fe}_{mode.lower()}_{k}")
 
     dm, ds = depth["metric"], depth["median_scaled"]
     lines = [
@@ -132,8 +135,8 @@ def main() -> None:
     ]
     for name, r in runs.items():
         fe, mode = name.split(" ", 1)
-        src = "sensor" if mode == "RGB-D" else "predicted"
         base, _, label = mode.partition(", ")
+        src = "sensor" if base == "RGB-D" else "predicted"
         depth_col = f"{base} ({src})" + (f", {label}" if label else "")
         lines.append(f"| {fe} | {depth_col} | {r['rpe_trans_rmse_m']:.4f} | {r['rpe_rot_rmse_deg']:.3f} | "
                      f"{r['ate_raw_m']:.4f} | {r['ate_optimized_m']:.4f} | {r['failures']} | {r['fps']:.1f} |")

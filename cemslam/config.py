@@ -20,6 +20,7 @@ from cemslam.backend.loop_closure import LoopClosureConfig
 from cemslam.backend.pose_graph import PoseGraphConfig
 from cemslam.datasets import DatasetConfig
 from cemslam.errors import ConfigError
+from cemslam.frontend.flow_classical import ClassicalFlowConfig
 from cemslam.frontend.odometry import OdometryConfig
 from cemslam.frontend.odometry_open3d import Open3dOdometryConfig
 
@@ -93,6 +94,9 @@ class LoopRefinementConfig:
     """Factor on the front end's covariance for loop edges."""
     robust: bool = True
     """Wrap loop edges in the back end's robust kernel."""
+    flow: ClassicalFlowConfig = field(default_factory=lambda: ClassicalFlowConfig(preset="medium"))
+    """DIS flow for the dense verification: views of a loop are far apart, so it keeps the more thorough preset
+    even where the frame-to-frame flow uses a faster one."""
 
 
 @dataclass

@@ -387,7 +387,7 @@ class Tracker:
         if getattr(self.odometry, "uses_flow", True):
             # Loop verification always uses the classical flow: stored keyframes keep grey and depth only.
             if self._loop_flow is None:
-                self._loop_flow = ClassicalFlow(self.config.frontend.flow)
+                self._loop_flow = ClassicalFlow(self.config.loop_refinement.flow)
             res = self.odometry.track_with_flow(old, cur, self._loop_flow(old.gray, cur.gray), closure.T_i_j)
         else:
             res = self.odometry.track(old, cur, closure.T_i_j)

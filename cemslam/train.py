@@ -54,7 +54,7 @@ from cemslam.trajectory import read_tum
 log = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "checkpoint_last.pt"
-METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "rot", "smooth", "area", "boot", "dyn_fraction",
+METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "rot", "smooth", "area", "boot", "pose_seg", "dyn_fraction",
                   "val_trans_rmse_m", "val_rot_rmse_deg", "val_pairs")
 
 
@@ -122,6 +122,9 @@ class TrainConfig:
     """``cemnet2``: steps over which ``seg_bootstrap`` decays to 0."""
     seg_bootstrap_px: float = 1.0
     """``cemnet2``: pseudo-label threshold on the robust fit's flow residual, pixels (training resolution)."""
+    seg_pose: float = 0.0
+    """``cemnet2``: weight of the pose-label segmentation term on the supervised samples (pseudo-labels from
+    the rigid warp by the ground-truth pose, `cemslam.frontend.segmentation.pose_consistency_labels`); 0: off."""
     init_checkpoint: str = ""
     """Initialise Net_OF (``cemnet``, ``cemnet2``) from this checkpoint's flow network before training
     (``bundled``: the checkpoint shipped with the package); ignored when resuming."""
@@ -174,7 +177,8 @@ class TrainConfig:
             raise ValueError("brightness must be >= 0 and contrast in [0, 1)")
         if self.frame_cache < 2 or self.num_workers < 0 or self.torch_threads < 0 or self.val_max_pairs < 0:
             raise ValueError("frame_cache must be >= 2; num_workers, torch_threads, val_max_pairs >= 0")
-        if self.seg_area < 0 or not self.gumbel_tau > 0 or self.seg_bootstrap < 0 or self.seg_bootstrap_steps < 0:
+        if (self.seg_area < 0 or not self.gumbel_tau > 0 or self.seg_bootstrap < 0 or self.seg_bootstrap_steps < 0
+                or self.seg_pose < 0):
             raise ValueError("seg_area, seg_bootstrap, seg_bootstrap_steps must be >= 0 and gumbel_tau > 0")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
@@ -456,7 +460,9 @@ def _losses(model: nn.Module, config: TrainConfig, batch: dict[str, Tensor], ste
         return cemnet2_losses(batch["rgb0"], batch["rgb1"], res, batch["depth_valid0"], config.loss,
                               seg_area=config.seg_area, tau=config.gumbel_tau,
                               T_gt=T_gt if bool(sup.any()) else None, supervised_mask=sup,
-                              bootstrap=boot, bootstrap_px=config.seg_bootstrap_px)
+                              bootstrap=boot, bootstrap_px=config.seg_bootstrap_px, pose_seg=config.seg_pose,
+                              inv_depth0=batch["inv_depth0"], inv_depth1=batch["inv_depth1"],
+                              intrinsics=batch["intrinsics"])
     twist = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"])
     T_pred = se3_exp(twist)
     zero = twist.new_zeros(())

@@ -84,11 +84,11 @@ class OdometryConfig:
     depth_term: bool = True
     """Add the current frame's depth to the refinement: residual ``D_cur(warp(x)) - Z_warped(x)`` with the
     same motion-field Jacobian (as in hybrid RGB-D odometry). Each term is whitened by its robust scale."""
-    depth_weight: float = 4.0
-    """Relative weight of the (whitened) depth term against the photometric one. Measured on 7-Scenes
-    frames 200-399 (RPE m/frame): 0.5 -> 0.00501, 1 -> 0.00491, 2 -> 0.00480, 4 -> 0.00469, 8 -> 0.00463,
-    16 -> 0.00459; on all 600 frames larger weights also raised the drift per second (1: 0.031 m/s,
-    4: 0.036 m/s, 8: 0.038 m/s), so 4 is the compromise."""
+    depth_weight: float = 2.0
+    """Relative weight of the (whitened) depth term against the photometric one. More weight lowers the
+    per-frame noise but adds drift (7-Scenes, 600 frames, ``cemslam run``; per-frame RPE m, raw / optimized
+    ATE m): 1 -> 0.0051, 0.0468 / 0.0391; 2 -> 0.0049, 0.0453 / 0.0405; 4 -> 0.0046, 0.0578 / 0.0450;
+    16 -> 0.0041, 0.0881 / 0.0609. 2 is the compromise."""
     esm_gradient: bool = False
     """Use the mean of the reference and the warped current gradient (ESM) in the photometric Jacobian."""
     refine_flow_inliers: bool = False
@@ -191,17 +191,22 @@ def downsample_depth(depth_m: np.ndarray, factor: int, max_spread_m: float = 0.1
         (H // factor, W // factor) float32 metres.
     """
     h, w = depth_m.shape[0] // factor, depth_m.shape[1] // factor
-    d = np.ascontiguousarray(depth_m[: h * factor, : w * factor], dtype=np.float32)
-    valid = (d > 0).astype(np.float32)
-    total = cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA)
-    frac = cv2.resize(valid, (w, h), interpolation=cv2.INTER_AREA)
-    mean = total / np.maximum(frac, 1e-6)
-    kernel = np.ones((factor, factor), np.uint8)
-    anchor = (0, 0)
-    hi = cv2.dilate(d, kernel, anchor=anchor)[::factor, ::factor]
-    lo = cv2.erode(np.where(d > 0, d, np.float32(1e6)), kernel, anchor=anchor)[::factor, ::factor]
-    bad = (frac <= 0.5) | (hi - lo > max_spread_m)
-    return np.where(bad, 0.0, mean).astype(np.float32)
+    d = np.asarray(depth_m[: h * factor, : w * factor], dtype=np.float32)
+    # Element-wise over the factor^2 strided sub-images: much faster than reductions over small axes.
+    total = np.zeros((h, w), np.float32)
+    count = np.zeros((h, w), np.float32)
+    hi = np.zeros((h, w), np.float32)
+    lo = np.full((h, w), np.float32(1e6))
+    for dv in range(factor):
+        for du in range(factor):
+            q = d[dv::factor, du::factor]
+            valid = q > 0
+            total += q
+            count += valid
+            np.maximum(hi, q, out=hi)
+            np.minimum(lo, np.where(valid, q, np.float32(1e6)), out=lo)
+    bad = (count <= 0.5 * factor * factor) | (hi - lo > max_spread_m)
+    return np.where(bad, np.float32(0.0), total / np.maximum(count, 1.0)).astype(np.float32)
 
 
 def _sobel(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

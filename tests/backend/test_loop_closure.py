@@ -201,3 +201,36 @@ def test_bad_inputs_raise_value_error() -> None:
         verify_pair(rec, rec)
     with pytest.raises(ValueError):
         verify_pair(rec, "not a record")  # type: ignore[arg-type]
+
+
+def test_dropped_images_verify_from_keypoint_points() -> None:
+    """An old keyframe without images (keep_images) verifies exactly as with them (stored 3D points)."""
+    old, cur = _record(10, 10), _record(14, 14)
+    full, _ = verify_pair(old, cur, LoopClosureConfig())
+    gray, depth = _images(10)
+    slim = make_keyframe(10, gray, depth, _sample()[2], config=LoopClosureConfig())
+    slim.drop_images()
+    assert slim.gray is None and slim.depth_m is None and slim.points_cam is not None
+    lean, reason = verify_pair(slim, cur, LoopClosureConfig())
+    assert full is not None and lean is not None, reason
+    assert lean.n_inliers == full.n_inliers
+    np.testing.assert_allclose(lean.T_i_j, full.T_i_j, atol=1e-5)
+
+
+def test_detector_memory_bounds_and_redundant_place_forgotten() -> None:
+    """keep_images and max_keyframes bound the stored keyframes; the newer of the closest pair goes."""
+    _, poses, K = _sample()
+    det = LoopClosureDetector(LoopClosureConfig(keep_images=2, max_keyframes=3))
+    for index, frame in ((0, 0), (20, 20), (40, 40), (41, 40)):  # 41 shows the place of 40 again
+        gray, depth = _images(frame)
+        det.add_keyframe(index, gray, depth, K, poses[frame])
+    assert sorted(det.keyframes) == [0, 20, 41] or sorted(det.keyframes) == [0, 20, 40]
+    assert len(det) == 3
+    assert sum(r.gray is not None for r in det.keyframes.values()) <= 2
+    # The current keyframe is never the one forgotten, and loops are still found against the survivors.
+    gray, depth = _images(0)
+    rec = det.add_keyframe(100, gray, depth, K, poses[0])
+    assert 100 in det.keyframes and len(det) == 3
+    closures = det.detect(rec, {k: poses[min(k, 59) if k != 100 else 0] if k < 60 else poses[0]
+                                for k in det.keyframes} | {41: poses[40]})
+    assert any(c.i == 0 for c in closures)

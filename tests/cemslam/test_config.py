@@ -31,7 +31,8 @@ def test_defaults_load() -> None:
     assert cfg == Config()
     assert cfg.dataset.depth_scale == 5000.0
     assert cfg.dataset.intrinsics is None
-    assert cfg.frontend.flow.preset == "medium"
+    assert cfg.frontend.flow.preset == "fast"
+    assert cfg.loop_refinement.flow.preset == "medium"
     assert cfg.eval.align == "se3"
     assert cfg.keyframes.enabled is True
 
@@ -47,7 +48,7 @@ intrinsics = [517.3, 516.5, 318.6, 255.3]
 stride = 2
 
 [frontend.flow]
-preset = "fast"
+preset = "medium"
 
 [keyframes]
 enabled = false
@@ -60,7 +61,7 @@ align = "sim3"
     assert cfg.dataset.depth_scale == 1000.0 and isinstance(cfg.dataset.depth_scale, float)
     assert cfg.dataset.intrinsics == [517.3, 516.5, 318.6, 255.3]
     assert cfg.dataset.stride == 2
-    assert cfg.frontend.flow.preset == "fast"
+    assert cfg.frontend.flow.preset == "medium"
     assert cfg.keyframes.enabled is False
     assert cfg.eval.align == "sim3"
     # Untouched values keep their defaults.
@@ -110,7 +111,7 @@ def test_overrides_types() -> None:
     """Nested keys, ints, floats, bools, lists and strings are applied with the right types."""
     cfg = load_config(
         overrides=[
-            "frontend.flow.preset=fast",
+            "frontend.flow.preset=ultrafast",
             "frontend.max_width=160",
             "keyframes.max_translation_m=0.1",
             "keyframes.use_flow=true",
@@ -120,7 +121,7 @@ def test_overrides_types() -> None:
             "frontend.flow.variational_iterations=-1",
         ]
     )
-    assert cfg.frontend.flow.preset == "fast"
+    assert cfg.frontend.flow.preset == "ultrafast"
     assert cfg.frontend.max_width == 160 and isinstance(cfg.frontend.max_width, int)
     assert cfg.keyframes.max_translation_m == 0.1
     assert cfg.keyframes.use_flow is True
@@ -138,13 +139,13 @@ def test_override_list_as_string() -> None:
 
 def test_later_overrides_win(tmp_path: Path) -> None:
     """File, then overrides in order: the last one wins."""
-    p = _write(tmp_path / "c.toml", '[frontend.flow]\npreset = "fast"\n[dataset]\nstride = 4\n')
+    p = _write(tmp_path / "c.toml", '[frontend.flow]\npreset = "medium"\n[dataset]\nstride = 4\n')
     cfg = load_config(p, overrides=["frontend.flow.preset=ultrafast"])
     assert cfg.frontend.flow.preset == "ultrafast"
     assert cfg.dataset.stride == 4
     cfg = load_config(p, overrides=["dataset.stride=2", "dataset.stride=5"])
     assert cfg.dataset.stride == 5
-    assert cfg.frontend.flow.preset == "fast"
+    assert cfg.frontend.flow.preset == "medium"
 
 
 # --------------------------------------------------------------------------------------------------
@@ -242,7 +243,7 @@ def test_config_to_toml_round_trip_defaults(tmp_path: Path) -> None:
     """Defaults written and loaded back are equal; None values are omitted."""
     text = config_to_toml(Config())
     assert "intrinsics" not in text
-    assert tomllib.loads(text)["frontend"]["flow"]["preset"] == "medium"
+    assert tomllib.loads(text)["frontend"]["flow"]["preset"] == "fast"
     p = _write(tmp_path / "resolved.toml", text)
     assert load_config(p) == Config()
 

@@ -20,6 +20,7 @@ from cemslam.frontend.segmentation import (
     SegNetConfig,
     cemnet2_losses,
     gumbel_softmax_st,
+    pose_consistency_labels,
     robust_single_fit,
     two_layer_fit,
 )
@@ -166,3 +167,30 @@ def test_cli_run_cemnet2_on_a_dynamic_sequence(tmp_path: Path) -> None:
     assert report["frontend"]["failures"] == 0
     assert report["metrics"]["raw"]["rpe_per_frame"]["trans_m"]["rmse"] < 0.01
     assert BUNDLED_CEMNET2.stat().st_size < 3 * 2**20
+
+
+def test_pose_consistency_labels_find_the_moving_object(tmp_path: Path) -> None:
+    """With the true camera motion, pixels the rigid warp cannot explain lie on the moving box."""
+    from cemslam.synth import SynthConfig, generate_sequence
+    from cemslam.train import PairDataset
+
+    seq = tmp_path / "dyn"
+    generate_sequence(seq, SynthConfig(width=160, height=128, n_frames=3, seed=100, moving_objects=1,
+                                       moving_object_size_m=(0.3, 0.45), moving_object_speed_mps=0.8,
+                                       moving_object_freq_hz=(0.8, 1.6), mean_speed_mps=0.25))
+    item = PairDataset([seq], 160, 128, [0, 3], "frame")[0]
+    b = {k: v[None] for k, v in item.items() if isinstance(v, torch.Tensor)}
+    pos, neg = pose_consistency_labels(b["rgb0"], b["rgb1"], b["inv_depth0"], b["inv_depth1"], b["T_cur_ref"],
+                                       b["intrinsics"])
+    import cv2
+
+    name = (seq / "mask.txt").read_text().splitlines()[2].split()[1]
+    gt = cv2.imread(str(seq / name), cv2.IMREAD_UNCHANGED) > 0
+    p, n = pos[0, 0].numpy() > 0, neg[0, 0].numpy() > 0
+    assert gt.mean() > 0.05 and not np.any(p & n)
+    assert p[gt].mean() > 0.2 and p[~gt].mean() < 0.05  # positives on the object, few elsewhere
+    assert n[~gt].mean() > 0.5 and n[gt].mean() < 0.5
+    # The identity motion on the same frame pair explains nothing that moved: more positives.
+    pos_id, _ = pose_consistency_labels(b["rgb0"], b["rgb1"], b["inv_depth0"], b["inv_depth1"],
+                                        torch.eye(4)[None], b["intrinsics"])
+    assert float(pos_id.sum()) > float(pos.sum())
