@@ -559,6 +559,9 @@ class LoopClosureDetector:
         if isinstance(index, (int, np.integer)) and int(index) in self._keyframes:
             raise ValueError(f"keyframe {index} is already stored")
         rec = make_keyframe(index, gray, depth_m, intrinsics, self.config.n_features, self.config)
+        # Make room first, so the keyframes queried before (the previous current ones) may go, never this one.
+        while 0 < self.config.max_keyframes <= len(self._keyframes):
+            self._forget_most_redundant()
         if T_world_kf is not None:
             rec.T_world_kf = _check_pose("T_world_kf", T_world_kf).copy()
         self._keyframes[rec.index] = rec
@@ -570,8 +573,6 @@ class LoopClosureDetector:
             old = self._keyframes.get(self._with_images.pop(0))
             if old is not None:
                 old.drop_images()
-        if 0 < self.config.max_keyframes < len(self._keyframes):
-            self._forget_most_redundant(rec.index)
         logger.debug("keyframe %d stored with %d ORB features", rec.index, len(rec.keypoints_uv))
         return rec
 
@@ -597,18 +598,18 @@ class LoopClosureDetector:
                 best = (float(c), o.index)
         self._nn[rec.index] = best
 
-    def _forget_most_redundant(self, protect: int) -> None:
-        """Drop the stored keyframe (other than ``protect``) nearest in pose to another stored keyframe.
+    def _forget_most_redundant(self) -> None:
+        """Drop the stored keyframe nearest in pose to another stored keyframe.
 
         Of the nearest pair the newer one goes (the older view keeps the larger loops); records whose
         nearest neighbour was dropped get theirs recomputed.
         """
-        pairs = [(c, idx, nb) for idx, (c, nb) in self._nn.items() if idx != protect and idx in self._keyframes]
+        pairs = [(c, idx, nb) for idx, (c, nb) in self._nn.items() if idx in self._keyframes]
         if not pairs or not np.isfinite(min(pairs)[0]):
-            victim = min(k for k in self._keyframes if k != protect)
+            victim = min(self._keyframes)
         else:
-            c, a, b = min(pairs)
-            victim = a if b == protect or b not in self._keyframes else max(a, b)
+            _, a, b = min(pairs)
+            victim = max(a, b) if b in self._keyframes else a
         del self._keyframes[victim]
         self._nn.pop(victim, None)
         if victim in self._with_images:
@@ -653,7 +654,13 @@ class LoopClosureDetector:
                 logger.debug("loop %d-%d rejected: no pose estimate for %d", idx, current.index, idx)
             have = [idx for idx in old_idx if idx in T_world_kf_estimates]
             if have:
-                T_old = np.stack([_check_pose(f"estimate {idx}", T_world_kf_estimates[idx]) for idx in have])
+                try:
+                    T_old = np.stack([np.asarray(T_world_kf_estimates[idx], dtype=np.float64) for idx in have])
+                except ValueError:
+                    T_old = np.zeros((0, 4, 4))
+                if T_old.shape != (len(have), 4, 4) or not np.all(np.isfinite(T_old)):
+                    for idx in have:  # name the bad one
+                        _check_pose(f"estimate {idx}", T_world_kf_estimates[idx])
                 # Relative pose inv(T_old) @ T_cur, vectorised: distance of the centres, angle of R_old^T R_cur.
                 dist = np.linalg.norm(T_old[:, :3, 3] - T_w_cur[:3, 3], axis=1)
                 R_rel = np.einsum("nji,jk->nik", T_old[:, :3, :3], T_w_cur[:3, :3])

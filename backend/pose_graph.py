@@ -280,12 +280,13 @@ class PoseGraph:
         if not isinstance(robust, (bool, np.bool_)):
             raise ValueError(f"robust must be a bool, got {robust!r}")
         T = _check_transform("T_i_j", T_i_j)
-        noise = self._noise_model(cov_v_omega, robust=bool(robust), name="cov_v_omega")
+        cov = self._floored(cov_v_omega, name="cov_v_omega")
         self._kind_counts[kind] += 1
         self._result = None
         if i in self._pending or j in self._pending:
-            self._pending_factors.append(_Measurement(i, j, T, np.array(cov_v_omega, dtype=np.float64), bool(robust)))
+            self._pending_factors.append(_Measurement(i, j, T, cov, bool(robust)))
             return
+        noise = self._noise_from_floored(cov, bool(robust))
         self._add_factor(gtsam.BetweenFactorPose3(X(i), X(j), _to_pose3(T), noise), (i, j))
 
     def add_keyframe(self, idx: int) -> None:
@@ -332,7 +333,7 @@ class PoseGraph:
             del self._pending[p]
         self._pending_factors = rest
         self._keep(idx, T_world_idx)
-        noise = self._noise_model(cov, robust=robust, name="segment covariance")
+        noise = self._noise_from_floored(self._floored(cov, name="segment covariance"), robust)
         self._add_factor(gtsam.BetweenFactorPose3(X(base), X(idx), _to_pose3(_check_transform("T", T_rel)), noise),
                          (base, idx))
 
@@ -442,7 +443,20 @@ class PoseGraph:
         if self._isam is None:
             return {}
         est = self._isam.calculateEstimate()
-        return {int(k): _from_pose3(est.atPose3(X(int(k)))) for k in indices if est.exists(X(int(k)))}
+        keys = np.asarray(est.keys(), dtype=np.uint64)
+        if keys.size == 0:
+            return {}
+        M = np.asarray(gtsam.utilities.extractPose3(est))  # (n, 12): row-major R, then t; rows in key order
+        pos = {int(k): r for r, k in enumerate(keys - np.uint64(X(0)))}
+        out = {}
+        for k in indices:
+            r = pos.get(int(k))
+            if r is not None:
+                T = np.eye(4)
+                T[:3, :3] = M[r, :9].reshape(3, 3)
+                T[:3, 3] = M[r, 9:]
+                out[int(k)] = T
+        return out
 
     def incremental_pose(self, idx: int) -> np.ndarray:
         """ISAM2 estimate of one pose (cheaper than `incremental_estimate`).
@@ -499,7 +513,7 @@ class PoseGraph:
         for p in poses:
             self._keep(p, self._pending.pop(p))
         for f in factors:
-            noise = self._noise_model(f.cov, robust=f.robust, name="cov_v_omega")
+            noise = self._noise_from_floored(f.cov, f.robust)
             self._add_factor(gtsam.BetweenFactorPose3(X(f.i), X(f.j), _to_pose3(f.T), noise), (f.i, f.j))
 
     def _solve_segment(self, base: int, init: dict[int, np.ndarray], factors: list[_Measurement],
@@ -529,8 +543,7 @@ class PoseGraph:
                 values.insert(X(end[0]), _to_pose3(end[1]))
             graph.add(gtsam.PriorFactorPose3(X(end[0]), _to_pose3(end[1]), fixed))
         for f in factors:
-            noise = self._noise_model(f.cov, robust=f.robust, name="cov_v_omega")
-            graph.add(gtsam.BetweenFactorPose3(X(f.i), X(f.j), _to_pose3(f.T), noise))
+            graph.add(gtsam.BetweenFactorPose3(X(f.i), X(f.j), _to_pose3(f.T), self._noise_from_floored(f.cov, f.robust)))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(int(self.config.max_iterations))
         params.setRelativeErrorTol(float(self.config.relative_error_tol))
@@ -541,7 +554,7 @@ class PoseGraph:
         if marginal_of is not None:
             cov_g = np.asarray(gtsam.Marginals(graph, result).marginalCovariance(X(marginal_of)), dtype=np.float64)
             cov = cov_to_gtsam_order(cov_g)
-            cov = 0.5 * (cov + cov.T)
+            cov = self._floored(0.5 * (cov + cov.T), name="segment covariance")
         return poses, cov
 
     def _recover(self, kept: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
@@ -574,6 +587,10 @@ class PoseGraph:
 
     def _noise_model(self, cov_v_omega: np.ndarray, robust: bool, name: str) -> gtsam.noiseModel.Base:
         """Floored GTSAM Gaussian (optionally robust) noise model from a [v, omega] covariance."""
+        return self._noise_from_floored(self._floored(cov_v_omega, name), robust)
+
+    def _floored(self, cov_v_omega: np.ndarray, name: str) -> np.ndarray:
+        """The validated, symmetrised [v, omega] covariance with its eigenvalues floored at ``min_sigma**2``."""
         cov = np.asarray(cov_v_omega, dtype=np.float64)
         if cov.shape != (6, 6):
             raise ValueError(f"{name} must be (6, 6), got shape {cov.shape}")
@@ -591,7 +608,10 @@ class PoseGraph:
             logger.debug("%s: eigenvalues floored to %.3g (min was %.3g)", name, floor, eigval[0])
         eigval = np.maximum(eigval, floor)
         cov = (eigvec * eigval) @ eigvec.T
-        cov = 0.5 * (cov + cov.T)
+        return 0.5 * (cov + cov.T)
+
+    def _noise_from_floored(self, cov: np.ndarray, robust: bool) -> gtsam.noiseModel.Base:
+        """GTSAM noise model of a covariance already passed through `_floored`."""
         base = gtsam.noiseModel.Gaussian.Covariance(cov_to_gtsam_order(cov))
         if not robust or self.config.robust_kernel == "none":
             return base
@@ -650,7 +670,7 @@ class _Measurement:
 @dataclass
 class _Segment:
     """The frames between two keyframes, in compact arrays: inner poses relative to ``base`` (their local
-    solution, the starting point of the recovery) and the measurements (float32 covariances)."""
+    solution, the starting point of the recovery, float32) and the measurements."""
 
     base: int
     end: int
@@ -658,7 +678,7 @@ class _Segment:
     T_base_p: np.ndarray = field(repr=False)  # (m, 3, 4) float32
     ij: np.ndarray = field(repr=False)  # (e, 2) int64
     T: np.ndarray = field(repr=False)  # (e, 3, 4) float64
-    cov: np.ndarray = field(repr=False)  # (e, 6, 6) float32
+    cov: np.ndarray = field(repr=False)  # (e, 6, 6) float64, floored (see PoseGraph._floored)
     robust: np.ndarray = field(repr=False)  # (e,) bool
 
     @staticmethod
@@ -666,7 +686,7 @@ class _Segment:
         return _Segment(
             base, end, np.asarray(poses, dtype=np.int64), np.stack([T[:3] for T in T_base_p]).astype(np.float32),
             np.array([(f.i, f.j) for f in factors], dtype=np.int64), np.stack([f.T[:3] for f in factors]),
-            np.stack([f.cov for f in factors]).astype(np.float32), np.array([f.robust for f in factors]))
+            np.stack([f.cov for f in factors]), np.array([f.robust for f in factors]))
 
     def pose(self, k: int) -> np.ndarray:
         T = np.eye(4)
@@ -680,6 +700,5 @@ class _Segment:
         for k in range(len(self.ij)):
             T = np.eye(4)
             T[:3] = self.T[k]
-            cov = self.cov[k].astype(np.float64)
-            out.append(_Measurement(int(self.ij[k, 0]), int(self.ij[k, 1]), T, 0.5 * (cov + cov.T), bool(self.robust[k])))
+            out.append(_Measurement(int(self.ij[k, 0]), int(self.ij[k, 1]), T, self.cov[k], bool(self.robust[k])))
         return out

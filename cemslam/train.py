@@ -122,6 +122,9 @@ class TrainConfig:
     """``cemnet2``: steps over which ``seg_bootstrap`` decays to 0."""
     seg_bootstrap_px: float = 1.0
     """``cemnet2``: pseudo-label threshold on the robust fit's flow residual, pixels (training resolution)."""
+    seg_detach: bool = False
+    """``cemnet2``: the warp losses do not back-propagate into Net_SEG through the hard assignment (Net_SEG
+    then learns only from ``seg_area``, ``seg_bootstrap`` and ``seg_pose``); see `CeMNet2.forward`."""
     seg_pose: float = 0.0
     """``cemnet2``: weight of the pose-label segmentation term on the supervised samples (pseudo-labels from
     the rigid warp by the ground-truth pose, `cemslam.frontend.segmentation.pose_consistency_labels`); 0: off."""
@@ -455,7 +458,7 @@ def _losses(model: nn.Module, config: TrainConfig, batch: dict[str, Tensor], ste
         return out
     if config.model == "cemnet2":
         res = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"], batch["depth_valid0"],
-                    batch["intrinsics"], tau=config.gumbel_tau)
+                    batch["intrinsics"], tau=config.gumbel_tau, detach_seg=config.seg_detach)
         boot = config.seg_bootstrap * max(0.0, 1.0 - step / max(config.seg_bootstrap_steps, 1))
         return cemnet2_losses(batch["rgb0"], batch["rgb1"], res, batch["depth_valid0"], config.loss,
                               seg_area=config.seg_area, tau=config.gumbel_tau,

@@ -338,13 +338,16 @@ class CeMNet2(nn.Module):
         self.segnet = SegNet(segnet)
 
     def forward(self, rgb0: Tensor, rgb1: Tensor, inv_depth0: Tensor, inv_depth1: Tensor, valid0: Tensor,
-                intrinsics: Tensor, tau: float = 1.0, noise: bool | None = None) -> dict[str, Tensor | list[Tensor]]:
+                intrinsics: Tensor, tau: float = 1.0, noise: bool | None = None, detach_seg: bool = False
+                ) -> dict[str, Tensor | list[Tensor]]:
         """Flow, segmentation and both layers' motions.
 
         Args:
             rgb0, rgb1: (B, 3, H, W) in [0, 1]; inv_depth0, inv_depth1: (B, 1, H, W) 1/metres;
             valid0: (B, 1, H, W) 0/1; intrinsics: (B, 4) pixels.
             tau: Gumbel-softmax temperature; noise: Gumbel sampling (default: in training mode only).
+            detach_seg: the layer fits and the composite use the segmentation without its gradient (the
+                warp losses then train only Net_OF; Net_SEG learns from its own terms).
 
         Returns:
             ``flows`` (list, Net_OF's scales), ``flow`` (B, 2, H, W) px, ``logits`` (B, 2, H, W), ``seg``
@@ -357,7 +360,8 @@ class CeMNet2(nn.Module):
         _, residual = robust_single_fit(inv_depth0, flow.detach(), valid0.to(flow.dtype), intrinsics, fitter=fitter)
         logits = self.segnet(rgb0, rgb1, inv_depth0, valid0, flow, intrinsics, fitter, residual)
         seg = gumbel_softmax_st(logits, tau=tau, noise=self.training if noise is None else noise)
-        twist_s, twist_d, composite = two_layer_fit(inv_depth0, flow, seg, valid0, intrinsics, fitter=fitter)
+        seg_fit = seg.detach() if detach_seg else seg
+        twist_s, twist_d, composite = two_layer_fit(inv_depth0, flow, seg_fit, valid0, intrinsics, fitter=fitter)
         return {"flows": flows, "flow": flow, "logits": logits, "seg": seg, "twist_static": twist_s,
                 "twist_dynamic": twist_d, "composite": composite, "residual": residual}
 

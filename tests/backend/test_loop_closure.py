@@ -224,13 +224,11 @@ def test_detector_memory_bounds_and_redundant_place_forgotten() -> None:
     for index, frame in ((0, 0), (20, 20), (40, 40), (41, 40)):  # 41 shows the place of 40 again
         gray, depth = _images(frame)
         det.add_keyframe(index, gray, depth, K, poses[frame])
-    assert sorted(det.keyframes) == [0, 20, 41] or sorted(det.keyframes) == [0, 20, 40]
-    assert len(det) == 3
+    assert sorted(det.keyframes) == [0, 20, 41]  # 40 was made room for before 41 came in
     assert sum(r.gray is not None for r in det.keyframes.values()) <= 2
-    # The current keyframe is never the one forgotten, and loops are still found against the survivors.
+    # The keyframe being added is never the one forgotten, and loops are still found against the survivors.
     gray, depth = _images(0)
     rec = det.add_keyframe(100, gray, depth, K, poses[0])
     assert 100 in det.keyframes and len(det) == 3
-    closures = det.detect(rec, {k: poses[min(k, 59) if k != 100 else 0] if k < 60 else poses[0]
-                                for k in det.keyframes} | {41: poses[40]})
+    closures = det.detect(rec, {0: poses[0], 100: poses[0]} | {k: poses[k] for k in det.keyframes if k not in (0, 100)})
     assert any(c.i == 0 for c in closures)
