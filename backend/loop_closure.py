@@ -97,7 +97,8 @@ class LoopClosureConfig:
             keep only their ORB keypoints, descriptors and keypoint 3D points (all PnP verification needs),
             about 50 KB instead of ~430 KB at 320x240. The pipeline re-reads the image of an older keyframe
             when it verifies a loop with it densely. 0 keeps every image.
-        max_keyframes: At most this many keyframes are stored (0: no limit). Beyond it, the stored keyframe
+        max_keyframes: At most this many keyframes are stored (0: no limit; ~50 KB each at 1000 features,
+            so 500 hold ~25 MB). Beyond it, the stored keyframe
             whose estimated pose (at insertion) is nearest to another stored one's is dropped: the most
             redundant place goes first, so the database covers the explored space with bounded memory.
     """
@@ -127,7 +128,7 @@ class LoopClosureConfig:
     cov_sigma_rot_rad: float = 0.01
     max_appearance_checks: int = 20
     keep_images: int = 20
-    max_keyframes: int = 1000
+    max_keyframes: int = 500
 
     def __post_init__(self) -> None:
         """Validate the settings.

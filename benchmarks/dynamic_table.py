@@ -22,7 +22,8 @@ Rows, all on every consecutive pair ``(i, i+1)`` of every sequence (errors poole
   the previous motion as the initial guess (the raw chain of ``cemslam run``); CeMNet^2 leaves the pixels of
   its dynamic layer out. Mask IoU: CeMNet^2's dynamic layer; for the others the IRLS outliers, pixels whose
   flow misses the rigid reprojection under the final estimate by more than ``--outlier-px``;
-* ``classical, Cauchy``: the classical front end with the stricter, redescending IRLS kernel.
+* ``classical, Cauchy``: the classical front end with the stricter, redescending IRLS kernel; ``refinement on
+  flow inliers``: the photometric/depth refinement restricted to the flow stage's IRLS inliers.
 
 RPE per frame (no alignment needed): ``E = T_ref_cur_gt^-1 T_ref_cur_est``, translation ``||t(E)||`` (m) and
 rotation ``angle(E)`` (deg). IoU is pooled (total intersection / total union over all frames). Writes
@@ -239,7 +240,9 @@ def main() -> None:
             print(f"{label}: {rows[label]}", flush=True)
     if not (args.no_frontend or args.no_classical):
         for label, ov in (("classical (DIS), Huber IRLS: front end", {}),
-                          ("classical (DIS), Cauchy IRLS: front end", {"robust": "cauchy"})):
+                          ("classical (DIS), Cauchy IRLS: front end", {"robust": "cauchy"}),
+                          ("classical (DIS), Huber IRLS, refinement on flow inliers: front end",
+                           {"refine_flow_inliers": True})):
             rows[label] = frontend_row(args.sequences, ov, args.outlier_px)
             print(f"{label}: {rows[label]}", flush=True)
     names = ", ".join(p.name for p in args.sequences)

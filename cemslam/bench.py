@@ -3,7 +3,7 @@
 Each (sequence, front end) runs `cemslam.pipeline.run_sequence` in a fresh child process, one after the
 other, so its timing and peak memory are its own: the child reports the run's ``report.json`` figures
 plus its peak resident set size (``getrusage(RUSAGE_SELF).ru_maxrss``) and the RSS right after the
-imports. The parent scores both trajectories with `cemslam.metrics.evaluate` (RPE per frame and per
+imports (MiB, ``VmHWM``). The parent scores both trajectories with `cemslam.metrics.evaluate` (RPE per frame and per
 second, translation and rotation; ATE), and writes ``bench.json``, ``bench.md`` (table, ratios against the
 Open3D peers from the same run, the machine) and plots.
 
@@ -47,11 +47,26 @@ class BenchError(CemslamError):
 
 
 def _rss_mb() -> float:
-    """Current resident set size of this process, MB (Linux ``/proc/self/statm``; NaN elsewhere)."""
+    """Current resident set size of this process, MiB (Linux ``/proc/self/statm``; NaN elsewhere)."""
     try:
-        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
     except (OSError, ValueError, IndexError):
         return float("nan")
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident set size of this process, MiB: ``VmHWM`` of ``/proc/self/status`` (Linux).
+
+    Not ``getrusage(RUSAGE_SELF).ru_maxrss``: Linux carries that over from the parent's RSS at fork time,
+    so a child of a big parent would report the parent's size.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def child_main(argv: list[str]) -> int:
@@ -66,6 +81,7 @@ def child_main(argv: list[str]) -> int:
     t0 = time.perf_counter()
     res = run_sequence(seq, out, config)
     t_run = time.perf_counter() - t0
+    rss_end = _rss_mb()  # what the run still holds (the peak may be a transient)
     r = res.report
     out_json = {
         "n_frames": r["n_frames"],
@@ -77,7 +93,8 @@ def child_main(argv: list[str]) -> int:
         "process_s": time.perf_counter() - t_start,
         "run_s": t_run,
         "rss_after_imports_mb": rss_imports,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,  # kB on Linux
+        "rss_end_mb": rss_end,
+        "peak_rss_mb": _peak_rss_mb(),
     }
     Path(result_path).write_text(json.dumps(out_json, indent=2, default=float) + "\n")
     return 0
@@ -288,11 +305,13 @@ def markdown_table(result: dict[str, Any]) -> str:
     if result.get("scaling"):
         s = result["scaling"]
         lines += [f"## Scaling: {s['sequence']} ({s['frontend']})", "",
-                  "| frames | run s | s per 1000 frames | fps | peak RSS MB | RSS after imports MB | keyframes |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| frames | run s | s per 1000 frames | fps | peak RSS MB | RSS at end MB | RSS after imports MB | "
+                  "keyframes | loops |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for r in s["rows"]:
             lines.append(f"| {r['n_frames']} | {r['run_s']:.1f} | {1000 * r['run_s'] / r['n_frames']:.1f} | "
-                         f"{r['fps']:.1f} | {r['peak_rss_mb']:.0f} | {r['rss_after_imports_mb']:.0f} | {r['keyframes']} |")
+                         f"{r['fps']:.1f} | {r['peak_rss_mb']:.0f} | {_f(r.get('rss_end_mb'), 0)} | "
+                         f"{r['rss_after_imports_mb']:.0f} | {r['keyframes']} | {r.get('loop_closures', 'n/a')} |")
         lines += ["", f"Peak RSS change from {s['rows'][-2]['n_frames'] if len(s['rows']) > 1 else '-'} to "
                   f"{s['rows'][-1]['n_frames']} frames: {_f(s.get('peak_rss_change'), 3)} "
                   f"(bar: <= 0.10); time per frame, last / second to last: {_f(s.get('time_per_frame_ratio'), 2)}", ""]
@@ -318,6 +337,7 @@ def _plot_scaling(path: Path, rows: list[dict[str, Any]]) -> None:
     a1.set_ylabel("run time (s)")
     a1.legend(fontsize=8)
     a2.plot(n, [r["peak_rss_mb"] for r in rows], "o-", label="peak RSS")
+    a2.plot(n, [r.get("rss_end_mb", np.nan) for r in rows], "^-", label="RSS at the end of the run")
     a2.plot(n, [r["rss_after_imports_mb"] for r in rows], "s--", label="RSS after imports")
     a2.set_xscale("log")
     a2.set_xlabel("frames")
@@ -415,7 +435,8 @@ def run_scaling(seq: Path, out_dir: Path, frames: list[int], frontend: str, over
                                                 f"dataset.max_frames={n}", "output.plot=false"])
         rows.append({"n_frames": child["n_frames"], "run_s": child["run_s"], "fps": child["timing"]["fps"],
                      "peak_rss_mb": child["peak_rss_mb"], "rss_after_imports_mb": child["rss_after_imports_mb"],
-                     "keyframes": child["keyframes"], "loop_closures": child["loop_closures"],
+                     "rss_end_mb": child.get("rss_end_mb", float("nan")), "keyframes": child["keyframes"],
+                     "loop_closures": child["loop_closures"],
                      "frame_ms": child["timing"].get("frame_ms")})
     out: dict[str, Any] = {"sequence": str(seq), "frontend": frontend, "rows": rows}
     if len(rows) >= 2:

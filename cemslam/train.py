@@ -54,7 +54,8 @@ from cemslam.trajectory import read_tum
 log = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "checkpoint_last.pt"
-METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "rot", "smooth", "area", "boot", "pose_seg", "dyn_fraction",
+METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "rot", "smooth",
+                  "area", "boot", "pose_seg", "dyn_fraction",
                   "val_trans_rmse_m", "val_rot_rmse_deg", "val_pairs")
 
 

@@ -436,7 +436,7 @@ def cemnet2_losses(
             ``inv_depth1``, ``intrinsics``): on the supervised samples only, the known camera motion warps
             ``img1`` and frame 1's depth rigidly onto frame 0 (`pose_consistency_labels`); pixels that the
             rigid warp does not explain are labelled dynamic, consistent ones static, the rest ignored, and the
-            dynamic-layer logit gets a binary cross-entropy towards these labels. It uses nothing but the
+            dynamic-layer logit gets a class-balanced binary cross-entropy towards these labels. It uses nothing but the
             pose labels of semi-supervision (no masks) and is an addition to the paper.
         inv_depth0, inv_depth1: (B, 1, H, W) inverse depths, 1/metres; intrinsics: (B, 4) pixels.
 
@@ -478,7 +478,9 @@ def cemnet2_losses(
                                                    intrinsics[sel])
                 margin = (logits[:, DYNAMIC:DYNAMIC + 1] - logits[:, STATIC:STATIC + 1])[sel]
                 bce = F.binary_cross_entropy_with_logits(margin, pos, reduction="none")
-                terms["pose_seg"] = masked_mean(bce, pos + neg)
+                # Class balance: the few dynamic labels weigh as much as the many static ones (up to 10x).
+                w_pos = (neg.sum() / pos.sum().clamp_min(1.0)).clamp(1.0, 10.0)
+                terms["pose_seg"] = masked_mean(bce, w_pos * pos + neg)
     total = zero
     for name in ("of", "mf", "op", "trans", "rot", "smooth"):
         lam = getattr(weights, name)

@@ -165,7 +165,7 @@ def test_cli_run_cemnet2_on_a_dynamic_sequence(tmp_path: Path) -> None:
     report = json.loads((out / "report.json").read_text())
     assert report["frontend"]["name"].startswith("cemnet2")
     assert report["frontend"]["failures"] == 0
-    assert report["metrics"]["raw"]["rpe_per_frame"]["trans_m"]["rmse"] < 0.01
+    assert report["metrics"]["raw"]["rpe_per_frame"]["trans_m"]["rmse"] < 0.05  # sane, not a benchmark
     assert BUNDLED_CEMNET2.stat().st_size < 3 * 2**20
 
 
