@@ -296,7 +296,9 @@ def test_ctrl_c_prints_one_line_and_exits_130(tmp_path: Path, monkeypatch: pytes
 def test_real_sigint_in_a_subprocess(tmp_path: Path) -> None:
     """An actual SIGINT to ``cemslam run`` (prefetch thread running): exit 130, one line, partial saved."""
     out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-m", "cemslam.cli", "-v", "run", str(SAMPLE), "--out", str(out), "-q"],
+    # Slowed down (many refinement iterations per frame) so tracking is still running when the signal arrives.
+    slow = ["--set", "frontend.photometric_iterations=150", "--set", "frontend.tol=1e-12"]
+    p = subprocess.Popen([sys.executable, "-m", "cemslam.cli", "-v", "run", str(SAMPLE), "--out", str(out), "-q", *slow],
                          stderr=subprocess.PIPE, text=True)
     assert p.stderr is not None
     for line in p.stderr:  # the INFO line logged just before tracking starts
