@@ -77,28 +77,6 @@ FrameLoader = Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]]
 full resolution (for dense loop verification of keyframes whose images the loop detector dropped)."""
 
 
-def _release_free_memory() -> None:
-    """Return freed heap pages to the OS (glibc ``malloc_trim``; a no-op elsewhere).
-
-    Per-frame buffers are freed from two threads (the prefetch worker has its own malloc arena), and glibc
-    keeps the freed pages: without this the process RSS of a 10,000-frame run grows by several KB per
-    frame although the live data grows by far less (measured with ``malloc_trim``: ~3 KB per frame).
-    """
-    global _MALLOC_TRIM
-    if _MALLOC_TRIM is None:
-        try:
-            import ctypes
-
-            _MALLOC_TRIM = ctypes.CDLL(None).malloc_trim
-        except (OSError, AttributeError):
-            _MALLOC_TRIM = False
-    if _MALLOC_TRIM:
-        _MALLOC_TRIM(0)
-
-
-_MALLOC_TRIM: Any = None
-
-
 def make_odometry(config: Config) -> FrontEnd:
     """The front end of ``config.frontend.flow_source``: ours (classical, cemnet, ...) or an Open3D peer."""
     if config.frontend.flow_source in OPEN3D_SOURCES:
@@ -167,8 +145,6 @@ class Tracker:
 
     EDGE_WINDOW = 1000
     """Front-end edges kept in full (`EdgeLog`); the report's statistics cover all of them."""
-    TRIM_EVERY_KEYFRAMES = 100
-    """Hand freed heap memory back to the OS every this many keyframes (`_release_free_memory`)."""
 
     def __init__(self, config: Config, frame_loader: FrameLoader | None = None) -> None:
         self.config = config
@@ -370,8 +346,6 @@ class Tracker:
         self._T_kf_prev = np.eye(4)
         self.keyframe_indices.append(i)
         self.graph.add_keyframe(i)  # the frames since the previous keyframe become one factor (bounded memory)
-        if len(self.keyframe_indices) % self.TRIM_EVERY_KEYFRAMES == 0:
-            _release_free_memory()
         incremental = self.config.backend.incremental
         if incremental:
             self.graph.update_incremental()
