@@ -34,7 +34,7 @@ from cemslam.frontend.odometry_open3d import OPEN3D_SOURCES, Open3dOdometry
 from cemslam.lie import rotation_angle_deg, se3_inv
 from cemslam.metrics import ate, evaluate
 from cemslam.report import markdown_report, plot_top_view, write_json
-from cemslam.trajectory import Trajectory, read_tum, write_tum
+from cemslam.trajectory import PoseBuffer, Trajectory, read_tum, write_tum
 
 log = logging.getLogger(__name__)
 
@@ -152,8 +152,8 @@ class Tracker:
         self.graph = PoseGraph(config.backend)
         self.frame_loader = frame_loader
         self.timestamps_s: list[float] = []
-        self.T_world_raw: list[np.ndarray] = []
-        self.T_world_est: list[np.ndarray] = []
+        self.T_world_raw = PoseBuffer()  # per frame: chained front-end motions
+        self.T_world_est = PoseBuffer()  # per frame: the online estimate (keyframe pose x tracking)
         self.edges = EdgeLog(self.EDGE_WINDOW)
         self.keyframe_indices: list[int] = []
         self.failures = 0
@@ -169,8 +169,9 @@ class Tracker:
         self._recent: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
             maxlen=max(1, config.depth_fusion.max_neighbours))  # (depth_m, T_world_cam estimate) of past frames
         self.dynamic_masks: dict[int, tuple[tuple[int, int], np.ndarray]] = {}
-        """Per frame index, the front end's mask of moving pixels (``cemnet2``) as ``(shape, packed bits)``;
-        see `dynamic_mask`. Such pixels are left out of keyframe depth fusion and the map."""
+        """Per frame index, the front end's mask of moving pixels (``cemnet2``) as ``(shape, packed bits)``, kept for
+        every ``map.frame_stride``-th frame (the ones the map fuses); see `dynamic_mask`. Keyframe depth fusion
+        uses the mask carried by the frame itself."""
         self._prev: PreparedFrame | None = None
         self._kf: PreparedFrame | None = None
         self._T_kf_prev = np.eye(4)
@@ -234,7 +235,8 @@ class Tracker:
         self.edges.append(Edge(i - 1, i, odo, "odometry"))
         if odo.dynamic_mask is not None:
             cur.dynamic_mask = odo.dynamic_mask
-            self.dynamic_masks[i] = (odo.dynamic_mask.shape, np.packbits(odo.dynamic_mask))
+            if i % self.config.map.frame_stride == 0:  # only the frames the map fuses need it later
+                self.dynamic_masks[i] = (odo.dynamic_mask.shape, np.packbits(odo.dynamic_mask))
         self.T_world_raw.append(self.T_world_raw[-1] @ odo.T_ref_cur)
         kf = self._kf if self._kf is not None else self._prev
         kf_idx = kf.index
@@ -751,7 +753,7 @@ def run_sequence(
     t_total = time.perf_counter() - t0
     ts = np.asarray(tracker.timestamps_s)
     n_tracked = len(ts)
-    raw = Trajectory(ts, np.stack(tracker.T_world_raw))
+    raw = Trajectory(ts, tracker.T_world_raw.array().copy())
     optimized = Trajectory(ts, np.stack([optimized_dict[i] for i in range(n_tracked)]))
     quality = tracker.edges.summary("odometry")
     frame_ms = 1000.0 * np.asarray(frame_s)

@@ -64,6 +64,54 @@ class Trajectory:
         return self.subset(np.argsort(self.timestamps_s, kind="stable"))
 
 
+class PoseBuffer:
+    """A growing list of (4, 4) poses in one contiguous float64 array (128 bytes per pose instead of a NumPy object
+    each): ``append``, indexing (ints, negative ints and slices; slices are views) and ``len``.
+
+    ``np.stack(buffer[:k])`` and ``buffer.array()`` give a (k, 4, 4) array.
+    """
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self._data = np.empty((max(1, capacity), 4, 4))
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, T: np.ndarray) -> None:
+        """Add one (4, 4) pose."""
+        T = np.asarray(T, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"a pose must be (4, 4), got {T.shape}")
+        if self._n == self._data.shape[0]:
+            grown = np.empty((2 * self._data.shape[0], 4, 4))
+            grown[: self._n] = self._data[: self._n]
+            self._data = grown
+        self._data[self._n] = T
+        self._n += 1
+
+    def array(self) -> np.ndarray:
+        """(N, 4, 4) view of every pose."""
+        return self._data[: self._n]
+
+    def __getitem__(self, key: int | slice) -> np.ndarray:
+        if isinstance(key, slice):
+            return self.array()[key]
+        i = int(key)
+        if not -self._n <= i < self._n:
+            raise IndexError(f"pose {key} out of range [0, {self._n})")
+        return self._data[i % self._n]
+
+    def __setitem__(self, key: int, T: np.ndarray) -> None:
+        i = int(key)
+        if not -self._n <= i < self._n:
+            raise IndexError(f"pose {key} out of range [0, {self._n})")
+        self._data[i % self._n] = T
+
+    def __iter__(self):  # noqa: ANN204 (iterator of (4, 4) views)
+        return iter(self.array())
+
+
 def _parse_pose(values: list[float]) -> tuple[float, np.ndarray]:
     t, tx, ty, tz, qx, qy, qz, qw = values
     q = np.array([qx, qy, qz, qw])

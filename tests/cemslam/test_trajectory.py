@@ -83,3 +83,25 @@ def test_trajectory_validation() -> None:
     assert len(traj) == 2
     assert traj.positions_xyz.shape == (2, 3)
     assert traj.T_world_cam.dtype == np.float64
+
+
+def test_pose_buffer_grows_indexes_and_stacks() -> None:
+    from cemslam.trajectory import PoseBuffer
+
+    rng = np.random.default_rng(0)
+    poses = [np.eye(4) + 0.01 * i * rng.normal(size=(4, 4)) for i in range(7)]
+    buf = PoseBuffer(capacity=2)  # forces two reallocations
+    for T in poses:
+        buf.append(T)
+    assert len(buf) == 7
+    np.testing.assert_array_equal(buf[-1], poses[-1])
+    np.testing.assert_array_equal(buf[3], poses[3])
+    np.testing.assert_array_equal(np.stack(buf[:4]), np.stack(poses[:4]))
+    np.testing.assert_array_equal(buf.array(), np.stack(poses))
+    buf[2] = np.eye(4)
+    np.testing.assert_array_equal(buf[2], np.eye(4))
+    assert len(list(buf)) == 7
+    with pytest.raises(IndexError):
+        buf[7]
+    with pytest.raises(ValueError):
+        buf.append(np.eye(3))
