@@ -220,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=_cmd_synth)
 
-    p = sub.add_parser("train", help="train Net_OF (cemnet) or Net_POSE (posenet) on TUM folders")
+    p = sub.add_parser("train", help="train Net_OF (cemnet), CeMNet^2 (cemnet2) or Net_POSE (posenet) on TUM folders")
     p.add_argument("data", type=Path, nargs="+", help="TUM RGB-D folders (split by train_range / val_range)")
     p.add_argument("--out", type=Path, required=True, help="run folder: checkpoint, metrics.csv, curves.png")
     p.add_argument("--model", choices=["cemnet", "cemnet2", "posenet"],
