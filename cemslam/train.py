@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import logging
 import math
 import os
@@ -536,21 +537,34 @@ def _set_rng_states(states: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(states["cuda"])
 
 
-def _read_metrics(path: Path) -> list[dict[str, str]]:
+def read_metrics(path: Path) -> list[dict[str, str]]:
+    """Rows of a run's ``metrics.csv`` (empty when there is none yet)."""
     if not path.is_file():
         return []
     with path.open(newline="") as f:
         return list(csv.DictReader(f))
 
 
-def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
+def write_metrics(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...] = METRIC_COLUMNS) -> None:
+    """Write ``rows`` as ``metrics.csv`` with ``columns`` (missing values empty), atomically."""
     tmp = path.with_suffix(".csv.tmp")
     with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(METRIC_COLUMNS), extrasaction="ignore")
+        w = csv.DictWriter(f, fieldnames=list(columns), extrasaction="ignore")
         w.writeheader()
         for r in rows:
-            w.writerow({k: r.get(k, "") for k in METRIC_COLUMNS})
+            w.writerow({k: r.get(k, "") for k in columns})
     tmp.replace(path)
+
+
+def metric_series(rows: list[dict[str, Any]], name: str) -> tuple[list[float], list[float]]:
+    """``(steps, values)`` of one metrics column, skipping empty and non-finite entries."""
+    xs, ys = [], []
+    for r in rows:
+        v = r.get(name, "")
+        if v not in ("", None) and math.isfinite(float(v)):
+            xs.append(float(r["step"]))
+            ys.append(float(v))
+    return xs, ys
 
 
 def plot_curves(rows: list[dict[str, Any]], path: Path) -> None:
@@ -560,15 +574,7 @@ def plot_curves(rows: list[dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def col(name: str) -> tuple[list[float], list[float]]:
-        xs, ys = [], []
-        for r in rows:
-            v = r.get(name, "")
-            if v not in ("", None) and math.isfinite(float(v)):
-                xs.append(float(r["step"]))
-                ys.append(float(v))
-        return xs, ys
-
+    col = functools.partial(metric_series, rows)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     for name in ("total", "of", "mf", "op", "warp", "trans", "rot"):
         xs, ys = col(name)
@@ -681,7 +687,7 @@ def train(
     if is_main:
         (out / "config.toml").write_text(config_to_toml(config))
         if resume:
-            rows = [r for r in _read_metrics(metrics_path) if int(r["step"]) <= step]
+            rows = [r for r in read_metrics(metrics_path) if int(r["step"]) <= step]
 
     sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=config.seed)
     per_rank = len(sampler)
@@ -734,7 +740,7 @@ def train(
             if last or (config.ckpt_every and step % config.ckpt_every == 0):
                 save_checkpoint()
                 if is_main:
-                    _write_metrics(metrics_path, rows)
+                    write_metrics(metrics_path, rows)
                     plot_curves(rows, out / "curves.png")
                 if distributed:
                     dist.barrier()
@@ -744,7 +750,7 @@ def train(
     if is_main:
         if not ckpt_path.is_file():
             save_checkpoint()
-        _write_metrics(metrics_path, rows)
+        write_metrics(metrics_path, rows)
         plot_curves(rows, out / "curves.png")
     if distributed:
         dist.barrier()

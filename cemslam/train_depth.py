@@ -19,8 +19,8 @@ so a resumed run continues exactly as the uninterrupted one.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
+import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -36,7 +36,7 @@ from cemslam.datasets import DatasetConfig, TumSequence
 from cemslam.errors import ConfigError, DatasetError
 from cemslam.frontend.depth_losses import DepthLossWeights, depth_losses, depth_metrics, valid_mask
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
-from cemslam.train import load_train_config, resolve_range
+from cemslam.train import load_train_config, metric_series, read_metrics, resolve_range, write_metrics
 
 log = logging.getLogger(__name__)
 
@@ -222,23 +222,6 @@ def evaluate_depth(model: DepthNet, dataset: DepthFrameDataset, device: torch.de
     return depth_metrics(np.concatenate(preds), dataset.depth)
 
 
-def _read_metrics(path: Path) -> list[dict[str, str]]:
-    if not path.is_file():
-        return []
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(METRIC_COLUMNS), extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in METRIC_COLUMNS})
-    tmp.replace(path)
-
-
 def plot_depth_curves(rows: list[dict[str, Any]], path: Path) -> None:
     """Training losses and validation AbsRel / delta<1.25 against the step (PNG, matplotlib Agg)."""
     import matplotlib
@@ -246,15 +229,7 @@ def plot_depth_curves(rows: list[dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def col(name: str) -> tuple[list[float], list[float]]:
-        xs, ys = [], []
-        for r in rows:
-            v = r.get(name, "")
-            if v not in ("", None) and math.isfinite(float(v)):
-                xs.append(float(r["step"]))
-                ys.append(float(v))
-        return xs, ys
-
+    col = functools.partial(metric_series, rows)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     for name in ("total", "si", "metric"):
         axes[0].plot(*col(name), label=name, lw=0.6)
@@ -328,7 +303,7 @@ def train_depth(
 
     metrics_path = out / "metrics.csv"
     (out / "config.toml").write_text(config_to_toml(config))
-    rows: list[dict[str, Any]] = [r for r in _read_metrics(metrics_path) if int(r["step"]) <= step] if resume else []
+    rows: list[dict[str, Any]] = [r for r in read_metrics(metrics_path) if int(r["step"]) <= step] if resume else []
 
     def save_checkpoint() -> None:
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
@@ -372,7 +347,7 @@ def train_depth(
         rows.append(row)
         if last or (config.ckpt_every and step % config.ckpt_every == 0):
             save_checkpoint()
-            _write_metrics(metrics_path, rows)
+            write_metrics(metrics_path, rows, METRIC_COLUMNS)
             plot_depth_curves(rows, out / "curves.png")
             written_at = step
         bar.update(1)
@@ -381,7 +356,7 @@ def train_depth(
     if written_at != step:  # nothing trained in this call (already at ``steps``)
         if not ckpt_path.is_file():
             save_checkpoint()
-        _write_metrics(metrics_path, rows)
+        write_metrics(metrics_path, rows, METRIC_COLUMNS)
         plot_depth_curves(rows, out / "curves.png")
     exported = export_depth_checkpoint(ckpt_path, out / "depth_net.pt")
     return {"step": step, "losses": losses, "val": val, "out_dir": str(out), "checkpoint": str(ckpt_path),
