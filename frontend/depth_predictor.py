@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from cemslam.errors import ConfigError
+from cemslam.frontend.checkpoints import load_inference_checkpoint
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
 
 log = logging.getLogger(__name__)
@@ -35,15 +35,7 @@ class DepthPredictor:
 
     def __init__(self, checkpoint: Path | str | None = None, device: str = "cpu") -> None:
         path = Path(checkpoint) if checkpoint else BUNDLED_DEPTH_CHECKPOINT
-        if not path.is_file():
-            raise ConfigError(f"{path}: depth network checkpoint not found")
-        try:
-            state = torch.load(path, map_location=device, weights_only=True)
-        except Exception as e:  # noqa: BLE001 (any unpickling problem means: not a checkpoint)
-            raise ConfigError(f"{path}: cannot read checkpoint ({e.__class__.__name__})") from None
-        cfg = state.get("config", {}) if isinstance(state, dict) else {}
-        if cfg.get("model") != "depthnet" or "model" not in state:
-            raise ConfigError(f"{path}: not a depth network checkpoint (made by cemslam train-depth)")
+        state, cfg = load_inference_checkpoint(path, "depthnet", "depth network", device, made_by="cemslam train-depth")
         self.net = DepthNet(DepthNetConfig(**cfg["net"]))
         self.net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["model"].items()})
         self.net.eval().to(device)

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from cemslam.errors import ConfigError
+from cemslam.frontend.checkpoints import load_inference_checkpoint
 from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
 
 log = logging.getLogger(__name__)
@@ -35,15 +35,7 @@ class LearnedFlow:
 
     def __init__(self, checkpoint: Path | str | None = None, device: str = "cpu") -> None:
         path = Path(checkpoint) if checkpoint else BUNDLED_CHECKPOINT
-        if not path.is_file():
-            raise ConfigError(f"{path}: CeMNet checkpoint not found")
-        try:
-            state = torch.load(path, map_location=device, weights_only=True)
-        except Exception as e:  # noqa: BLE001 (any unpickling problem means: not a checkpoint)
-            raise ConfigError(f"{path}: cannot read checkpoint ({e.__class__.__name__})") from None
-        cfg = state.get("config", {}) if isinstance(state, dict) else {}
-        if cfg.get("model") != "cemnet" or "model" not in state:
-            raise ConfigError(f"{path}: not a CeMNet (flow network) checkpoint")
+        state, cfg = load_inference_checkpoint(path, "cemnet", "CeMNet flow network", device)
         self.net = FlowNet(FlowNetConfig(**cfg["flownet"]))
         self.net.load_state_dict(state["model"])
         self.net.eval().to(device)
@@ -100,15 +92,7 @@ class LearnedFlowSeg:
         from cemslam.frontend.segmentation import CeMNet2, SegNetConfig
 
         path = Path(checkpoint) if checkpoint else BUNDLED_CEMNET2
-        if not path.is_file():
-            raise ConfigError(f"{path}: CeMNet^2 checkpoint not found")
-        try:
-            state = torch.load(path, map_location=device, weights_only=True)
-        except Exception as e:  # noqa: BLE001 (any unpickling problem means: not a checkpoint)
-            raise ConfigError(f"{path}: cannot read checkpoint ({e.__class__.__name__})") from None
-        cfg = state.get("config", {}) if isinstance(state, dict) else {}
-        if cfg.get("model") != "cemnet2" or "model" not in state:
-            raise ConfigError(f"{path}: not a CeMNet^2 (cemnet2) checkpoint")
+        state, cfg = load_inference_checkpoint(path, "cemnet2", "CeMNet^2", device)
         self.net = CeMNet2(FlowNetConfig(**cfg["flownet"]), SegNetConfig(**cfg["segnet"]))
         self.net.load_state_dict(state["model"])
         self.net.eval().to(device)
