@@ -309,6 +309,43 @@ def make_flow(config: OdometryConfig) -> FlowFn:
     return lambda ref, cur: dis(ref.gray, cur.gray)
 
 
+def working_resolution(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, max_width: int
+                       ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Check a full-resolution frame and bring its depth and intrinsics to the working resolution.
+
+    Images wider than ``max_width`` are shrunk by the integer factor ``f = round(W / max_width)``.
+
+    Args:
+        rgb: (H, W, 3) uint8 RGB.
+        depth_m: (H, W) float32 metres, 0 = invalid.
+        intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
+
+    Returns:
+        ``(depth (h, w) float32 metres, intrinsics (4,) at that size, f)``; shrink images with `shrink`.
+    """
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    if depth_m.shape != rgb.shape[:2]:
+        raise ValueError(f"depth_m must be {rgb.shape[:2]}, got {depth_m.shape}")
+    K = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
+    if K.shape != (4,):
+        raise ValueError(f"intrinsics must be (4,) fx, fy, cx, cy, got {K.shape}")
+    f = max(1, round(rgb.shape[1] / max_width))
+    depth = downsample_depth(depth_m, f) if f > 1 else depth_m.astype(np.float32, copy=False)
+    h, w = depth.shape
+    sx, sy = w / rgb.shape[1], h / rgb.shape[0]
+    Ks = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5])
+    return depth, Ks, f
+
+
+def shrink(img: np.ndarray, factor: int, shape: tuple[int, ...]) -> np.ndarray:
+    """``img`` (H, W[, C]) area-averaged by ``factor`` to ``shape[:2]`` = (h, w) (unchanged when ``factor`` is 1)."""
+    if factor == 1:
+        return img
+    h, w = shape[:2]
+    return cv2.resize(img[: h * factor, : w * factor], (w, h), interpolation=cv2.INTER_AREA)
+
+
 class RgbdOdometry:
     """The classical front end: `prepare` each frame once, then `track` any pair of prepared frames."""
 
@@ -325,25 +362,9 @@ class RgbdOdometry:
             depth_m: (H, W) float32 metres, 0 = invalid.
             intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
         """
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-        if depth_m.shape != rgb.shape[:2]:
-            raise ValueError(f"depth_m must be {rgb.shape[:2]}, got {depth_m.shape}")
-        K = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
-        if K.shape != (4,):
-            raise ValueError(f"intrinsics must be (4,) fx, fy, cx, cy, got {K.shape}")
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        f = max(1, round(rgb.shape[1] / self.config.max_width))
-        if f > 1:
-            depth = downsample_depth(depth_m, f)
-            h, w = depth.shape
-            gray = cv2.resize(gray[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
-        else:
-            depth = depth_m.astype(np.float32, copy=False)
-            h, w = depth.shape
-        sx, sy = w / rgb.shape[1], h / rgb.shape[0]
-        Ks = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5])
-        rgb_small = rgb if f == 1 else cv2.resize(rgb[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
+        depth, Ks, f = working_resolution(rgb, depth_m, intrinsics, self.config.max_width)
+        gray = shrink(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), f, depth.shape)
+        rgb_small = shrink(rgb, f, depth.shape)
         return self.prepare_working(gray, depth, Ks, index, timestamp_s, rgb_small)
 
     def prepare_working(self, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,

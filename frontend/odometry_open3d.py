@@ -38,7 +38,8 @@ from cemslam.frontend.odometry import (
     OdometryConfig,
     PreparedFrame,
     TrackingQuality,
-    downsample_depth,
+    shrink,
+    working_resolution,
 )
 from cemslam.lie import hat, se3_inv
 
@@ -185,23 +186,9 @@ class Open3dOdometry:
             depth_m: (H, W) float32 metres, 0 = invalid.
             intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
         """
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-        if depth_m.shape != rgb.shape[:2]:
-            raise ValueError(f"depth_m must be {rgb.shape[:2]}, got {depth_m.shape}")
-        K = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
-        if K.shape != (4,):
-            raise ValueError(f"intrinsics must be (4,) fx, fy, cx, cy, got {K.shape}")
-        f = max(1, round(rgb.shape[1] / self.o3d_config.max_width))
-        if f > 1:
-            depth = downsample_depth(depth_m, f)
-            h, w = depth.shape
-            rgb = cv2.resize(rgb[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
-        else:
-            depth = np.ascontiguousarray(depth_m, dtype=np.float32)
-            h, w = depth.shape
-        sx, sy = w / depth_m.shape[1], h / depth_m.shape[0]
-        Ks = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5])
+        depth, Ks, f = working_resolution(rgb, depth_m, intrinsics, self.o3d_config.max_width)
+        depth = np.ascontiguousarray(depth)
+        rgb = shrink(rgb, f, depth.shape)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         return self.prepare_working(gray, depth, Ks, index, timestamp_s, np.ascontiguousarray(rgb))
 
