@@ -136,15 +136,12 @@ class PreparedFrame:
     """(h, w) float32 grey levels (0-255)."""
     grad: np.ndarray | None = field(default=None, repr=False)
     """(h, w, 2) float32 image gradient (d/du, d/dv), grey levels per pixel."""
-    depth_grad: np.ndarray | None = field(default=None, repr=False)
-    """(h, w, 2) float32 depth gradient, metres per pixel."""
-    depth_grad_valid: np.ndarray | None = field(default=None, repr=False)
-    """(h, w) float32, 1 where ``depth_m`` and ``depth_grad`` can be interpolated."""
     interp: np.ndarray | None = field(default=None, repr=False)
     """(h, w, 4) float32 ``[grey, d/du, d/dv, depth]``: what the refinement samples (OpenCV's remap is many times
     faster on 4 channels than on 6)."""
     interp_depth: np.ndarray | None = field(default=None, repr=False)
-    """(h, w, 4) float32 ``[depth d/du, depth d/dv, depth_grad_valid, 0]``: the refinement's depth-term lookup."""
+    """(h, w, 4) float32 ``[depth d/du, depth d/dv, valid, 0]`` (depth gradient in metres per pixel; valid is 1 where
+    the depth and its gradient can be interpolated): the refinement's depth-term lookup."""
     dynamic_mask: np.ndarray | None = field(default=None, repr=False)
     """(h, w) bool, True on pixels of independently moving objects (set by the pipeline from the
     ``cemnet2`` front end); None when unknown."""
@@ -388,9 +385,8 @@ class RgbdOdometry:
         # cv2.merge interleaves channels several times faster than np.dstack.
         interp = cv2.merge([gray_f32, gu, gv, depth])
         interp_depth = cv2.merge([du, dv, valid_f, np.zeros_like(valid_f)])
-        grad, depth_grad = interp[..., 1:3], interp_depth[..., 0:2]
         return PreparedFrame(gray, depth, np.asarray(intrinsics, dtype=np.float64), index, timestamp_s, rgb, gray_f32,
-                             grad, depth_grad, valid_f, interp, interp_depth)
+                             interp[..., 1:3], interp, interp_depth)
 
     def track(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray | None = None) -> Odometry:
         """Estimate the camera motion from ``ref`` to ``cur``.
