@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -108,7 +109,8 @@ class PoseBuffer:
             raise IndexError(f"pose {key} out of range [0, {self._n})")
         self._data[i % self._n] = T
 
-    def __iter__(self):  # noqa: ANN204 (iterator of (4, 4) views)
+    def __iter__(self) -> Iterator[np.ndarray]:
+        """(4, 4) views of the poses in order."""
         return iter(self.array())
 
 
