@@ -17,6 +17,7 @@ from typing import Any
 
 from cemslam.backend.depth_fusion import DepthFusionConfig
 from cemslam.backend.loop_closure import LoopClosureConfig
+from cemslam.backend.model_tracking import ModelTrackingConfig
 from cemslam.backend.pose_graph import PoseGraphConfig
 from cemslam.datasets import DatasetConfig
 from cemslam.errors import ConfigError
@@ -184,6 +185,8 @@ class Config:
     """Off by default for runs: on 7-Scenes (600 frames) fusing keyframe depth raised ATE 0.0496 -> 0.0510 m
     (raw) and 0.0443 -> 0.0476 m (optimized) at equal per-frame RPE (0.0048 m)."""
     loop_refinement: LoopRefinementConfig = field(default_factory=LoopRefinementConfig)
+    model: ModelTrackingConfig = field(default_factory=ModelTrackingConfig)
+    """Keyframe-to-model alignment in the back end (`cemslam.backend.model_tracking`)."""
     eval: EvalConfig = field(default_factory=EvalConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)

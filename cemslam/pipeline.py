@@ -24,6 +24,7 @@ import numpy as np
 from cemslam import __version__
 from cemslam.backend.depth_fusion import KeyframeDepthFuser
 from cemslam.backend.loop_closure import LoopClosure, LoopClosureDetector
+from cemslam.backend.model_tracking import KeyframeModel
 from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config, config_to_toml
 from cemslam.datasets import Frame, TumSequence
@@ -166,6 +167,9 @@ class Tracker:
         self.loop_detector = LoopClosureDetector(loops_cfg) if config.loops.enabled else None
         self.loops: list[LoopClosure] = []
         self._loop_flow: ClassicalFlow | None = None
+        self.model = KeyframeModel(config.model) if config.model.enabled else None
+        self._model_last: tuple[int, np.ndarray] | None = None  # (keyframe, pose it was fused at)
+        self.model_alignments = 0
         self._recent: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
             maxlen=max(1, config.depth_fusion.max_neighbours))  # (depth_m, T_world_cam estimate) of past frames
         self.dynamic_masks: dict[int, tuple[tuple[int, int], np.ndarray]] = {}
@@ -348,6 +352,8 @@ class Tracker:
         self._T_kf_prev = np.eye(4)
         self.keyframe_indices.append(i)
         self.graph.add_keyframe(i)  # the frames since the previous keyframe become one factor (bounded memory)
+        if self.model is not None:
+            self._align_to_model(cur)
         incremental = self.config.backend.incremental
         if incremental:
             self.graph.update_incremental()
@@ -369,6 +375,35 @@ class Tracker:
             self.graph.update_incremental()
             self.T_world_est[i] = self.graph.incremental_pose(i)
         return cur
+
+    def _align_to_model(self, kf: PreparedFrame) -> None:
+        """Register keyframe ``kf`` to the model of the earlier keyframes; add a model factor; fuse it in.
+
+        The prediction is the last integrated keyframe's model pose times the front end's motion since then.
+        Consecutive model poses become between-factors (``kind="model"``) from that keyframe, which chain back
+        to the model's poses (see `cemslam.backend.model_tracking`).
+        """
+        if self.model is None:
+            return
+        i = kf.index
+        depth = _static_depth(kf.depth_m, kf.dynamic_mask)
+        if self._model_last is None:
+            T_integrate = self.T_world_est[i]
+        else:
+            j, T_world_j = self._model_last
+            T_pred = T_world_j @ se3_inv(self.T_world_est[j]) @ self.T_world_est[i]
+            res = self.model.align(depth, kf.intrinsics, T_pred)
+            if res is not None:
+                self.graph.add_between(j, i, se3_inv(T_world_j) @ res.T_world_cam,
+                                       self.config.model.covariance_v_omega(), kind="model")
+                self.model_alignments += 1
+                T_integrate = res.T_world_cam
+            elif self.model.last_reject == "correction":
+                return  # the model disagrees with the front end: neither trust it nor fuse this keyframe
+            else:
+                T_integrate = T_pred  # the model sees too little of this frame (new ground): extend it
+        self.model.integrate(depth, kf.intrinsics, T_integrate)
+        self._model_last = (i, T_integrate)
 
     def _refine_loop(self, closure: LoopClosure, cur: PreparedFrame) -> LoopClosure | None:
         """Dense verification of a feature-based (PnP) closure with the front end, started from its pose.
