@@ -16,7 +16,9 @@ The pipeline turns consecutive aligned poses into between-factors (`kind="model"
 model instead of the accumulated odometry wherever the two disagree by more than their covariances allow.
 
 On `../shared/data/7scenes_seq_a` an offline check of this idea (every 10th frame aligned to a 1 cm model of the
-earlier ones, started from the raw frame-to-frame chain) cut the ATE of those frames from 0.045 m to 0.026 m.
+earlier ones, started from the raw frame-to-frame chain) cut the ATE of those frames from 0.045 m to 0.026 m. The
+defaults (sigmas, ``max_correspondence_m``, ``depth_max_m``, and ``keyframes.cov_scale``) were tuned on that same
+sequence, the only real one with ground truth here: read its ATE as a tuned result, not a held-out one.
 
 Memory is bounded by ``max_blocks``: when the model holds more blocks than that, it is cleared and restarted from
 the current keyframe (a local model on long explorations; in a room-sized scene the bound is never reached).
@@ -25,7 +27,7 @@ the current keyframe (a local model on long explorations; in a room-sized scene 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -42,7 +44,7 @@ class ModelTrackingConfig:
         block_resolution: Voxels per block side (Open3D's voxel block grid).
         initial_blocks: Hash map capacity allocated up front (it grows on demand).
         max_blocks: Memory bound: above this many blocks the model is cleared and restarted (each block costs
-            ``block_resolution**3 * 8`` bytes, 4 KiB at 8).
+            ``block_resolution**3 * 8`` bytes, 4 KiB at 8: 80 MiB at 20000; the 7-Scenes room needs ~11600).
         depth_max_m: Depth beyond this is not integrated nor tracked, metres.
         trunc_voxels: TSDF truncation distance in voxels.
         weight_threshold: Voxels fused fewer times than this are not ray-cast (capped by the number of keyframes
@@ -62,18 +64,18 @@ class ModelTrackingConfig:
     voxel_m: float = 0.01
     block_resolution: int = 8
     initial_blocks: int = 4000
-    max_blocks: int = 60000
-    depth_max_m: float = 3.5
+    max_blocks: int = 20000
+    depth_max_m: float = 3.0
     trunc_voxels: float = 8.0
     weight_threshold: float = 3.0
-    iterations: tuple[int, ...] = (10, 5, 3)
-    max_correspondence_m: float = 0.07
+    iterations: list[int] = field(default_factory=lambda: [10, 5, 3])
+    max_correspondence_m: float = 0.03
     huber_m: float = 0.05
     min_fitness: float = 0.3
     max_correction_m: float = 0.1
     max_correction_deg: float = 5.0
-    sigma_trans_m: float = 0.003
-    sigma_rot_deg: float = 0.15
+    sigma_trans_m: float = 0.002
+    sigma_rot_deg: float = 0.1
 
     def __post_init__(self) -> None:
         """Validate the settings.
@@ -90,7 +92,7 @@ class ModelTrackingConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"model.{name} must be an integer >= 1, got {v!r}")
-        its = tuple(self.iterations)
+        its = list(self.iterations)
         if not its or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1 for k in its):
             raise ValueError(f"model.iterations must be non-empty positive integers, got {self.iterations!r}")
         self.iterations = its
@@ -168,6 +170,11 @@ class KeyframeModel:
             attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32), attr_channels=((1), (1)),
             voxel_size=float(c.voxel_m), block_resolution=int(c.block_resolution),
             block_count=int(c.initial_blocks), device=self._device)
+
+    @property
+    def block_bytes(self) -> int:
+        """Memory of the voxel data of the active blocks, bytes (float32 TSDF + float32 weight)."""
+        return self.n_blocks * int(self.config.block_resolution) ** 3 * 8
 
     @property
     def n_blocks(self) -> int:

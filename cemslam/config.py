@@ -40,9 +40,11 @@ class KeyframeConfig:
     """New keyframe after this many frames at most."""
     min_inlier_ratio: float = 0.5
     """New keyframe when tracking from the keyframe has fewer inliers than this."""
-    cov_scale: float = 1.0
-    """Factor on the covariance of keyframe-to-frame edges in the graph. Measured on 7-Scenes (600 frames):
-    optimized ATE 0.0443 m at 1, 0.0450 at 4, 0.0465 at 20 (the keyframe edges help)."""
+    cov_scale: float = 10.0
+    """Factor on the covariance of keyframe-to-frame edges in the graph. With the keyframe model
+    (``model.enabled``) the model factors should dominate them; measured on 7-Scenes (600 frames, model on):
+    optimized ATE 0.0278 m at 1, 0.0265 at 10 (model sigma 2 mm / 0.1 deg), 0.0266 at 100. Without the model
+    (session 1): 0.0443 m at 1, 0.0450 at 4, 0.0465 at 20."""
     use_flow: bool = False
     """Compute flow for keyframe edges too; by default they are refined (photometric + depth) from the
     chained frame-to-frame estimate, which is already within the refinement's reach and costs no flow."""

@@ -170,6 +170,7 @@ class Tracker:
         self.model = KeyframeModel(config.model) if config.model.enabled else None
         self._model_last: tuple[int, np.ndarray] | None = None  # (keyframe, pose it was fused at)
         self.model_alignments = 0
+        self.model_rejects: collections.Counter[str] = collections.Counter()
         self._recent: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
             maxlen=max(1, config.depth_fusion.max_neighbours))  # (depth_m, T_world_cam estimate) of past frames
         self.dynamic_masks: dict[int, tuple[tuple[int, int], np.ndarray]] = {}
@@ -399,11 +400,22 @@ class Tracker:
                 self.model_alignments += 1
                 T_integrate = res.T_world_cam
             elif self.model.last_reject == "correction":
+                self.model_rejects["correction"] += 1
                 return  # the model disagrees with the front end: neither trust it nor fuse this keyframe
             else:
+                self.model_rejects[self.model.last_reject or "?"] += 1
                 T_integrate = T_pred  # the model sees too little of this frame (new ground): extend it
         self.model.integrate(depth, kf.intrinsics, T_integrate)
         self._model_last = (i, T_integrate)
+
+    def model_report(self) -> dict[str, Any]:
+        """What the keyframe model did (for ``report.json``): alignments, rejections, size."""
+        if self.model is None:
+            return {"enabled": False}
+        return {"enabled": True, "voxel_m": self.config.model.voxel_m, "alignments": self.model_alignments,
+                "rejected": dict(self.model_rejects), "keyframes_fused": self.model.n_integrated,
+                "blocks": self.model.n_blocks, "restarts": self.model.n_restarts,
+                "block_bytes": self.model.block_bytes}
 
     def _refine_loop(self, closure: LoopClosure, cur: PreparedFrame) -> LoopClosure | None:
         """Dense verification of a feature-based (PnP) closure with the front end, started from its pose.
@@ -827,6 +839,7 @@ def run_sequence(
             "keyframe_edges": tracker.edges.count("keyframe"),
         },
         "backend": {k: v for k, v in stats.items()},
+        "model": tracker.model_report(),
         "depth": depth_fn.report() if depth_fn else {"source": "sensor"},
         "tracking_gaps": _gaps_report(tracker, frame_ids),
         "skipped_frames": list(seq.skipped),

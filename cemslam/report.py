@@ -46,6 +46,7 @@ def markdown_report(report: dict[str, Any]) -> str:
         _marginals_line(report.get("keyframe_marginals") or []),
         _gaps_lines(report.get("tracking_gaps") or []),
         _skipped_lines(report.get("skipped_frames") or []),
+        _model_line(report.get("model") or {}),
         f"- loop closures: {len(report.get('loop_closures', []))}"
         + "".join(f"\n  - keyframe {c['i']} <-> {c['j']}: {c['n_inliers']} inliers, "
                   f"{c['rms_reproj_px']:.2f} px rms" for c in report.get("loop_closures", [])),
@@ -84,6 +85,15 @@ def _skipped_lines(skipped: list[dict[str, Any]]) -> str:
     more = f"\n  - ... {len(skipped) - len(shown)} more in report.json" if len(skipped) > len(shown) else ""
     return f"- skipped frames: {len(skipped)} (unusable images; no pose)" + "".join(
         f"\n  - {s['reason']}" for s in shown) + more
+
+
+def _model_line(model: dict[str, Any]) -> str:
+    if not model.get("enabled"):
+        return "- keyframe model: off"
+    rej = ", ".join(f"{k} {v}" for k, v in sorted(model.get("rejected", {}).items())) or "none"
+    return (f"- keyframe model ({model['voxel_m'] * 100:.1f} cm TSDF): {model['alignments']} keyframes aligned, "
+            f"rejected: {rej}; {model['blocks']} blocks ({model['block_bytes'] / 2**20:.0f} MiB), "
+            f"{model['restarts']} restarts")
 
 
 def _marginals_line(marginals: list[dict[str, Any]]) -> str:
