@@ -70,7 +70,7 @@ class ModelTrackingConfig:
     weight_threshold: float = 3.0
     iterations: list[int] = field(default_factory=lambda: [10, 5, 3])
     max_correspondence_m: float = 0.03
-    huber_m: float = 0.05
+    huber_m: float = 0.03
     min_fitness: float = 0.3
     max_correction_m: float = 0.1
     max_correction_deg: float = 5.0
@@ -266,6 +266,11 @@ class KeyframeModel:
             return None
         h, w = depth_m.shape
         target = self.render_depth(intrinsics, T_pred, w, h, depth_hint_m=depth_m)
+        valid = (depth_m > 0) & (depth_m < c.depth_max_m)
+        n_valid = int(np.count_nonzero(valid))
+        if np.count_nonzero(valid & (target > 0)) < c.min_fitness * max(n_valid, 1):
+            self.last_reject = "fitness"  # the model sees too little of this view (new ground)
+            return None
         o3d, o3c = self._o3d, self._o3d.core
         td = o3d.t.pipelines.odometry
         K = o3c.Tensor(_intrinsic_matrix(intrinsics))
@@ -275,12 +280,16 @@ class KeyframeModel:
                                             o3d.t.geometry.Image(o3c.Tensor(d)))
 
         # Source: the frame; target: the model seen from the prediction. T_pred_cam maps the frame into that view.
-        res = td.rgbd_odometry_multi_scale(
-            rgbd(depth_m), rgbd(target), K, o3c.Tensor(np.eye(4)), 1.0, float(c.depth_max_m),
-            [td.OdometryConvergenceCriteria(int(k)) for k in c.iterations], td.Method.PointToPlane,
-            td.OdometryLossParams(float(c.max_correspondence_m), float(c.huber_m)))
+        try:
+            res = td.rgbd_odometry_multi_scale(
+                rgbd(depth_m), rgbd(target), K, o3c.Tensor(np.eye(4)), 1.0, float(c.depth_max_m),
+                [td.OdometryConvergenceCriteria(int(k)) for k in c.iterations], td.Method.PointToPlane,
+                td.OdometryLossParams(float(c.max_correspondence_m), float(c.huber_m)))
+        except RuntimeError as e:  # Open3D raises on a singular system, e.g. no associations at all
+            self.last_reject = "fitness"
+            log.debug("keyframe model: alignment failed (%s)", e)
+            return None
         T = res.transformation.numpy().astype(np.float64)
-        n_valid = int(np.count_nonzero((depth_m > 0) & (depth_m < c.depth_max_m)))
         # Open3D's fitness is associations over all pixels; make it a fraction of the frame's valid ones.
         fitness = float(res.fitness) * depth_m.size / max(n_valid, 1)
         dist = float(np.linalg.norm(T[:3, 3]))
