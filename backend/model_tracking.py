@@ -58,6 +58,16 @@ class ModelTrackingConfig:
         max_correction_deg: Reject an alignment that rotates the prediction more than this, degrees.
         sigma_trans_m: Standard deviation of each translation component of a model factor, metres.
         sigma_rot_deg: Standard deviation of each rotation component of a model factor, degrees.
+        integration_pixel_offset: Pixels added to ``cx`` and ``cy`` when integrating (not when ray-casting or
+            aligning). Open3D's TSDF integration and its ray cast / odometry disagree slightly: a frame aligned
+            to a model made of itself at the true pose comes out off by 5.0 mm at 320x240 and 15.6 mm at
+            160x120 (1 cm voxels, synthetic room). The offset that undoes it depends on the resolution (0.5 px:
+            2.6 mm at 320x240; 1 px: 3.0 mm at 160x120), so it is not a clean pixel-centre convention. On
+            7-Scenes an offset makes the optimized ATE worse (0 px 0.0271 m, 0.5 px 0.0283 m, 1 px 0.0293 m),
+            hence 0 by default.
+        min_width: The pipeline skips the model when the working image is narrower than this, pixels: at
+            160x120 that inconsistency (~1.5 cm) exceeds the front end's own error, and on a synthetic 160x120
+            sequence with 3 mm depth noise the model made the optimized 10-frame RPE worse (0.0126 m).
     """
 
     enabled: bool = True
@@ -76,6 +86,8 @@ class ModelTrackingConfig:
     max_correction_deg: float = 5.0
     sigma_trans_m: float = 0.002
     sigma_rot_deg: float = 0.1
+    integration_pixel_offset: float = 0.0
+    min_width: int = 320
 
     def __post_init__(self) -> None:
         """Validate the settings.
@@ -88,6 +100,8 @@ class ModelTrackingConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
                 raise ValueError(f"model.{name} must be a positive number, got {v!r}")
+        if isinstance(self.min_width, bool) or not isinstance(self.min_width, (int, np.integer)) or self.min_width < 0:
+            raise ValueError(f"model.min_width must be an integer >= 0, got {self.min_width!r}")
         for name in ("block_resolution", "initial_blocks", "max_blocks"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -198,7 +212,10 @@ class KeyframeModel:
             T_world_cam: (4, 4) camera-to-world pose of the frame (metres).
         """
         c = self.config
-        depth, K, extrinsic = self._tensors(depth_m, intrinsics, T_world_cam)
+        k = np.asarray(intrinsics, dtype=np.float64).reshape(-1).copy()
+        if k.shape == (4,):
+            k[2:] += float(c.integration_pixel_offset)
+        depth, K, extrinsic = self._tensors(depth_m, k, T_world_cam)
         if self.n_blocks > c.max_blocks:
             log.info("keyframe model: %d blocks > model.max_blocks=%d; restarting the model", self.n_blocks,
                      c.max_blocks)

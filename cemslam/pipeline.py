@@ -170,6 +170,7 @@ class Tracker:
         self.model = KeyframeModel(config.model) if config.model.enabled else None
         self._model_last: tuple[int, np.ndarray] | None = None  # (keyframe, pose it was fused at)
         self.model_alignments = 0
+        self.model_skipped: str | None = None
         self.model_rejects: collections.Counter[str] = collections.Counter()
         self._recent: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
             maxlen=max(1, config.depth_fusion.max_neighbours))  # (depth_m, T_world_cam estimate) of past frames
@@ -386,6 +387,11 @@ class Tracker:
         """
         if self.model is None:
             return
+        if kf.depth_m.shape[1] < self.config.model.min_width:
+            log.info("keyframe model skipped: working width %d < model.min_width=%d", kf.depth_m.shape[1],
+                     self.config.model.min_width)
+            self.model, self.model_skipped = None, f"working width {kf.depth_m.shape[1]} < model.min_width"
+            return
         i = kf.index
         depth = _static_depth(kf.depth_m, kf.dynamic_mask)
         if self._model_last is None:
@@ -411,7 +417,7 @@ class Tracker:
     def model_report(self) -> dict[str, Any]:
         """What the keyframe model did (for ``report.json``): alignments, rejections, size."""
         if self.model is None:
-            return {"enabled": False}
+            return {"enabled": False, **({"skipped": self.model_skipped} if self.model_skipped else {})}
         return {"enabled": True, "voxel_m": self.config.model.voxel_m, "alignments": self.model_alignments,
                 "rejected": dict(self.model_rejects), "keyframes_fused": self.model.n_integrated,
                 "blocks": self.model.n_blocks, "restarts": self.model.n_restarts,
@@ -763,7 +769,6 @@ def run_sequence(
         raise CemslamError(f"{sequence_dir}: need at least 2 frames, found {n}")
     gt = read_tum(seq.groundtruth_path) if seq.groundtruth_path is not None else None
     _check_outputs_writable(out_dir, Path(map_path) if map_path is not None else None)
-    log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", sequence_dir, n, *K)
     frame_ids: list[int] = []  # sequence position of each tracked frame (bad frames are skipped)
     # RGB-only: the depth network's prediction replaces sensor depth everywhere (tracking, keyframes, depth
     # fusion, loop closure, map), since all of them take the depth of the prepared frames.
@@ -773,7 +778,8 @@ def run_sequence(
         f = seq.frame(frame_ids[k])
         return f.rgb, _frame_depth(f, depth_fn), K
 
-    tracker = Tracker(config, frame_loader=load_frame)
+    tracker = Tracker(config, frame_loader=load_frame)  # (imports Open3D for the keyframe model: ~1 s)
+    log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", sequence_dir, n, *K)
     bar = progress(n) if progress is not None else None
     t0 = time.perf_counter()
     frame_s: list[float] = []  # wall clock per frame: waiting for it (read, prepare, flow) + tracking it

@@ -89,7 +89,7 @@ def _skipped_lines(skipped: list[dict[str, Any]]) -> str:
 
 def _model_line(model: dict[str, Any]) -> str:
     if not model.get("enabled"):
-        return "- keyframe model: off"
+        return "- keyframe model: off" + (f" ({model['skipped']})" if model.get("skipped") else "")
     rej = ", ".join(f"{k} {v}" for k, v in sorted(model.get("rejected", {}).items())) or "none"
     return (f"- keyframe model ({model['voxel_m'] * 100:.1f} cm TSDF): {model['alignments']} keyframes aligned, "
             f"rejected: {rej}; {model['blocks']} blocks ({model['block_bytes'] / 2**20:.0f} MiB), "

@@ -84,11 +84,13 @@ class OdometryConfig:
     depth_term: bool = True
     """Add the current frame's depth to the refinement: residual ``D_cur(warp(x)) - Z_warped(x)`` with the
     same motion-field Jacobian (as in hybrid RGB-D odometry). Each term is whitened by its robust scale."""
-    depth_weight: float = 2.0
+    depth_weight: float = 4.0
     """Relative weight of the (whitened) depth term against the photometric one. More weight lowers the
-    per-frame noise but adds drift (7-Scenes, 600 frames, ``cemslam run``; per-frame RPE m, raw / optimized
-    ATE m): 1 -> 0.0051, 0.0468 / 0.0391; 2 -> 0.0049, 0.0453 / 0.0405; 4 -> 0.0046, 0.0578 / 0.0450;
-    16 -> 0.0041, 0.0881 / 0.0609. 2 is the compromise."""
+    per-frame noise but adds drift to the frame-to-frame chain. 7-Scenes, 600 frames, ``cemslam run``, with the
+    back end's keyframe model (which removes most of that drift); per-frame RPE of the optimized trajectory m,
+    raw / optimized ATE m: 2 -> 0.0050, 0.0453 / 0.0264; 4 -> 0.0046, 0.0578 / 0.0270; 8 -> 0.0043,
+    0.0812 / 0.0282; 16 -> 0.0042, 0.0881 / 0.0291. Without the model (session 2): 2 -> 0.0049,
+    0.0453 / 0.0405; 4 -> 0.0046, 0.0578 / 0.0450."""
     esm_gradient: bool = False
     """Use the mean of the reference and the warped current gradient (ESM) in the photometric Jacobian."""
     refine_flow_inliers: bool = False
