@@ -147,7 +147,11 @@ class Tracker:
     EDGE_WINDOW = 1000
     """Front-end edges kept in full (`EdgeLog`); the report's statistics cover all of them."""
 
-    def __init__(self, config: Config, frame_loader: FrameLoader | None = None) -> None:
+    def __init__(self, config: Config, frame_loader: FrameLoader | None = None, image_width: int | None = None
+                 ) -> None:
+        """Args: config; frame_loader (re-reads frame k for loop verification); image_width: the sequence's
+        image width in pixels, if known (the keyframe model is then not even set up when its working width is
+        below ``model.min_width``, saving Open3D's import)."""
         self.config = config
         self.odometry = make_odometry(config)
         self.graph = PoseGraph(config.backend)
@@ -167,10 +171,17 @@ class Tracker:
         self.loop_detector = LoopClosureDetector(loops_cfg) if config.loops.enabled else None
         self.loops: list[LoopClosure] = []
         self._loop_flow: ClassicalFlow | None = None
-        self.model = KeyframeModel(config.model) if config.model.enabled else None
+        self.model_skipped: str | None = None
+        use_model = config.model.enabled
+        if use_model and image_width is not None:
+            width = image_width // max(1, round(image_width / config.frontend.max_width))  # `working_resolution`
+            if width < config.model.min_width:
+                use_model = False
+                self.model_skipped = f"working width {width} < model.min_width"
+                log.info("keyframe model skipped: %s=%d", self.model_skipped, config.model.min_width)
+        self.model = KeyframeModel(config.model) if use_model else None
         self._model_last: tuple[int, np.ndarray] | None = None  # (keyframe, pose it was fused at)
         self.model_alignments = 0
-        self.model_skipped: str | None = None
         self.model_rejects: collections.Counter[str] = collections.Counter()
         self._recent: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
             maxlen=max(1, config.depth_fusion.max_neighbours))  # (depth_m, T_world_cam estimate) of past frames
@@ -778,7 +789,8 @@ def run_sequence(
         f = seq.frame(frame_ids[k])
         return f.rgb, _frame_depth(f, depth_fn), K
 
-    tracker = Tracker(config, frame_loader=load_frame)  # (imports Open3D for the keyframe model: ~1 s)
+    # (sets up the keyframe model, importing Open3D: ~1 s)
+    tracker = Tracker(config, frame_loader=load_frame, image_width=seq.intrinsics.width)
     log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", sequence_dir, n, *K)
     bar = progress(n) if progress is not None else None
     t0 = time.perf_counter()
