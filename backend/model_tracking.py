@@ -80,7 +80,7 @@ class ModelTrackingConfig:
     weight_threshold: float = 3.0
     iterations: list[int] = field(default_factory=lambda: [10, 5, 3])
     max_correspondence_m: float = 0.03
-    huber_m: float = 0.03
+    huber_m: float = 0.025
     min_fitness: float = 0.3
     max_correction_m: float = 0.1
     max_correction_deg: float = 5.0
@@ -185,6 +185,10 @@ class KeyframeModel:
             voxel_size=float(c.voxel_m), block_resolution=int(c.block_resolution),
             block_count=int(c.initial_blocks), device=self._device)
 
+    def _quiet(self) -> object:
+        """Context that keeps Open3D's informational messages off the console (errors still raise)."""
+        return self._o3d.utility.VerbosityContextManager(self._o3d.utility.VerbosityLevel.Error)
+
     @property
     def block_bytes(self) -> int:
         """Memory of the voxel data of the active blocks, bytes (float32 TSDF + float32 weight)."""
@@ -254,10 +258,11 @@ class KeyframeModel:
         else:
             coords = self._vbg.hashmap().key_tensor()
         weight = float(min(c.weight_threshold, self.n_integrated))
-        result = self._vbg.ray_cast(block_coords=coords, intrinsic=K, extrinsic=extrinsic, width=int(width),
-                                    height=int(height), render_attributes=["depth"], depth_scale=1.0,
-                                    depth_min=0.1, depth_max=float(c.depth_max_m), weight_threshold=weight,
-                                    trunc_voxel_multiplier=float(c.trunc_voxels), range_map_down_factor=8)
+        with self._quiet():  # Open3D logs each reallocation of its range map
+            result = self._vbg.ray_cast(block_coords=coords, intrinsic=K, extrinsic=extrinsic, width=int(width),
+                                        height=int(height), render_attributes=["depth"], depth_scale=1.0,
+                                        depth_min=0.1, depth_max=float(c.depth_max_m), weight_threshold=weight,
+                                        trunc_voxel_multiplier=float(c.trunc_voxels), range_map_down_factor=8)
         d = result["depth"].numpy().reshape(height, width).astype(np.float32)
         d[~np.isfinite(d)] = 0.0
         return d
