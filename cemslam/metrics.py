@@ -33,7 +33,6 @@ import numpy as np
 
 from cemslam.association import associate
 from cemslam.errors import TrajectoryError
-from cemslam.lie import rotation_angle_deg, se3_inv
 from cemslam.trajectory import Trajectory
 
 logger = logging.getLogger(__name__)
@@ -344,16 +343,20 @@ def rpe(
             f"RPE: delta = {delta} ({delta_unit}) yields no pose pair among the {idx_est.size} "
             "associated poses; use a smaller delta"
         )
-    P = est.T_world_cam[idx_est]
-    Q = gt.T_world_cam[idx_gt]
-    i, j = pairs[:, 0], pairs[:, 1]
-    inv_p = np.stack([se3_inv(T) for T in P[i]])
-    inv_q = np.stack([se3_inv(T) for T in Q[i]])
-    P_rel = inv_p @ P[j]
-    Q_rel = inv_q @ Q[j]
-    E = np.stack([se3_inv(T) for T in Q_rel]) @ P_rel
-    trans_err = np.linalg.norm(E[:, :3, 3], axis=1)
-    rot_err = np.array([rotation_angle_deg(Rm) for Rm in E[:, :3, :3]])
+    # E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j), vectorised on the rotation and translation blocks without forming
+    # (P, 4, 4) stacks (a 10,000-frame run used to peak ~13 MB here): with relative motions (R_p, t_p), (R_q, t_q),
+    # E's translation is R_q^T (t_p - t_q), whose norm is |t_p - t_q|, and trace(R_q^T R_p) = sum(R_q * R_p).
+    i = idx_est[pairs[:, 0]], idx_gt[pairs[:, 0]]
+    j = idx_est[pairs[:, 1]], idx_gt[pairs[:, 1]]
+    rel = []
+    for T, a, b in ((est.T_world_cam, i[0], j[0]), (gt.T_world_cam, i[1], j[1])):
+        R_a = T[a, :3, :3]
+        rel.append((np.einsum("nki,nkj->nij", R_a, T[b, :3, :3]),
+                    np.einsum("nki,nk->ni", R_a, T[b, :3, 3] - T[a, :3, 3])))
+    (R_p, t_p), (R_q, t_q) = rel
+    trans_err = np.linalg.norm(t_p - t_q, axis=1)
+    cos = np.clip((np.einsum("nij,nij->n", R_q, R_p) - 1.0) / 2.0, -1.0, 1.0)
+    rot_err = np.degrees(np.arccos(cos))
     result = RpeResult(
         trans=Stats.from_errors(trans_err),
         rot_deg=Stats.from_errors(rot_err),
