@@ -795,6 +795,7 @@ def run_sequence(
     bar = progress(n) if progress is not None else None
     t0 = time.perf_counter()
     frame_s: list[float] = []  # wall clock per frame: waiting for it (read, prepare, flow) + tracking it
+    shown = 0  # frames of the sequence the progress bar has counted
     try:
         t_prev = t0
         for cur, flow in prepared_stream(seq, tracker.odometry, K, config.runtime.prefetch_frames, depth_fn,
@@ -803,8 +804,12 @@ def run_sequence(
             t_now = time.perf_counter()
             frame_s.append(t_now - t_prev)
             t_prev = t_now
-            if bar is not None:
-                bar.update(1)
+            if bar is not None:  # by sequence position, so skipped (unreadable) frames advance it too
+                pos = frame_ids[len(tracker.timestamps_s) - 1] + 1  # (the prefetch thread reads ahead)
+                bar.update(pos - shown)
+                shown = pos
+        if bar is not None and shown < n:  # trailing skipped frames
+            bar.update(n - shown)
         if len(tracker.timestamps_s) < 2:
             raise CemslamError(f"{sequence_dir}: need at least 2 readable frames, found {len(tracker.timestamps_s)}")
         t_front = time.perf_counter() - t0

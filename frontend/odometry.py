@@ -214,11 +214,6 @@ def _sobel(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 
-def _huber(r: np.ndarray, k: float) -> np.ndarray:
-    a = np.abs(r)
-    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
-
-
 def _robust_scale(r: np.ndarray) -> float:
     """MAD-based standard deviation of residuals ``r`` (from at most ~4000 evenly spaced samples)."""
     r = r[:: max(1, r.size // 4000)]
@@ -228,6 +223,7 @@ def _robust_scale(r: np.ndarray) -> float:
 
 
 def _robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
+    """IRLS weights of non-negative residual magnitudes ``err`` for ``kind`` ``"huber"``, ``"cauchy"`` or none."""
     if kind == "huber":
         return np.where(err <= k, 1.0, k / np.maximum(err, 1e-12))
     if kind == "cauchy":
@@ -621,7 +617,7 @@ class RgbdOdometry:
                 gx, gy = 0.5 * (gx + g0[:, 0]), 0.5 * (gy + g0[:, 1])
             r = samples[0] - I0
             sigma = _robust_scale(r[inside])
-            wts = _huber(r / sigma, cfg.photometric_huber_k) * inside / sigma**2
+            wts = _robust_weights(np.abs(r / sigma), "huber", cfg.photometric_huber_k) * inside / sigma**2
             Qt = mf.motion_field_rows_np(x1, y1, rho, fx, fy)
             Jt = Qt[0] * gx + Qt[1] * gy  # (6, N): d I_cur(warp) / d delta
             Jw = Jt * wts
@@ -634,7 +630,7 @@ class RgbdOdometry:
                 if int(np.count_nonzero(ok)) >= cfg.min_points:
                     rd = samples[3] - z1
                     sd = _robust_scale(rd[ok])
-                    wd = cfg.depth_weight * _huber(rd / sd, cfg.photometric_huber_k) * ok / sd**2
+                    wd = cfg.depth_weight * _robust_weights(np.abs(rd / sd), "huber", cfg.photometric_huber_k) * ok / sd**2
                     Jd = Qt[0] * dsamp[0] + Qt[1] * dsamp[1]
                     # minus d Z_warped / d delta for P1 -> P1 + v + omega x P1.
                     Jd[2] -= 1.0
