@@ -341,3 +341,33 @@ def test_cross_check_evo_tum_fr1_xyz(tmp_path: Path) -> None:
     est = _perturb(gt, nearest, rgb_stamps, seed=11, scale=0.9)
     n_matched = _compare_with_evo(gt_path, est, tmp_path)
     assert 0.9 * len(est) < n_matched < len(est)  # a few camera frames have no gt within 0.02 s
+
+
+def test_rpe_matches_the_4x4_definition_on_random_trajectories() -> None:
+    """`rpe` works on rotation/translation blocks; it must equal ``E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j)`` computed
+    with full 4x4 inverses, for frame and time deltas and an estimate sampled at other timestamps."""
+    rng = np.random.default_rng(7)
+    n = 80
+    ts = 100.0 + np.arange(n) / 30.0
+
+    def walk(scale: float) -> np.ndarray:
+        T = [np.eye(4)]
+        for _ in range(n - 1):
+            T.append(T[-1] @ se3_exp(rng.normal(0, scale, 6)))
+        return np.stack(T)
+
+    gt = Trajectory(ts, walk(0.05))
+    est = Trajectory(ts[::2] + 0.001, walk(0.08)[::2])  # every other frame, 1 ms off
+    for delta, unit in ((1, "f"), (3, "f"), (0.2, "s")):
+        r = rpe(est, gt, delta, unit)
+        idx_gt = np.searchsorted(gt.timestamps_s, est.timestamps_s - 0.001)
+        t_ref, r_ref = [], []
+        for a, b in r.pairs:
+            P_rel = np.linalg.inv(est.T_world_cam[a]) @ est.T_world_cam[b]
+            Q_rel = np.linalg.inv(gt.T_world_cam[idx_gt[a]]) @ gt.T_world_cam[idx_gt[b]]
+            E = np.linalg.inv(Q_rel) @ P_rel
+            t_ref.append(np.linalg.norm(E[:3, 3]))
+            r_ref.append(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+        assert r.n_pairs > 5
+        np.testing.assert_allclose(r.trans_errors_m, t_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(r.rot_errors_deg, r_ref, rtol=1e-7, atol=1e-7)
