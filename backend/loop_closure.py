@@ -101,6 +101,12 @@ class LoopClosureConfig:
             so 500 hold ~25 MB). Beyond it, the stored keyframe
             whose estimated pose (at insertion) is nearest to another stored one's is dropped: the most
             redundant place goes first, so the database covers the explored space with bounded memory.
+        min_keyframes_between_closures: After a keyframe that closed a loop, the next this many keyframes
+            look for none (the pipeline skips `LoopClosureDetector.detect`; they are still stored). 0 detects at
+            every keyframe. On revisit-heavy runs nearly every keyframe closes a loop, and each closure adds
+            fill-in to ISAM2 and a verification to the frame's latency. Measured at 3 (against 0): 7-Scenes
+            optimized ATE 0.0260 m (0.0264), 6 closures (15), 47 fps (40); 10,000-frame synthetic scaling run
+            95 closures (295), optimized ATE 0.0028 m either way, peak RSS +16 % from 1,000 frames (+21 %).
     """
 
     enabled: bool = True
@@ -129,6 +135,7 @@ class LoopClosureConfig:
     max_appearance_checks: int = 20
     keep_images: int = 20
     max_keyframes: int = 500
+    min_keyframes_between_closures: int = 3
 
     def __post_init__(self) -> None:
         """Validate the settings.
@@ -140,7 +147,7 @@ class LoopClosureConfig:
             raise ValueError(f"enabled must be a bool, got {self.enabled!r}")
         for name, low in (("n_features", 10), ("min_frame_gap", 1), ("max_candidates", 1), ("min_inliers", 6),
                           ("ransac_iterations", 1), ("max_appearance_checks", 0), ("keep_images", 0),
-                          ("max_keyframes", 0)):  # fmt: skip
+                          ("max_keyframes", 0), ("min_keyframes_between_closures", 0)):  # fmt: skip
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")

@@ -170,6 +170,7 @@ class Tracker:
         loops_cfg = config.loops if frame_loader is not None else dataclasses.replace(config.loops, keep_images=0)
         self.loop_detector = LoopClosureDetector(loops_cfg) if config.loops.enabled else None
         self.loops: list[LoopClosure] = []
+        self._kf_since_closure = 1 << 30  # keyframes since the last one that closed a loop
         self._loop_flow: ClassicalFlow | None = None
         self.model_skipped: str | None = None
         use_model = config.model.enabled
@@ -374,12 +375,17 @@ class Tracker:
         if self.loop_detector is None:
             return cur
         record = self.loop_detector.add_keyframe(i, cur.gray, cur.depth_m, cur.intrinsics, self.T_world_est[i])
+        self._kf_since_closure += 1
+        if self._kf_since_closure <= self.config.loops.min_keyframes_between_closures:
+            return cur  # stored, but no search right after a closure (`loops.min_keyframes_between_closures`)
         # The gate's estimates: one ISAM2 calculateEstimate for the stored keyframes (not one query each).
         stored = self.loop_detector.keyframes
         estimates = (self.graph.incremental_poses(stored) if incremental
                      else {k: self.T_world_est[k] for k in stored})
         closures = [c for c in (self._refine_loop(c, cur) for c in self.loop_detector.detect(record, estimates))
                     if c is not None]
+        if closures:
+            self._kf_since_closure = 0
         for c in closures:
             self.graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop",
                                    robust=self.config.loop_refinement.robust)
