@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cemslam.lie import rotation_angle_deg, se3_inv
+
 log = logging.getLogger(__name__)
 
 
@@ -175,7 +177,8 @@ class KeyframeModel:
         """Keyframes fused into the current model (since the last restart)."""
         self.n_restarts = 0
         self.last_reject: str | None = None
-        """Why the last `align` returned None: ``"empty"``, ``"fitness"`` or ``"correction"``."""
+        """Why the last `align` returned None: ``"empty"``, ``"fitness"`` (the model sees too little of the frame,
+        or Open3D's system was singular) or ``"correction"``; None after an accepted alignment."""
 
     def _new_grid(self) -> object:
         o3c = self._o3d.core
@@ -199,13 +202,13 @@ class KeyframeModel:
         """Active voxel blocks of the model."""
         return int(self._vbg.hashmap().size())
 
-    def _tensors(self, depth_m: np.ndarray, intrinsics: np.ndarray, T_world_cam: np.ndarray
-                 ) -> tuple[object, object, object]:
+    def _image(self, depth_m: np.ndarray) -> object:
+        return self._o3d.t.geometry.Image(self._o3d.core.Tensor(_check_depth(depth_m)))
+
+    def _camera(self, intrinsics: np.ndarray, T_world_cam: np.ndarray) -> tuple[object, object]:
+        """Open3D's (3, 3) intrinsic matrix and its extrinsic, ``T_cam_world`` (world to camera, by name)."""
         o3c = self._o3d.core
-        depth = self._o3d.t.geometry.Image(o3c.Tensor(_check_depth(depth_m)))
-        K = o3c.Tensor(_intrinsic_matrix(intrinsics))
-        extrinsic = o3c.Tensor(np.linalg.inv(_check_pose("T_world_cam", T_world_cam)))  # T_cam_world, by name
-        return depth, K, extrinsic
+        return o3c.Tensor(_intrinsic_matrix(intrinsics)), o3c.Tensor(se3_inv(_check_pose("T_world_cam", T_world_cam)))
 
     def integrate(self, depth_m: np.ndarray, intrinsics: np.ndarray, T_world_cam: np.ndarray) -> None:
         """Fuse one keyframe's depth into the model.
@@ -219,7 +222,8 @@ class KeyframeModel:
         k = np.asarray(intrinsics, dtype=np.float64).reshape(-1).copy()
         if k.shape == (4,):
             k[2:] += float(c.integration_pixel_offset)
-        depth, K, extrinsic = self._tensors(depth_m, k, T_world_cam)
+        depth = self._image(depth_m)
+        K, extrinsic = self._camera(k, T_world_cam)
         if self.n_blocks > c.max_blocks:
             log.info("keyframe model: %d blocks > model.max_blocks=%d; restarting the model", self.n_blocks,
                      c.max_blocks)
@@ -248,13 +252,10 @@ class KeyframeModel:
         c = self.config
         if self.n_integrated == 0:
             return np.zeros((height, width), np.float32)
-        o3c = self._o3d.core
-        K = o3c.Tensor(_intrinsic_matrix(intrinsics))
-        extrinsic = o3c.Tensor(np.linalg.inv(_check_pose("T_world_cam", T_world_cam)))
+        K, extrinsic = self._camera(intrinsics, T_world_cam)
         if depth_hint_m is not None:
-            hint = self._o3d.t.geometry.Image(o3c.Tensor(_check_depth(depth_hint_m)))
-            coords = self._vbg.compute_unique_block_coordinates(hint, K, extrinsic, 1.0, float(c.depth_max_m),
-                                                                float(c.trunc_voxels))
+            coords = self._vbg.compute_unique_block_coordinates(self._image(depth_hint_m), K, extrinsic, 1.0,
+                                                                float(c.depth_max_m), float(c.trunc_voxels))
         else:
             coords = self._vbg.hashmap().key_tensor()
         weight = float(min(c.weight_threshold, self.n_integrated))
@@ -315,7 +316,7 @@ class KeyframeModel:
         # Open3D's fitness is associations over all pixels; make it a fraction of the frame's valid ones.
         fitness = float(res.fitness) * depth_m.size / max(n_valid, 1)
         dist = float(np.linalg.norm(T[:3, 3]))
-        ang = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+        ang = rotation_angle_deg(T[:3, :3])
         if fitness < c.min_fitness:
             self.last_reject = "fitness"
         elif not np.all(np.isfinite(T)) or dist > c.max_correction_m or ang > c.max_correction_deg:
