@@ -30,7 +30,14 @@ from cemslam.config import Config, config_to_toml
 from cemslam.datasets import Frame, TumSequence
 from cemslam.errors import CemslamError, OutputError, TrajectoryError
 from cemslam.frontend.flow_classical import ClassicalFlow
-from cemslam.frontend.odometry import Odometry, PreparedFrame, RgbdOdometry, TrackingQuality, make_flow
+from cemslam.frontend.odometry import (
+    Odometry,
+    PreparedFrame,
+    RgbdOdometry,
+    TrackingQuality,
+    make_flow,
+    working_factor,
+)
 from cemslam.frontend.odometry_open3d import OPEN3D_SOURCES, Open3dOdometry
 from cemslam.lie import rotation_angle_deg, se3_inv
 from cemslam.metrics import ate, evaluate
@@ -173,13 +180,9 @@ class Tracker:
         self._kf_since_closure = 1 << 30  # keyframes since the last one that closed a loop
         self._loop_flow: ClassicalFlow | None = None
         self.model_skipped: str | None = None
-        use_model = config.model.enabled
-        if use_model and image_width is not None:
-            width = image_width // max(1, round(image_width / config.frontend.max_width))  # `working_resolution`
-            if width < config.model.min_width:
-                use_model = False
-                self.model_skipped = f"working width {width} < model.min_width"
-                log.info("keyframe model skipped: %s=%d", self.model_skipped, config.model.min_width)
+        use_model = config.model.enabled and (
+            image_width is None
+            or self._model_fits(image_width // working_factor(image_width, config.frontend.max_width)))
         self.model = KeyframeModel(config.model) if use_model else None
         self._model_last: tuple[int, np.ndarray] | None = None  # (keyframe, pose it was fused at)
         self.model_alignments = 0
@@ -366,8 +369,7 @@ class Tracker:
         self._T_kf_prev = np.eye(4)
         self.keyframe_indices.append(i)
         self.graph.add_keyframe(i)  # the frames since the previous keyframe become one factor (bounded memory)
-        if self.model is not None:
-            self._align_to_model(cur)
+        self._align_to_model(cur)
         incremental = self.config.backend.incremental
         if incremental:
             self.graph.update_incremental()
@@ -404,10 +406,8 @@ class Tracker:
         """
         if self.model is None:
             return
-        if kf.depth_m.shape[1] < self.config.model.min_width:
-            log.info("keyframe model skipped: working width %d < model.min_width=%d", kf.depth_m.shape[1],
-                     self.config.model.min_width)
-            self.model, self.model_skipped = None, f"working width {kf.depth_m.shape[1]} < model.min_width"
+        if not self._model_fits(kf.depth_m.shape[1]):  # (when the Tracker was not told the image width)
+            self.model = None
             return
         i = kf.index
         depth = _static_depth(kf.depth_m, kf.dynamic_mask)
@@ -430,6 +430,14 @@ class Tracker:
                 T_integrate = T_pred  # the model sees too little of this frame (new ground): extend it
         self.model.integrate(depth, kf.intrinsics, T_integrate)
         self._model_last = (i, T_integrate)
+
+    def _model_fits(self, working_width: int) -> bool:
+        """Whether the keyframe model is used at this working width (``model.min_width``); records why not."""
+        if working_width >= self.config.model.min_width:
+            return True
+        self.model_skipped = f"working width {working_width} < model.min_width"
+        log.info("keyframe model skipped: %s=%d", self.model_skipped, self.config.model.min_width)
+        return False
 
     def model_report(self) -> dict[str, Any]:
         """What the keyframe model did (for ``report.json``): alignments, rejections, size."""

@@ -304,6 +304,12 @@ def make_flow(config: OdometryConfig) -> FlowFn:
     return lambda ref, cur: dis(ref.gray, cur.gray)
 
 
+def working_factor(width: int, max_width: int) -> int:
+    """Integer shrink factor from a ``width``-pixel image to the working resolution (see `working_resolution`);
+    the working image is ``width // factor`` pixels wide."""
+    return max(1, round(width / max_width))
+
+
 def working_resolution(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, max_width: int
                        ) -> tuple[np.ndarray, np.ndarray, int]:
     """Check a full-resolution frame and bring its depth and intrinsics to the working resolution.
@@ -325,7 +331,7 @@ def working_resolution(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndar
     K = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
     if K.shape != (4,):
         raise ValueError(f"intrinsics must be (4,) fx, fy, cx, cy, got {K.shape}")
-    f = max(1, round(rgb.shape[1] / max_width))
+    f = working_factor(rgb.shape[1], max_width)
     depth = downsample_depth(depth_m, f) if f > 1 else depth_m.astype(np.float32, copy=False)
     h, w = depth.shape
     sx, sy = w / rgb.shape[1], h / rgb.shape[0]
