@@ -45,7 +45,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     r = result.report
     gaps, skipped = r.get("tracking_gaps") or [], r.get("skipped_frames") or []
     trouble = (f"; {len(gaps)} tracking gaps ({sum(g['n_frames'] for g in gaps)} frames bridged)" if gaps else "") + (
-        f"; {len(skipped)} unreadable frames skipped" if skipped else "")
+        f"; {len(skipped)} unreadable frames skipped" if skipped else "") + (
+        f"; {r['repeated_frames']['n']} repeated frames interpolated" if r.get("repeated_frames", {}).get("n") else "")
     print(f"{r['n_frames']} frames, {r['keyframes']} keyframes, {r['timing']['fps']:.1f} frames/s{trouble}; "
           f"outputs in {result.out_dir}")
     if r["metrics"]:

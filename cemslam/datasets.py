@@ -46,6 +46,14 @@ class DatasetConfig:
     the next good frame is tracked from the previous good one."""
     max_consecutive_bad_frames: int = 10
     """Stop the run (the trajectory so far is saved as partial) when this many frames in a row are bad."""
+    repeated_images: str = "interpolate"
+    """What to do with a frame whose colour or depth file is byte-for-byte the previous frame's (a sensor
+    driver re-sending its last image for a dropped one; 7-Scenes has ~60 in 600 frames, and its colour and
+    depth repeats often fall on different frames). ``"interpolate"``: the frame is not tracked (one of its
+    images is stale, so the colour and depth no longer match); it gets the pose at the capture time of its
+    depth image (of its colour image with ``rgb_only``), interpolated between the tracked frames around it,
+    which is the pose its depth must be fused with. Listed under ``repeated_frames`` in the report.
+    ``"track"``: track it like any other frame."""
 
     def __post_init__(self) -> None:
         if not self.depth_scale > 0 or not np.isfinite(self.depth_scale):
@@ -59,6 +67,12 @@ class DatasetConfig:
                 f"dataset.max_consecutive_bad_frames must be >= 1, got {self.max_consecutive_bad_frames}")
         if self.intrinsics is not None and len(self.intrinsics) != 4:
             raise ValueError(f"dataset.intrinsics must be [fx, fy, cx, cy], got {self.intrinsics}")
+        if self.repeated_images not in REPEATED_IMAGE_MODES:
+            raise ValueError(f"dataset.repeated_images must be one of {REPEATED_IMAGE_MODES}, "
+                             f"got {self.repeated_images!r}")
+
+
+REPEATED_IMAGE_MODES = ("interpolate", "track")
 
 
 @dataclass(frozen=True)
@@ -244,6 +258,12 @@ def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width: int, hei
     return Intrinsics(float(fx), float(fy), float(cx), float(cy), int(width), int(height))
 
 
+def _uniform(image: np.ndarray) -> bool:
+    """Whether every pixel of ``image`` (any shape) has the same value."""
+    flat = image.reshape(-1)
+    return bool(flat.size == 0 or np.all(flat == flat[0]))
+
+
 class TumSequence:
     """A TUM RGB-D folder. Frames are read from disk only when iterated or indexed.
 
@@ -292,6 +312,10 @@ class TumSequence:
         self._intrinsics: Intrinsics | None = None
         self.skipped: list[dict[str, float | int | str]] = []
         """Frames `frames` skipped in its last pass: ``{"frame", "timestamp_s", "reason"}`` each."""
+        self.repeated: list[dict[str, float | int | str]] = []
+        """Repeated frames `frames` passed over in its last pass (``repeated_images = "interpolate"``):
+        ``{"frame", "timestamp_s", "repeats": "colour" | "depth" | "colour+depth", "pose_at_s"}`` each, where
+        ``pose_at_s`` is the capture time of the frame's depth image (colour with ``rgb_only``), seconds."""
 
     def __len__(self) -> int:
         return len(self._rgb_paths)
@@ -344,14 +368,20 @@ class TumSequence:
     @classmethod
     def _read_rgb(cls, path: Path, i: int = -1) -> np.ndarray:
         """(H, W, 3) uint8 RGB image of frame ``i``; `FrameReadError` when it cannot be used."""
-        bgr = cv2.imdecode(cls._read_bytes(path, "image", i), cv2.IMREAD_COLOR)
+        return cls._decode_rgb(cls._read_bytes(path, "image", i), path, i)
+
+    @staticmethod
+    def _decode_rgb(data: np.ndarray, path: Path, i: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image from the file contents ``data`` ((N,) uint8) of ``path``."""
+        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
         if bgr is None:
             raise FrameReadError(f"frame {i}: {path}: cannot read image (corrupt or unsupported format)", i)
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
-    def _read_depth(self, path: Path, i: int = -1) -> np.ndarray:
-        """(H, W) float32 depth of frame ``i``, metres; `FrameReadError` when it cannot be used."""
-        raw = cv2.imdecode(self._read_bytes(path, "depth", i), cv2.IMREAD_UNCHANGED)
+    def _decode_depth(self, data: np.ndarray, path: Path, i: int) -> np.ndarray:
+        """(H, W) float32 depth, metres, from the file contents ``data`` ((N,) uint8) of ``path``;
+        `FrameReadError` when it cannot be used."""
+        raw = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
         if raw is None:
             raise FrameReadError(f"frame {i}: {path}: cannot read depth image (corrupt or unsupported format)", i)
         if raw.ndim != 2:
@@ -371,14 +401,24 @@ class TumSequence:
         """
         if not 0 <= i < len(self):
             raise IndexError(f"frame {i} out of range [0, {len(self)})")
+        return self._decode(i, *self._frame_bytes(i))
+
+    def _frame_bytes(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """The undecoded colour and depth files of frame ``i`` ((N,) uint8 each; depth None with ``rgb_only``)."""
+        rgb_data = self._read_bytes(self._rgb_paths[i], "image", i)
+        depth_data = None if self.config.rgb_only else self._read_bytes(self._depth_paths[i], "depth", i)
+        return rgb_data, depth_data
+
+    def _decode(self, i: int, rgb_data: np.ndarray, depth_data: np.ndarray | None) -> Frame:
+        """Frame ``i`` from its file contents (see `frame` for the errors)."""
         K = self.intrinsics
-        rgb = self._read_rgb(self._rgb_paths[i], i)
+        rgb = self._decode_rgb(rgb_data, self._rgb_paths[i], i)
         if rgb.shape[:2] != (K.height, K.width):
             raise FrameReadError(
                 f"frame {i}: {self._rgb_paths[i]}: image is {rgb.shape[1]}x{rgb.shape[0]}, the sequence is "
                 f"{K.width}x{K.height} (one sequence must keep one resolution and one calibration)", i
             )
-        depth = None if self.config.rgb_only else self._read_depth(self._depth_paths[i], i)
+        depth = None if depth_data is None else self._decode_depth(depth_data, self._depth_paths[i], i)
         if depth is not None and depth.shape != rgb.shape[:2]:
             raise FrameReadError(
                 f"frame {i}: {self._depth_paths[i]}: depth is {depth.shape[1]}x{depth.shape[0]} but its colour "
@@ -388,7 +428,13 @@ class TumSequence:
         return Frame(i, float(self.timestamps_s[i]), rgb, depth, K, self._rgb_paths[i])
 
     def frames(self, skip_bad: bool | None = None) -> Iterator[Frame]:
-        """Iterate over the frames, optionally skipping bad ones.
+        """Iterate over the frames, optionally skipping bad ones and (``config.repeated_images``) repeated ones.
+
+        A frame is *repeated* when its colour or depth file has the same bytes as the previous frame's (a
+        re-sent image: real sensor images never repeat exactly, noise sees to that) and that image is not
+        uniform (consecutive black frames or empty depth maps of a blackout are alike without being re-sent). With
+        ``repeated_images = "interpolate"`` such frames are not yielded; `repeated` lists them with the
+        time their pose belongs to.
 
         Args:
             skip_bad: skip frames that raise `FrameReadError` (a warning each; recorded in `skipped`);
@@ -399,16 +445,38 @@ class TumSequence:
             DatasetError: ``config.max_consecutive_bad_frames`` bad frames in a row.
         """
         skip = self.config.skip_bad_frames if skip_bad is None else skip_bad
+        drop_repeats = self.config.repeated_images == "interpolate"
         self.skipped = []
+        self.repeated = []
         run: list[FrameReadError] = []
+        prev: tuple[np.ndarray, np.ndarray | None] | None = None  # the previous readable frame's files
+        flat = (False, False)  # whether those files hold a uniform image (colour, depth)
+        geometry_s = 0.0  # capture time of the previous frame's depth (colour with rgb_only), seconds
         for i in range(len(self)):
+            t_i = float(self.timestamps_s[i])
             try:
-                fr = self.frame(i)
+                data = self._frame_bytes(i)
+                # Uniform images (a blackout: black colour, no depth) repeat without being re-sent.
+                same_rgb = prev is not None and not flat[0] and np.array_equal(data[0], prev[0])
+                same_depth = (prev is not None and data[1] is not None and not flat[1]
+                              and np.array_equal(data[1], prev[1]))
+                # The pose of a frame is the pose its depth was captured at: a re-sent depth image keeps the
+                # capture time of the frame that first had it.
+                geometry_s = geometry_s if (same_depth or (same_rgb and data[1] is None)) else t_i
+                if drop_repeats and (same_rgb or same_depth):
+                    prev = data
+                    run.clear()
+                    what = "colour+depth" if same_rgb and same_depth else ("colour" if same_rgb else "depth")
+                    self.repeated.append({"frame": i, "timestamp_s": t_i, "repeats": what, "pose_at_s": geometry_s})
+                    log.debug("frame %d: %s repeats the previous frame's; interpolated", i, what)
+                    continue
+                fr = self._decode(i, *data)
             except FrameReadError as e:
                 if not skip:
                     raise
+                prev = None
                 run.append(e)
-                self.skipped.append({"frame": i, "timestamp_s": float(self.timestamps_s[i]), "reason": str(e)})
+                self.skipped.append({"frame": i, "timestamp_s": t_i, "reason": str(e)})
                 if len(run) >= self.config.max_consecutive_bad_frames:
                     raise DatasetError(
                         f"frames {run[0].frame}-{i}: {len(run)} bad frames in a row, stopping (last: {e}); fix or "
@@ -416,8 +484,13 @@ class TumSequence:
                     ) from None
                 log.warning("skipping %s", e)
                 continue
+            prev = data
+            flat = (_uniform(fr.rgb), fr.depth_m is not None and _uniform(fr.depth_m))
             run.clear()
             yield fr
+        if self.repeated:
+            log.info("%d frames repeat the previous frame's colour or depth image: not tracked, poses interpolated",
+                     len(self.repeated))
 
     def __iter__(self) -> Iterator[Frame]:
         """Every frame in order; a bad frame raises `FrameReadError` (see `frames` to skip them)."""

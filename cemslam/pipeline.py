@@ -714,6 +714,29 @@ def _save_partial(out_dir: Path, seq: TumSequence, tracker: Tracker, frame_ids: 
     log.info("%s", msg)
 
 
+def with_repeated_frames(tracked: Trajectory, repeated: list[dict[str, Any]]) -> Trajectory:
+    """``tracked`` plus a pose for each repeated frame (`TumSequence.repeated`), in time order.
+
+    A repeated frame keeps its own timestamp and gets the tracked trajectory's pose at its ``pose_at_s`` (the
+    capture time of its depth image; `Trajectory.interpolate`): a frame whose depth is re-sent gets exactly
+    the pose of the frame that first had that depth, one whose colour alone is re-sent the pose interpolated
+    at its own time.
+    """
+    if not repeated:
+        return tracked
+    stamps = np.array([float(r["timestamp_s"]) for r in repeated])
+    poses = tracked.interpolate(np.array([float(r["pose_at_s"]) for r in repeated]))
+    return Trajectory(np.concatenate([tracked.timestamps_s, stamps]),
+                      np.concatenate([tracked.T_world_cam, poses])).sorted_by_time()
+
+
+def _repeated_report(repeated: list[dict[str, Any]]) -> dict[str, Any]:
+    """Counts and frame numbers of the repeated frames, for the report (not one record per frame)."""
+    kinds = ("colour", "depth", "colour+depth")
+    return {"n": len(repeated), **{k: sum(r["repeats"] == k for r in repeated) for k in kinds},
+            "frames": [int(r["frame"]) for r in repeated]}
+
+
 def _mean(values: list[float]) -> float:
     v = np.asarray(values, dtype=np.float64)
     v = v[np.isfinite(v)]
@@ -837,8 +860,9 @@ def run_sequence(
     t_total = time.perf_counter() - t0
     ts = np.asarray(tracker.timestamps_s)
     n_tracked = len(ts)
-    raw = Trajectory(ts, tracker.T_world_raw.array().copy())
-    optimized = Trajectory(ts, np.stack([optimized_dict[i] for i in range(n_tracked)]))
+    optimized_tracked = Trajectory(ts, np.stack([optimized_dict[i] for i in range(n_tracked)]))
+    raw = with_repeated_frames(Trajectory(ts, tracker.T_world_raw.array().copy()), seq.repeated)
+    optimized = with_repeated_frames(optimized_tracked, seq.repeated)
     quality = tracker.edges.summary("odometry")
     frame_ms = 1000.0 * np.asarray(frame_s)
     marginals = []
@@ -857,6 +881,7 @@ def run_sequence(
         "sequence": str(sequence_dir),
         "n_frames": n_tracked,
         "n_frames_in_sequence": n,
+        "n_poses_written": len(optimized),
         "keyframes": len(tracker.keyframe_indices),
         "timing": {
             "total_s": t_total,
@@ -880,6 +905,7 @@ def run_sequence(
         "depth": depth_fn.report() if depth_fn else {"source": "sensor"},
         "tracking_gaps": _gaps_report(tracker, frame_ids),
         "skipped_frames": list(seq.skipped),
+        "repeated_frames": _repeated_report(seq.repeated),
         "keyframe_marginals": marginals,
         "loop_closures": [
             {"i": c.i, "j": c.j, "n_inliers": c.n_inliers, "inlier_ratio": c.inlier_ratio,
@@ -923,7 +949,7 @@ def run_sequence(
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     if map_path is not None:
-        files.append(write_fused_map(seq, optimized, config, Path(map_path), depth_fn, frame_ids,
+        files.append(write_fused_map(seq, optimized_tracked, config, Path(map_path), depth_fn, frame_ids,
                                      tracker.dynamic_mask))
         log.info("map written to %s", map_path)
     return RunResult(out_dir, raw, optimized, report, files)

@@ -46,6 +46,7 @@ def markdown_report(report: dict[str, Any]) -> str:
         _marginals_line(report.get("keyframe_marginals") or []),
         _gaps_lines(report.get("tracking_gaps") or []),
         _skipped_lines(report.get("skipped_frames") or []),
+        _repeated_line(report.get("repeated_frames") or {}),
         _model_line(report.get("model") or {}),
         f"- loop closures: {len(report.get('loop_closures', []))}"
         + "".join(f"\n  - keyframe {c['i']} <-> {c['j']}: {c['n_inliers']} inliers, "
@@ -85,6 +86,13 @@ def _skipped_lines(skipped: list[dict[str, Any]]) -> str:
     more = f"\n  - ... {len(skipped) - len(shown)} more in report.json" if len(skipped) > len(shown) else ""
     return f"- skipped frames: {len(skipped)} (unusable images; no pose)" + "".join(
         f"\n  - {s['reason']}" for s in shown) + more
+
+
+def _repeated_line(repeated: dict[str, Any]) -> str:
+    if not repeated.get("n"):
+        return "- repeated frames: none"
+    return (f"- repeated frames: {repeated['n']} (colour {repeated['colour']}, depth {repeated['depth']}, both "
+            f"{repeated['colour+depth']}; re-sent images: not tracked, poses interpolated at their depth's time)")
 
 
 def _model_line(model: dict[str, Any]) -> str:

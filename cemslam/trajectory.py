@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from cemslam.errors import TrajectoryError
-from cemslam.lie import R_to_quat_xyzw, quat_xyzw_to_R
+from cemslam.lie import R_to_quat_xyzw, quat_xyzw_to_R, so3_exp, so3_log
 
 logger = logging.getLogger(__name__)
 
@@ -63,6 +63,43 @@ class Trajectory:
     def sorted_by_time(self) -> Trajectory:
         """A new trajectory sorted by timestamp (stable)."""
         return self.subset(np.argsort(self.timestamps_s, kind="stable"))
+
+    def interpolate(self, times_s: np.ndarray) -> np.ndarray:
+        """Poses at ``times_s`` ((M,) seconds) from the two poses around each time.
+
+        Translation is interpolated linearly and rotation along the geodesic (slerp) between the neighbouring
+        poses; a time equal to a pose's timestamp gives that pose exactly, and times before the first or after
+        the last pose get the first or last pose (no extrapolation). The timestamps must be increasing.
+
+        Returns:
+            (M, 4, 4) float64 ``T_world_cam``.
+
+        Raises:
+            ValueError: ``times_s`` is not 1-D or not finite, the trajectory is empty or not sorted by time.
+        """
+        times = np.asarray(times_s, dtype=np.float64)
+        if times.ndim != 1 or not np.all(np.isfinite(times)):
+            raise ValueError(f"times_s must be (M,) finite seconds, got shape {times.shape}")
+        ts = self.timestamps_s
+        if len(ts) == 0:
+            raise ValueError("cannot interpolate an empty trajectory")
+        if np.any(np.diff(ts) <= 0):
+            raise ValueError("interpolate needs strictly increasing timestamps (see sorted_by_time)")
+        out = np.empty((times.size, 4, 4))
+        hi = np.clip(np.searchsorted(ts, times, side="left"), 1, max(len(ts) - 1, 1))
+        for k, (t, j) in enumerate(zip(times, hi, strict=True)):
+            if len(ts) == 1 or t <= ts[0] or t >= ts[-1]:
+                out[k] = self.T_world_cam[0 if len(ts) == 1 or t <= ts[0] else -1]
+                continue
+            T0, T1 = self.T_world_cam[j - 1], self.T_world_cam[j]
+            a = (t - ts[j - 1]) / (ts[j] - ts[j - 1])
+            if a == 1.0:
+                out[k] = T1
+                continue
+            out[k] = np.eye(4)
+            out[k, :3, :3] = T0[:3, :3] @ so3_exp(a * so3_log(T0[:3, :3].T @ T1[:3, :3]))
+            out[k, :3, 3] = (1.0 - a) * T0[:3, 3] + a * T1[:3, 3]
+        return out
 
 
 class PoseBuffer:

@@ -414,3 +414,89 @@ def test_real_7scenes_sequence() -> None:
     assert 0.5 < float((fr.depth_m > 0).mean()) <= 1.0
     assert seq.groundtruth_path == SEVEN_SCENES / "groundtruth.txt"
     assert seq.timestamps_s[1] - seq.timestamps_s[0] == pytest.approx(1.0 / 30.0, abs=1e-5)
+
+
+# Repeated (re-sent) images
+
+
+def _repeat_file(root: Path, list_name: str, frame: int) -> None:
+    """Make ``frame``'s entry in ``list_name`` point at a byte-for-byte copy of the previous frame's file."""
+    lines = (root / list_name).read_text().splitlines()
+    entries = [k for k, ln in enumerate(lines) if ln and not ln.startswith("#")]
+    prev_name = lines[entries[frame - 1]].split()[1]
+    name = lines[entries[frame]].split()[1]
+    (root / name).write_bytes((root / prev_name).read_bytes())
+
+
+def test_repeated_images_are_passed_over_with_the_time_of_their_depth(tmp_path: Path) -> None:
+    """Colour repeated at 1, depth at 3, both at 4 (of 0-5): frames 0, 2, 5 are yielded; a re-sent depth keeps
+    the capture time of the frame that first had it."""
+    root = _make_sequence(tmp_path / "seq", n=6)
+    _repeat_file(root, "rgb.txt", 1)
+    _repeat_file(root, "depth.txt", 3)
+    _repeat_file(root, "rgb.txt", 4)
+    _repeat_file(root, "depth.txt", 4)
+    seq = TumSequence(root)
+    assert [f.index for f in seq.frames()] == [0, 2, 5]
+    t = seq.timestamps_s
+    assert [(r["frame"], r["repeats"]) for r in seq.repeated] == [(1, "colour"), (3, "depth"), (4, "colour+depth")]
+    # frame 1's depth is its own; frames 3 and 4 carry frame 2's depth
+    assert [r["pose_at_s"] for r in seq.repeated] == [t[1], t[2], t[2]]
+    assert [r["timestamp_s"] for r in seq.repeated] == [t[1], t[3], t[4]]
+    assert seq.skipped == []
+
+
+def test_repeated_images_tracked_when_asked(tmp_path: Path) -> None:
+    root = _make_sequence(tmp_path / "seq", n=4)
+    _repeat_file(root, "rgb.txt", 2)
+    seq = TumSequence(root, DatasetConfig(repeated_images="track"))
+    assert [f.index for f in seq.frames()] == [0, 1, 2, 3]
+    assert seq.repeated == []
+
+
+def test_repeated_colour_only_in_rgb_only_mode(tmp_path: Path) -> None:
+    """Without depth, a re-sent colour image keeps the previous frame's capture time."""
+    root = _make_sequence(tmp_path / "seq", n=4)
+    _repeat_file(root, "rgb.txt", 2)
+    seq = TumSequence(root, DatasetConfig(rgb_only=True))
+    assert [f.index for f in seq.frames()] == [0, 1, 3]
+    assert seq.repeated == [{"frame": 2, "timestamp_s": seq.timestamps_s[2], "repeats": "colour",
+                             "pose_at_s": seq.timestamps_s[1]}]
+
+
+def test_repeat_of_an_unreadable_frame_is_not_a_repeat(tmp_path: Path) -> None:
+    """After a bad frame there is nothing to compare with: the next frame is read as usual."""
+    root = _make_sequence(tmp_path / "seq", n=4)
+    lines = (root / "rgb.txt").read_text().splitlines()
+    (root / lines[2 + 1].split()[1]).write_bytes(b"not an image")  # frame 1 (after two comment lines)
+    _repeat_file(root, "rgb.txt", 2)
+    seq = TumSequence(root)
+    got = [f.index for f in seq.frames()]
+    assert [s["frame"] for s in seq.skipped] == [1, 2]  # frame 2 now holds frame 1's (broken) bytes
+    assert got == [0, 3] and seq.repeated == []
+
+
+def test_repeated_images_config_validated() -> None:
+    with pytest.raises(ValueError, match="repeated_images"):
+        DatasetConfig(repeated_images="drop")
+
+
+@pytest.mark.skipif(not SEVEN_SCENES.is_dir(), reason="shared 7scenes_seq_a not available")
+def test_7scenes_repeats_found() -> None:
+    """The 7-Scenes excerpt re-sends colour and depth images, often on different frames (checked byte-wise)."""
+    seq = TumSequence(SEVEN_SCENES, DatasetConfig(max_frames=260))
+    n = sum(1 for _ in seq.frames())
+    kinds = {r["repeats"] for r in seq.repeated}
+    assert n + len(seq.repeated) == 260
+    assert "colour" in kinds and "depth" in kinds
+
+
+def test_uniform_images_are_not_repeats(tmp_path: Path) -> None:
+    """Two black frames with no depth in a row (a blackout) are alike without being re-sent: both are read."""
+    root = _make_sequence(tmp_path / "seq", n=4)
+    for list_name, image in (("rgb.txt", np.zeros((H, W, 3), np.uint8)), ("depth.txt", np.zeros((H, W), np.uint16))):
+        names = [ln.split()[1] for ln in (root / list_name).read_text().splitlines() if ln and not ln.startswith("#")]
+        for k in (1, 2):
+            assert cv2.imwrite(str(root / names[k]), image)
+    seq = TumSequence(root)
+    assert [f.index for f in seq.frames()] == [0, 1, 2, 3] and seq.repeated == []

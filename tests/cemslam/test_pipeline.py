@@ -81,3 +81,31 @@ def test_no_revisit_no_loop_closure_and_map(tmp_path: Path) -> None:
     # The first pose is the identity in the estimate: the map lies within a few metres of the camera.
     assert np.all(np.linalg.norm(pts, axis=1) < 8.0)
     assert len(gt) == 60
+
+
+def test_repeated_frames_get_interpolated_poses(tmp_path: Path) -> None:
+    """A re-sent colour image (frame 10) and a re-sent depth image (frame 16): neither is tracked, both get a pose.
+
+    The depth repeat gets exactly the pose of the frame whose depth it carries (15); the colour repeat, whose
+    depth is fresh, a pose between its neighbours, close to the ground truth at its own time.
+    """
+    seq = tmp_path / "seq"
+    shutil.copytree(SAMPLE, seq)
+    for list_name, frame in (("rgb.txt", 10), ("depth.txt", 16)):
+        names = [ln.split()[1] for ln in (seq / list_name).read_text().splitlines() if ln and not ln.startswith("#")]
+        (seq / names[frame]).write_bytes((seq / names[frame - 1]).read_bytes())
+    cfg = load_config(None, ["output.plot=false", "dataset.max_frames=24"])
+    result = run_sequence(seq, tmp_path / "out", cfg)
+    r = result.report
+    assert r["n_frames"] == 22 and r["n_poses_written"] == 24
+    assert r["repeated_frames"] == {"n": 2, "colour": 1, "depth": 1, "colour+depth": 0, "frames": [10, 16]}
+    gt = read_tum(seq / "groundtruth.txt")
+    for traj in (result.raw, result.optimized, read_tum(tmp_path / "out" / "trajectory_optimized.tum")):
+        np.testing.assert_allclose(traj.timestamps_s, gt.timestamps_s[:24], atol=1e-6)
+    opt = result.optimized
+    np.testing.assert_array_equal(opt.T_world_cam[16], opt.T_world_cam[15])
+    # frame 10 against the ground truth, relative to frame 9 (the estimate starts at the identity)
+    T_9_10 = np.linalg.inv(opt.T_world_cam[9]) @ opt.T_world_cam[10]
+    T_9_10_gt = np.linalg.inv(gt.T_world_cam[9]) @ gt.T_world_cam[10]
+    assert np.linalg.norm(T_9_10[:3, 3] - T_9_10_gt[:3, 3]) < 0.25 * np.linalg.norm(T_9_10_gt[:3, 3]) + 1e-3
+    assert "repeated frames: 2" in (tmp_path / "out" / "report.md").read_text()

@@ -334,14 +334,14 @@ def test_bad_stretch_mid_run_is_one_line_with_the_partial(tmp_path: Path, capsys
 def test_frame_source_error_in_the_prefetch_thread(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """An error raised while reading frame 5 in the worker thread reaches the caller, after frames 0-4 are saved."""
     seq = _copy(tmp_path / "seq", 10)
-    orig = TumSequence.frame
+    orig = TumSequence._frame_bytes
 
-    def frame(self, i):  # noqa: ANN001, ANN202
+    def frame_bytes(self, i):  # noqa: ANN001, ANN202
         if i == 5:
             raise DatasetError("disk went away")
         return orig(self, i)
 
-    monkeypatch.setattr(TumSequence, "frame", frame)
+    monkeypatch.setattr(TumSequence, "_frame_bytes", frame_bytes)
     with pytest.raises(DatasetError, match="disk went away") as e:
         run_sequence(seq, tmp_path / "out", load_config(None, FAST + ["runtime.prefetch_frames=3"]))
     assert "(5 of 10 frames tracked)" in e.value.partial_message

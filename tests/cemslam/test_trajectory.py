@@ -105,3 +105,34 @@ def test_pose_buffer_grows_indexes_and_stacks() -> None:
         buf[7]
     with pytest.raises(ValueError):
         buf.append(np.eye(3))
+
+
+def _pose(yaw_deg: float, t: tuple[float, float, float]) -> np.ndarray:
+    T = np.eye(4)
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = t
+    return T
+
+
+def test_interpolate_slerp_and_linear_translation() -> None:
+    traj = Trajectory(np.array([1.0, 2.0, 4.0]),
+                      np.stack([_pose(0, (0, 0, 0)), _pose(90, (1, 2, 0)), _pose(30, (3, 2, 2))]))
+    got = traj.interpolate(np.array([1.25, 2.0, 3.0, 4.0]))
+    np.testing.assert_allclose(got[0], _pose(22.5, (0.25, 0.5, 0)), atol=1e-12)
+    np.testing.assert_array_equal(got[1], traj.T_world_cam[1])  # at a pose's own time: that pose exactly
+    np.testing.assert_allclose(got[2], _pose(60, (2, 2, 1)), atol=1e-12)
+    np.testing.assert_array_equal(got[3], traj.T_world_cam[2])
+
+
+def test_interpolate_clamps_and_checks() -> None:
+    traj = Trajectory(np.array([1.0, 2.0]), np.stack([_pose(0, (0, 0, 0)), _pose(10, (1, 0, 0))]))
+    got = traj.interpolate(np.array([0.0, 5.0]))
+    np.testing.assert_array_equal(got[0], traj.T_world_cam[0])
+    np.testing.assert_array_equal(got[1], traj.T_world_cam[1])
+    single = Trajectory(np.array([1.0]), _pose(5, (1, 1, 1))[None])
+    np.testing.assert_array_equal(single.interpolate(np.array([0.5, 3.0])), np.stack([single.T_world_cam[0]] * 2))
+    with pytest.raises(ValueError, match="increasing"):
+        Trajectory(np.array([2.0, 1.0]), traj.T_world_cam).interpolate(np.array([1.5]))
+    with pytest.raises(ValueError, match="finite"):
+        traj.interpolate(np.array([np.nan]))
