@@ -70,6 +70,10 @@ class ModelTrackingConfig:
         min_width: The pipeline skips the model when the working image is narrower than this, pixels: at
             160x120 that inconsistency (~1.5 cm) exceeds the front end's own error, and on a synthetic 160x120
             sequence with 3 mm depth noise the model made the optimized 10-frame RPE worse (0.0126 m).
+        every_frame: Also align every frame between keyframes to the model (nothing is fused; the frame gets a model
+            factor from its keyframe when the keyframe is the model's last fused one). KinectFusion-style per-frame
+            tracking at roughly half the frame rate: on 7-Scenes (depth weight 16) RPE/frame 0.0036 -> 0.0034 m,
+            optimized ATE unchanged, 30 -> 16 frames/s on a synthetic 640x480 sequence. Off by default.
     """
 
     enabled: bool = True
@@ -90,6 +94,7 @@ class ModelTrackingConfig:
     sigma_rot_deg: float = 0.1
     integration_pixel_offset: float = 0.0
     min_width: int = 320
+    every_frame: bool = False
 
     def __post_init__(self) -> None:
         """Validate the settings.

@@ -187,6 +187,8 @@ class Tracker:
         self._model_last: tuple[int, np.ndarray] | None = None  # (keyframe, pose it was fused at)
         self.model_alignments = 0
         self.model_rejects: collections.Counter[str] = collections.Counter()
+        self.model_frame_alignments = 0  # non-keyframes aligned (model.every_frame)
+        self.model_frame_rejects: collections.Counter[str] = collections.Counter()
         self._recent: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
             maxlen=max(1, config.depth_fusion.max_neighbours))  # (depth_m, T_world_cam estimate) of past frames
         self.dynamic_masks: dict[int, tuple[tuple[int, int], np.ndarray]] = {}
@@ -294,6 +296,8 @@ class Tracker:
         else:
             self._T_kf_prev = T_kf_cur
             self._recent.append((_static_depth(cur.depth_m, cur.dynamic_mask), T_world_cur))
+            if self.config.model.every_frame:
+                self._align_frame_to_model(cur, kf_idx)
         self._prev = cur
 
     def _untrackable(self, ref: PreparedFrame, cur: PreparedFrame) -> str | None:
@@ -431,6 +435,25 @@ class Tracker:
         self.model.integrate(depth, kf.intrinsics, T_integrate)
         self._model_last = (i, T_integrate)
 
+    def _align_frame_to_model(self, cur: PreparedFrame, kf_idx: int) -> None:
+        """Register a non-keyframe frame to the model (``model.every_frame``): a model factor from its keyframe.
+
+        Only when the frame's keyframe is the model's last fused one (the factor stays inside the keyframe's
+        segment of the pose graph); nothing is fused.
+        """
+        if self.model is None or self._model_last is None or self._model_last[0] != kf_idx:
+            return
+        i = cur.index
+        j, T_world_j = self._model_last
+        T_pred = T_world_j @ se3_inv(self.T_world_est[j]) @ self.T_world_est[i]
+        res = self.model.align(_static_depth(cur.depth_m, cur.dynamic_mask), cur.intrinsics, T_pred)
+        if res is None:
+            self.model_frame_rejects[self.model.last_reject or "?"] += 1
+            return
+        self.graph.add_between(j, i, se3_inv(T_world_j) @ res.T_world_cam, self.config.model.covariance_v_omega(),
+                               kind="model")
+        self.model_frame_alignments += 1
+
     def _model_fits(self, working_width: int) -> bool:
         """Whether the keyframe model is used at this working width (``model.min_width``); records why not."""
         if working_width >= self.config.model.min_width:
@@ -445,6 +468,8 @@ class Tracker:
             return {"enabled": False, **({"skipped": self.model_skipped} if self.model_skipped else {})}
         return {"enabled": True, "voxel_m": self.config.model.voxel_m, "alignments": self.model_alignments,
                 "rejected": dict(self.model_rejects), "keyframes_fused": self.model.n_integrated,
+                "every_frame": self.config.model.every_frame, "frames_aligned": self.model_frame_alignments,
+                "frames_rejected": dict(self.model_frame_rejects),
                 "blocks": self.model.n_blocks, "restarts": self.model.n_restarts,
                 "block_bytes": self.model.block_bytes}
 

@@ -101,7 +101,10 @@ def _model_line(model: dict[str, Any]) -> str:
     rej = ", ".join(f"{k} {v}" for k, v in sorted(model.get("rejected", {}).items())) or "none"
     return (f"- keyframe model ({model['voxel_m'] * 100:.1f} cm TSDF): {model['alignments']} keyframes aligned, "
             f"rejected: {rej}; {model['blocks']} blocks ({model['block_bytes'] / 2**20:.0f} MiB), "
-            f"{model['restarts']} restarts")
+            f"{model['restarts']} restarts" + (
+                f"; every frame: {model['frames_aligned']} aligned, rejected: "
+                + (", ".join(f"{k} {v}" for k, v in sorted(model.get("frames_rejected", {}).items())) or "none")
+                if model.get("every_frame") else ""))
 
 
 def _marginals_line(marginals: list[dict[str, Any]]) -> str:

@@ -86,11 +86,17 @@ class OdometryConfig:
     same motion-field Jacobian (as in hybrid RGB-D odometry). Each term is whitened by its robust scale."""
     depth_weight: float = 4.0
     """Relative weight of the (whitened) depth term against the photometric one. More weight lowers the
-    per-frame noise but adds drift to the frame-to-frame chain. 7-Scenes, 600 frames, ``cemslam run``, with the
-    back end's keyframe model (which removes most of that drift); per-frame RPE of the optimized trajectory m,
-    raw / optimized ATE m: 2 -> 0.0050, 0.0453 / 0.0264; 4 -> 0.0046, 0.0578 / 0.0270; 8 -> 0.0043,
-    0.0812 / 0.0282; 16 -> 0.0042, 0.0881 / 0.0291. Without the model (session 2): 2 -> 0.0049,
-    0.0453 / 0.0405; 4 -> 0.0046, 0.0578 / 0.0450."""
+    per-frame noise but adds drift to the frame-to-frame chain. 7-Scenes, 600 frames, ``cemslam run`` (keyframe
+    model on, re-sent images interpolated: ``dataset.repeated_images``); per-frame RPE of the optimized
+    trajectory m, raw / optimized ATE m: 2 -> 0.0044, 0.0452 / 0.0257; 4 -> 0.0040, 0.0473 / 0.0263; 8 -> 0.0038,
+    0.0538 / 0.0262; 16 -> 0.0036, 0.0614 / 0.0261; 32 -> 0.0036, 0.0670 / 0.0269; 64 -> 0.0036, 0.0706 / 0.0295.
+    (Before repeated images were handled, 16 made the optimized ATE worse, 0.0270 -> 0.0291 m, hence 4 then.)
+    7-Scenes' ground truth is itself depth tracking (KinectFusion), which favours depth-heavy estimates; on
+    synthetic sequences with exact ground truth, noise-free images and 3 mm depth noise, more weight is worse
+    at 160x120 (optimized RPE/frame 4 -> 0.0019, 8 -> 0.0022, 16 -> 0.0028 m; the robustness test's clean
+    10-frame raw RPE 0.0086 -> 0.0101 m at 8) and neutral at 320x240 and 640x480. So 4 stays: the 7-Scenes gain
+    of 8 or 16 (RPE 0.0040 -> 0.0038 / 0.0036 m, same optimized ATE) may be agreement with its ground truth's
+    tracker as much as accuracy. Tuned on the only real sequence with ground truth here."""
     esm_gradient: bool = False
     """Use the mean of the reference and the warped current gradient (ESM) in the photometric Jacobian."""
     refine_flow_inliers: bool = False

@@ -37,3 +37,16 @@ def test_model_skipped_below_min_width(tmp_path: Path) -> None:
     assert "keyframe model: off (working width 160" in (tmp_path / "out" / "report.md").read_text()
     cfg = load_config(None, [*BASE, "frontend.max_width=160", "model.min_width=0"])
     assert run_sequence(SAMPLE, tmp_path / "out2", cfg).report["backend"]["n_factors"].get("model", 0) > 0
+
+
+def test_every_frame_adds_model_factors_for_frames_between_keyframes(tmp_path: Path) -> None:
+    """``model.every_frame``: frames between keyframes get model factors too, counted in the report."""
+    base = run_sequence(SAMPLE, tmp_path / "a", load_config(None, BASE)).report
+    cfg = load_config(None, [*BASE, "model.every_frame=true"])
+    r = run_sequence(SAMPLE, tmp_path / "b", cfg).report
+    n_model = r["backend"]["n_factors"].get("model", 0)
+    assert r["model"]["every_frame"] is True and r["model"]["frames_aligned"] > 0
+    assert n_model == base["backend"]["n_factors"]["model"] + r["model"]["frames_aligned"]
+    assert n_model < 30  # at most one per frame
+    assert r["metrics"]["optimized"]["ate"]["rmse"] < 0.01
+    assert "every frame:" in (tmp_path / "b" / "report.md").read_text()
