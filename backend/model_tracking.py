@@ -61,12 +61,20 @@ class ModelTrackingConfig:
         sigma_trans_m: Standard deviation of each translation component of a model factor, metres.
         sigma_rot_deg: Standard deviation of each rotation component of a model factor, degrees.
         integration_pixel_offset: Pixels added to ``cx`` and ``cy`` when integrating (not when ray-casting or
-            aligning). Open3D's TSDF integration and its ray cast / odometry disagree slightly: a frame aligned
-            to a model made of itself at the true pose comes out off by 5.0 mm at 320x240 and 15.6 mm at
-            160x120 (1 cm voxels, synthetic room). The offset that undoes it depends on the resolution (0.5 px:
-            2.6 mm at 320x240; 1 px: 3.0 mm at 160x120), so it is not a clean pixel-centre convention. On
-            7-Scenes an offset makes the optimized ATE worse (0 px 0.0271 m, 0.5 px 0.0283 m, 1 px 0.0293 m),
-            hence 0 by default.
+            aligning), and
+        integration_voxel_offset: voxels added to the integration pose's translation along each world axis:
+            together they undo two convention mismatches between Open3D 0.20's TSDF integration and its ray cast
+            (which the alignment uses), half a pixel and half a voxel. A frame aligned to a model made of itself
+            at a random pose (synthetic room, 1 cm voxels) comes out off by 12-13 mm at 320x240 with neither,
+            4-6 mm with the voxel offset only, 0.5-1.5 mm with both (0.6-0.8 mm at 640x480); a 1 px offset
+            instead of 0.5 gives 4-5 mm again. The rendered model is then where the frame was. On a synthetic
+            320x240 sequence with 3 mm depth noise (exact ground truth) the correction (0.5, -0.5) takes the
+            optimized ATE from 0.0148 m (worse than the model off, 0.0064 m) to 0.0043 m. On 7-Scenes it makes it
+            worse, 0.0263 -> 0.0363 m (0.5 px alone 0.0273, -0.5 voxel alone 0.0342, +0.5 voxel 0.0302; +-0.05
+            voxel 0.0262-0.0266, so not noise), for reasons not found (its depth is uncalibrated Kinect v1 and its
+            ground truth, KinectFusion on that depth, is good to about a centimetre). Both are 0 by default, the
+            setting the real sequence supports; ``--set model.integration_pixel_offset=0.5 --set
+            model.integration_voxel_offset=-0.5`` for the geometrically consistent model.
         min_width: The pipeline skips the model when the working image is narrower than this, pixels: at
             160x120 that inconsistency (~1.5 cm) exceeds the front end's own error, and on a synthetic 160x120
             sequence with 3 mm depth noise the model made the optimized 10-frame RPE worse (0.0126 m).
@@ -93,6 +101,7 @@ class ModelTrackingConfig:
     sigma_trans_m: float = 0.002
     sigma_rot_deg: float = 0.1
     integration_pixel_offset: float = 0.0
+    integration_voxel_offset: float = 0.0
     min_width: int = 320
     every_frame: bool = False
 
@@ -119,6 +128,10 @@ class ModelTrackingConfig:
         self.iterations = its
         if not (isinstance(self.min_fitness, (int, float)) and 0.0 <= self.min_fitness <= 1.0):
             raise ValueError(f"model.min_fitness must be in [0, 1], got {self.min_fitness!r}")
+        for name in ("integration_pixel_offset", "integration_voxel_offset"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise ValueError(f"model.{name} must be a finite number, got {v!r}")
         if not (isinstance(self.weight_threshold, (int, float)) and self.weight_threshold >= 0):
             raise ValueError(f"model.weight_threshold must be >= 0, got {self.weight_threshold!r}")
 
@@ -228,7 +241,9 @@ class KeyframeModel:
         if k.shape == (4,):
             k[2:] += float(c.integration_pixel_offset)
         depth = self._image(depth_m)
-        K, extrinsic = self._camera(k, T_world_cam)
+        T_integrate = _check_pose("T_world_cam", T_world_cam).copy()
+        T_integrate[:3, 3] += float(c.integration_voxel_offset) * float(c.voxel_m)
+        K, extrinsic = self._camera(k, T_integrate)
         if self.n_blocks > c.max_blocks:
             log.info("keyframe model: %d blocks > model.max_blocks=%d; restarting the model", self.n_blocks,
                      c.max_blocks)

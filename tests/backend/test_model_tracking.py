@@ -45,8 +45,11 @@ def _errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D[:3, :3])
 
 
+CONSISTENT = {"integration_pixel_offset": 0.5, "integration_voxel_offset": -0.5}  # see test_integration_offsets_...
+
+
 def _model(voxel_m: float = 0.01, **kwargs: object) -> KeyframeModel:
-    model = KeyframeModel(ModelTrackingConfig(voxel_m=voxel_m, **kwargs))
+    model = KeyframeModel(ModelTrackingConfig(voxel_m=voxel_m, **{**CONSISTENT, **kwargs}))
     model.integrate(_depth(T_TRUE), K, T_TRUE)
     return model
 
@@ -64,30 +67,36 @@ def test_empty_model_returns_none() -> None:
     assert np.all(model.render_depth(K, T_TRUE, W, H) == 0)
 
 
-@pytest.mark.xfail(strict=True, reason="systematic ~1-pixel offset between Open3D's TSDF integration and "
-                   "ray cast: aligning a frame to a model of itself at the true pose moves it ~1.5-2 cm, "
-                   "mostly along camera x and y, whatever the voxel size (see the report of this test)")
-def test_align_recovers_true_pose_from_perturbed_prediction() -> None:
-    """Tolerance: Open3D's ray cast is biased by up to ~one voxel along the rays (measured ~0.9 voxel), which
-    moves a point-to-plane fit by about that much; 2 voxels (1 cm at 5 mm) and 0.3 deg leave margin for it and
-    are still below the 1.5 cm / 1 deg of the prediction. A voxel of 5 mm needs 16-voxel blocks here: with
-    8-voxel blocks Open3D's ray cast leaves ~40 % holes at that size."""
-    voxel = 0.005
-    model = _model(voxel, block_resolution=16)
+@pytest.mark.parametrize(("voxel", "block_resolution"), [(0.005, 16), (0.01, 8), (0.02, 8)])
+def test_align_recovers_true_pose_from_perturbed_prediction(voxel: float, block_resolution: int) -> None:
+    """From 1.5 cm and 1 deg off, the alignment to a model of the same view lands within 2 mm + 0.2 voxel and 0.15 deg
+    of the true pose, with the integration offsets (without them it was 12-25 mm off; see the next test). A voxel of
+    5 mm needs 16-voxel blocks here: with 8-voxel blocks Open3D's ray cast leaves ~40 % holes at that size."""
+    model = _model(voxel, block_resolution=block_resolution)
     pred = T_TRUE @ PERTURB
     res = model.align(_depth(T_TRUE), K, pred)
     assert res is not None, model.last_reject
     dt, dr = _errors(T_TRUE, res.T_world_cam)
-    dt0, dr0 = _errors(T_TRUE, pred)
-    assert dt < 2 * voxel and dr < 0.3, (dt, dr)
-    assert dt < dt0 and dr < dr0
+    tol = 0.002 + 0.2 * voxel
+    assert dt < tol and dr < 0.15, (dt, dr)
     assert 0.0 < res.fitness <= 1.0
-    assert abs(res.correction_m - 0.015) < 2 * voxel and abs(res.correction_deg - 1.0) < 0.3
+    assert abs(res.correction_m - 0.015) < tol and abs(res.correction_deg - 1.0) < 0.15
+
+
+@pytest.mark.parametrize("voxel", [0.01, 0.02])
+def test_integration_offsets_undo_open3d_convention_mismatch(voxel: float) -> None:
+    """Open3D 0.20's integration and ray cast disagree by half a pixel and half a voxel: without the offsets a frame
+    aligned to a model of itself at the true pose moves by about a voxel; with them, by under 2.5 mm."""
+    frame = _depth(T_TRUE)
+    plain = _model(voxel, integration_pixel_offset=0.0, integration_voxel_offset=0.0)
+    fixed = _model(voxel)
+    moved = [_errors(T_TRUE, m.align(frame, K, T_TRUE).T_world_cam)[0] for m in (plain, fixed)]
+    assert moved[0] > 0.7 * voxel and moved[1] < 0.0025, moved
 
 
 def test_align_corrects_rotation_and_reports_consistent_fields() -> None:
-    """What holds despite the offset above: the 1 degree of the prediction is removed, fitness is a fraction,
-    and ``correction_m`` / ``_deg`` are the motion between the prediction and the result."""
+    """The 1 degree of the prediction is removed, fitness is a fraction, and ``correction_m`` / ``_deg`` are the
+    motion between the prediction and the result."""
     model = _model(0.01)
     pred = T_TRUE @ PERTURB
     res = model.align(_depth(T_TRUE), K, pred)
@@ -171,7 +180,8 @@ def test_max_blocks_restarts_model() -> None:
 @pytest.mark.parametrize("kwargs", [
     {"voxel_m": -0.01}, {"voxel_m": 0.0}, {"iterations": []}, {"iterations": [0]}, {"iterations": [10, -1]},
     {"min_fitness": 1.5}, {"min_fitness": -0.1}, {"max_blocks": 0}, {"block_resolution": True},
-    {"sigma_trans_m": float("nan")}, {"weight_threshold": -1.0},
+    {"sigma_trans_m": float("nan")}, {"weight_threshold": -1.0}, {"integration_voxel_offset": float("inf")},
+    {"integration_pixel_offset": "half"},
 ])
 def test_bad_config_raises(kwargs: dict) -> None:
     with pytest.raises(ValueError):
