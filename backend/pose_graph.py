@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import gtsam
@@ -182,6 +183,8 @@ class PoseGraph:
         # ISAM2 sees only the factors and values added since its last update (GTSAM's incremental API);
         # the full graph above is kept for batch LM and marginals.
         self._isam: gtsam.ISAM2 | None = None
+        self._isam_released = False  # `release_incremental` was called: nothing is queued for ISAM2 any more
+        self._released = False  # `release` was called: the graph is gone
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         self._default_prior_cov = np.diag([config.prior_sigma_trans_m**2] * 3 + [config.prior_sigma_rot_rad**2] * 3)
@@ -190,7 +193,7 @@ class PoseGraph:
         self._kept: set[int] = set()
         self._pending: dict[int, np.ndarray] = {}
         self._pending_factors: list[_Measurement] = []
-        self._segments: list[_Segment] = []
+        self._segments = _SegmentStore()
         self._marginals: gtsam.Marginals | None = None
 
     # ------------------------------------------------------------------ building
@@ -206,6 +209,7 @@ class PoseGraph:
             ValueError: If ``idx`` is invalid or already present, or the transform is not a finite
                 rigid (4, 4) matrix.
         """
+        self._check_not_released()
         idx = _check_index("idx", idx)
         if idx in self._indices:
             raise ValueError(f"pose {idx} already exists")
@@ -238,7 +242,8 @@ class PoseGraph:
         noise = self._noise_model(cov, robust=False, name="cov_v_omega")
         factor = gtsam.PriorFactorPose3(X(idx), _to_pose3(T), noise)
         self._graph.add(factor)
-        self._new_graph.add(factor)
+        if not self._isam_released:
+            self._new_graph.add(factor)
         self._kind_counts[_PRIOR_KIND] += 1
         self._priored.add(idx)
         self._result = None
@@ -327,7 +332,7 @@ class PoseGraph:
             T_rel, robust = local[idx], any(f.robust for f in factors)
         inner = [p for p in seg_poses if p != idx]
         if inner:
-            self._segments.append(_Segment.make(base, idx, inner, [local[p] for p in inner], factors))
+            self._segments.add(base, idx, inner, [local[p] for p in inner], factors)
         T_world_idx = self._pending[idx]  # the caller's initial estimate, as without marginalisation
         for p in seg_poses:
             del self._pending[p]
@@ -352,6 +357,7 @@ class PoseGraph:
             ValueError: If the graph has no poses, or a connected component has no prior (gauge
                 freedom).
         """
+        self._check_not_released()
         if not self._indices:
             raise ValueError("the pose graph has no poses")
         self._promote_pending()
@@ -396,7 +402,12 @@ class PoseGraph:
 
         Returns:
             The number of new factors passed.
+
+        Raises:
+            RuntimeError: after `release_incremental`.
         """
+        if self._isam_released:
+            raise RuntimeError("the incremental solver was released (release_incremental)")
         self._promote_pending()
         n_new = int(self._new_graph.size())
         if n_new == 0 and self._new_values.size() == 0:
@@ -414,6 +425,37 @@ class PoseGraph:
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         return n_new
+
+    def release(self) -> None:
+        """Free everything but `last_stats` (factors, values, segments, solvers) once the results are read.
+
+        Any later call that needs the graph (adding, optimising, marginals, estimates) raises RuntimeError.
+        """
+        self.release_incremental()
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._initial = gtsam.Values()
+        self._result = None
+        self._marginals = None
+        self._segments = _SegmentStore()
+        self._pending = {}
+        self._pending_factors = []
+        self._edges = []
+        self._kept = set()
+        self._priored = set()
+        self._indices = set()
+        self._released = True
+
+    def release_incremental(self) -> None:
+        """Free the incremental solver (ISAM2, ~6 KB per keyframe) once it is no longer needed.
+
+        The batch `optimize` and `marginal_covariance` do not use it, so calling this before them lets their
+        working memory reuse ISAM2's (10,000-frame synthetic run: 1,802 keyframes, ~9 MiB). Afterwards
+        `update_incremental` raises RuntimeError and the ``incremental_*`` queries find nothing.
+        """
+        self._isam = None
+        self._isam_released = True
+        self._new_graph = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
 
     def incremental_estimate(self) -> dict[int, np.ndarray]:
         """Current ISAM2 estimate of every pose passed to it so far (index -> (4, 4) ``T_world_cam``).
@@ -500,12 +542,14 @@ class PoseGraph:
     def _keep(self, idx: int, T_world: np.ndarray) -> None:
         """Make ``idx`` a graph variable with initial estimate ``T_world`` (4, 4)."""
         self._initial.insert(X(idx), _to_pose3(T_world))
-        self._new_values.insert(X(idx), _to_pose3(T_world))
+        if not self._isam_released:
+            self._new_values.insert(X(idx), _to_pose3(T_world))
         self._kept.add(idx)
 
     def _add_factor(self, factor: gtsam.NonlinearFactor, edge: tuple[int, int]) -> None:
         self._graph.add(factor)
-        self._new_graph.add(factor)
+        if not self._isam_released:
+            self._new_graph.add(factor)
         self._edges.append(edge)
 
     def _promote(self, poses: list[int], factors: list[_Measurement]) -> None:
@@ -580,10 +624,15 @@ class PoseGraph:
     # ------------------------------------------------------------------ helpers
 
     def _check_known(self, name: str, idx: object) -> int:
+        self._check_not_released()
         idx = _check_index(name, idx)
         if idx not in self._indices:
             raise ValueError(f"{name}={idx} is not a pose of the graph (add_pose it first)")
         return idx
+
+    def _check_not_released(self) -> None:
+        if self._released:
+            raise RuntimeError("the pose graph was released (release): its factors and values are gone")
 
     def _noise_model(self, cov_v_omega: np.ndarray, robust: bool, name: str) -> gtsam.noiseModel.Base:
         """Floored GTSAM Gaussian (optionally robust) noise model from a [v, omega] covariance."""
@@ -667,26 +716,63 @@ class _Measurement:
     robust: bool
 
 
+class _Rows:
+    """A growing (n, *row_shape) array kept in fixed-size chunks: appending never copies what is stored and
+    adds no Python object per row (a doubling buffer would briefly hold the old and the new copy)."""
+
+    def __init__(self, row_shape: tuple[int, ...], dtype: type | np.dtype, chunk_rows: int = 4096) -> None:
+        self._row_shape = row_shape
+        self._dtype = np.dtype(dtype)
+        self._chunk = chunk_rows
+        self._chunks: list[np.ndarray] = []
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def extend(self, rows: np.ndarray) -> int:
+        """Append ``rows`` (m, *row_shape) (cast to the store's dtype); returns the index of the first."""
+        start = self._n
+        done = 0
+        while done < len(rows):
+            k, off = divmod(self._n, self._chunk)
+            if k == len(self._chunks):
+                self._chunks.append(np.empty((self._chunk, *self._row_shape), dtype=self._dtype))
+            m = min(self._chunk - off, len(rows) - done)
+            self._chunks[k][off : off + m] = rows[done : done + m]
+            done += m
+            self._n += m
+        return start
+
+    def get(self, start: int, stop: int) -> np.ndarray:
+        """Rows ``start:stop`` as one (stop - start, *row_shape) array (a view when they lie in one chunk)."""
+        parts = []
+        while start < stop:
+            k, off = divmod(start, self._chunk)
+            m = min(self._chunk - off, stop - start)
+            parts.append(self._chunks[k][off : off + m])
+            start += m
+        if len(parts) == 1:
+            return parts[0]
+        return np.concatenate(parts) if parts else np.empty((0, *self._row_shape), dtype=self._dtype)
+
+
+_TRIU = np.triu_indices(6)
+"""Indices of the 21 upper-triangle entries of a (6, 6) covariance (stored once: it is exactly symmetric)."""
+
+
 @dataclass
 class _Segment:
-    """The frames between two keyframes, in compact arrays: inner poses relative to ``base`` (their local
-    solution, the starting point of the recovery, float32) and the measurements."""
+    """One closed segment as `_SegmentStore.get` returns it: the frames between keyframes ``base`` and ``end``."""
 
     base: int
     end: int
-    poses: np.ndarray  # (m,) int64
-    T_base_p: np.ndarray = field(repr=False)  # (m, 3, 4) float32
+    poses: np.ndarray  # (m,) int64 frame indices of the inner poses
+    T_base_p: np.ndarray = field(repr=False)  # (m, 3, 4) float32: their local solution, the recovery's start
     ij: np.ndarray = field(repr=False)  # (e, 2) int64
     T: np.ndarray = field(repr=False)  # (e, 3, 4) float64
     cov: np.ndarray = field(repr=False)  # (e, 6, 6) float64, floored (see PoseGraph._floored)
     robust: np.ndarray = field(repr=False)  # (e,) bool
-
-    @staticmethod
-    def make(base: int, end: int, poses: list[int], T_base_p: list[np.ndarray], factors: list[_Measurement]) -> _Segment:
-        return _Segment(
-            base, end, np.asarray(poses, dtype=np.int64), np.stack([T[:3] for T in T_base_p]).astype(np.float32),
-            np.array([(f.i, f.j) for f in factors], dtype=np.int64), np.stack([f.T[:3] for f in factors]),
-            np.stack([f.cov for f in factors]), np.array([f.robust for f in factors]))
 
     def pose(self, k: int) -> np.ndarray:
         T = np.eye(4)
@@ -702,3 +788,48 @@ class _Segment:
             T[:3] = self.T[k]
             out.append(_Measurement(int(self.ij[k, 0]), int(self.ij[k, 1]), T, self.cov[k], bool(self.robust[k])))
         return out
+
+
+class _SegmentStore:
+    """Every closed segment in shared chunked arrays (`_Rows`), ~600 bytes per frame and no Python objects.
+
+    Per inner pose: its index (int64) and local pose (3, 4) float32; per measurement: ``(i, j)`` int64,
+    ``T_i_j[:3]`` (3, 4) float64, the covariance's upper triangle (21,) float64 (exact: `PoseGraph._floored`
+    returns an exactly symmetric matrix) and the robust flag; per segment: ``base, end`` and the row ranges.
+    """
+
+    def __init__(self) -> None:
+        self._index = _Rows((6,), np.int64)  # base, end, first pose row, pose stop, first measurement row, stop
+        self._poses = _Rows((), np.int64)
+        self._T_base_p = _Rows((3, 4), np.float32)
+        self._ij = _Rows((2,), np.int64)
+        self._T = _Rows((3, 4), np.float64)
+        self._cov = _Rows((21,), np.float64)
+        self._robust = _Rows((), np.bool_)
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def add(self, base: int, end: int, poses: list[int], T_base_p: list[np.ndarray],
+            factors: list[_Measurement]) -> None:
+        """Store a segment: ``poses`` with their (4, 4) ``T_base_p`` and its ``factors``."""
+        p0 = self._poses.extend(np.asarray(poses, dtype=np.int64))
+        self._T_base_p.extend(np.stack([T[:3] for T in T_base_p]))
+        m0 = self._ij.extend(np.array([(f.i, f.j) for f in factors], dtype=np.int64).reshape(-1, 2))
+        self._T.extend(np.stack([f.T[:3] for f in factors]))
+        self._cov.extend(np.stack([f.cov[_TRIU] for f in factors]))
+        self._robust.extend(np.array([f.robust for f in factors], dtype=np.bool_))
+        self._index.extend(np.array([[base, end, p0, p0 + len(poses), m0, m0 + len(factors)]], dtype=np.int64))
+
+    def get(self, k: int) -> _Segment:
+        """Segment ``k`` (in the order added) with its arrays rebuilt (covariances (e, 6, 6))."""
+        base, end, p0, p1, m0, m1 = (int(v) for v in self._index.get(k, k + 1)[0])
+        ut = self._cov.get(m0, m1)
+        cov = np.empty((m1 - m0, 6, 6))
+        cov[:, _TRIU[0], _TRIU[1]] = ut
+        cov[:, _TRIU[1], _TRIU[0]] = ut
+        return _Segment(base, end, self._poses.get(p0, p1), self._T_base_p.get(p0, p1), self._ij.get(m0, m1),
+                        self._T.get(m0, m1), cov, self._robust.get(m0, m1))
+
+    def __iter__(self) -> Iterator[_Segment]:
+        return (self.get(k) for k in range(len(self)))

@@ -5,6 +5,7 @@ This is the only module that knows both the front end and the back end.
 
 from __future__ import annotations
 
+import array
 import collections
 import dataclasses
 import logging
@@ -14,7 +15,7 @@ import shutil
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, MutableSequence, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -122,6 +123,10 @@ class EdgeLog:
     def __getitem__(self, k: int | slice) -> Any:
         return list(self._recent)[k]
 
+    def drop_recent(self) -> None:
+        """Forget the recent edges (the counts and `summary` stay): the end of tracking."""
+        self._recent.clear()
+
     def count(self, kind: str) -> int:
         """Edges of ``kind`` added so far."""
         return self._counts[kind]
@@ -163,7 +168,7 @@ class Tracker:
         self.odometry = make_odometry(config)
         self.graph = PoseGraph(config.backend)
         self.frame_loader = frame_loader
-        self.timestamps_s: list[float] = []
+        self.timestamps_s = array.array("d")  # per frame, seconds (8 bytes each, not a float object)
         self.T_world_raw = PoseBuffer()  # per frame: chained front-end motions
         self.T_world_est = PoseBuffer()  # per frame: the online estimate (keyframe pose x tracking)
         self.edges = EdgeLog(self.EDGE_WINDOW)
@@ -185,6 +190,8 @@ class Tracker:
             or self._model_fits(image_width // working_factor(image_width, config.frontend.max_width)))
         self.model = KeyframeModel(config.model) if use_model else None
         self._model_last: tuple[int, np.ndarray] | None = None  # (keyframe, pose it was fused at)
+        self._model_report: dict[str, Any] | None = None  # kept when `release_tracking_state` frees the model
+        self._released = False  # `release_tracking_state` was called
         self.model_alignments = 0
         self.model_rejects: collections.Counter[str] = collections.Counter()
         self.model_frame_alignments = 0  # non-keyframes aligned (model.every_frame)
@@ -221,6 +228,8 @@ class Tracker:
             flow_from_prev: (h, w, 2) pixels, flow from the previous frame, if already computed (or, from the
                 ``cemnet2`` flow source, ``(flow, dynamic mask of the previous frame (h, w) bool)``).
         """
+        if self._released:
+            raise RuntimeError("the tracking state was released (finish): no frame can be added any more")
         i = len(self.timestamps_s)
         if cur.index != i:
             raise ValueError(f"frames must be added in order: expected index {i}, got {cur.index}")
@@ -464,6 +473,8 @@ class Tracker:
 
     def model_report(self) -> dict[str, Any]:
         """What the keyframe model did (for ``report.json``): alignments, rejections, size."""
+        if self._model_report is not None:  # (the model was freed by `release_tracking_state`)
+            return self._model_report
         if self.model is None:
             return {"enabled": False, **({"skipped": self.model_skipped} if self.model_skipped else {})}
         return {"enabled": True, "voxel_m": self.config.model.voxel_m, "alignments": self.model_alignments,
@@ -513,11 +524,41 @@ class Tracker:
                                    cov_v_omega=res.cov_v_omega * self.config.loop_refinement.cov_scale)
 
     def finish(self) -> dict[int, np.ndarray]:
-        """Final optimisation: batch LM over the full graph, or the ISAM2 estimate."""
+        """Final optimisation: batch LM over the full graph, or the ISAM2 estimate. Call once, after the last frame.
+
+        What only tracking needs is freed first (`release_tracking_state`; with the batch, ISAM2 too), so the
+        final optimisation and the evaluation reuse that memory instead of adding to the run's peak.
+        """
+        self.release_tracking_state()
         if self.config.backend.final_batch or not self.config.backend.incremental:
+            self.graph.release_incremental()
             return self.graph.optimize()
         self.graph.update_incremental()
-        return self.graph.incremental_estimate()
+        estimate = self.graph.incremental_estimate()
+        self.graph.release_incremental()
+        return estimate
+
+    def release_graph(self) -> None:
+        """Free the pose graph (its `PoseGraph.last_stats` stay) and the online per-frame estimates, once the
+        final optimum, its statistics and the marginals have been read (after `finish`)."""
+        self.graph.release()
+        self.T_world_est = PoseBuffer()
+
+    def release_tracking_state(self) -> None:
+        """Free what only tracking more frames needs: the loop detector's keyframe database, the previous frame
+        and keyframe, the frames kept for depth fusion, the recent edges (their statistics stay) and the
+        keyframe model (its report is kept for `model_report`). Poses, timestamps, the pose graph, the loop
+        closures found, the tracking gaps and the dynamic masks stay. No frame may be added afterwards.
+        """
+        if self.model is not None:
+            self._model_report = self.model_report()
+            self.model = None
+        self.loop_detector = None
+        self._loop_flow = None
+        self._recent.clear()
+        self._prev = self._kf = None
+        self.edges.drop_recent()
+        self._released = True
 
 
 _END = object()
@@ -560,7 +601,7 @@ class TimedDepthPredictor:
 
 def prepared_stream(
     seq: TumSequence, odometry: FrontEnd, intrinsics: np.ndarray, prefetch: int,
-    depth_fn: Callable[[np.ndarray], np.ndarray] | None = None, frame_ids: list[int] | None = None,
+    depth_fn: Callable[[np.ndarray], np.ndarray] | None = None, frame_ids: MutableSequence[int] | None = None,
 ) -> Iterator[tuple[PreparedFrame, np.ndarray | None]]:
     """Yield ``(prepared frame, flow from the previous frame or None)`` for every usable frame of ``seq``.
 
@@ -693,7 +734,7 @@ def _write_atomic(path: Path, write: Callable[[Path], None]) -> Path:
     return path
 
 
-def _gaps_report(tracker: Tracker, frame_ids: list[int]) -> list[dict[str, Any]]:
+def _gaps_report(tracker: Tracker, frame_ids: Sequence[int]) -> list[dict[str, Any]]:
     """Tracking gaps with sequence positions (``frame``) and timestamps, for the report."""
     ts = tracker.timestamps_s
     return [{"first_frame": frame_ids[g["first_frame"]], "last_frame": frame_ids[g["last_frame"]],
@@ -702,7 +743,8 @@ def _gaps_report(tracker: Tracker, frame_ids: list[int]) -> list[dict[str, Any]]
             for g in tracker.gaps]
 
 
-def _save_partial(out_dir: Path, seq: TumSequence, tracker: Tracker, frame_ids: list[int], error: BaseException) -> None:
+def _save_partial(out_dir: Path, seq: TumSequence, tracker: Tracker, frame_ids: Sequence[int],
+                  error: BaseException) -> None:
     """Save the trajectory tracked so far under `PARTIAL_FILES` names; note where on ``error``.
 
     Sets ``error.partial_message`` (printed by the CLI) and adds it as a note (shown in tracebacks).
@@ -770,7 +812,7 @@ def _mean(values: list[float]) -> float:
 
 def write_fused_map(seq: TumSequence, optimized: Trajectory, config: Config, path: Path,
                     depth_fn: Callable[[np.ndarray], np.ndarray] | None = None,
-                    frame_ids: list[int] | None = None,
+                    frame_ids: Sequence[int] | None = None,
                     dynamic_mask: Callable[[int], np.ndarray | None] | None = None) -> Path:
     """Fuse every ``map.frame_stride``-th frame with its optimized pose into a mesh or point cloud (.ply).
 
@@ -842,7 +884,7 @@ def run_sequence(
         raise CemslamError(f"{sequence_dir}: need at least 2 frames, found {n}")
     gt = read_tum(seq.groundtruth_path) if seq.groundtruth_path is not None else None
     _check_outputs_writable(out_dir, Path(map_path) if map_path is not None else None)
-    frame_ids: list[int] = []  # sequence position of each tracked frame (bad frames are skipped)
+    frame_ids = array.array("q")  # sequence position of each tracked frame (bad frames are skipped)
     # RGB-only: the depth network's prediction replaces sensor depth everywhere (tracking, keyframes, depth
     # fusion, loop closure, map), since all of them take the depth of the prepared frames.
     depth_fn = TimedDepthPredictor(config) if config.dataset.rgb_only else None
@@ -856,7 +898,7 @@ def run_sequence(
     log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", sequence_dir, n, *K)
     bar = progress(n) if progress is not None else None
     t0 = time.perf_counter()
-    frame_s: list[float] = []  # wall clock per frame: waiting for it (read, prepare, flow) + tracking it
+    frame_s = array.array("d")  # wall clock per frame, s: waiting for it (read, prepare, flow) + tracking it
     shown = 0  # frames of the sequence the progress bar has counted
     try:
         t_prev = t0
@@ -883,10 +925,11 @@ def run_sequence(
         if bar is not None:
             bar.close()
     t_total = time.perf_counter() - t0
-    ts = np.asarray(tracker.timestamps_s)
+    ts = np.array(tracker.timestamps_s)
     n_tracked = len(ts)
     optimized_tracked = Trajectory(ts, np.stack([optimized_dict[i] for i in range(n_tracked)]))
-    raw = with_repeated_frames(Trajectory(ts, tracker.T_world_raw.array().copy()), seq.repeated)
+    del optimized_dict  # (one (4, 4) array per frame: ~3 MiB at 10,000 frames, freed before the evaluation)
+    raw = with_repeated_frames(Trajectory(ts, tracker.T_world_raw.array()), seq.repeated)
     optimized = with_repeated_frames(optimized_tracked, seq.repeated)
     quality = tracker.edges.summary("odometry")
     frame_ms = 1000.0 * np.asarray(frame_s)
@@ -901,6 +944,7 @@ def run_sequence(
             log.warning("keyframe marginals not computed (%s)", str(e).strip().splitlines()[0])
             marginals = []
     stats = tracker.graph.last_stats
+    tracker.release_graph()  # the evaluation and the outputs reuse its memory
     report: dict[str, Any] = {
         "cemslam_version": __version__,
         "sequence": str(sequence_dir),

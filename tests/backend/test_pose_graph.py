@@ -377,3 +377,65 @@ def test_isam2_incremental_matches_batch_lm() -> None:
         assert np.allclose(graph.incremental_pose(k), incremental[k])
     # The loop factor really moved the end pose away from the chained odometry.
     assert np.linalg.norm(batch[n - 1][:3, 3] - chained[:3, 3]) > 0.01
+
+
+def _marginalised_graph(n: int = 40, kf_every: int = 5) -> PoseGraph:
+    """A chain with keyframe edges, a loop and keyframes every ``kf_every`` poses (segments in between)."""
+    rng = np.random.default_rng(7)
+    truth = _random_chain(n, rng)
+    graph = PoseGraph(PoseGraphConfig())
+    graph.add_pose(0, np.eye(4))
+    graph.add_prior(0, np.eye(4))
+    A = rng.normal(size=(6, 6))
+    for k in range(1, n):
+        meas = _rel(truth[k - 1], truth[k]) @ se3_exp(rng.normal(0, 0.01, 6))
+        graph.add_pose(k, truth[k] @ se3_exp(rng.normal(0, 0.02, 6)))
+        graph.add_between(k - 1, k, meas, 1e-4 * (A @ A.T + np.eye(6)))  # full (correlated) covariances
+        kf = k - k % kf_every
+        if k % kf_every == 0:
+            graph.add_keyframe(k)
+            graph.update_incremental()
+        elif kf != k - 1:
+            graph.add_between(kf, k, _rel(truth[kf], truth[k]), _diag_cov(0.02, 0.01), kind="keyframe")
+    graph.add_between(0, n - n % kf_every - kf_every, _rel(truth[0], truth[n - n % kf_every - kf_every]),
+                      _diag_cov(0.01, 0.01), kind="loop")
+    return graph
+
+
+def test_segment_store_keeps_measurements_exactly() -> None:
+    """The compact segment store gives back every measurement bit for bit (covariances from their triangle)."""
+    graph = _marginalised_graph()
+    stored = list(graph._segments)
+    assert len(stored) == 7 and all(len(s.poses) == 4 for s in stored)
+    for s in stored:
+        for m in s.measurements():
+            assert np.array_equal(m.cov, m.cov.T)
+            assert m.T.shape == (4, 4) and np.array_equal(m.T[3], [0, 0, 0, 1])
+    # Rows spanning chunks come back in order.
+    from cemslam.backend.pose_graph import _Rows
+
+    rows = _Rows((2,), np.int64, chunk_rows=3)
+    assert rows.extend(np.arange(10).reshape(5, 2)) == 0
+    assert rows.extend(np.arange(10, 16).reshape(3, 2)) == 5
+    assert np.array_equal(rows.get(1, 7), np.arange(2, 14).reshape(6, 2))
+    assert rows.get(4, 4).shape == (0, 2) and len(rows) == 8
+
+
+def test_release_incremental_then_batch_is_unchanged() -> None:
+    """Freeing ISAM2 before the batch optimisation changes nothing; ISAM2 refuses updates afterwards."""
+    a, b = _marginalised_graph(), _marginalised_graph()
+    assert a.incremental_estimate()
+    b.release_incremental()
+    assert b.incremental_estimate() == {} and b.incremental_poses([0, 5]) == {}
+    with pytest.raises(RuntimeError, match="released"):
+        b.update_incremental()
+    ra, rb = a.optimize(), b.optimize()
+    assert sorted(ra) == sorted(rb) == list(range(40))
+    assert all(np.array_equal(ra[k], rb[k]) for k in ra)
+    assert np.array_equal(a.marginal_covariance(5), b.marginal_covariance(5))
+    stats = dict(b.last_stats)
+    b.release()
+    assert b.last_stats == stats
+    for call in (b.optimize, lambda: b.add_pose(100, np.eye(4)), lambda: b.marginal_covariance(5)):
+        with pytest.raises(RuntimeError, match="released"):
+            call()

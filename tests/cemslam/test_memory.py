@@ -10,6 +10,7 @@ from __future__ import annotations
 import tracemalloc
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cemslam.config import load_config
@@ -67,6 +68,14 @@ def test_memory_bounded_by_config(long_seq: Path, monkeypatch: pytest.MonkeyPatc
     assert tracker.graph.incremental_estimate()  # ISAM2 holds the keyframes
     assert tracker.graph.last_stats["n_graph_poses"] <= len(tracker.keyframe_indices) + 12
     assert len(tracker.keyframe_indices) < N_FRAMES / 2
+    # finish() frees what only tracking needs (before the final batch); the results stay.
+    optimized = tracker.finish()
+    assert sorted(optimized) == list(range(N_FRAMES))
+    assert tracker.loop_detector is None and len(tracker.edges) == 0 and tracker.edges.count("odometry") > 0
+    assert tracker.graph.incremental_estimate() == {}  # ISAM2 freed
+    with pytest.raises(RuntimeError, match="released"):
+        tracker.add_frame(np.zeros((96, 128, 3), np.uint8), np.ones((96, 128), np.float32),
+                          np.array([100.0, 100.0, 64.0, 48.0]), 1e9)
 
 
 def test_every_frame_a_variable_without_marginalisation(long_seq: Path, monkeypatch: pytest.MonkeyPatch) -> None:
