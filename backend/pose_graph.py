@@ -22,6 +22,7 @@ optimised poses, which gives every frame's pose.
 
 from __future__ import annotations
 
+import bisect
 import logging
 from collections import Counter
 from collections.abc import Iterator
@@ -175,7 +176,7 @@ class PoseGraph:
         self.last_stats: dict[str, object] = {}
         self._graph = gtsam.NonlinearFactorGraph()
         self._initial = gtsam.Values()
-        self._indices: set[int] = set()
+        self._indices = _IndexSet()
         self._kind_counts: Counter[str] = Counter()
         self._edges: list[tuple[int, int]] = []
         self._priored: set[int] = set()
@@ -442,7 +443,7 @@ class PoseGraph:
         self._edges = []
         self._kept = set()
         self._priored = set()
-        self._indices = set()
+        self._indices = _IndexSet()
         self._released = True
 
     def release_incremental(self) -> None:
@@ -714,6 +715,44 @@ class _Measurement:
     T: np.ndarray
     cov: np.ndarray
     robust: bool
+
+
+class _IndexSet:
+    """A set of non-negative pose indices kept as sorted runs of consecutive integers: a few bytes for a run's
+    0, 1, ..., n - 1 (a Python set holds ~80 bytes per index). ``in``, `add`, ``len`` and truth value."""
+
+    def __init__(self) -> None:
+        self._starts: list[int] = []  # run k is range(_starts[k], _stops[k]); sorted, disjoint, not touching
+        self._stops: list[int] = []
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __contains__(self, idx: object) -> bool:
+        if not isinstance(idx, (int, np.integer)):
+            return False
+        k = bisect.bisect_right(self._starts, int(idx)) - 1
+        return k >= 0 and idx < self._stops[k]
+
+    def add(self, idx: int) -> None:
+        """Add ``idx`` (no-op if present)."""
+        if idx in self:
+            return
+        k = bisect.bisect_right(self._starts, idx)  # runs 0..k-1 start at or before idx
+        joins_left = k > 0 and self._stops[k - 1] == idx
+        joins_right = k < len(self._starts) and self._starts[k] == idx + 1
+        if joins_left and joins_right:
+            self._stops[k - 1] = self._stops[k]
+            del self._starts[k], self._stops[k]
+        elif joins_left:
+            self._stops[k - 1] = idx + 1
+        elif joins_right:
+            self._starts[k] = idx
+        else:
+            self._starts.insert(k, idx)
+            self._stops.insert(k, idx + 1)
+        self._n += 1
 
 
 class _Rows:

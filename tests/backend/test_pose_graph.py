@@ -439,3 +439,19 @@ def test_release_incremental_then_batch_is_unchanged() -> None:
     for call in (b.optimize, lambda: b.add_pose(100, np.eye(4)), lambda: b.marginal_covariance(5)):
         with pytest.raises(RuntimeError, match="released"):
             call()
+
+
+def test_index_set_matches_a_python_set() -> None:
+    from cemslam.backend.pose_graph import _IndexSet
+
+    rng = np.random.default_rng(0)
+    ref: set[int] = set()
+    ix = _IndexSet()
+    assert not ix and 0 not in ix
+    for v in [*range(50), *rng.integers(0, 200, 300).tolist(), 10**12, 10**12 + 1]:
+        ix.add(int(v))
+        ref.add(int(v))
+        assert len(ix) == len(ref)
+    assert all((k in ix) == (k in ref) for k in range(-5, 260))
+    assert 10**12 + 1 in ix and 10**12 + 2 not in ix and "1" not in ix
+    assert len(ix._starts) < 60  # runs, not one entry per index
