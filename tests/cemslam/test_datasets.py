@@ -500,3 +500,16 @@ def test_uniform_images_are_not_repeats(tmp_path: Path) -> None:
             assert cv2.imwrite(str(root / names[k]), image)
     seq = TumSequence(root)
     assert [f.index for f in seq.frames()] == [0, 1, 2, 3] and seq.repeated == []
+
+
+def test_non_ascii_file_names(tmp_path: Path) -> None:
+    """File names are kept compactly as bytes: non-ASCII names and spaces come back as written."""
+    root = _make_sequence(tmp_path / "seq", n=2)
+    lines = (root / "rgb.txt").read_text().splitlines()
+    t, name = lines[3].split()
+    (root / name).rename(root / "rgb" / "bild_ü.png")
+    lines[3] = f"{t} rgb/bild_ü.png"
+    (root / "rgb.txt").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    seq = TumSequence(root)
+    assert seq.frame(1).rgb_path == root / "rgb" / "bild_ü.png"
+    np.testing.assert_array_equal(seq.frame(1).rgb, _rgb_image(1))
