@@ -91,6 +91,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         extra["moving_object_freq_hz"] = tuple(args.moving_object_freq)
     if args.camera_speed is not None:
         extra["mean_speed_mps"] = args.camera_speed
+    if args.depth_noise is not None:
+        extra["depth_noise_m"] = args.depth_noise
     if args.blackout is not None:
         extra["blackout"] = tuple(args.blackout)
     if args.whip_pan is not None:
@@ -214,6 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--moving-object-freq", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
                    help="frequency range of the moving boxes' paths, Hz (default 0.15 0.4)")
     p.add_argument("--camera-speed", type=float, default=None, help="mean camera speed, m/s (default 0.45)")
+    p.add_argument("--depth-noise", type=float, default=None, metavar="M",
+                   help="Kinect-like depth noise: Gaussian, std M * z^2 metres (e.g. 0.003; default 0: exact depth)")
     p.add_argument("--blackout", type=int, nargs=2, metavar=("START", "END"), default=None,
                    help="frames START..END-1 all black with zero depth (tracking-loss test)")
     p.add_argument("--whip-pan", type=int, nargs=2, metavar=("START", "END"), default=None,

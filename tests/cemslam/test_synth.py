@@ -236,3 +236,16 @@ def test_cli_synth_blackout_and_bad_value(tmp_path: Path, capsys: pytest.Capture
     assert main(["synth", str(tmp_path / "t"), "--frames", "3", "--blackout", "2", "1"]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("cemslam: error: blackout must be") and "\n" not in err
+
+
+def test_cli_synth_depth_noise(tmp_path: Path) -> None:
+    """--depth-noise adds noise to the depth (same seed: the colour is the same, the depth is not)."""
+    from cemslam.cli import main
+
+    for name, extra in (("clean", []), ("noisy", ["--depth-noise", "0.01"])):
+        assert main(["synth", str(tmp_path / name), "--frames", "2", "--width", "64", "--height", "48", *extra]) == 0
+    depth = {n: cv2.imread(str(tmp_path / n / _list(tmp_path / n / "depth.txt")[0][1]), cv2.IMREAD_UNCHANGED)
+             .astype(np.float64) / 5000.0 for n in ("clean", "noisy")}
+    diff = (depth["noisy"] - depth["clean"])[(depth["clean"] > 0) & (depth["noisy"] > 0)]
+    assert 0.002 < float(np.std(diff)) < 0.2
+    assert main(["synth", str(tmp_path / "bad"), "--frames", "2", "--depth-noise", "-1"]) == 1
