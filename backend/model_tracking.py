@@ -71,10 +71,19 @@ class ModelTrackingConfig:
             320x240 sequence with 3 mm depth noise (exact ground truth) the correction (0.5, -0.5) takes the
             optimized ATE from 0.0148 m (worse than the model off, 0.0064 m) to 0.0043 m. On 7-Scenes it makes it
             worse, 0.0263 -> 0.0363 m (0.5 px alone 0.0273, -0.5 voxel alone 0.0342, +0.5 voxel 0.0302; +-0.05
-            voxel 0.0262-0.0266, so not noise), for reasons not found (its depth is uncalibrated Kinect v1 and its
-            ground truth, KinectFusion on that depth, is good to about a centimetre). Both are 0 by default, the
-            setting the real sequence supports; ``--set model.integration_pixel_offset=0.5 --set
-            model.integration_voxel_offset=-0.5`` for the geometrically consistent model.
+            voxel 0.0262-0.0266, so not noise). Why: a mismatch makes each fused keyframe extend the model shifted
+            by it, a drift that grows with the new ground explored (an extra shift of the integration pose by
+            (5, 5, 5) mm on top of the consistent setting moves the optimized trajectory by 17.8 mm ATE, (10, 10,
+            10) mm by 40.9), and the KinectFusion ground truth deviates from the consistent run's trajectory much
+            like that drift does (cos 0.70; 1.2-1.5 times the drift of the default mismatch; half of its 37 mm).
+            Scored without ground truth (``benchmarks/revisit_consistency.py``: point-to-plane disagreement of the
+            depth of frames >= 60 apart), the consistent run is the best: 11.37 mm RMS against 11.71 (defaults),
+            12.63 (+0.5 voxel) and 11.63 for the ground truth itself, and every extra shift tried (six directions)
+            makes it worse, whereas the ATE against that ground truth ranges 0.027-0.044 m with the direction. On a
+            synthetic sequence (exact ground truth) the same score ranks the ground truth first and the rest in
+            their ATE order. So the 7-Scenes ATE rewards the drift of the default mismatch rather than a truer
+            trajectory. Both are 0 by default (the best 7-Scenes ATE); ``--set model.integration_pixel_offset=0.5
+            --set model.integration_voxel_offset=-0.5`` for the geometrically consistent model.
         min_width: The pipeline skips the model when the working image is narrower than this, pixels: at
             160x120 that inconsistency (~1.5 cm) exceeds the front end's own error, and on a synthetic 160x120
             sequence with 3 mm depth noise the model made the optimized 10-frame RPE worse (0.0126 m).
