@@ -81,9 +81,10 @@ class ModelTrackingConfig:
             12.63 (+0.5 voxel) and 11.63 for the ground truth itself, and every extra shift tried (six directions)
             makes it worse, whereas the ATE against that ground truth ranges 0.027-0.044 m with the direction. On a
             synthetic sequence (exact ground truth) the same score ranks the ground truth first and the rest in
-            their ATE order. So the 7-Scenes ATE rewards the drift of the default mismatch rather than a truer
-            trajectory. Both are 0 by default (the best 7-Scenes ATE); ``--set model.integration_pixel_offset=0.5
-            --set model.integration_voxel_offset=-0.5`` for the geometrically consistent model.
+            their ATE order. This suggests (not proven: a second real sequence with independent ground truth would
+            settle it) that the 7-Scenes ATE rewards the default mismatch's drift rather than a truer trajectory.
+            Both are 0 by default (the best 7-Scenes ATE); ``--set model.integration_pixel_offset=0.5 --set
+            model.integration_voxel_offset=-0.5`` for the geometrically consistent model.
         min_width: The pipeline skips the model when the working image is narrower than this, pixels: at
             160x120 that inconsistency (~1.5 cm) exceeds the front end's own error, and on a synthetic 160x120
             sequence with 3 mm depth noise the model made the optimized 10-frame RPE worse (0.0126 m).
