@@ -25,7 +25,7 @@ import numpy as np
 from cemslam import __version__
 from cemslam.backend.depth_fusion import KeyframeDepthFuser
 from cemslam.backend.loop_closure import LoopClosure, LoopClosureDetector
-from cemslam.backend.model_tracking import KeyframeModel
+from cemslam.backend.model_tracking import KeyframeModel, ModelAlignment
 from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config, config_to_toml
 from cemslam.datasets import Frame, TumSequence
@@ -427,12 +427,8 @@ class Tracker:
         if self._model_last is None:
             T_integrate = self.T_world_est[i]
         else:
-            j, T_world_j = self._model_last
-            T_pred = T_world_j @ se3_inv(self.T_world_est[j]) @ self.T_world_est[i]
-            res = self.model.align(depth, kf.intrinsics, T_pred)
+            res, T_pred = self._model_factor(kf, depth)
             if res is not None:
-                self.graph.add_between(j, i, se3_inv(T_world_j) @ res.T_world_cam,
-                                       self.config.model.covariance_v_omega(), kind="model")
                 self.model_alignments += 1
                 T_integrate = res.T_world_cam
             elif self.model.last_reject == "correction":
@@ -452,16 +448,27 @@ class Tracker:
         """
         if self.model is None or self._model_last is None or self._model_last[0] != kf_idx:
             return
-        i = cur.index
-        j, T_world_j = self._model_last
-        T_pred = T_world_j @ se3_inv(self.T_world_est[j]) @ self.T_world_est[i]
-        res = self.model.align(_static_depth(cur.depth_m, cur.dynamic_mask), cur.intrinsics, T_pred)
+        res, _ = self._model_factor(cur, _static_depth(cur.depth_m, cur.dynamic_mask))
         if res is None:
             self.model_frame_rejects[self.model.last_reject or "?"] += 1
-            return
-        self.graph.add_between(j, i, se3_inv(T_world_j) @ res.T_world_cam, self.config.model.covariance_v_omega(),
-                               kind="model")
-        self.model_frame_alignments += 1
+        else:
+            self.model_frame_alignments += 1
+
+    def _model_factor(self, frame: PreparedFrame, depth_m: np.ndarray) -> tuple[ModelAlignment | None, np.ndarray]:
+        """Align ``frame`` (its static depth ``depth_m``, (h, w) metres) to the model, predicted from the model's
+        last fused keyframe and the online estimates; on success add the model factor from that keyframe. Callers
+        check that the model exists and has fused a keyframe.
+
+        Returns:
+            ``(alignment or None when rejected (see `KeyframeModel.last_reject`), predicted (4, 4) T_world_cam)``.
+        """
+        j, T_world_j = self._model_last
+        T_pred = T_world_j @ se3_inv(self.T_world_est[j]) @ self.T_world_est[frame.index]
+        res = self.model.align(depth_m, frame.intrinsics, T_pred)
+        if res is not None:
+            self.graph.add_between(j, frame.index, se3_inv(T_world_j) @ res.T_world_cam,
+                                   self.config.model.covariance_v_omega(), kind="model")
+        return res, T_pred
 
     def _model_fits(self, working_width: int) -> bool:
         """Whether the keyframe model is used at this working width (``model.min_width``); records why not."""
