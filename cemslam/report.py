@@ -98,13 +98,14 @@ def _repeated_line(repeated: dict[str, Any]) -> str:
 def _model_line(model: dict[str, Any]) -> str:
     if not model.get("enabled"):
         return "- keyframe model: off" + (f" ({model['skipped']})" if model.get("skipped") else "")
-    rej = ", ".join(f"{k} {v}" for k, v in sorted(model.get("rejected", {}).items())) or "none"
+    def counts(reasons: dict[str, int]) -> str:
+        return ", ".join(f"{k} {v}" for k, v in sorted(reasons.items())) or "none"
+
+    every = (f"; every frame: {model['frames_aligned']} aligned, rejected: {counts(model.get('frames_rejected', {}))}"
+             if model.get("every_frame") else "")
     return (f"- keyframe model ({model['voxel_m'] * 100:.1f} cm TSDF): {model['alignments']} keyframes aligned, "
-            f"rejected: {rej}; {model['blocks']} blocks ({model['block_bytes'] / 2**20:.0f} MiB), "
-            f"{model['restarts']} restarts" + (
-                f"; every frame: {model['frames_aligned']} aligned, rejected: "
-                + (", ".join(f"{k} {v}" for k, v in sorted(model.get("frames_rejected", {}).items())) or "none")
-                if model.get("every_frame") else ""))
+            f"rejected: {counts(model.get('rejected', {}))}; {model['blocks']} blocks "
+            f"({model['block_bytes'] / 2**20:.0f} MiB), {model['restarts']} restarts{every}")
 
 
 def _marginals_line(marginals: list[dict[str, Any]]) -> str:
