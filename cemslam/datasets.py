@@ -466,16 +466,18 @@ class TumSequence:
         self.repeated = []
         run: list[FrameReadError] = []
         prev: tuple[np.ndarray, np.ndarray | None] | None = None  # the previous readable frame's files
-        flat = (False, False)  # whether those files hold a uniform image (colour, depth)
+        last: Frame | None = None  # the last frame decoded (what those files hold)
         geometry_s = 0.0  # capture time of the previous frame's depth (colour with rgb_only), seconds
         for i in range(len(self)):
             t_i = float(self.timestamps_s[i])
             try:
                 data = self._frame_bytes(i)
                 # Uniform images (a blackout: black colour, no depth) repeat without being re-sent.
-                same_rgb = prev is not None and not flat[0] and np.array_equal(data[0], prev[0])
-                same_depth = (prev is not None and data[1] is not None and not flat[1]
-                              and np.array_equal(data[1], prev[1]))
+                same_rgb = (prev is not None and last is not None and np.array_equal(data[0], prev[0])
+                            and not _uniform(last.rgb))
+                same_depth = (prev is not None and last is not None and last.depth_m is not None
+                              and data[1] is not None and np.array_equal(data[1], prev[1])
+                              and not _uniform(last.depth_m))
                 # The pose of a frame is the pose its depth was captured at: a re-sent depth image keeps the
                 # capture time of the frame that first had it.
                 geometry_s = geometry_s if (same_depth or (same_rgb and data[1] is None)) else t_i
@@ -500,8 +502,7 @@ class TumSequence:
                     ) from None
                 log.warning("skipping %s", e)
                 continue
-            prev = data
-            flat = (_uniform(fr.rgb), fr.depth_m is not None and _uniform(fr.depth_m))
+            prev, last = data, fr
             run.clear()
             yield fr
         if self.repeated:
