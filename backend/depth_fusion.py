@@ -2,7 +2,7 @@
 
 Each depth reading ``z`` (metres) is modelled as Gaussian with std ``sigma_coeff * z**2`` (the
 Kinect-like quadratic model of `cemslam.synth`). A neighbour's depth map is forward-warped into the
-keyframe with the relative pose ``T_kf_nb`` (``p_kf = T_kf_nb @ p_nb``, see `cemslam.lie`), z-buffered
+keyframe with the relative pose ``T_kf_nb`` (``p_kf = T_kf_nb @ p_nb``, see `cemslam.geometry.lie`), z-buffered
 (nearest surface wins), and fused into the keyframe's estimate by inverse-variance weighting. A warped
 reading is fused only if it agrees with the current estimate within ``consistency_sigmas`` stds of the
 innovation (otherwise it is an occlusion, a dis-occlusion or an outlier). Pixels the keyframe did not

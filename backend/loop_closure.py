@@ -1,6 +1,6 @@
 """Loop-closure detection for the pose graph: ORB appearance candidates + PnP-RANSAC geometric verification.
 
-Conventions (see `cemslam.lie` and `cemslam.backend.pose_graph`):
+Conventions (see `cemslam.geometry.lie` and `cemslam.backend.pose_graph`):
   * ``T_a_b`` maps frame-b points into frame a; ``T_world_kf`` maps keyframe-camera points to world points.
     Camera frames are pinhole, x right, y down, z forward; translations in metres, rotations in radians.
   * A `LoopClosure` between an older keyframe ``i`` and the current keyframe ``j`` carries ``T_i_j`` and a
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from cemslam.lie import hat, rotation_angle_deg, se3_inv
+from cemslam.geometry.lie import hat, rotation_angle_deg, se3_inv
 
 logger = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 Frames are ``(rgb, depth_m, T_world_cam)`` tuples: ``rgb`` (H, W, 3) uint8 RGB order, ``depth_m`` (H, W)
 float z-depth in metres (0 / non-finite = no reading), ``T_world_cam`` (4, 4) camera-to-world
-(``p_world = T_world_cam @ p_cam``, see `cemslam.lie`). Camera convention: x right, y down, z forward,
+(``p_world = T_world_cam @ p_cam``, see `cemslam.geometry.lie`). Camera convention: x right, y down, z forward,
 pixel ``(u, v)`` (integer centres) looks along ``[(u - cx) / fx, (v - cy) / fy, 1]`` (Open3D's too).
 A frame may carry a fourth element, ``mask`` (H, W) bool: True on pixels left out of the map (e.g. moving
 objects segmented by the front end).
@@ -21,7 +21,7 @@ import numpy as np
 import open3d as o3d
 
 from cemslam.errors import CemslamError
-from cemslam.lie import se3_inv
+from cemslam.geometry.lie import se3_inv
 
 logger = logging.getLogger(__name__)
 

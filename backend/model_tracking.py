@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cemslam.lie import rotation_angle_deg, se3_inv
+from cemslam.geometry.lie import rotation_angle_deg, se3_inv
 
 log = logging.getLogger(__name__)
 

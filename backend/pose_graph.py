@@ -1,6 +1,6 @@
 """GTSAM pose graph over camera poses: priors, relative-motion factors, LM optimisation, marginals.
 
-Conventions (see `cemslam.lie`):
+Conventions (see `cemslam.geometry.lie`):
   * Every pose in and out is a numpy float64 (4, 4) rigid transform. ``T_world_cam`` maps camera
     points to world points; ``T_i_j`` maps frame-j points into frame i, so ``T_world_j =
     T_world_i @ T_i_j``. Translations are in metres, rotations in radians.
@@ -32,7 +32,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
-from cemslam.lie import cov_to_gtsam_order
+from cemslam.geometry.lie import cov_to_gtsam_order
 
 logger = logging.getLogger(__name__)
 

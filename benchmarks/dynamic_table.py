@@ -59,7 +59,7 @@ def _gt_masks(seq_dir: Path, n: int) -> list[np.ndarray]:
 
 def _pose_errors(T_ref_cur_est: np.ndarray, T_ref_cur_gt: np.ndarray) -> tuple[float, float]:
     """(translation m, rotation deg) of ``E = T_gt^-1 T_est``, both (4, 4)."""
-    from cemslam.lie import se3_inv
+    from cemslam.geometry.lie import se3_inv
 
     E = se3_inv(T_ref_cur_gt) @ T_ref_cur_est
     c = np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
@@ -103,7 +103,7 @@ def _load(ckpt: str, out_dir: Path, k: int) -> tuple[Path, dict[str, Any]]:
     import torch
 
     from cemslam.frontend.flow_learned import BUNDLED_CHECKPOINT
-    from cemslam.train import export_checkpoint
+    from cemslam.train.flow import export_checkpoint
 
     path = BUNDLED_CHECKPOINT if ckpt == "bundled" else export_checkpoint(ckpt, out_dir / f"model_{k}.pt")
     state = torch.load(path, map_location="cpu", weights_only=True)
@@ -116,8 +116,8 @@ def network_rows(path: Path, state: dict[str, Any], seqs: list[Path]) -> dict[st
 
     from cemslam.config import _merge
     from cemslam.frontend.se3_torch import se3_exp
-    from cemslam.lie import se3_inv
-    from cemslam.train import PairDataset, TrainConfig, _forward_twist, build_model
+    from cemslam.geometry.lie import se3_inv
+    from cemslam.train.flow import PairDataset, TrainConfig, _forward_twist, build_model
 
     cfg = _merge(TrainConfig(), state["config"], "")
     model = build_model(cfg)
@@ -154,7 +154,7 @@ def network_rows(path: Path, state: dict[str, Any], seqs: list[Path]) -> dict[st
 
 def _outlier_mask(ref: Any, flow: np.ndarray, T_ref_cur: np.ndarray, outlier_px: float) -> np.ndarray:
     """Pixels of ``ref`` with depth whose flow misses the rigid reprojection under ``T_ref_cur`` by > outlier_px."""
-    from cemslam.lie import se3_inv
+    from cemslam.geometry.lie import se3_inv
 
     h, w = ref.depth_m.shape
     fx, fy, cx, cy = ref.intrinsics
@@ -171,10 +171,10 @@ def _outlier_mask(ref: Any, flow: np.ndarray, T_ref_cur: np.ndarray, outlier_px:
 
 def frontend_row(seqs: list[Path], overrides: dict[str, Any], outlier_px: float) -> dict[str, Any]:
     """The product front end, frame to frame (initial guess: the previous motion), on every pair of ``seqs``."""
-    from cemslam.datasets import TumSequence
     from cemslam.frontend.odometry import OdometryConfig, RgbdOdometry
-    from cemslam.lie import se3_inv
-    from cemslam.trajectory import read_tum
+    from cemslam.geometry.lie import se3_inv
+    from cemslam.geometry.trajectory import read_tum
+    from cemslam.io.tum import TumSequence
 
     odo = RgbdOdometry(OdometryConfig(**overrides))
     st = _Stats()

@@ -31,7 +31,7 @@ def network_rpe(ckpt_path: Path, seq_dir: Path, start: int, frames: int) -> dict
     import torch
 
     from cemslam.config import _merge
-    from cemslam.train import PairDataset, TrainConfig, build_model, evaluate_rpe
+    from cemslam.train.flow import PairDataset, TrainConfig, build_model, evaluate_rpe
 
     state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
     cfg = _merge(TrainConfig(), state["config"], "")
@@ -48,9 +48,9 @@ def network_rpe(ckpt_path: Path, seq_dir: Path, start: int, frames: int) -> dict
 
 def pipeline_rpe(seq_dir: Path, start: int, frames: int, overrides: list[str], out: Path) -> dict[str, Any]:
     from cemslam.config import load_config
-    from cemslam.metrics import rpe
-    from cemslam.pipeline import run_sequence
-    from cemslam.trajectory import read_tum
+    from cemslam.evaluation.metrics import rpe
+    from cemslam.geometry.trajectory import read_tum
+    from cemslam.slam.pipeline import run_sequence
 
     cfg = load_config(None, [f"dataset.start={start}", f"dataset.max_frames={frames}", "output.plot=false", *overrides])
     result = run_sequence(seq_dir, out, cfg)
@@ -71,7 +71,7 @@ def main() -> None:
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     rows: dict[str, dict[str, Any]] = {}
-    from cemslam.train import export_checkpoint
+    from cemslam.train.flow import export_checkpoint
 
     for n_model, item in enumerate(args.model):
         name, src = item.split("=", 1)
@@ -93,8 +93,8 @@ def main() -> None:
     if not args.no_open3d:
         from open3d_baseline import open3d_raw
 
-        from cemslam.metrics import rpe
-        from cemslam.trajectory import read_tum
+        from cemslam.evaluation.metrics import rpe
+        from cemslam.geometry.trajectory import read_tum
 
         traj, fps = open3d_raw(args.sequence, args.start, args.frames)
         r = rpe(traj, read_tum(args.sequence / "groundtruth.txt"), 1, "f")  # type: ignore[arg-type]

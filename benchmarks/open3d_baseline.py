@@ -5,7 +5,7 @@
 Prints a table and writes ``results.json`` plus both raw trajectories (TUM) to ``--out``. Open3D runs
 ``compute_rgbd_odometry(cur, prev, K, I, RGBDOdometryJacobianFromHybridTerm(), OdometryOption())`` frame to
 frame (its default depth range, 4 m truncation) and its motions are chained exactly as cemslam's raw
-trajectory is. Both are scored with `cemslam.metrics.evaluate` (RPE per frame, per second, ATE se3).
+trajectory is. Both are scored with `cemslam.evaluation.metrics.evaluate` (RPE per frame, per second, ATE se3).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ def open3d_raw(seq_dir: Path, start: int, frames: int) -> tuple[object, float]:
     import cv2
     import open3d as o3d
 
-    from cemslam.datasets import DatasetConfig, TumSequence
-    from cemslam.trajectory import Trajectory
+    from cemslam.geometry.trajectory import Trajectory
+    from cemslam.io.tum import DatasetConfig, TumSequence
 
     cv2.setNumThreads(1)
     seq = TumSequence(seq_dir, DatasetConfig(start=start, max_frames=frames))
@@ -60,9 +60,9 @@ def main() -> None:
     args = ap.parse_args()
 
     from cemslam.config import load_config
-    from cemslam.metrics import evaluate, format_metrics_table
-    from cemslam.pipeline import run_sequence
-    from cemslam.trajectory import read_tum, write_tum
+    from cemslam.evaluation.metrics import evaluate, format_metrics_table
+    from cemslam.geometry.trajectory import read_tum, write_tum
+    from cemslam.slam.pipeline import run_sequence
 
     args.out.mkdir(parents=True, exist_ok=True)
     cfg = load_config(None, [f"dataset.start={args.start}", f"dataset.max_frames={args.frames}"])

@@ -31,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cemslam.trajectory import Trajectory, read_tum
+from cemslam.geometry.trajectory import Trajectory, read_tum
 
 
 def _list(path: Path) -> list[tuple[float, str]]:

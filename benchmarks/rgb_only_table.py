@@ -33,9 +33,9 @@ def depth_error(seq_dir: Path, start: int, frames: int, checkpoint: str) -> dict
     import cv2
     import torch
 
-    from cemslam.datasets import DatasetConfig, TumSequence
     from cemslam.frontend.depth_losses import depth_metrics
     from cemslam.frontend.depth_predictor import DepthPredictor
+    from cemslam.io.tum import DatasetConfig, TumSequence
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -72,9 +72,9 @@ def depth_error(seq_dir: Path, start: int, frames: int, checkpoint: str) -> dict
 def pipeline_run(seq_dir: Path, start: int, frames: int, overrides: list[str], out: Path) -> dict[str, Any]:
     """Per-frame RPE of the raw chain and ATE of the optimized trajectory of one pipeline run."""
     from cemslam.config import load_config
-    from cemslam.metrics import rpe
-    from cemslam.pipeline import run_sequence
-    from cemslam.trajectory import read_tum
+    from cemslam.evaluation.metrics import rpe
+    from cemslam.geometry.trajectory import read_tum
+    from cemslam.slam.pipeline import run_sequence
 
     cfg = load_config(None, [f"dataset.start={start}", f"dataset.max_frames={frames}", "output.plot=false", *overrides])
     result = run_sequence(seq_dir, out, cfg)

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cemslam.lie import se3_inv
-from cemslam.trajectory import Trajectory, read_tum
+from cemslam.geometry.lie import se3_inv
+from cemslam.geometry.trajectory import Trajectory, read_tum
 
 
 def step_errors(gt: Trajectory, est: Trajectory, stamps: np.ndarray) -> np.ndarray:

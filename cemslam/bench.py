@@ -1,10 +1,11 @@
 """``cemslam bench``: accuracy, speed and memory of every front end, raw and optimized, in one table.
 
-Each (sequence, front end) runs `cemslam.pipeline.run_sequence` in a fresh child process, one after the
+Each (sequence, front end) runs `cemslam.slam.pipeline.run_sequence` in a fresh child process, one after the
 other, so its timing and peak memory are its own: the child reports the run's ``report.json`` figures
 plus its peak resident set size (``getrusage(RUSAGE_SELF).ru_maxrss``) and the RSS right after the
-imports (MiB, ``VmHWM``). The parent scores both trajectories with `cemslam.metrics.evaluate` (RPE per frame and per
-second, translation and rotation; ATE), and writes ``bench.json``, ``bench.md`` (table, ratios against the
+imports (MiB, ``VmHWM``). The parent scores both trajectories with `cemslam.evaluation.metrics.evaluate`
+(RPE per frame and per second, translation and rotation; ATE), and writes ``bench.json``, ``bench.md``
+(table, ratios against the
 Open3D peers from the same run, the machine) and plots.
 
 The scaling run (``--scaling``) tracks the first 100, 1,000, 10,000 ... frames of one long sequence with
@@ -74,7 +75,7 @@ def child_main(argv: list[str]) -> int:
     seq, out, result_path, *overrides = argv
     t_start = time.perf_counter()
     from cemslam.config import load_config
-    from cemslam.pipeline import run_sequence
+    from cemslam.slam.pipeline import run_sequence
 
     rss_imports = _rss_mb()
     config = load_config(None, overrides + ["output.keyframe_marginals=false"])
@@ -154,8 +155,8 @@ def machine_info() -> dict[str, Any]:
 
 
 def _score(run_dir: Path, gt_path: Path | None, align: str, max_diff_s: float) -> dict[str, Any]:
-    from cemslam.metrics import evaluate
-    from cemslam.trajectory import read_tum
+    from cemslam.evaluation.metrics import evaluate
+    from cemslam.geometry.trajectory import read_tum
 
     if gt_path is None:
         return {}
@@ -223,8 +224,8 @@ def _plot_sequence(path_traj: Path, path_err: Path, runs: dict[str, Path], gt_pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cemslam.metrics import ate, rpe
-    from cemslam.trajectory import read_tum
+    from cemslam.evaluation.metrics import ate, rpe
+    from cemslam.geometry.trajectory import read_tum
 
     gt = read_tum(gt_path) if gt_path is not None else None
     fig, ax = plt.subplots(figsize=(7, 6))

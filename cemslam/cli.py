@@ -24,7 +24,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from cemslam.config import load_config
-    from cemslam.pipeline import run_sequence
+    from cemslam.slam.pipeline import run_sequence
 
     overrides = list(args.overrides)
     if args.intrinsics:
@@ -60,8 +60,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     import json
 
-    from cemslam.metrics import evaluate, format_metrics_table
-    from cemslam.trajectory import read_tum
+    from cemslam.evaluation.metrics import evaluate, format_metrics_table
+    from cemslam.geometry.trajectory import read_tum
 
     est = read_tum(args.estimate)
     gt = read_tum(args.groundtruth)
@@ -110,7 +110,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     import os
 
-    from cemslam.train import load_train_config, train
+    from cemslam.train.flow import load_train_config, train
 
     overrides = list(args.overrides)
     if args.model is not None:
@@ -130,7 +130,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_train_depth(args: argparse.Namespace) -> int:
-    from cemslam.train_depth import load_depth_train_config, train_depth
+    from cemslam.train.depth import load_depth_train_config, train_depth
 
     overrides = list(args.overrides)
     if args.steps is not None:

@@ -19,11 +19,11 @@ from cemslam.backend.depth_fusion import DepthFusionConfig
 from cemslam.backend.loop_closure import LoopClosureConfig
 from cemslam.backend.model_tracking import ModelTrackingConfig
 from cemslam.backend.pose_graph import PoseGraphConfig
-from cemslam.datasets import DatasetConfig
 from cemslam.errors import ConfigError
 from cemslam.frontend.flow_classical import ClassicalFlowConfig
 from cemslam.frontend.odometry import OdometryConfig
 from cemslam.frontend.odometry_open3d import Open3dOdometryConfig
+from cemslam.io.tum import DatasetConfig
 
 
 @dataclass

@@ -10,7 +10,7 @@ For a pixel at ``(x, y)`` relative to the principal point (pixels), with inverse
 
 (the paper's ``A``, ``B`` with separate focal lengths). The twist is the motion of *scene points in the
 camera frame*: a point moves as ``dX = tau + omega x X``, so to first order ``T_cur_prev = exp([tau, omega])``
-(cemslam twist order ``[v, omega]``, see `cemslam.lie`) and the camera's own motion ``T_prev_cur`` is its
+(cemslam twist order ``[v, omega]``, see `cemslam.geometry.lie`) and the camera's own motion ``T_prev_cur`` is its
 inverse. Stacking all pixels gives ``U = Q T`` with ``Q`` of shape (2N, 6); `motion_field` is ``MF(rho, T)``
 and `fit_twist` is the weighted least-squares ``MF†(rho, U, w)``.
 

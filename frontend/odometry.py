@@ -21,7 +21,7 @@ import torch
 
 from cemslam.frontend import motion_field as mf
 from cemslam.frontend.flow_classical import ClassicalFlow, ClassicalFlowConfig
-from cemslam.lie import se3_exp, se3_inv
+from cemslam.geometry.lie import se3_exp, se3_inv
 
 log = logging.getLogger(__name__)
 

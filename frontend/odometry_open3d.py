@@ -41,7 +41,7 @@ from cemslam.frontend.odometry import (
     shrink,
     working_resolution,
 )
-from cemslam.lie import hat, se3_inv
+from cemslam.geometry.lie import hat, se3_inv
 
 log = logging.getLogger(__name__)
 

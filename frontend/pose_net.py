@@ -5,8 +5,8 @@ channel-concatenated frames, global average pooling, and fully connected layers 
 
 Twist convention (the same as `cemslam.frontend.motion_field`): the output ``[v, omega]`` (metres, radians)
 is the motion of *scene points* from the reference frame (``rgb0``) into the current camera frame
-(``rgb1``), i.e. ``cemslam.lie.se3_exp(twist) ≈ T_cur_ref``; the camera's own motion ``T_ref_cur`` is its
-inverse (``cemslam.lie.se3_inv``). The raw outputs are multiplied by ``translation_scale`` /
+(``rgb1``), i.e. ``cemslam.geometry.lie.se3_exp(twist) ≈ T_cur_ref``; the camera's own motion ``T_ref_cur`` is its
+inverse (``cemslam.geometry.lie.se3_inv``). The raw outputs are multiplied by ``translation_scale`` /
 ``rotation_scale`` so that the initial predictions are small (a few millimetres / milliradians).
 """
 
@@ -83,7 +83,7 @@ class PoseNet(nn.Module):
                 ``use_depth``, ignored otherwise.
 
         Returns:
-            (B, 6) twist ``[v, omega]`` (metres, radians) with ``cemslam.lie.se3_exp(twist) ≈ T_cur_ref``.
+            (B, 6) twist ``[v, omega]`` (metres, radians) with ``cemslam.geometry.lie.se3_exp(twist) ≈ T_cur_ref``.
 
         Raises:
             ValueError: on bad shapes, channel counts, dtypes, images smaller than ``2**levels`` or a missing

@@ -1,6 +1,6 @@
-"""Batched, differentiable SE(3)/SO(3) maps in torch (the torch twin of `cemslam.lie`).
+"""Batched, differentiable SE(3)/SO(3) maps in torch (the torch twin of `cemslam.geometry.lie`).
 
-Conventions follow `cemslam.lie`: twists are ordered ``[v, omega]`` (metres, radians) and transforms are
+Conventions follow `cemslam.geometry.lie`: twists are ordered ``[v, omega]`` (metres, radians) and transforms are
 4x4 homogeneous matrices. Every function works in float32 and float64, on any device, and keeps the
 autograd graph; the exponential map has no NaN gradient at ``omega = 0``.
 """
@@ -97,7 +97,7 @@ def se3_exp(xi: Tensor) -> Tensor:
     """4x4 transforms ``exp(xi)`` of twists ``xi = [v, omega]``.
 
     ``R = exp(hat(omega))`` and ``t = J_l(omega) v`` with the left Jacobian
-    ``J_l = I + b hat(omega) + c hat(omega)^2``, exactly as `cemslam.lie.se3_exp`.
+    ``J_l = I + b hat(omega) + c hat(omega)^2``, exactly as `cemslam.geometry.lie.se3_exp`.
 
     Args:
         xi: (B, 6) twists ``[v (metres), omega (radians)]``.

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from cemslam.backend.depth_fusion import DepthFusionConfig, KeyframeDepthFuser
-from cemslam.datasets import TumSequence
-from cemslam.lie import se3_exp, se3_inv
+from cemslam.geometry.lie import se3_exp, se3_inv
+from cemslam.geometry.trajectory import read_tum
+from cemslam.io.tum import TumSequence
 from cemslam.synth import SynthConfig, generate_sequence
-from cemslam.trajectory import read_tum
 
 C = 0.0015  # noise model: std = C * z**2, metres (the fuser's default sigma_coeff)
 KF = 5

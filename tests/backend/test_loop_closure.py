@@ -23,9 +23,9 @@ from cemslam.backend.loop_closure import (
     make_keyframe,
     verify_pair,
 )
-from cemslam.datasets import TumSequence
-from cemslam.lie import rotation_angle_deg, se3_exp, se3_inv, se3_log
-from cemslam.trajectory import read_tum
+from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv, se3_log
+from cemslam.geometry.trajectory import read_tum
+from cemslam.io.tum import TumSequence
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 FORWARD_KF = list(range(0, 60, 5))  # frames 0, 5, ..., 55 at indices 0, 5, ..., 55

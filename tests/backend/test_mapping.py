@@ -9,10 +9,10 @@ import open3d as o3d
 import pytest
 
 from cemslam.backend.mapping import integrate_tsdf, point_cloud, write_map
-from cemslam.datasets import TumSequence
 from cemslam.errors import CemslamError
+from cemslam.geometry.trajectory import read_tum
+from cemslam.io.tum import TumSequence
 from cemslam.synth import ROOM_MAX, ROOM_MIN, SynthConfig, generate_sequence
-from cemslam.trajectory import read_tum
 
 VOXEL_M = 0.03  # coarse, to keep the test fast
 

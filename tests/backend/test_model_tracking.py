@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from cemslam.backend.model_tracking import KeyframeModel, ModelTrackingConfig
-from cemslam.lie import rotation_angle_deg, se3_exp, se3_inv
+from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
 
 W, H = 160, 120
 K = np.array([140.0, 140.0, 80.0, 60.0])

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cemslam.backend.pose_graph import PoseGraph, PoseGraphConfig
-from cemslam.lie import cov_to_gtsam_order, se3_exp, se3_inv, se3_log, so3_exp, twist_to_gtsam_order
+from cemslam.geometry.lie import cov_to_gtsam_order, se3_exp, se3_inv, se3_log, so3_exp, twist_to_gtsam_order
 
 
 def _random_chain(n: int, rng: np.random.Generator) -> list[np.ndarray]:
@@ -344,7 +344,7 @@ def test_optimize_and_marginals_preconditions() -> None:
 
 def test_isam2_incremental_matches_batch_lm() -> None:
     """Poses and factors fed to ISAM2 a few at a time end where batch LM ends (a loop makes it non-trivial)."""
-    from cemslam.lie import se3_exp, se3_inv
+    from cemslam.geometry.lie import se3_exp, se3_inv
 
     rng = np.random.default_rng(3)
     n = 16

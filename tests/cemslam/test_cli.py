@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from cemslam.cli import main
-from cemslam.trajectory import read_tum
+from cemslam.geometry.trajectory import read_tum
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from cemslam.frontend import motion_field as mf
-from cemslam.lie import se3_exp, se3_inv
+from cemslam.geometry.lie import se3_exp, se3_inv
 
 K = torch.tensor([[520.0, 515.0, 161.3, 118.7]], dtype=torch.float64)
 

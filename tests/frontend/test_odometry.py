@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cemslam.datasets import TumSequence
 from cemslam.frontend.odometry import OdometryConfig, PreparedFrame, RgbdOdometry, downsample_depth
-from cemslam.lie import rotation_angle_deg, se3_exp, se3_inv
-from cemslam.trajectory import read_tum
+from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
+from cemslam.geometry.trajectory import read_tum
+from cemslam.io.tum import TumSequence
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 

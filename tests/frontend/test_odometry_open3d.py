@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cemslam.datasets import TumSequence
 from cemslam.frontend.odometry import OdometryConfig
 from cemslam.frontend.odometry_open3d import (
     Open3dFrame,
@@ -16,8 +15,9 @@ from cemslam.frontend.odometry_open3d import (
     adjoint,
     covariance_from_open3d_information,
 )
-from cemslam.lie import rotation_angle_deg, se3_exp, se3_inv
-from cemslam.trajectory import read_tum
+from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
+from cemslam.geometry.trajectory import read_tum
+from cemslam.io.tum import TumSequence
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 

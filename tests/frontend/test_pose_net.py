@@ -10,7 +10,7 @@ import torch
 
 from cemslam.frontend.flow_net import count_parameters
 from cemslam.frontend.pose_net import PoseNet, PoseNetConfig
-from cemslam.lie import se3_exp, se3_inv
+from cemslam.geometry.lie import se3_exp, se3_inv
 
 H, W = 48, 64
 

@@ -1,4 +1,4 @@
-"""Torch SE(3): agrees with `cemslam.lie` in float64, small-angle branch, gradients, angle extraction."""
+"""Torch SE(3): agrees with `cemslam.geometry.lie` in float64, small-angle branch, gradients, angle extraction."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from cemslam import lie
 from cemslam.frontend.se3_torch import se3_exp, se3_inv, so3_angle, so3_exp
+from cemslam.geometry import lie
 
 
 def _twists() -> torch.Tensor:

@@ -172,7 +172,7 @@ def test_cli_run_cemnet2_on_a_dynamic_sequence(tmp_path: Path) -> None:
 def test_pose_consistency_labels_find_the_moving_object(tmp_path: Path) -> None:
     """With the true camera motion, pixels the rigid warp cannot explain lie on the moving box."""
     from cemslam.synth import SynthConfig, generate_sequence
-    from cemslam.train import PairDataset
+    from cemslam.train.flow import PairDataset
 
     seq = tmp_path / "dyn"
     generate_sequence(seq, SynthConfig(width=160, height=128, n_frames=3, seed=100, moving_objects=1,

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from cemslam import lie
 from cemslam.frontend.motion_field import motion_field
 from cemslam.frontend.warp import backward_warp, rigid_flow
+from cemslam.geometry import lie
 
 H, W = 24, 32
 K = torch.tensor([[30.0, 29.0, 15.7, 11.4]], dtype=torch.float64)

@@ -14,8 +14,8 @@ import torch
 
 from cemslam.config import load_config
 from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
-from cemslam.pipeline import run_sequence
-from cemslam.trajectory import Trajectory, read_tum, write_tum
+from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
+from cemslam.slam.pipeline import run_sequence
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 

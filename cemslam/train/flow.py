@@ -41,8 +41,6 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
-from cemslam.association import associate
-from cemslam.datasets import DatasetConfig, TumSequence
 from cemslam.errors import ConfigError, DatasetError
 from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
 from cemslam.frontend.losses import LossWeights, cemnet_losses, loss_rot, loss_trans, pose_warp_loss
@@ -50,7 +48,9 @@ from cemslam.frontend.motion_field import fit_twist
 from cemslam.frontend.pose_net import PoseNet, PoseNetConfig
 from cemslam.frontend.se3_torch import se3_exp, se3_inv, so3_angle
 from cemslam.frontend.segmentation import CeMNet2, SegNetConfig, cemnet2_losses
-from cemslam.trajectory import read_tum
+from cemslam.geometry.trajectory import read_tum
+from cemslam.io.association import associate
+from cemslam.io.tum import DatasetConfig, TumSequence
 
 log = logging.getLogger(__name__)
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from cemslam.config import load_config
-from cemslam.datasets import TumSequence
-from cemslam.pipeline import Tracker, prepared_stream
+from cemslam.io.tum import TumSequence
+from cemslam.slam.pipeline import Tracker, prepared_stream
 from cemslam.synth import SynthConfig, generate_sequence
 
 N_FRAMES = 240

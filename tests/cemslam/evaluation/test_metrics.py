@@ -1,4 +1,4 @@
-"""Tests for cemslam.metrics: synthetic cases with known answers and a cross-check against evo."""
+"""Tests for cemslam.evaluation.metrics: synthetic cases with known answers and a cross-check against evo."""
 
 from __future__ import annotations
 
@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from cemslam.errors import TrajectoryError
-from cemslam.lie import make_T, se3_exp, so3_exp
-from cemslam.metrics import (
+from cemslam.evaluation.metrics import (
     Stats,
     align_umeyama,
     ate,
@@ -20,9 +19,10 @@ from cemslam.metrics import (
     rpe,
     rpe_pairs,
 )
-from cemslam.trajectory import Trajectory, read_tum, write_tum
+from cemslam.geometry.lie import make_T, se3_exp, so3_exp
+from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
 TOL = 1e-6
 
 

@@ -1,4 +1,4 @@
-"""Tests for cemslam.datasets: tiny TUM folders built in tmp_path, bad input, and the shared 7-Scenes sequence."""
+"""Tests for cemslam.io.tum: tiny TUM folders built in tmp_path, bad input, and the shared 7-Scenes sequence."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from cemslam.datasets import DatasetConfig, Intrinsics, TumSequence, read_calibration, read_list_file
 from cemslam.errors import CalibrationError, CemslamError, DatasetError
+from cemslam.io.tum import DatasetConfig, Intrinsics, TumSequence, read_calibration, read_list_file
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
 SEVEN_SCENES = DATA / "7scenes_seq_a"
 
 W, H = 8, 6

@@ -16,9 +16,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cemslam.datasets import DatasetConfig, TumSequence, read_calibration, read_list_file
 from cemslam.errors import CalibrationError, CemslamError, DatasetError, FrameReadError, TrajectoryError
-from cemslam.trajectory import read_tum
+from cemslam.geometry.trajectory import read_tum
+from cemslam.io.tum import DatasetConfig, TumSequence, read_calibration, read_list_file
 
 W, H = 8, 6
 T0 = 1305031102.0
@@ -170,7 +170,7 @@ def test_bad_frame_is_skipped_with_a_warning(seq_dir: Path, caplog: pytest.LogCa
     _truncate(seq_dir / "rgb/002.png")
     (seq_dir / "depth/004.png").write_bytes(b"junk")
     seq = TumSequence(seq_dir)
-    with caplog.at_level(logging.WARNING, logger="cemslam.datasets"):
+    with caplog.at_level(logging.WARNING, logger="cemslam.io.tum"):
         frames = list(seq.frames())
     assert [f.index for f in frames] == [0, 1, 3, 5]
     assert [s["frame"] for s in seq.skipped] == [2, 4]

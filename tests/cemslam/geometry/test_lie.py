@@ -1,11 +1,11 @@
-"""Tests for cemslam.lie: exp/log round trips, quaternions, GTSAM ordering and convention."""
+"""Tests for cemslam.geometry.lie: exp/log round trips, quaternions, GTSAM ordering and convention."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from cemslam.lie import (
+from cemslam.geometry.lie import (
     R_to_quat_xyzw,
     cov_to_gtsam_order,
     hat,

@@ -1,4 +1,4 @@
-"""Tests for cemslam.trajectory: TUM file reading and writing."""
+"""Tests for cemslam.geometry.trajectory: TUM file reading and writing."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from cemslam.errors import TrajectoryError
-from cemslam.lie import se3_exp
-from cemslam.trajectory import Trajectory, read_tum, write_tum
+from cemslam.geometry.lie import se3_exp
+from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
 
 
 def _random_trajectory(n: int, seed: int = 0) -> Trajectory:
@@ -86,7 +86,7 @@ def test_trajectory_validation() -> None:
 
 
 def test_pose_buffer_grows_indexes_and_stacks() -> None:
-    from cemslam.trajectory import PoseBuffer
+    from cemslam.geometry.trajectory import PoseBuffer
 
     rng = np.random.default_rng(0)
     poses = [np.eye(4) + 0.01 * i * rng.normal(size=(4, 4)) for i in range(7)]

@@ -13,11 +13,11 @@ import torch
 
 from cemslam.cli import main
 from cemslam.config import load_config
-from cemslam.datasets import DatasetConfig, TumSequence
 from cemslam.errors import DatasetError
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
 from cemslam.frontend.depth_predictor import BUNDLED_DEPTH_CHECKPOINT
-from cemslam.pipeline import run_sequence
+from cemslam.io.tum import DatasetConfig, TumSequence
+from cemslam.slam.pipeline import run_sequence
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 

@@ -14,10 +14,10 @@ import torch
 
 from cemslam.cli import main
 from cemslam.errors import ConfigError
-from cemslam.lie import se3_inv, se3_log
-from cemslam.train import PairDataset, TrainConfig, evaluate_rpe, load_train_config, train
+from cemslam.geometry.lie import se3_inv, se3_log
+from cemslam.train.flow import PairDataset, TrainConfig, evaluate_rpe, load_train_config, train
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
+SAMPLE = Path(__file__).resolve().parents[3] / "samples" / "synth_room"
 TINY = ["width=64", "height=48", "batch_size=2", "val_max_pairs=4", "torch_threads=1", "val_every=2",
         "ckpt_every=2", "train_range=[0, 20]", "val_range=[50, 60]", 'range_unit="frame"']
 
@@ -190,8 +190,8 @@ def test_exported_checkpoint_drives_the_front_end(tmp_path: Path) -> None:
     from cemslam.config import load_config
     from cemslam.errors import ConfigError
     from cemslam.frontend.flow_learned import LearnedFlow
-    from cemslam.pipeline import run_sequence
-    from cemslam.train import export_checkpoint
+    from cemslam.slam.pipeline import run_sequence
+    from cemslam.train.flow import export_checkpoint
 
     run = tmp_path / "run"
     train([SAMPLE], run, _cfg("steps=2"), progress=False)

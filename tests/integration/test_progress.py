@@ -6,7 +6,7 @@ import shutil
 from pathlib import Path
 
 from cemslam.config import load_config
-from cemslam.pipeline import run_sequence
+from cemslam.slam.pipeline import run_sequence
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 

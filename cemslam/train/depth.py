@@ -12,7 +12,7 @@ of `cemslam.frontend.depth_losses`. The RGB-only mode (``cemslam run --rgb-only`
   exact resume, validation depth error, ``metrics.csv``, ``curves.png``, ``config.toml``) and
   `export_depth_checkpoint` (weights only, float16, what `cemslam.frontend.depth_predictor` loads).
 
-Frame ranges work as in `cemslam.train` (``range_unit``, ``train_range``, ``val_range``: half-open, per
+Frame ranges work as in `cemslam.train.flow` (``range_unit``, ``train_range``, ``val_range``: half-open, per
 sequence, disjoint). Batches and augmentation of step ``s`` come from a generator seeded with ``(seed, s)``,
 so a resumed run continues exactly as the uninterrupted one.
 """
@@ -32,11 +32,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cemslam.datasets import DatasetConfig, TumSequence
 from cemslam.errors import ConfigError, DatasetError
 from cemslam.frontend.depth_losses import DepthLossWeights, depth_losses, depth_metrics, valid_mask
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
-from cemslam.train import load_train_config, metric_series, read_metrics, resolve_range, write_metrics
+from cemslam.io.tum import DatasetConfig, TumSequence
+from cemslam.train.flow import load_train_config, metric_series, read_metrics, resolve_range, write_metrics
 
 log = logging.getLogger(__name__)
 

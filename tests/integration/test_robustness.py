@@ -18,13 +18,13 @@ import pytest
 
 from cemslam.cli import main
 from cemslam.config import load_config
-from cemslam.datasets import TumSequence
 from cemslam.errors import CemslamError, DatasetError, OutputError
 from cemslam.frontend.odometry import RgbdOdometry
-from cemslam.lie import rotation_angle_deg, se3_inv
-from cemslam.pipeline import PARTIAL_FILES, Tracker, prepared_stream, run_sequence
+from cemslam.geometry.lie import rotation_angle_deg, se3_inv
+from cemslam.geometry.trajectory import Trajectory, read_tum
+from cemslam.io.tum import TumSequence
+from cemslam.slam.pipeline import PARTIAL_FILES, Tracker, prepared_stream, run_sequence
 from cemslam.synth import SynthConfig, generate_sequence
-from cemslam.trajectory import Trajectory, read_tum
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cemslam.errors import CemslamError, SynthError
-from cemslam.lie import make_T, quat_xyzw_to_R, se3_inv
+from cemslam.geometry.lie import make_T, quat_xyzw_to_R, se3_inv
 from cemslam.synth import SynthConfig, generate_sequence
 
 TINY = {"width": 160, "height": 120, "n_frames": 6, "seed": 3}

@@ -42,7 +42,7 @@ import numpy as np
 import open3d as o3d
 
 from cemslam.errors import SynthError
-from cemslam.lie import R_to_quat_xyzw
+from cemslam.geometry.lie import R_to_quat_xyzw
 
 logger = logging.getLogger(__name__)
 _T = TypeVar("_T")

@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from cemslam.metrics import format_metrics_table
-from cemslam.trajectory import Trajectory
+from cemslam.evaluation.metrics import format_metrics_table
+from cemslam.geometry.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 

@@ -4,7 +4,7 @@ Definitions follow the TUM RGB-D benchmark (Sturm et al., IROS 2012) as implemen
 (``metrics.APE`` / ``metrics.RPE`` with ``PoseRelation.translation_part`` and ``rotation_angle_deg``);
 evo itself is GPL and is used only as a test oracle, never imported here.
 
-* Association: `cemslam.association.associate` (TUM ``associate.py`` semantics) of the estimate's
+* Association: `cemslam.io.association.associate` (TUM ``associate.py`` semantics) of the estimate's
   timestamps to the ground truth's, ``max_diff_s`` seconds.
 * ATE: estimate positions aligned onto ground truth with Umeyama (``se3``: rotation + translation,
   ``sim3``: + scale, ``none``), error = ``|| s R p_est + t - p_gt ||`` in metres.
@@ -31,9 +31,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from cemslam.association import associate
 from cemslam.errors import TrajectoryError
-from cemslam.trajectory import Trajectory
+from cemslam.geometry.trajectory import Trajectory
+from cemslam.io.association import associate
 
 logger = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ import torch
 from cemslam.cli import main
 from cemslam.errors import ConfigError
 from cemslam.frontend.depth_predictor import DepthPredictor
-from cemslam.train_depth import (
+from cemslam.train.depth import (
     DepthFrameDataset,
     DepthTrainConfig,
     export_depth_checkpoint,
@@ -21,7 +21,7 @@ from cemslam.train_depth import (
     train_depth,
 )
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
+SAMPLE = Path(__file__).resolve().parents[3] / "samples" / "synth_room"
 TINY = ["width=64", "height=48", "batch_size=2", "torch_threads=1", "val_every=2", "ckpt_every=0",
         "train_range=[0, 12]", "val_range=[50, 54]", 'range_unit="frame"', "net.levels=4", "net.base_channels=4",
         "net.max_channels=8"]
@@ -71,7 +71,7 @@ def test_train_writes_outputs(tmp_path: Path) -> None:
 
 
 def test_resume_continues_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import cemslam.train_depth as td
+    import cemslam.train.depth as td
 
     full, part = tmp_path / "full", tmp_path / "part"
     cfg = _cfg("steps=4", "ckpt_every=2")

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from cemslam.config import load_config
-from cemslam.pipeline import run_sequence
+from cemslam.slam.pipeline import run_sequence
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 BASE = ["output.plot=false", "dataset.max_frames=30"]

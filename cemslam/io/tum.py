@@ -15,8 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cemslam.association import associate
 from cemslam.errors import CalibrationError, DatasetError, FrameReadError
+from cemslam.io.association import associate
 
 log = logging.getLogger(__name__)
 

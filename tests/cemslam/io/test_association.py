@@ -1,4 +1,4 @@
-"""Tests for cemslam.association.associate: known answers and TUM associate.py semantics on real index files."""
+"""Tests for cemslam.io.association.associate: known answers and TUM associate.py semantics on real index files."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cemslam.association import associate
+from cemslam.io.association import associate
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
 TUM_INDEX = DATA / "tum_fr1_xyz_index"
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from cemslam.errors import TrajectoryError
-from cemslam.lie import R_to_quat_xyzw, quat_xyzw_to_R, so3_exp, so3_log
+from cemslam.geometry.lie import R_to_quat_xyzw, quat_xyzw_to_R, so3_exp, so3_log
 
 logger = logging.getLogger(__name__)
 

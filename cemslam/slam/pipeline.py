@@ -28,8 +28,9 @@ from cemslam.backend.loop_closure import LoopClosure, LoopClosureDetector
 from cemslam.backend.model_tracking import KeyframeModel, ModelAlignment
 from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config, config_to_toml
-from cemslam.datasets import Frame, TumSequence
 from cemslam.errors import CemslamError, OutputError, TrajectoryError
+from cemslam.evaluation.metrics import ate, evaluate
+from cemslam.evaluation.report import markdown_report, plot_top_view, write_json
 from cemslam.frontend.flow_classical import ClassicalFlow
 from cemslam.frontend.odometry import (
     Odometry,
@@ -40,10 +41,9 @@ from cemslam.frontend.odometry import (
     working_factor,
 )
 from cemslam.frontend.odometry_open3d import OPEN3D_SOURCES, Open3dOdometry
-from cemslam.lie import rotation_angle_deg, se3_inv
-from cemslam.metrics import ate, evaluate
-from cemslam.report import markdown_report, plot_top_view, write_json
-from cemslam.trajectory import PoseBuffer, Trajectory, read_tum, write_tum
+from cemslam.geometry.lie import rotation_angle_deg, se3_inv
+from cemslam.geometry.trajectory import PoseBuffer, Trajectory, read_tum, write_tum
+from cemslam.io.tum import Frame, TumSequence
 
 log = logging.getLogger(__name__)
 

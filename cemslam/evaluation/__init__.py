@@ -1,0 +1,1 @@
+"""Trajectory metrics (ATE, RPE), reports and plots."""

@@ -1,0 +1,1 @@
+"""SE(3) on numpy arrays and timed trajectories."""

@@ -1,0 +1,1 @@
+"""Reading input: TUM RGB-D folders and timestamp association."""

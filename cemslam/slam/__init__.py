@@ -1,0 +1,1 @@
+"""The SLAM pipeline: stream frames, track, optimize, write."""

@@ -1,0 +1,1 @@
+"""Training of the networks: flow / CeMNet / PoseNet and monocular depth."""
