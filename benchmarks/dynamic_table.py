@@ -1,6 +1,6 @@
-"""Issue-5 comparison table: camera motion on dynamic sequences (independently moving objects).
+"""Comparison table: camera motion on dynamic sequences (independently moving objects).
 
-    python benchmarks/dynamic_table.py data/synth_dyn/test_301 data/synth_dyn/test_302 \
+    python benchmarks/dynamic_table.py data/synth_dyn/test_300 data/synth_dyn/test_301 \
         data/synth_dyn/test_304 data/synth_dyn/test_305 \
         --model "Net_POSE=runs/posenet_self/checkpoint_last.pt" \
         --model "CeMNet^1 (shipped)=bundled" \

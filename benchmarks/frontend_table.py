@@ -1,6 +1,6 @@
-"""Issue-3 comparison table: per-frame RPE of every front end on held-out frames.
+"""Comparison table: per-frame RPE of every front end on held-out frames.
 
-    python benchmarks/frontend_table.py ../shared/data/7scenes_seq_a --start 450 --frames 150 \
+    python benchmarks/frontend_table.py path/to/7scenes_seq_a --start 450 --frames 150 \
         --model "Net_POSE (self-sup.)=runs/posenet_self/checkpoint_last.pt" \
         --model "CeMNet (self-sup.)=runs/cemnet_self/checkpoint_last.pt" \
         --model "CeMNet (semi-sup. 10%)=runs/cemnet_semi/checkpoint_last.pt" --out out/frontend_table

@@ -1,6 +1,6 @@
 """Raw front end versus Open3D's hybrid RGB-D odometry on the same frames, same intrinsics.
 
-    python benchmarks/open3d_baseline.py ../shared/data/7scenes_seq_a --start 0 --frames 200 --out out/bench_o3d
+    python benchmarks/open3d_baseline.py path/to/7scenes_seq_a --start 0 --frames 200 --out out/bench_o3d
 
 Prints a table and writes ``results.json`` plus both raw trajectories (TUM) to ``--out``. Open3D runs
 ``compute_rgbd_odometry(cur, prev, K, I, RGBDOdometryJacobianFromHybridTerm(), OdometryOption())`` frame to

@@ -1,7 +1,7 @@
 """Ground-truth-free score of trajectories: how well they put the depth of frames far apart in time on each other.
 
-    python benchmarks/revisit_consistency.py ../shared/data/7scenes_seq_a \
-        ../shared/data/7scenes_seq_a/groundtruth.txt out/a/trajectory_optimized.tum out/b/trajectory_optimized.tum \
+    python benchmarks/revisit_consistency.py path/to/7scenes_seq_a \
+        path/to/7scenes_seq_a/groundtruth.txt out/a/trajectory_optimized.tum out/b/trajectory_optimized.tum \
         --report out/a/report.json --stride 10 --gap 60
 
 Frames ``0, stride, 2 stride, ...`` of the sequence (minus those ``report.json`` lists under ``repeated_frames``,
@@ -18,7 +18,7 @@ Why: a ground truth that is itself an estimate (7-Scenes' comes from KinectFusio
 wrong trajectory. On a synthetic 320x240 sequence (120 frames, seed 2, 3 mm depth noise; exact ground truth;
 ``--stride 4 --gap 20``) this score ranks the ground truth first and the rest in the order of their ATE: ground
 truth 11.267 mm RMS, consistent model (ATE 0.0043 m) 11.281, no model (0.0064 m) 11.331, model with Open3D's
-integration/ray-cast mismatch (0.0143 m) 11.936. See `cemslam.backend.model_tracking` for what it says on 7-Scenes.
+integration/ray-cast mismatch (0.0143 m) 11.936. What it says on 7-Scenes: docs/tuning.md (keyframe model).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
-"""Issue-8 table: the RGB-only mode (predicted depth) against RGB-D (sensor depth) on held-out frames.
+"""Comparison table: the RGB-only mode (predicted depth) against RGB-D (sensor depth) on held-out frames.
 
-    python benchmarks/rgb_only_table.py ../shared/data/7scenes_seq_a --start 450 --frames 150 \
+    python benchmarks/rgb_only_table.py path/to/7scenes_seq_a --start 450 --frames 150 \
         --variant "depth term off=frontend.depth_term=false" \
         --variant "no refinement=frontend.photometric_iterations=0" --out out/rgb_only_table
 

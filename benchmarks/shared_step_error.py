@@ -1,6 +1,6 @@
 """How much of two estimators' per-frame error against a ground truth is one and the same error.
 
-    python benchmarks/shared_step_error.py ../shared/data/7scenes_seq_a/groundtruth.txt \
+    python benchmarks/shared_step_error.py path/to/7scenes_seq_a/groundtruth.txt \
         out/bench/runs/7scenes_seq_a_classical/trajectory_optimized.tum \
         out/bench/runs/7scenes_seq_a_open3d_legacy/trajectory_optimized.tum --out out/shared_step_error.json
 
