@@ -1,9 +1,12 @@
 """Comparison table: per-frame RPE of every front end on held-out frames.
 
     python benchmarks/frontend_table.py path/to/7scenes_seq_a --start 450 --frames 150 \
-        --model "Net_POSE (self-sup.)=runs/posenet_self/checkpoint_last.pt" \
-        --model "CeMNet (self-sup.)=runs/cemnet_self/checkpoint_last.pt" \
-        --model "CeMNet (semi-sup. 10%)=runs/cemnet_semi/checkpoint_last.pt" --out out/frontend_table
+        --model "Net_POSE (self-sup.)=runs/posenet_self/inference.pt" \
+        --model "CeMNet (self-sup.)=runs/cemnet_self/inference.pt" \
+        --model "CeMNet (semi-sup. 10%)=runs/cemnet_semi/inference.pt" --out out/frontend_table
+
+Checkpoints: inference checkpoints, e.g. exported from a run's ``checkpoint_last.pt`` with
+`cemslam.train.flow.export_checkpoint`.
 
 Rows:
 * each ``--model``: the network alone at its training resolution (Net_POSE: its regressed twist; CeMNet:
