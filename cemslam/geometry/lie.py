@@ -96,6 +96,34 @@ def se3_inv(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def check_pose(name: str, T: object, tol: float = 1e-5) -> np.ndarray:
+    """Validate a rigid (4, 4) transform (translation in metres) at a public boundary.
+
+    Args:
+        name: Name of the argument, used in the error messages (e.g. ``"T_world_cam"``).
+        T: The (4, 4) transform (anything `numpy.asarray` accepts).
+        tol: Largest accepted ``|R^T R - I|`` and ``|bottom row - [0, 0, 0, 1]|`` (element-wise).
+
+    Returns:
+        ``T`` as a float64 (4, 4) array: the input itself when it already is one (copy before modifying it).
+
+    Raises:
+        ValueError: If ``T`` is not (4, 4), has non-finite values, its bottom row is not ``[0, 0, 0, 1]``
+            or its rotation block is not a proper rotation (orthonormal, det +1), each within ``tol``.
+    """
+    A = np.asarray(T, dtype=np.float64)
+    if A.shape != (4, 4):
+        raise ValueError(f"{name} must be a finite (4, 4) transform, got shape {A.shape}")
+    if not np.all(np.isfinite(A)):
+        raise ValueError(f"{name} must be a finite (4, 4) transform, got shape {A.shape}; it contains non-finite values")
+    if np.max(np.abs(A[3] - np.array([0.0, 0.0, 0.0, 1.0]))) > tol:
+        raise ValueError(f"{name} bottom row must be [0, 0, 0, 1], got {A[3]}")
+    R = A[:3, :3]
+    if np.max(np.abs(R.T @ R - np.eye(3))) > tol or np.linalg.det(R) <= 0:
+        raise ValueError(f"{name} rotation block is not a proper rotation (orthonormal, det +1)")
+    return A
+
+
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """4x4 transform from a rotation (3, 3) and a translation (3,), metres."""
     T = np.eye(4)

@@ -411,14 +411,6 @@ def test_segment_store_keeps_measurements_exactly() -> None:
         for m in s.measurements():
             assert np.array_equal(m.cov, m.cov.T)
             assert m.T.shape == (4, 4) and np.array_equal(m.T[3], [0, 0, 0, 1])
-    # Rows spanning chunks come back in order.
-    from cemslam.backend.pose_graph import _Rows
-
-    rows = _Rows((2,), np.int64, chunk_rows=3)
-    assert rows.extend(np.arange(10).reshape(5, 2)) == 0
-    assert rows.extend(np.arange(10, 16).reshape(3, 2)) == 5
-    assert np.array_equal(rows.get(1, 7), np.arange(2, 14).reshape(6, 2))
-    assert rows.get(4, 4).shape == (0, 2) and len(rows) == 8
 
 
 def test_release_incremental_then_batch_is_unchanged() -> None:
@@ -439,19 +431,3 @@ def test_release_incremental_then_batch_is_unchanged() -> None:
     for call in (b.optimize, lambda: b.add_pose(100, np.eye(4)), lambda: b.marginal_covariance(5)):
         with pytest.raises(RuntimeError, match="released"):
             call()
-
-
-def test_index_set_matches_a_python_set() -> None:
-    from cemslam.backend.pose_graph import _IndexSet
-
-    rng = np.random.default_rng(0)
-    ref: set[int] = set()
-    ix = _IndexSet()
-    assert not ix and 0 not in ix
-    for v in [*range(50), *rng.integers(0, 200, 300).tolist(), 10**12, 10**12 + 1]:
-        ix.add(int(v))
-        ref.add(int(v))
-        assert len(ix) == len(ref)
-    assert all((k in ix) == (k in ref) for k in range(-5, 260))
-    assert 10**12 + 1 in ix and 10**12 + 2 not in ix and "1" not in ix
-    assert len(ix._starts) < 60  # runs, not one entry per index

@@ -7,6 +7,7 @@ import pytest
 
 from cemslam.geometry.lie import (
     R_to_quat_xyzw,
+    check_pose,
     cov_to_gtsam_order,
     hat,
     make_T,
@@ -276,3 +277,41 @@ def test_gtsam_translation_first_would_differ() -> None:
     gtsam = pytest.importorskip("gtsam")
     xi = np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.3])
     assert not np.allclose(gtsam.Pose3.Expmap(xi).matrix(), se3_exp(xi), atol=1e-3)
+
+
+def test_check_pose_accepts_rigid_and_returns_float64() -> None:
+    T = se3_exp(np.array([0.1, -0.2, 0.3, 0.4, -0.5, 0.6]))
+    out = check_pose("T", T)
+    assert out is T  # float64 input: no copy
+    as_list = check_pose("T", T.tolist())
+    assert as_list.dtype == np.float64 and np.array_equal(as_list, T)
+    T32 = T.astype(np.float32)  # float32 rounding (~1e-7) is within the default tolerance
+    assert check_pose("T", T32).dtype == np.float64
+
+
+@pytest.mark.parametrize(
+    ("T", "message"),
+    [
+        (np.eye(3), r"T_a_b must be a finite \(4, 4\) transform, got shape \(3, 3\)"),
+        (np.zeros((4, 3)), "shape"),
+        (np.where(np.eye(4) > 0, np.nan, 0.0), "non-finite"),
+        (np.diag([2.0, 1.0, 1.0, 1.0]), "rotation"),
+        (np.diag([-1.0, 1.0, 1.0, 1.0]), "rotation"),  # a reflection: orthonormal but det -1
+        (np.eye(4) + np.eye(4)[:, [3]] @ np.eye(4)[[0]], "bottom row"),  # T[3, 0] = 1
+    ],
+)
+def test_check_pose_rejects(T: np.ndarray, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        check_pose("T_a_b", T)
+
+
+def test_check_pose_tolerance() -> None:
+    T = np.eye(4)
+    T[0, 1] = 1e-6  # R^T R - I off by ~1e-6
+    assert check_pose("T", T) is T
+    with pytest.raises(ValueError, match="rotation"):
+        check_pose("T", T, tol=1e-7)
+    T = np.eye(4)
+    T[3, 3] = 1.0 + 2e-5
+    with pytest.raises(ValueError, match="bottom row"):
+        check_pose("T", T)

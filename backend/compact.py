@@ -1,0 +1,90 @@
+"""Compact containers of the pose graph's bookkeeping: index sets as runs, growing arrays in chunks.
+
+On long runs a Python object per frame dominates the memory of the back end; these keep a few bytes per frame.
+"""
+
+from __future__ import annotations
+
+import bisect
+
+import numpy as np
+
+
+class IndexSet:
+    """A set of non-negative pose indices kept as sorted runs of consecutive integers: a few bytes for a run's
+    0, 1, ..., n - 1 (a Python set holds ~80 bytes per index). ``in``, `add`, ``len`` and truth value."""
+
+    def __init__(self) -> None:
+        self._starts: list[int] = []  # run k is range(_starts[k], _stops[k]); sorted, disjoint, not touching
+        self._stops: list[int] = []
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __contains__(self, idx: object) -> bool:
+        if not isinstance(idx, (int, np.integer)):
+            return False
+        k = bisect.bisect_right(self._starts, int(idx)) - 1
+        return k >= 0 and idx < self._stops[k]
+
+    def add(self, idx: int) -> None:
+        """Add ``idx`` (no-op if present)."""
+        if idx in self:
+            return
+        k = bisect.bisect_right(self._starts, idx)  # runs 0..k-1 start at or before idx
+        joins_left = k > 0 and self._stops[k - 1] == idx
+        joins_right = k < len(self._starts) and self._starts[k] == idx + 1
+        if joins_left and joins_right:
+            self._stops[k - 1] = self._stops[k]
+            del self._starts[k], self._stops[k]
+        elif joins_left:
+            self._stops[k - 1] = idx + 1
+        elif joins_right:
+            self._starts[k] = idx
+        else:
+            self._starts.insert(k, idx)
+            self._stops.insert(k, idx + 1)
+        self._n += 1
+
+
+class Rows:
+    """A growing (n, *row_shape) array kept in fixed-size chunks: appending never copies what is stored and
+    adds no Python object per row (a doubling buffer would briefly hold the old and the new copy)."""
+
+    def __init__(self, row_shape: tuple[int, ...], dtype: type | np.dtype, chunk_rows: int = 4096) -> None:
+        self._row_shape = row_shape
+        self._dtype = np.dtype(dtype)
+        self._chunk = chunk_rows
+        self._chunks: list[np.ndarray] = []
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def extend(self, rows: np.ndarray) -> int:
+        """Append ``rows`` (m, *row_shape) (cast to the store's dtype); returns the index of the first."""
+        start = self._n
+        done = 0
+        while done < len(rows):
+            k, off = divmod(self._n, self._chunk)
+            if k == len(self._chunks):
+                self._chunks.append(np.empty((self._chunk, *self._row_shape), dtype=self._dtype))
+            m = min(self._chunk - off, len(rows) - done)
+            self._chunks[k][off : off + m] = rows[done : done + m]
+            done += m
+            self._n += m
+        return start
+
+    def get(self, start: int, stop: int) -> np.ndarray:
+        """Rows ``start:stop`` as one (stop - start, *row_shape) array (a view when they lie in one chunk)."""
+        parts = []
+        while start < stop:
+            k, off = divmod(start, self._chunk)
+            m = min(self._chunk - off, stop - start)
+            parts.append(self._chunks[k][off : off + m])
+            start += m
+        if len(parts) == 1:
+            return parts[0]
+        return np.concatenate(parts) if parts else np.empty((0, *self._row_shape), dtype=self._dtype)
+

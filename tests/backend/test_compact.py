@@ -1,0 +1,39 @@
+"""Tests of `cemslam.backend.compact`: chunked rows and run-length index sets against plain Python/numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cemslam.backend.compact import IndexSet, Rows
+
+
+def test_rows_spanning_chunks_come_back_in_order() -> None:
+    rows = Rows((2,), np.int64, chunk_rows=3)
+    assert len(rows) == 0 and rows.get(0, 0).shape == (0, 2)
+    assert rows.extend(np.arange(10).reshape(5, 2)) == 0
+    assert rows.extend(np.arange(10, 16).reshape(3, 2)) == 5
+    assert np.array_equal(rows.get(1, 7), np.arange(2, 14).reshape(6, 2))
+    assert rows.get(4, 4).shape == (0, 2) and len(rows) == 8
+    assert len(rows._chunks) == 3  # 8 rows in chunks of 3
+
+
+def test_rows_cast_to_their_dtype_and_view_within_a_chunk() -> None:
+    rows = Rows((3,), np.float32, chunk_rows=4)
+    rows.extend(np.full((2, 3), 1.0 / 3.0))
+    got = rows.get(0, 2)
+    assert got.dtype == np.float32 and np.array_equal(got, np.full((2, 3), np.float32(1.0 / 3.0)))
+    assert got.base is rows._chunks[0]  # one chunk: a view, no copy
+
+
+def test_index_set_matches_a_python_set() -> None:
+    rng = np.random.default_rng(0)
+    ref: set[int] = set()
+    ix = IndexSet()
+    assert not ix and 0 not in ix
+    for v in [*range(50), *rng.integers(0, 200, 300).tolist(), 10**12, 10**12 + 1]:
+        ix.add(int(v))
+        ref.add(int(v))
+        assert len(ix) == len(ref)
+    assert all((k in ix) == (k in ref) for k in range(-5, 260))
+    assert 10**12 + 1 in ix and 10**12 + 2 not in ix and "1" not in ix
+    assert len(ix._starts) < 60  # runs, not one entry per index
