@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cemslam.geometry.lie import check_pose
+
 logger = logging.getLogger(__name__)
 
 _MIN_Z_M = 1e-3  # warped points closer than this to the keyframe's image plane are dropped, metres
@@ -88,15 +90,6 @@ def _check_intrinsics(intrinsics: np.ndarray | tuple[float, ...] | list[float]) 
     if K.shape != (4,) or not np.all(np.isfinite(K)) or K[0] <= 0 or K[1] <= 0:
         raise ValueError(f"intrinsics must be (4,) finite [fx, fy, cx, cy] with fx, fy > 0, got {intrinsics!r}")
     return K
-
-
-def _check_pose(T: np.ndarray, name: str) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} must be a finite (4, 4) transform, got shape {T.shape}")
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise ValueError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}")
-    return T
 
 
 class KeyframeDepthFuser:
@@ -203,7 +196,7 @@ class KeyframeDepthFuser:
             if np.shape(mask) != d.shape:
                 raise ValueError(f"mask must be {d.shape}, got {np.shape(mask)}")
             d = np.where(np.asarray(mask, dtype=bool), 0.0, d)
-        T = _check_pose(T_kf_nb, "T_kf_nb")
+        T = check_pose("T_kf_nb", T_kf_nb)
         cfg = self.config
         if not cfg.enabled:
             return False

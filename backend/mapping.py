@@ -21,7 +21,7 @@ import numpy as np
 import open3d as o3d
 
 from cemslam.errors import CemslamError
-from cemslam.geometry.lie import se3_inv
+from cemslam.geometry.lie import check_pose, se3_inv
 
 logger = logging.getLogger(__name__)
 
@@ -57,13 +57,11 @@ def _check_frame(frame: object, i: int, width: int, height: int) -> tuple[np.nda
         raise ValueError(f"frame {i}: expected a (rgb, depth_m, T_world_cam[, mask]) tuple") from None
     rgb = np.asarray(rgb)
     depth = np.asarray(depth)
-    T = np.asarray(T, dtype=np.float64)
     if rgb.shape != (height, width, 3) or rgb.dtype != np.uint8:
         raise ValueError(f"frame {i}: rgb must be ({height}, {width}, 3) uint8, got {rgb.shape} {rgb.dtype}")
     if depth.shape != (height, width) or not np.issubdtype(depth.dtype, np.number):
         raise ValueError(f"frame {i}: depth_m must be numeric ({height}, {width}), got {depth.shape} {depth.dtype}")
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise ValueError(f"frame {i}: T_world_cam must be a finite (4, 4) homogeneous transform, got shape {T.shape}")
+    T = check_pose(f"frame {i}: T_world_cam", T)
     d = depth.astype(np.float32)
     d[~np.isfinite(d) | (d < 0)] = 0.0
     if mask is not None:

@@ -15,10 +15,7 @@ The pipeline turns consecutive aligned poses into between-factors (`kind="model"
 ``inv(T_world_prev_aligned) @ T_world_cur_aligned`` telescopes back to the aligned poses, so the graph follows the
 model instead of the accumulated odometry wherever the two disagree by more than their covariances allow.
 
-On `../shared/data/7scenes_seq_a` an offline check of this idea (every 10th frame aligned to a 1 cm model of the
-earlier ones, started from the raw frame-to-frame chain) cut the ATE of those frames from 0.045 m to 0.026 m. The
-defaults (sigmas, ``max_correspondence_m``, ``depth_max_m``, and ``keyframes.cov_scale``) were tuned on that same
-sequence, the only real one with ground truth here: read its ATE as a tuned result, not a held-out one.
+Measured effect, and the sequence the defaults were tuned on: docs/tuning/backend.md.
 
 Memory is bounded by ``max_blocks``: when the model holds more blocks than that, it is cleared and restarted from
 the current keyframe (a local model on long explorations; in a room-sized scene the bound is never reached).
@@ -31,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cemslam.geometry.lie import rotation_angle_deg, se3_inv
+from cemslam.geometry.lie import check_pose, rotation_angle_deg, se3_inv
 
 log = logging.getLogger(__name__)
 
@@ -64,34 +61,15 @@ class ModelTrackingConfig:
             aligning), and
         integration_voxel_offset: voxels added to the integration pose's translation along each world axis:
             together they undo two convention mismatches between Open3D 0.20's TSDF integration and its ray cast
-            (which the alignment uses), half a pixel and half a voxel. A frame aligned to a model made of itself
-            at a random pose (synthetic room, 1 cm voxels) comes out off by 12-13 mm at 320x240 with neither,
-            4-6 mm with the voxel offset only, 0.5-1.5 mm with both (0.6-0.8 mm at 640x480); a 1 px offset
-            instead of 0.5 gives 4-5 mm again. The rendered model is then where the frame was. On a synthetic
-            320x240 sequence with 3 mm depth noise (exact ground truth) the correction (0.5, -0.5) takes the
-            optimized ATE from 0.0148 m (worse than the model off, 0.0064 m) to 0.0043 m. On 7-Scenes it makes it
-            worse, 0.0263 -> 0.0363 m (0.5 px alone 0.0273, -0.5 voxel alone 0.0342, +0.5 voxel 0.0302; +-0.05
-            voxel 0.0262-0.0266, so not noise). Why: a mismatch makes each fused keyframe extend the model shifted
-            by it, a drift that grows with the new ground explored (an extra shift of the integration pose by
-            (5, 5, 5) mm on top of the consistent setting moves the optimized trajectory by 17.8 mm ATE, (10, 10,
-            10) mm by 40.9), and the KinectFusion ground truth deviates from the consistent run's trajectory much
-            like that drift does (cos 0.70; 1.2-1.5 times the drift of the default mismatch; half of its 37 mm).
-            Scored without ground truth (``benchmarks/revisit_consistency.py``: point-to-plane disagreement of the
-            depth of frames >= 60 apart), the consistent run is the best: 11.37 mm RMS against 11.71 (defaults),
-            12.63 (+0.5 voxel) and 11.63 for the ground truth itself, and every extra shift tried (six directions)
-            makes it worse, whereas the ATE against that ground truth ranges 0.027-0.044 m with the direction. On a
-            synthetic sequence (exact ground truth) the same score ranks the ground truth first and the rest in
-            their ATE order. This suggests (not proven: a second real sequence with independent ground truth would
-            settle it) that the 7-Scenes ATE rewards the default mismatch's drift rather than a truer trajectory.
-            Both are 0 by default (the best 7-Scenes ATE); ``--set model.integration_pixel_offset=0.5 --set
-            model.integration_voxel_offset=-0.5`` for the geometrically consistent model.
+            (which the alignment uses), half a pixel and half a voxel. Both are 0 by default (the best 7-Scenes
+            ATE); ``--set model.integration_pixel_offset=0.5 --set model.integration_voxel_offset=-0.5`` for the
+            geometrically consistent model. Measured effect: docs/tuning/backend.md.
         min_width: The pipeline skips the model when the working image is narrower than this, pixels: at
-            160x120 that inconsistency (~1.5 cm) exceeds the front end's own error, and on a synthetic 160x120
-            sequence with 3 mm depth noise the model made the optimized 10-frame RPE worse (0.0126 m).
+            160x120 that inconsistency (~1.5 cm) exceeds the front end's own error. Measured effect:
+            docs/tuning/backend.md.
         every_frame: Also align every frame between keyframes to the model (nothing is fused; the frame gets a model
             factor from its keyframe when the keyframe is the model's last fused one). KinectFusion-style per-frame
-            tracking at roughly half the frame rate: on 7-Scenes (depth weight 16) RPE/frame 0.0036 -> 0.0034 m,
-            optimized ATE unchanged, 30 -> 16 frames/s on a synthetic 640x480 sequence. Off by default.
+            tracking at roughly half the frame rate. Off by default; measured effect: docs/tuning/backend.md.
     """
 
     enabled: bool = True
@@ -177,13 +155,6 @@ def _check_depth(depth_m: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0), dtype=np.float32)
 
 
-def _check_pose(name: str, T: np.ndarray) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} must be a finite (4, 4) transform, got shape {T.shape}")
-    return T
-
-
 def _intrinsic_matrix(intrinsics: np.ndarray) -> np.ndarray:
     k = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
     if k.shape != (4,) or not np.all(np.isfinite(k)) or k[0] <= 0 or k[1] <= 0:
@@ -236,7 +207,7 @@ class KeyframeModel:
     def _camera(self, intrinsics: np.ndarray, T_world_cam: np.ndarray) -> tuple[object, object]:
         """Open3D's (3, 3) intrinsic matrix and its extrinsic, ``T_cam_world`` (world to camera, by name)."""
         o3c = self._o3d.core
-        return o3c.Tensor(_intrinsic_matrix(intrinsics)), o3c.Tensor(se3_inv(_check_pose("T_world_cam", T_world_cam)))
+        return o3c.Tensor(_intrinsic_matrix(intrinsics)), o3c.Tensor(se3_inv(check_pose("T_world_cam", T_world_cam)))
 
     def integrate(self, depth_m: np.ndarray, intrinsics: np.ndarray, T_world_cam: np.ndarray) -> None:
         """Fuse one keyframe's depth into the model.
@@ -251,7 +222,7 @@ class KeyframeModel:
         if k.shape == (4,):
             k[2:] += float(c.integration_pixel_offset)
         depth = self._image(depth_m)
-        T_integrate = _check_pose("T_world_cam", T_world_cam).copy()
+        T_integrate = check_pose("T_world_cam", T_world_cam).copy()
         T_integrate[:3, 3] += float(c.integration_voxel_offset) * float(c.voxel_m)
         K, extrinsic = self._camera(k, T_integrate)
         if self.n_blocks > c.max_blocks:
@@ -313,7 +284,7 @@ class KeyframeModel:
         """
         c = self.config
         depth_m = _check_depth(depth_m)
-        T_pred = _check_pose("T_world_cam_pred", T_world_cam_pred)
+        T_pred = check_pose("T_world_cam_pred", T_world_cam_pred)
         self.last_reject = "empty"
         if self.n_integrated == 0:
             return None

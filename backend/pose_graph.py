@@ -334,7 +334,7 @@ class PoseGraph:
         """Free the incremental solver (ISAM2, ~6 KB per keyframe) once it is no longer needed.
 
         The batch `optimize` and `marginal_covariance` do not use it, so calling this before them lets their
-        working memory reuse ISAM2's (10,000-frame synthetic run: 1,802 keyframes, ~9 MiB). Afterwards
+        working memory reuse ISAM2's (measured: docs/tuning/backend.md). Afterwards
         `update_incremental` raises RuntimeError and the ``incremental_*`` queries find nothing.
         """
         self._incremental.release()
