@@ -27,7 +27,7 @@ from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv, se3_log
 from cemslam.geometry.trajectory import read_tum
 from cemslam.io.tum import TumSequence
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
+SAMPLE = Path(__file__).resolve().parents[3] / "samples" / "synth_room"
 FORWARD_KF = list(range(0, 60, 5))  # frames 0, 5, ..., 55 at indices 0, 5, ..., 55
 REVERSE_FRAMES = list(range(57, -1, -5))  # frames 57, 52, ..., 2 at indices 60 + (59 - frame)
 
