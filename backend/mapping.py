@@ -98,15 +98,9 @@ def _scalable_tsdf_works() -> bool:
     return ok
 
 
-def integrate_tsdf(
-    frames: Iterable[FrameTuple],
-    intrinsics: np.ndarray | tuple[float, ...] | list[float],
-    width: int,
-    height: int,
-    voxel_m: float = 0.01,
-    sdf_trunc_m: float = 0.04,
-    depth_trunc_m: float = 4.0,
-) -> o3d.geometry.TriangleMesh:
+def integrate_tsdf(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[float, ...] | list[float], width: int,
+                   height: int, voxel_m: float = 0.01, sdf_trunc_m: float = 0.04, depth_trunc_m: float = 4.0
+                   ) -> o3d.geometry.TriangleMesh:
     """Integrate posed RGB-D frames into a scalable TSDF volume and extract a coloured mesh.
 
     Uses Open3D's ``ScalableTSDFVolume`` (RGB8 colour) with the extrinsic passed world-to-camera,
@@ -151,15 +145,8 @@ def integrate_tsdf(
     return mesh
 
 
-def _integrate_scalable(
-    frames: Iterable[FrameTuple],
-    K: np.ndarray,
-    width: int,
-    height: int,
-    voxel_m: float,
-    sdf_trunc_m: float,
-    depth_trunc_m: float,
-) -> tuple[o3d.geometry.TriangleMesh, int]:
+def _integrate_scalable(frames: Iterable[FrameTuple], K: np.ndarray, width: int, height: int, voxel_m: float,
+                        sdf_trunc_m: float, depth_trunc_m: float) -> tuple[o3d.geometry.TriangleMesh, int]:
     """Legacy ``ScalableTSDFVolume`` integration; returns ``(mesh, number of frames)``."""
     intrinsic = o3d.camera.PinholeCameraIntrinsic(width, height, K[0], K[1], K[2], K[3])
     volume = o3d.pipelines.integration.ScalableTSDFVolume(
@@ -184,15 +171,8 @@ def _integrate_scalable(
     return volume.extract_triangle_mesh(), n
 
 
-def _integrate_voxel_block_grid(
-    frames: Iterable[FrameTuple],
-    K: np.ndarray,
-    width: int,
-    height: int,
-    voxel_m: float,
-    sdf_trunc_m: float,
-    depth_trunc_m: float,
-) -> tuple[o3d.geometry.TriangleMesh, int]:
+def _integrate_voxel_block_grid(frames: Iterable[FrameTuple], K: np.ndarray, width: int, height: int, voxel_m: float,
+                                sdf_trunc_m: float, depth_trunc_m: float) -> tuple[o3d.geometry.TriangleMesh, int]:
     """Tensor ``VoxelBlockGrid`` integration (CPU), same conventions; returns ``(legacy mesh, frames)``."""
     o3c = o3d.core
     device = o3c.Device("CPU:0")
@@ -240,15 +220,8 @@ def _integrate_voxel_block_grid(
     return mesh, n
 
 
-def point_cloud(
-    frames: Iterable[FrameTuple],
-    intrinsics: np.ndarray | tuple[float, ...] | list[float],
-    width: int,
-    height: int,
-    voxel_m: float = 0.01,
-    stride: int = 4,
-    depth_trunc_m: float = 4.0,
-) -> o3d.geometry.PointCloud:
+def point_cloud(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[float, ...] | list[float], width: int,
+                height: int, voxel_m: float = 0.01, stride: int = 4, depth_trunc_m: float = 4.0) -> o3d.geometry.PointCloud:
     """Back-project posed RGB-D frames into one coloured world point cloud (the fast map option).
 
     Args:
