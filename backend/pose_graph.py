@@ -9,8 +9,9 @@ Conventions (see `cemslam.geometry.lie`):
     This is GTSAM's own convention for Pose3 (``retract`` is ``T @ Expmap(xi)``), except that GTSAM
     orders the tangent ``[omega, v]``; the reordering is done only with `cov_to_gtsam_order`.
   * `gtsam.Pose3` objects never leave the graph's modules: this facade, `cemslam.backend.gtsam_convert`
-    (poses, covariance floors, noise models), `cemslam.backend.incremental` (ISAM2),
-    `cemslam.backend.segments` (marginalised frames) and `cemslam.backend.graph_config` (`PoseGraphConfig`).
+    (poses, covariance floors, noise models), `cemslam.backend.incremental` (ISAM2) and
+    `cemslam.backend.segments` (marginalised frames). The settings are `PoseGraphConfig`
+    (`cemslam.backend.graph_config`, importable from here too).
 
 Memory on long runs (``marginalize_frames``, the default): only keyframes are variables of the graph and of
 ISAM2. The poses added between two keyframes and their factors form a *segment*; when the later keyframe
