@@ -21,7 +21,7 @@ import numpy as np
 import open3d as o3d
 
 from cemslam.errors import CemslamError
-from cemslam.geometry.lie import se3_inv
+from cemslam.geometry.lie import check_pose, se3_inv
 
 logger = logging.getLogger(__name__)
 
@@ -57,13 +57,11 @@ def _check_frame(frame: object, i: int, width: int, height: int) -> tuple[np.nda
         raise ValueError(f"frame {i}: expected a (rgb, depth_m, T_world_cam[, mask]) tuple") from None
     rgb = np.asarray(rgb)
     depth = np.asarray(depth)
-    T = np.asarray(T, dtype=np.float64)
     if rgb.shape != (height, width, 3) or rgb.dtype != np.uint8:
         raise ValueError(f"frame {i}: rgb must be ({height}, {width}, 3) uint8, got {rgb.shape} {rgb.dtype}")
     if depth.shape != (height, width) or not np.issubdtype(depth.dtype, np.number):
         raise ValueError(f"frame {i}: depth_m must be numeric ({height}, {width}), got {depth.shape} {depth.dtype}")
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise ValueError(f"frame {i}: T_world_cam must be a finite (4, 4) homogeneous transform, got shape {T.shape}")
+    T = check_pose(f"frame {i}: T_world_cam", T)
     d = depth.astype(np.float32)
     d[~np.isfinite(d) | (d < 0)] = 0.0
     if mask is not None:
@@ -100,15 +98,9 @@ def _scalable_tsdf_works() -> bool:
     return ok
 
 
-def integrate_tsdf(
-    frames: Iterable[FrameTuple],
-    intrinsics: np.ndarray | tuple[float, ...] | list[float],
-    width: int,
-    height: int,
-    voxel_m: float = 0.01,
-    sdf_trunc_m: float = 0.04,
-    depth_trunc_m: float = 4.0,
-) -> o3d.geometry.TriangleMesh:
+def integrate_tsdf(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[float, ...] | list[float], width: int,
+                   height: int, voxel_m: float = 0.01, sdf_trunc_m: float = 0.04, depth_trunc_m: float = 4.0
+                   ) -> o3d.geometry.TriangleMesh:
     """Integrate posed RGB-D frames into a scalable TSDF volume and extract a coloured mesh.
 
     Uses Open3D's ``ScalableTSDFVolume`` (RGB8 colour) with the extrinsic passed world-to-camera,
@@ -153,15 +145,8 @@ def integrate_tsdf(
     return mesh
 
 
-def _integrate_scalable(
-    frames: Iterable[FrameTuple],
-    K: np.ndarray,
-    width: int,
-    height: int,
-    voxel_m: float,
-    sdf_trunc_m: float,
-    depth_trunc_m: float,
-) -> tuple[o3d.geometry.TriangleMesh, int]:
+def _integrate_scalable(frames: Iterable[FrameTuple], K: np.ndarray, width: int, height: int, voxel_m: float,
+                        sdf_trunc_m: float, depth_trunc_m: float) -> tuple[o3d.geometry.TriangleMesh, int]:
     """Legacy ``ScalableTSDFVolume`` integration; returns ``(mesh, number of frames)``."""
     intrinsic = o3d.camera.PinholeCameraIntrinsic(width, height, K[0], K[1], K[2], K[3])
     volume = o3d.pipelines.integration.ScalableTSDFVolume(
@@ -186,15 +171,8 @@ def _integrate_scalable(
     return volume.extract_triangle_mesh(), n
 
 
-def _integrate_voxel_block_grid(
-    frames: Iterable[FrameTuple],
-    K: np.ndarray,
-    width: int,
-    height: int,
-    voxel_m: float,
-    sdf_trunc_m: float,
-    depth_trunc_m: float,
-) -> tuple[o3d.geometry.TriangleMesh, int]:
+def _integrate_voxel_block_grid(frames: Iterable[FrameTuple], K: np.ndarray, width: int, height: int, voxel_m: float,
+                                sdf_trunc_m: float, depth_trunc_m: float) -> tuple[o3d.geometry.TriangleMesh, int]:
     """Tensor ``VoxelBlockGrid`` integration (CPU), same conventions; returns ``(legacy mesh, frames)``."""
     o3c = o3d.core
     device = o3c.Device("CPU:0")
@@ -242,15 +220,8 @@ def _integrate_voxel_block_grid(
     return mesh, n
 
 
-def point_cloud(
-    frames: Iterable[FrameTuple],
-    intrinsics: np.ndarray | tuple[float, ...] | list[float],
-    width: int,
-    height: int,
-    voxel_m: float = 0.01,
-    stride: int = 4,
-    depth_trunc_m: float = 4.0,
-) -> o3d.geometry.PointCloud:
+def point_cloud(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[float, ...] | list[float], width: int,
+                height: int, voxel_m: float = 0.01, stride: int = 4, depth_trunc_m: float = 4.0) -> o3d.geometry.PointCloud:
     """Back-project posed RGB-D frames into one coloured world point cloud (the fast map option).
 
     Args:
