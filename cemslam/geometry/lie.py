@@ -1,4 +1,4 @@
-"""SE(3)/SO(3) helpers in numpy (float64): exp/log maps, quaternions, inverses.
+"""SE(3)/SO(3) in numpy (float64): exp/log maps, quaternions, inverses.
 
 Conventions:
   * Poses are 4x4 homogeneous matrices named by frames: ``T_world_cam`` maps camera points to world
