@@ -15,7 +15,8 @@ import pytest
 
 from cemslam.config import load_config
 from cemslam.io.tum import TumSequence
-from cemslam.slam.pipeline import Tracker, prepared_stream
+from cemslam.slam.stream import prepared_stream
+from cemslam.slam.tracker import Tracker
 from cemslam.synth import SynthConfig, generate_sequence
 
 N_FRAMES = 240

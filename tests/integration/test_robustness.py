@@ -23,7 +23,10 @@ from cemslam.frontend.odometry import RgbdOdometry
 from cemslam.geometry.lie import rotation_angle_deg, se3_inv
 from cemslam.geometry.trajectory import Trajectory, read_tum
 from cemslam.io.tum import TumSequence
-from cemslam.slam.pipeline import PARTIAL_FILES, Tracker, prepared_stream, run_sequence
+from cemslam.slam.outputs import PARTIAL_FILES
+from cemslam.slam.pipeline import run_sequence
+from cemslam.slam.stream import prepared_stream
+from cemslam.slam.tracker import Tracker
 from cemslam.synth import SynthConfig, generate_sequence
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"

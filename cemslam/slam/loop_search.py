@@ -1,0 +1,71 @@
+"""Loop search on keyframes: store each in the loop detector, look for closures, verify them, add loop factors."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from cemslam.backend.loop_closure import LoopClosure, LoopClosureDetector
+from cemslam.backend.pose_graph import PoseGraph
+from cemslam.config import Config
+from cemslam.frontend.odometry import PreparedFrame
+from cemslam.slam.frontends import FrontEnd
+from cemslam.slam.loop_verify import FrameLoader, LoopVerifier
+
+
+class LoopSearch:
+    """The loop detector's keyframe database and the closures found (`LoopClosureConfig`, `LoopRefinementConfig`).
+
+    Without a ``frame_loader`` the detector keeps every keyframe image (dense verification needs them).
+    """
+
+    def __init__(self, config: Config, odometry: FrontEnd, frame_loader: FrameLoader | None = None) -> None:
+        self.config = config
+        loops_cfg = config.loops if frame_loader is not None else dataclasses.replace(config.loops, keep_images=0)
+        self.detector = LoopClosureDetector(loops_cfg) if config.loops.enabled else None
+        self.verifier = LoopVerifier(config.loop_refinement, odometry, frame_loader)
+        self.loops: list[LoopClosure] = []
+        """Every closure added to the graph, in order."""
+        self._kf_since_closure = 1 << 30  # keyframes since the last one that closed a loop
+
+    def store(self, kf: PreparedFrame, T_world_cam: np.ndarray) -> None:
+        """Store keyframe ``kf`` (pose ``T_world_cam`` (4, 4)) without searching (the first keyframe)."""
+        if self.detector is not None:
+            self.detector.add_keyframe(kf.index, kf.gray, kf.depth_m, kf.intrinsics, T_world_cam)
+
+    def add_keyframe(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph) -> bool:
+        """Store keyframe ``kf``, search the earlier keyframes for closures, add the verified ones to ``graph``.
+
+        ``T_world_cam_est``: (4, 4) online estimate per tracker frame (the detector's gate uses the ISAM2
+        estimates instead under ``backend.incremental``). No search right after a closure
+        (``loops.min_keyframes_between_closures``).
+
+        Returns:
+            Whether a loop factor was added.
+        """
+        if self.detector is None:
+            return False
+        i = kf.index
+        record = self.detector.add_keyframe(i, kf.gray, kf.depth_m, kf.intrinsics, T_world_cam_est[i])
+        self._kf_since_closure += 1
+        if self._kf_since_closure <= self.config.loops.min_keyframes_between_closures:
+            return False
+        # The gate's estimates: one ISAM2 calculateEstimate for the stored keyframes (not one query each).
+        stored = self.detector.keyframes
+        estimates = (graph.incremental_poses(stored) if self.config.backend.incremental
+                     else {k: T_world_cam_est[k] for k in stored})
+        closures = [c for c in (self.verifier.verify(c, kf, self.detector) for c in self.detector.detect(record, estimates))
+                    if c is not None]
+        if closures:
+            self._kf_since_closure = 0
+        for c in closures:
+            graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop", robust=self.config.loop_refinement.robust)
+            self.loops.append(c)
+        return bool(closures)
+
+    def release(self) -> None:
+        """Free the keyframe database and the verification flow; `loops` stay. No keyframe may be added after."""
+        self.detector = None
+        self.verifier.release()

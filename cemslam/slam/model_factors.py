@@ -1,0 +1,141 @@
+"""Keyframe-model factors: register frames to a model fused from the earlier keyframes' depth.
+
+Each keyframe is aligned to the model (`cemslam.backend.model_tracking.KeyframeModel`) and fused into it;
+the aligned pose becomes a between-factor (``kind="model"``) from the last fused keyframe, so consecutive
+model poses chain back through the model. With ``model.every_frame`` non-keyframe frames get such a factor
+too (nothing is fused from them).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from cemslam.backend.model_tracking import KeyframeModel, ModelAlignment, ModelTrackingConfig
+from cemslam.frontend.odometry import PreparedFrame
+from cemslam.geometry.lie import se3_inv
+from cemslam.slam.depth import static_depth
+
+log = logging.getLogger(__name__)
+
+
+class BetweenFactors(Protocol):
+    """The part of `cemslam.backend.pose_graph.PoseGraph` that receives factors."""
+
+    def add_between(self, i: int, j: int, T_i_j: np.ndarray, cov_v_omega: np.ndarray, kind: str = ...,
+                    robust: bool = ...) -> None: ...
+
+
+class ModelFactors:
+    """The keyframe model of a run and the factors it adds to ``graph``.
+
+    ``working_width`` (pixels, if known): the model is not even set up when it is below ``model.min_width``
+    (saving Open3D's import); see `skipped`.
+    """
+
+    def __init__(self, config: ModelTrackingConfig, graph: BetweenFactors, working_width: int | None = None) -> None:
+        self.config = config
+        self.graph = graph
+        self.skipped: str | None = None
+        """Why the model is not used (``model.min_width``), or None."""
+        use_model = config.enabled and (working_width is None or self.fits(working_width))
+        self.model = KeyframeModel(config) if use_model else None
+        self._last: tuple[int, np.ndarray] | None = None  # (keyframe, its T_world_cam when it was fused)
+        self._report: dict[str, Any] | None = None  # kept when `release` frees the model
+        self.alignments = 0
+        self.rejects: collections.Counter[str] = collections.Counter()
+        self.frame_alignments = 0  # non-keyframes aligned (model.every_frame)
+        self.frame_rejects: collections.Counter[str] = collections.Counter()
+
+    def fits(self, working_width: int) -> bool:
+        """Whether the keyframe model is used at this working width (``model.min_width``); records why not."""
+        if working_width >= self.config.min_width:
+            return True
+        self.skipped = f"working width {working_width} < model.min_width"
+        log.info("keyframe model skipped: %s=%d", self.skipped, self.config.min_width)
+        return False
+
+    def align_keyframe(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray]) -> None:
+        """Register keyframe ``kf`` to the model of the earlier keyframes; add a model factor; fuse it in.
+
+        The prediction is the last fused keyframe's model pose times the online motion since then
+        (``T_world_cam_est``: (4, 4) per tracker frame). When the model sees too little of the frame, it is
+        fused at the prediction (new ground); when the model disagrees with the front end (``"correction"``)
+        the keyframe is neither trusted nor fused.
+        """
+        if self.model is None:
+            return
+        if not self.fits(kf.depth_m.shape[1]):  # (when the working width was not known up front)
+            self.model = None
+            return
+        i = kf.index
+        depth = static_depth(kf.depth_m, kf.dynamic_mask)
+        if self._last is None:
+            T_world_cam_fuse = T_world_cam_est[i]
+        else:
+            res, T_world_cam_pred = self._factor(kf, depth, T_world_cam_est)
+            if res is not None:
+                self.alignments += 1
+                T_world_cam_fuse = res.T_world_cam
+            elif self.model.last_reject == "correction":
+                self.rejects["correction"] += 1
+                return  # the model disagrees with the front end: neither trust it nor fuse this keyframe
+            else:
+                self.rejects[self.model.last_reject or "?"] += 1
+                T_world_cam_fuse = T_world_cam_pred  # the model sees too little of this frame (new ground): extend it
+        self.model.integrate(depth, kf.intrinsics, T_world_cam_fuse)
+        self._last = (i, T_world_cam_fuse)
+
+    def align_frame(self, cur: PreparedFrame, kf_idx: int, T_world_cam_est: Sequence[np.ndarray]) -> None:
+        """Register a non-keyframe frame to the model (``model.every_frame``): a model factor from its keyframe.
+
+        Only when the frame's keyframe ``kf_idx`` is the model's last fused one (the factor stays inside the
+        keyframe's segment of the pose graph); nothing is fused.
+        """
+        if self.model is None or self._last is None or self._last[0] != kf_idx:
+            return
+        res, _ = self._factor(cur, static_depth(cur.depth_m, cur.dynamic_mask), T_world_cam_est)
+        if res is None:
+            self.frame_rejects[self.model.last_reject or "?"] += 1
+        else:
+            self.frame_alignments += 1
+
+    def _factor(self, frame: PreparedFrame, depth_m: np.ndarray, T_world_cam_est: Sequence[np.ndarray]
+                ) -> tuple[ModelAlignment | None, np.ndarray]:
+        """Align ``frame`` (its static depth ``depth_m``, (h, w) metres) to the model, predicted from the model's
+        last fused keyframe and the online estimates; on success add the model factor from that keyframe. Callers
+        check that the model exists and has fused a keyframe.
+
+        Returns:
+            ``(alignment or None when rejected (see `KeyframeModel.last_reject`), predicted (4, 4) T_world_cam)``.
+        """
+        j, T_world_camj_model = self._last
+        T_world_cam_pred = T_world_camj_model @ se3_inv(T_world_cam_est[j]) @ T_world_cam_est[frame.index]
+        res = self.model.align(depth_m, frame.intrinsics, T_world_cam_pred)
+        if res is not None:
+            self.graph.add_between(j, frame.index, se3_inv(T_world_camj_model) @ res.T_world_cam,
+                                   self.config.covariance_v_omega(), kind="model")
+        return res, T_world_cam_pred
+
+    def report(self) -> dict[str, Any]:
+        """What the keyframe model did (for ``report.json``): alignments, rejections, size."""
+        if self._report is not None:  # (the model was freed by `release`)
+            return self._report
+        if self.model is None:
+            return {"enabled": False, **({"skipped": self.skipped} if self.skipped else {})}
+        return {"enabled": True, "voxel_m": self.config.voxel_m, "alignments": self.alignments,
+                "rejected": dict(self.rejects), "keyframes_fused": self.model.n_integrated,
+                "every_frame": self.config.every_frame, "frames_aligned": self.frame_alignments,
+                "frames_rejected": dict(self.frame_rejects),
+                "blocks": self.model.n_blocks, "restarts": self.model.n_restarts,
+                "block_bytes": self.model.block_bytes}
+
+    def release(self) -> None:
+        """Free the model; `report` keeps what it said."""
+        if self.model is not None:
+            self._report = self.report()
+            self.model = None

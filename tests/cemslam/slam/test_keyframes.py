@@ -1,0 +1,73 @@
+"""Keyframe policy and keyframe depth (fusion off: the frame itself, its moving pixels removed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cemslam.backend.depth_fusion import DepthFusionConfig
+from cemslam.config import KeyframeConfig
+from cemslam.frontend.odometry import PreparedFrame
+from cemslam.geometry.lie import se3_exp
+from cemslam.slam.keyframes import KeyframeDepth, needs_new_keyframe
+
+CFG = KeyframeConfig(max_translation_m=0.08, max_rotation_deg=6.0, max_frames=12, min_inlier_ratio=0.5)
+
+
+def _T(trans_m: float = 0.0, rot_deg: float = 0.0) -> np.ndarray:
+    return se3_exp(np.array([trans_m, 0.0, 0.0, 0.0, np.radians(rot_deg), 0.0]))
+
+
+@pytest.mark.parametrize(("T", "frames", "inliers", "new"), [
+    (_T(0.05, 3.0), 5, 0.9, False),  # close, recent, well tracked
+    (_T(0.09), 5, 0.9, True),  # moved too far
+    (_T(0.0, 7.0), 5, 0.9, True),  # turned too much
+    (_T(), 12, 0.9, True),  # too many frames
+    (_T(), 11, 0.9, False),
+    (_T(), 3, 0.4, True),  # tracked from the keyframe with too few inliers
+])
+def test_needs_new_keyframe(T: np.ndarray, frames: int, inliers: float, new: bool) -> None:
+    assert needs_new_keyframe(CFG, T, frames, inliers) is new
+
+
+def test_every_frame_is_a_keyframe_when_disabled() -> None:
+    off = KeyframeConfig(enabled=False)
+    assert needs_new_keyframe(off, np.eye(4), 1, 1.0)
+
+
+class _Prepare:
+    """Stands in for the front end's ``prepare_working``: records the depth it is given."""
+
+    def prepare_working(self, gray, depth_m, intrinsics, index, timestamp_s=0.0, rgb=None):  # noqa: ANN001, ANN201
+        return PreparedFrame(gray, depth_m, intrinsics, index, timestamp_s, rgb)
+
+
+def _frame(mask: np.ndarray | None = None) -> PreparedFrame:
+    f = PreparedFrame(np.zeros((4, 5), np.uint8), np.full((4, 5), 2.0, np.float32), np.array([5.0, 5, 2.5, 2]),
+                      index=7, timestamp_s=1.0)
+    f.dynamic_mask = mask
+    return f
+
+
+def test_keyframe_depth_without_fusion() -> None:
+    kd = KeyframeDepth(DepthFusionConfig(enabled=False))
+    cur = _frame()
+    kd.add(np.ones((4, 5), np.float32), np.eye(4))
+    assert len(kd) == 1
+    assert kd.keyframe(cur, np.eye(4), _Prepare()) is cur  # no mask, no fusion: the frame itself
+    mask = np.zeros((4, 5), bool)
+    mask[1, 2] = True
+    kf = kd.keyframe(_frame(mask), np.eye(4), _Prepare())
+    expected = np.full((4, 5), 2.0, np.float32)
+    expected[1, 2] = 0.0  # moving pixels take no part in keyframe tracking
+    np.testing.assert_array_equal(kf.depth_m, expected)
+    assert kf.dynamic_mask is mask and kf.index == 7
+    kd.clear()
+    assert len(kd) == 0
+
+
+def test_keyframe_depth_keeps_the_last_neighbours() -> None:
+    kd = KeyframeDepth(DepthFusionConfig(enabled=True, max_neighbours=2))
+    for k in range(4):
+        kd.add(np.full((4, 5), float(k), np.float32), np.eye(4))
+    assert len(kd) == 2
