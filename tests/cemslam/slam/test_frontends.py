@@ -1,0 +1,25 @@
+"""Which front end a configuration makes, and its name in the report."""
+
+from __future__ import annotations
+
+from cemslam.config import load_config
+from cemslam.frontend.odometry import RgbdOdometry
+from cemslam.frontend.odometry_open3d import Open3dOdometry
+from cemslam.slam.frontends import frontend_name, make_odometry
+
+
+def test_make_odometry() -> None:
+    assert isinstance(make_odometry(load_config(None, [])), RgbdOdometry)
+    assert isinstance(make_odometry(load_config(None, ["frontend.flow_source=open3d_legacy"])), Open3dOdometry)
+
+
+def test_frontend_name() -> None:
+    cfg = load_config(None, ["frontend.flow_source=classical", "frontend.flow.preset=medium",
+                             "frontend.photometric_iterations=0"])
+    assert frontend_name(cfg) == "classical: DIS medium flow -> motion-field IRLS"
+    refined = load_config(None, ["frontend.flow_source=classical", "frontend.flow.preset=fast",
+                                 "frontend.photometric_iterations=5"])
+    assert frontend_name(refined) == "classical: DIS fast flow -> motion-field IRLS + photometric/depth refinement"
+    seg = load_config(None, ["frontend.flow_source=cemnet2", "frontend.photometric_iterations=0"])
+    assert frontend_name(seg) == "cemnet2: CeMNet^2 Net_OF + Net_SEG static layer (bundled) flow -> motion-field IRLS"
+    assert frontend_name(load_config(None, ["frontend.flow_source=open3d_tensor"])).startswith("open3d_tensor: Open3D t.")
