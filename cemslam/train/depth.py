@@ -19,8 +19,6 @@ so a resumed run continues exactly as the uninterrupted one.
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -32,15 +30,30 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cemslam.errors import ConfigError, DatasetError
+from cemslam.errors import DatasetError
 from cemslam.frontend.depth_losses import DepthLossWeights, depth_losses, depth_metrics, valid_mask
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
 from cemslam.io.tum import DatasetConfig, TumSequence
-from cemslam.train.flow import load_train_config, metric_series, read_metrics, resolve_range, write_metrics
+from cemslam.train.data import resolve_range
+from cemslam.train.flow import load_train_config
+from cemslam.train.loop import (
+    CHECKPOINT_NAME,
+    TrainingRun,
+    is_due,
+    plot_metric_curves,
+    read_training_checkpoint,
+    save_inference_checkpoint,
+    select_device,
+)
+
+__all__ = [
+    "CHECKPOINT_NAME", "METRIC_COLUMNS", "MODEL_NAME", "DepthFrameDataset", "DepthTrainConfig", "augment",
+    "evaluate_depth", "export_depth_checkpoint", "learning_rate", "load_depth_train_config", "plot_depth_curves",
+    "resize_for_net", "train_depth",
+]
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_NAME = "checkpoint_last.pt"
 MODEL_NAME = "depthnet"
 METRIC_COLUMNS = ("step", "lr", "total", "si", "metric", "val_abs_rel", "val_rmse_m", "val_delta1")
 
@@ -224,23 +237,9 @@ def evaluate_depth(model: DepthNet, dataset: DepthFrameDataset, device: torch.de
 
 def plot_depth_curves(rows: list[dict[str, Any]], path: Path) -> None:
     """Training losses and validation AbsRel / delta<1.25 against the step (PNG, matplotlib Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    col = functools.partial(metric_series, rows)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for name in ("total", "si", "metric"):
-        axes[0].plot(*col(name), label=name, lw=0.6)
-    axes[0].set(xlabel="step", ylabel="loss", title="training losses", yscale="log")
-    axes[0].legend(fontsize=7)
-    for ax, name, label in ((axes[1], "val_abs_rel", "AbsRel"), (axes[2], "val_delta1", "delta < 1.25")):
-        ax.plot(*col(name), "o-")
-        ax.set(xlabel="step", ylabel=label, title="validation")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    plot_metric_curves(rows, path, ("total", "si", "metric"),
+                       (("val_abs_rel", "AbsRel", "validation"), ("val_delta1", "delta < 1.25", "validation")),
+                       loss_style={"lw": 0.6}, loss_yscale="log")
 
 
 def train_depth(
@@ -262,17 +261,12 @@ def train_depth(
     """
     from tqdm import tqdm
 
-    from cemslam.config import config_to_toml
-
     config = config if config is not None else DepthTrainConfig()
     out = Path(out_dir)
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
     cv2.setNumThreads(1)
-    if config.device == "auto":
-        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    else:
-        device = torch.device(config.device)
+    device = select_device(config.device)
     out.mkdir(parents=True, exist_ok=True)
     train_set = DepthFrameDataset(data_dirs, config.width, config.height, config.train_range, config.range_unit,
                                   config.dataset)
@@ -287,34 +281,15 @@ def train_depth(
     torch.manual_seed(config.seed)
     model = DepthNet(config.net).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    run = TrainingRun(out, config, model, optimizer, METRIC_COLUMNS, plot_depth_curves, torch.get_rng_state)
     step = 0
-    ckpt_path = out / CHECKPOINT_NAME
     if resume:
-        if not ckpt_path.is_file():
-            raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
-        if not isinstance(ckpt, dict) or ckpt.get("config", {}).get("model") != MODEL_NAME:
-            raise ConfigError(f"{ckpt_path}: not a depth network checkpoint")
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step = int(ckpt["step"])
-        torch.set_rng_state(ckpt["rng"])
-        log.info("resumed from %s at step %d", ckpt_path, step)
-
-    metrics_path = out / "metrics.csv"
-    (out / "config.toml").write_text(config_to_toml(config))
-    rows: list[dict[str, Any]] = [r for r in read_metrics(metrics_path) if int(r["step"]) <= step] if resume else []
-
-    def save_checkpoint() -> None:
-        state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
-                 "config": dataclasses.asdict(config), "rng": torch.get_rng_state()}
-        tmp = ckpt_path.with_suffix(".pt.tmp")
-        torch.save(state, tmp)
-        tmp.replace(ckpt_path)
+        step, rng = run.resume(device)
+        torch.set_rng_state(rng)
+    run.begin(step if resume else None)
 
     losses: dict[str, float] = {}
     val: dict[str, float] = {}
-    written_at = -1
     bar = tqdm(total=config.steps, initial=step, desc="train depthnet", unit="step", disable=not progress)
     model.train()
     n = len(train_set)
@@ -339,27 +314,20 @@ def train_depth(
         losses = {k: float(v.detach()) for k, v in terms.items()}
         row: dict[str, Any] = {"step": step, "lr": lr, **losses}
         last = step == config.steps
-        if val_set is not None and (last or (config.val_every and step % config.val_every == 0)):
+        if val_set is not None and is_due(step, config.val_every, last):
             val = evaluate_depth(model, val_set, device)
             row.update(val_abs_rel=val["abs_rel"], val_rmse_m=val["rmse_m"], val_delta1=val["delta1"])
             log.info("step %d: val AbsRel %.4f RMSE %.4f m delta1 %.3f", step, val["abs_rel"], val["rmse_m"],
                      val["delta1"])
-        rows.append(row)
-        if last or (config.ckpt_every and step % config.ckpt_every == 0):
-            save_checkpoint()
-            write_metrics(metrics_path, rows, METRIC_COLUMNS)
-            plot_depth_curves(rows, out / "curves.png")
-            written_at = step
+        run.record(row)
+        if is_due(step, config.ckpt_every, last):
+            run.save(step)
         bar.update(1)
         bar.set_postfix(loss=f"{losses['total']:.4f}")
     bar.close()
-    if written_at != step:  # nothing trained in this call (already at ``steps``)
-        if not ckpt_path.is_file():
-            save_checkpoint()
-        write_metrics(metrics_path, rows, METRIC_COLUMNS)
-        plot_depth_curves(rows, out / "curves.png")
-    exported = export_depth_checkpoint(ckpt_path, out / "depth_net.pt")
-    return {"step": step, "losses": losses, "val": val, "out_dir": str(out), "checkpoint": str(ckpt_path),
+    run.finish(step)  # writes only when nothing was trained in this call (already at ``steps``)
+    exported = export_depth_checkpoint(run.checkpoint_path, out / "depth_net.pt")
+    return {"step": step, "losses": losses, "val": val, "out_dir": str(out), "checkpoint": str(run.checkpoint_path),
             "exported": str(exported), "n_train_frames": len(train_set),
             "n_val_frames": len(val_set) if val_set is not None else 0}
 
@@ -373,17 +341,7 @@ def export_depth_checkpoint(src: Path | str, dst: Path | str, half: bool = True)
     Raises:
         ConfigError: ``src`` is missing or not a depth training checkpoint.
     """
-    src, dst = Path(src), Path(dst)
-    if not src.is_file():
-        raise ConfigError(f"{src}: checkpoint not found")
-    state = torch.load(src, map_location="cpu", weights_only=False)
-    if not isinstance(state, dict) or "model" not in state or state.get("config", {}).get("model") != MODEL_NAME:
-        raise ConfigError(f"{src}: not a depth network training checkpoint")
+    state = read_training_checkpoint(src, "depth network", (MODEL_NAME,))
     weights = {k: (v.half() if half and v.is_floating_point() else v) for k, v in state["model"].items()}
     cfg = {k: state["config"][k] for k in ("model", "width", "height", "net")}
-    out = {"model": weights, "config": cfg, "step": int(state.get("step", -1))}
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_suffix(dst.suffix + ".tmp")
-    torch.save(out, tmp)
-    tmp.replace(dst)
-    return dst
+    return save_inference_checkpoint(dst, weights, cfg, int(state.get("step", -1)))

@@ -3,9 +3,11 @@
 * `TrainConfig`: every setting, defaults in code, overridden by a TOML file and ``--set key=value`` (the
   machinery of `cemslam.config`; the keys are the `TrainConfig` fields, e.g. ``batch_size=4``,
   ``loss.mf=0.2``, ``flownet.levels=3``).
-* `PairDataset`: frame pairs ``(i, i + gap)`` of one or more sequences, resized to the training resolution.
+* `PairDataset` (`cemslam.train.data`): frame pairs ``(i, i + gap)`` of one or more sequences, resized to the
+  training resolution.
 * `train`: the loop (Adam, fixed seeds, checkpoints with exact resume, validation RPE, ``metrics.csv``,
-  ``curves.png``, ``config.toml``), single process or DistributedDataParallel under ``torchrun``.
+  ``curves.png``, ``config.toml``: the files of `cemslam.train.loop.TrainingRun`), single process or
+  DistributedDataParallel under ``torchrun``; `export_checkpoint` keeps its inference part.
 
 Frame ranges (no train/val leakage): ``train_range`` and ``val_range`` are half-open ``[start, end)`` intervals
 of associated frame indices of *each* sequence, given as fractions of the sequence length
@@ -22,39 +24,51 @@ uninterrupted run would (same batches, same augmentation, same Adam state).
 
 from __future__ import annotations
 
-import csv
-import dataclasses
-import functools
 import logging
-import math
 import os
 import random
 import tomllib
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
-from cemslam.errors import ConfigError, DatasetError
+from cemslam.errors import ConfigError
 from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
 from cemslam.frontend.losses import LossWeights, cemnet_losses, loss_rot, loss_trans, pose_warp_loss
 from cemslam.frontend.motion_field import fit_twist
 from cemslam.frontend.pose_net import PoseNet, PoseNetConfig
 from cemslam.frontend.se3_torch import se3_exp, se3_inv, so3_angle
 from cemslam.frontend.segmentation import CeMNet2, SegNetConfig, cemnet2_losses
-from cemslam.geometry.trajectory import read_tum
-from cemslam.io.association import associate
-from cemslam.io.tum import DatasetConfig, TumSequence
+from cemslam.io.tum import DatasetConfig
+from cemslam.train.data import PairDataset, resolve_range
+from cemslam.train.loop import (
+    CHECKPOINT_NAME,
+    TrainingRun,
+    is_due,
+    metric_series,
+    plot_metric_curves,
+    read_metrics,
+    read_training_checkpoint,
+    rng_states,
+    save_inference_checkpoint,
+    select_device,
+    set_rng_states,
+    write_metrics,
+)
+
+__all__ = [
+    "CHECKPOINT_NAME", "METRIC_COLUMNS", "PairDataset", "TrainConfig", "build_model", "evaluate_rpe",
+    "export_checkpoint", "init_flow_from_checkpoint", "load_train_config", "metric_series", "plot_curves",
+    "read_metrics", "resolve_range", "train", "write_metrics",
+]
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_NAME = "checkpoint_last.pt"
 METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "rot", "smooth",
                   "area", "boot", "pose_seg", "dyn_fraction",
                   "val_trans_rmse_m", "val_rot_rmse_deg", "val_pairs")
@@ -221,167 +235,6 @@ def load_train_config(
         update(data, parse_override(item))
     return _merge(base if base is not None else TrainConfig(), data, "")
 
-
-def resolve_range(rng: list[float], unit: str, n_frames: int) -> tuple[int, int]:
-    """Frame interval ``[start, end)`` (clipped to ``[0, n_frames]``) of a ``train_range``/``val_range``."""
-    if unit == "fraction":
-        start, end = round(rng[0] * n_frames), round(rng[1] * n_frames)
-    else:
-        start, end = int(rng[0]), int(rng[1])
-    return max(0, min(start, n_frames)), max(0, min(end, n_frames))
-
-
-def _resize_frame(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, width: int, height: int) -> tuple[
-        np.ndarray, np.ndarray, np.ndarray]:
-    """Resize rgb (area), depth (nearest) to ``width`` x ``height``; scale ``K = [fx, fy, cx, cy]`` (pixels)."""
-    h0, w0 = depth.shape
-    sx, sy = width / w0, height / h0
-    if (w0, h0) != (width, height):
-        rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR)
-        depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
-    K = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5], dtype=np.float64)
-    return rgb, depth, K
-
-
-class PairDataset(Dataset):
-    """Frame pairs ``(i, i + gap)`` of one or more TUM folders, resized to the training resolution.
-
-    Each item is a dict of tensors:
-
-    * ``rgb0``, ``rgb1``: (3, H, W) float32 in [0, 1];
-    * ``inv_depth0``, ``inv_depth1``: (1, H, W) float32, 1/metres, 0 where the depth is invalid;
-    * ``depth0``: (1, H, W) float32 metres (0 = invalid); ``depth_valid0``: (1, H, W) float32 0/1;
-    * ``intrinsics``: (4,) float32 ``fx, fy, cx, cy`` of the resized image, pixels;
-    * ``T_cur_ref``: (4, 4) float32 ground truth ``T_1_0 = T_world_cam1^-1 T_world_cam0`` (identity when unknown);
-    * ``has_gt``: bool; ``supervised``: bool (ground truth used by the supervised losses);
-    * ``seq``, ``i``, ``j``: int, the sequence and frame indices of the pair.
-
-    Frames are decoded lazily; the most recent ``cache_size`` decoded frames of each sequence are kept (LRU).
-
-    Args:
-        data_dirs: TUM folders.
-        width, height: output resolution, pixels.
-        frame_range: ``[start, end)`` per `resolve_range` (``unit``) applied to each sequence.
-        unit: ``fraction`` or ``frame``.
-        gaps: frame gaps.
-        dataset_config: how each folder is read.
-        supervised_fraction: fraction of reference frames (with ground truth) marked ``supervised``.
-        seed: seed of the supervised subset.
-        gt_max_diff_s: frame/ground-truth association tolerance, seconds.
-        cache_size: decoded frames kept per sequence.
-
-    Raises:
-        DatasetError: unreadable folders, or no pair at all in the range.
-    """
-
-    def __init__(
-        self,
-        data_dirs: list[Path | str],
-        width: int,
-        height: int,
-        frame_range: list[float],
-        unit: str = "fraction",
-        gaps: list[int] | tuple[int, ...] = (1,),
-        dataset_config: DatasetConfig | None = None,
-        supervised_fraction: float = 0.0,
-        seed: int = 0,
-        gt_max_diff_s: float = 0.02,
-        cache_size: int = 64,
-    ) -> None:
-        if not data_dirs:
-            raise DatasetError("no training data folders given")
-        self.width, self.height = int(width), int(height)
-        self.cache_size = int(cache_size)
-        self.sequences: list[TumSequence] = []
-        self._gt: list[np.ndarray | None] = []  # per sequence: (N, 4, 4) T_world_cam, NaN where unknown
-        pairs: list[tuple[int, int, int]] = []
-        self.ranges: list[tuple[int, int]] = []
-        for s, d in enumerate(data_dirs):
-            seq = TumSequence(d, dataset_config)
-            self.sequences.append(seq)
-            self._gt.append(self._load_gt(seq, gt_max_diff_s))
-            start, end = resolve_range(frame_range, unit, len(seq))
-            self.ranges.append((start, end))
-            for gap in gaps:
-                pairs.extend((s, i, i + gap) for i in range(start, end - gap))
-        if not pairs:
-            raise DatasetError(f"no frame pairs in range {frame_range} ({unit}) with gaps {list(gaps)} of {data_dirs}")
-        self.pairs = pairs
-        self._caches: list[OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]] = [
-            OrderedDict() for _ in self.sequences
-        ]
-        # Supervised subset: reference frames (with ground truth for the pair) chosen from the seed.
-        candidates = sorted({(s, i) for s, i, j in pairs if self._pair_gt(s, i, j) is not None})
-        k = round(supervised_fraction * len(candidates))
-        order = np.random.default_rng(seed).permutation(len(candidates))[:k]
-        self.supervised_frames: set[tuple[int, int]] = {candidates[int(t)] for t in order}
-
-    @staticmethod
-    def _load_gt(seq: TumSequence, max_diff_s: float) -> np.ndarray | None:
-        if seq.groundtruth_path is None:
-            return None
-        traj = read_tum(seq.groundtruth_path)
-        ia, ib = associate(seq.timestamps_s, traj.timestamps_s, max_diff_s)
-        out = np.full((len(seq), 4, 4), np.nan)
-        out[ia] = traj.T_world_cam[ib]
-        return out
-
-    def _pair_gt(self, s: int, i: int, j: int) -> np.ndarray | None:
-        gt = self._gt[s]
-        if gt is None or np.isnan(gt[i, 0, 0]) or np.isnan(gt[j, 0, 0]):
-            return None
-        T_w0, T_w1 = gt[i], gt[j]
-        R1t = T_w1[:3, :3].T
-        T_1w = np.eye(4)
-        T_1w[:3, :3], T_1w[:3, 3] = R1t, -R1t @ T_w1[:3, 3]
-        return T_1w @ T_w0
-
-    def __len__(self) -> int:
-        return len(self.pairs)
-
-    def _frame(self, s: int, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        cache = self._caches[s]
-        if i in cache:
-            cache.move_to_end(i)
-            return cache[i]
-        f = self.sequences[s].frame(i)
-        item = _resize_frame(f.rgb, f.depth_m, f.intrinsics.as_array(), self.width, self.height)
-        cache[i] = item
-        while len(cache) > self.cache_size:
-            cache.popitem(last=False)
-        return item
-
-    def __getitem__(self, idx: int) -> dict[str, Any]:
-        s, i, j = self.pairs[idx]
-        rgb0, d0, K = self._frame(s, i)
-        rgb1, d1, _ = self._frame(s, j)
-
-        def img(a: np.ndarray) -> Tensor:
-            return torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1))).float() / 255.0
-
-        def inv(d: np.ndarray) -> Tensor:
-            d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
-            return torch.from_numpy(np.where(d > 0, 1.0 / np.maximum(d, 1e-6), 0.0).astype(np.float32))[None]
-
-        T = self._pair_gt(s, i, j)
-        depth0 = torch.from_numpy(np.where(np.isfinite(d0) & (d0 > 0), d0, 0.0).astype(np.float32))[None]
-        return {
-            "rgb0": img(rgb0),
-            "rgb1": img(rgb1),
-            "inv_depth0": inv(d0),
-            "inv_depth1": inv(d1),
-            "depth0": depth0,
-            "depth_valid0": (depth0 > 0).float(),
-            "intrinsics": torch.from_numpy(K.astype(np.float32)),
-            "T_cur_ref": torch.from_numpy((T if T is not None else np.eye(4)).astype(np.float32)),
-            "has_gt": T is not None,
-            "supervised": T is not None and (s, i) in self.supervised_frames,
-            "seq": s,
-            "i": i,
-            "j": j,
-        }
-
-
 # ----------------------------------------------------------------------------------------------- helpers
 
 
@@ -524,76 +377,15 @@ def evaluate_rpe(model: nn.Module, config: TrainConfig, dataset: PairDataset, de
             "trans_mean_m": float(et.mean()), "rot_mean_deg": float(er.mean()), "n_pairs": int(et.numel())}
 
 
-def _rng_states() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
-
-
-def _set_rng_states(states: dict[str, Any]) -> None:
-    torch.set_rng_state(states["torch"])
-    np.random.set_state(states["numpy"])
-    random.setstate(states["python"])
-    if states.get("cuda") is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
-
-
-def read_metrics(path: Path) -> list[dict[str, str]]:
-    """Rows of a run's ``metrics.csv`` (empty when there is none yet)."""
-    if not path.is_file():
-        return []
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def write_metrics(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...] = METRIC_COLUMNS) -> None:
-    """Write ``rows`` as ``metrics.csv`` with ``columns`` (missing values empty), atomically."""
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(columns), extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in columns})
-    tmp.replace(path)
-
-
-def metric_series(rows: list[dict[str, Any]], name: str) -> tuple[list[float], list[float]]:
-    """``(steps, values)`` of one metrics column, skipping empty and non-finite entries."""
-    xs, ys = [], []
-    for r in rows:
-        v = r.get(name, "")
-        if v not in ("", None) and math.isfinite(float(v)):
-            xs.append(float(r["step"]))
-            ys.append(float(v))
-    return xs, ys
-
-
 def plot_curves(rows: list[dict[str, Any]], path: Path) -> None:
     """Training loss and validation RPE against the step, written to ``path`` (PNG, matplotlib Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    col = functools.partial(metric_series, rows)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for name in ("total", "of", "mf", "op", "warp", "trans", "rot"):
-        xs, ys = col(name)
-        if xs and any(y != 0 for y in ys):
-            axes[0].plot(xs, ys, label=name)
-    axes[0].set(xlabel="step", ylabel="loss", title="training losses")
-    axes[0].legend(fontsize=7)
-    for ax, name, label in ((axes[1], "val_trans_rmse_m", "RPE trans RMSE (m)"),
-                            (axes[2], "val_rot_rmse_deg", "RPE rot RMSE (deg)")):
-        xs, ys = col(name)
-        ax.plot(xs, ys, "o-")
-        ax.set(xlabel="step", ylabel=label, title="validation (per frame)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    plot_metric_curves(rows, path, ("total", "of", "mf", "op", "warp", "trans", "rot"),
+                       (("val_trans_rmse_m", "RPE trans RMSE (m)", "validation (per frame)"),
+                        ("val_rot_rmse_deg", "RPE rot RMSE (deg)", "validation (per frame)")),
+                       skip_zero_losses=True)
 
 
 # ----------------------------------------------------------------------------------------------- train
-
 
 def train(
     data_dirs: list[Path | str], out_dir: Path | str, config: TrainConfig | None = None, resume: bool = False,
@@ -629,8 +421,6 @@ def train(
     from torch.utils.data.distributed import DistributedSampler
     from tqdm import tqdm
 
-    from cemslam.config import config_to_toml
-
     config = config if config is not None else TrainConfig()
     out = Path(out_dir)
     rank, world = _dist_info()
@@ -640,10 +430,7 @@ def train(
     is_main = rank == 0
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
-    if config.device == "auto":
-        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    else:
-        device = torch.device(config.device)
+    device = select_device(config.device)
     if distributed and device.type == "cuda":
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % torch.cuda.device_count())
 
@@ -662,46 +449,23 @@ def train(
     random.seed(config.seed)
     model = build_model(config).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    run = TrainingRun(out, config, model, optimizer, METRIC_COLUMNS, plot_curves, rng_states, write=is_main)
     step = 0
-    ckpt_path = out / CHECKPOINT_NAME
     if resume:
-        if not ckpt_path.is_file():
-            raise ConfigError(f"{ckpt_path}: no checkpoint to resume from")
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=False)
-        if ckpt["config"].get("model") != config.model:
-            raise ConfigError(f"{ckpt_path}: checkpoint is of model {ckpt['config'].get('model')!r}, not {config.model!r}")
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step = int(ckpt["step"])
-        _set_rng_states(ckpt["rng"])
-        log.info("resumed from %s at step %d", ckpt_path, step)
+        step, rng = run.resume(device)
+        set_rng_states(rng)
     elif config.init_checkpoint and config.model in ("cemnet", "cemnet2"):
         init_flow_from_checkpoint(model, config.init_checkpoint)
     # Net_OF's confidence head takes no part in the losses: DDP must tolerate unused parameters.
     net: nn.Module = model
     if distributed:
         net = DistributedDataParallel(model, find_unused_parameters=config.model in ("cemnet", "cemnet2"))
-
-    metrics_path = out / "metrics.csv"
-    rows: list[dict[str, Any]] = []
-    if is_main:
-        (out / "config.toml").write_text(config_to_toml(config))
-        if resume:
-            rows = [r for r in read_metrics(metrics_path) if int(r["step"]) <= step]
+    run.begin(step if resume else None)
 
     sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=config.seed)
     per_rank = len(sampler)
     bs = min(config.batch_size, per_rank)
     batches_per_epoch = per_rank // bs
-
-    def save_checkpoint() -> None:
-        if not is_main:
-            return
-        state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
-                 "config": dataclasses.asdict(config), "rng": _rng_states()}
-        tmp = ckpt_path.with_suffix(".pt.tmp")
-        torch.save(state, tmp)
-        tmp.replace(ckpt_path)
 
     losses: dict[str, float] = {}
     val: dict[str, float] = {}
@@ -729,33 +493,25 @@ def train(
             losses = {k: float(v.detach()) for k, v in terms.items()}
             row: dict[str, Any] = {"step": step, "epoch": epoch, **losses}
             last = step == config.steps
-            if is_main and (last or (config.val_every and step % config.val_every == 0)):
+            if is_main and is_due(step, config.val_every, last):
                 val = evaluate_rpe(model, config, val_set, device)
                 row.update(val_trans_rmse_m=val["trans_rmse_m"], val_rot_rmse_deg=val["rot_rmse_deg"],
                            val_pairs=val["n_pairs"])
                 log.info("step %d: val RPE %.4f m %.3f deg over %d pairs", step, val["trans_rmse_m"],
                          val["rot_rmse_deg"], val["n_pairs"])
-            if is_main:
-                rows.append(row)
-            if last or (config.ckpt_every and step % config.ckpt_every == 0):
-                save_checkpoint()
-                if is_main:
-                    write_metrics(metrics_path, rows)
-                    plot_curves(rows, out / "curves.png")
+            run.record(row)
+            if is_due(step, config.ckpt_every, last):
+                run.save(step)
                 if distributed:
                     dist.barrier()
             bar.update(1)
             bar.set_postfix(loss=f"{losses['total']:.4f}")
     bar.close()
-    if is_main:
-        if not ckpt_path.is_file():
-            save_checkpoint()
-        write_metrics(metrics_path, rows)
-        plot_curves(rows, out / "curves.png")
+    run.finish(step)
     if distributed:
         dist.barrier()
         dist.destroy_process_group()
-    return {"step": step, "losses": losses, "val": val, "out_dir": str(out), "checkpoint": str(ckpt_path),
+    return {"step": step, "losses": losses, "val": val, "out_dir": str(out), "checkpoint": str(run.checkpoint_path),
             "n_train_pairs": len(train_set), "n_val_pairs": len(val_set),
             "n_supervised_frames": len(train_set.supervised_frames)}
 
@@ -769,16 +525,6 @@ def export_checkpoint(src: Path | str, dst: Path | str) -> Path:
     Raises:
         ConfigError: ``src`` is missing or not a training checkpoint.
     """
-    src, dst = Path(src), Path(dst)
-    if not src.is_file():
-        raise ConfigError(f"{src}: checkpoint not found")
-    state = torch.load(src, map_location="cpu", weights_only=False)
-    if not isinstance(state, dict) or "model" not in state or "config" not in state:
-        raise ConfigError(f"{src}: not a cemslam training checkpoint")
-    out = {"model": {k: v.float() for k, v in state["model"].items()}, "config": state["config"],
-           "step": int(state.get("step", -1))}
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_suffix(dst.suffix + ".tmp")
-    torch.save(out, tmp)
-    tmp.replace(dst)
-    return dst
+    state = read_training_checkpoint(src, "cemslam")
+    weights = {k: v.float() for k, v in state["model"].items()}
+    return save_inference_checkpoint(dst, weights, state["config"], int(state.get("step", -1)))
