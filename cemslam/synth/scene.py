@@ -45,6 +45,8 @@ class Material:
 
 @dataclass
 class SceneObject:
+    """One mesh of the scene (a room face, a box or a sphere) with its material and (for moving boxes) motion."""
+
     kind: str  # "box" | "quad" | "sphere"
     mesh_vertices: np.ndarray  # (V, 3) in the object frame, metres
     mesh_triangles: np.ndarray  # (F, 3) int
@@ -265,6 +267,14 @@ def _box_distance(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
 
 
 def build_scene(config: SynthConfig, rng: np.random.Generator, traj: CameraTrajectory) -> list[SceneObject]:
+    """Lay out the room for ``config``: its six faces, then the moving boxes, then the static objects.
+
+    Objects keep clear of the walls, of each other and of every camera position ``traj`` can reach; static
+    objects that do not fit are left out (logged). The list index is the object's Open3D geometry id.
+
+    Raises:
+        SynthError: the moving boxes' paths do not fit in the room.
+    """
     objects: list[SceneObject] = []
     # Room: six inward-facing quads (separate geometries so each gets its own material).
     x0, y0, z0 = ROOM_MIN

@@ -40,6 +40,7 @@ from cemslam.train.loop import (
     CHECKPOINT_NAME,
     TrainingRun,
     is_due,
+    optimisation_step,
     plot_metric_curves,
     read_training_checkpoint,
     save_inference_checkpoint,
@@ -307,11 +308,8 @@ def train_depth(
         log_pred = model(rgb)
         valid = valid_mask(depth, config.net.min_depth_m, config.net.max_depth_m)
         terms = depth_losses(log_pred, depth, valid, config.loss)
-        optimizer.zero_grad(set_to_none=True)
-        terms["total"].backward()
-        optimizer.step()
+        losses = optimisation_step(optimizer, terms)
         step += 1
-        losses = {k: float(v.detach()) for k, v in terms.items()}
         row: dict[str, Any] = {"step": step, "lr": lr, **losses}
         last = step == config.steps
         if val_set is not None and is_due(step, config.val_every, last):

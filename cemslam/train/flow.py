@@ -51,6 +51,7 @@ from cemslam.train.loop import (
     TrainingRun,
     is_due,
     metric_series,
+    optimisation_step,
     plot_metric_curves,
     read_metrics,
     read_training_checkpoint,
@@ -235,7 +236,7 @@ def load_train_config(
         update(data, parse_override(item))
     return _merge(base if base is not None else TrainConfig(), data, "")
 
-# ----------------------------------------------------------------------------------------------- helpers
+# ------------------------------------------------------------------------------------ model, losses, evaluation
 
 
 def _dist_info() -> tuple[int, int]:
@@ -486,11 +487,8 @@ def train(
                 gen = torch.Generator().manual_seed(config.seed * 1_000_003 + step * 101 + rank)
                 _augment(batch, config, gen)
             terms = _losses(net, config, batch, step)
-            optimizer.zero_grad(set_to_none=True)
-            terms["total"].backward()
-            optimizer.step()
+            losses = optimisation_step(optimizer, terms)
             step += 1
-            losses = {k: float(v.detach()) for k, v in terms.items()}
             row: dict[str, Any] = {"step": step, "epoch": epoch, **losses}
             last = step == config.steps
             if is_main and is_due(step, config.val_every, last):

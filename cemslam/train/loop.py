@@ -54,6 +54,14 @@ def is_due(step: int, every: int, last: bool) -> bool:
     return last or bool(every and step % every == 0)
 
 
+def optimisation_step(optimizer: torch.optim.Optimizer, terms: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Back-propagate ``terms["total"]`` and step ``optimizer``; return every term (scalar tensors) as a float."""
+    optimizer.zero_grad(set_to_none=True)
+    terms["total"].backward()
+    optimizer.step()
+    return {k: float(v.detach()) for k, v in terms.items()}
+
+
 # ----------------------------------------------------------------------------------------------- rng
 
 
