@@ -4,7 +4,7 @@ Supervised by the folders' sensor depth, masked where it is invalid, with the sc
 of `cemslam.frontend.depth_losses`. The RGB-only mode (``cemslam run --rgb-only``) uses the result.
 
 * `DepthTrainConfig`: every setting, defaults in code, overridden by a TOML file and ``--set key=value``
-  (`cemslam.train.load_train_config` with this dataclass as base; keys such as ``batch_size=4``,
+  (`cemslam.train.flow.load_train_config` with this dataclass as base; keys such as ``batch_size=4``,
   ``loss.metric=0.5``, ``net.base_channels=16``).
 * `DepthFrameDataset`: the frames of one or more sequences inside a frame range, decoded once and kept in
   memory at the training resolution (uint8 RGB + float32 depth: 160x128 is 100 kB a frame).
