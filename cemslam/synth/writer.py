@@ -165,7 +165,6 @@ def generate_sequence(out_dir: Path, config: SynthConfig, progress: bool = False
         ext = config.rgb_format
         rgb_params = [cv2.IMWRITE_JPEG_QUALITY, int(config.jpeg_quality)] if ext == "jpg" else []
         png_params = [cv2.IMWRITE_PNG_COMPRESSION, 7]
-        kind = "JPEG" if ext == "jpg" else "PNG"
 
         def render_frame(i: int) -> list[np.ndarray]:
             # Frames are independent (own noise generator), so threads do not change the output.
@@ -186,46 +185,10 @@ def generate_sequence(out_dir: Path, config: SynthConfig, progress: bool = False
         with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
             for i, obj_poses in enumerate(_progress(pool.map(render_frame, range(n)), n, progress)):
                 obj_lines += [_pose_line(stamps[i], T, f"{k + 1} ") for k, T in enumerate(obj_poses)]
-        w, h = int(config.width), int(config.height)
-        _write_lines(
-            tmp / "rgb.txt",
-            [f"# color images ({kind}), {w}x{h}, synthetic", "# timestamp filename"]
-            + [f"{n} rgb/{n}.{ext}" for n in names],
-        )
-        _write_lines(
-            tmp / "depth.txt",
-            ["# depth maps, 16-bit PNG, depth[m] = value/5000, 0 = invalid, synthetic", "# timestamp filename"]
-            + [f"{n} depth/{n}.png" for n in names],
-        )
-        _write_lines(
-            tmp / "groundtruth.txt",
-            ["# camera-to-world poses (exact, synthetic), TUM order", "# timestamp tx ty tz qx qy qz qw"]
-            + [_pose_line(ts, T) for ts, T in zip(stamps, poses, strict=True)],
-        )
-        fx, fy, cx, cy = config.intrinsics()
-        _write_lines(tmp / "calibration.txt", [f"{fx!r} {fy!r} {cx!r} {cy!r}"])
-        if dynamic:
-            _write_lines(
-                tmp / "mask.txt",
-                ["# moving-object masks, 8-bit PNG, 0 = static, k = moving object k (1-based)",
-                 "# timestamp filename"]
-                + [f"{n} mask/{n}.png" for n in names],
-            )  # fmt: skip
-            _write_lines(
-                tmp / "objects.txt",
-                ["# object-to-world poses of the moving objects (exact)",
-                 "# timestamp object_id tx ty tz qx qy qz qw"]
-                + obj_lines,
-            )  # fmt: skip
-        (tmp / "README.txt").write_text(_readme(config, len(objects) - 6), encoding="utf-8")
+        _write_lists(tmp, config, names, stamps, poses, obj_lines)
+        (tmp / "README.txt").write_text(_readme(config, len(objects) - 6), encoding="utf-8")  # 6 room faces
         _check_target(out_dir, overwrite)
-        if out_dir.exists():
-            trash = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
-            os.replace(out_dir, trash / "old")
-            os.replace(tmp, out_dir)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out_dir)
+        _move_into_place(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -238,6 +201,57 @@ def generate_sequence(out_dir: Path, config: SynthConfig, progress: bool = False
         time.perf_counter() - t_start,
     )
     return out_dir
+
+
+def _write_lists(
+    folder: Path, config: SynthConfig, names: list[str], stamps: list[float], poses: np.ndarray, obj_lines: list[str]
+) -> None:
+    """The text files of the TUM folder: frame lists, ground truth ``poses`` (N, 4, 4), calibration, objects."""
+    ext = config.rgb_format
+    kind = "JPEG" if ext == "jpg" else "PNG"
+    dynamic = config.moving_objects > 0
+    w, h = int(config.width), int(config.height)
+    _write_lines(
+        folder / "rgb.txt",
+        [f"# color images ({kind}), {w}x{h}, synthetic", "# timestamp filename"]
+        + [f"{n} rgb/{n}.{ext}" for n in names],
+    )
+    _write_lines(
+        folder / "depth.txt",
+        ["# depth maps, 16-bit PNG, depth[m] = value/5000, 0 = invalid, synthetic", "# timestamp filename"]
+        + [f"{n} depth/{n}.png" for n in names],
+    )
+    _write_lines(
+        folder / "groundtruth.txt",
+        ["# camera-to-world poses (exact, synthetic), TUM order", "# timestamp tx ty tz qx qy qz qw"]
+        + [_pose_line(ts, T) for ts, T in zip(stamps, poses, strict=True)],
+    )
+    fx, fy, cx, cy = config.intrinsics()
+    _write_lines(folder / "calibration.txt", [f"{fx!r} {fy!r} {cx!r} {cy!r}"])
+    if dynamic:
+        _write_lines(
+            folder / "mask.txt",
+            ["# moving-object masks, 8-bit PNG, 0 = static, k = moving object k (1-based)",
+             "# timestamp filename"]
+            + [f"{n} mask/{n}.png" for n in names],
+        )  # fmt: skip
+        _write_lines(
+            folder / "objects.txt",
+            ["# object-to-world poses of the moving objects (exact)",
+             "# timestamp object_id tx ty tz qx qy qz qw"]
+            + obj_lines,
+        )  # fmt: skip
+
+
+def _move_into_place(tmp: Path, out_dir: Path) -> None:
+    """Rename the finished folder ``tmp`` to ``out_dir``, replacing an existing ``out_dir`` (same file system)."""
+    if out_dir.exists():
+        trash = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
+        os.replace(out_dir, trash / "old")
+        os.replace(tmp, out_dir)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, out_dir)
 
 
 def _write_lines(path: Path, lines: list[str]) -> None:
