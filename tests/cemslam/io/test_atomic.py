@@ -35,3 +35,15 @@ def test_suffix_reaches_the_writer(tmp_path: Path) -> None:
     seen: list[str] = []
     write_atomic(tmp_path / "m.ply", lambda tmp: (seen.append(tmp.name), tmp.write_bytes(b"x")), suffix=".ply")
     assert seen[0].endswith(".ply") and (tmp_path / "m.ply").read_bytes() == b"x"
+
+
+def test_file_gets_the_usual_permissions(tmp_path: Path) -> None:
+    """Like ``open(path, "w")``: 0o666 less the umask (a temporary file from mkstemp alone would be 0o600)."""
+    import os
+
+    old = os.umask(0o027)
+    try:
+        p = write_text_atomic(tmp_path / "c.txt", "x")
+    finally:
+        os.umask(old)
+    assert p.stat().st_mode & 0o777 == 0o640
