@@ -22,8 +22,12 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+
+from cemslam import validation
+from cemslam.validation import Range
 
 logger = logging.getLogger(__name__)
 
@@ -52,35 +56,24 @@ class DepthFusionConfig:
     """
 
     enabled: bool = True
-    max_neighbours: int = 6
-    sigma_coeff: float = 0.0015
-    min_sigma_m: float = 0.0002
-    consistency_sigmas: float = 3.0
+    max_neighbours: Annotated[int, Range(ge=0)] = 6
+    sigma_coeff: Annotated[float, Range(gt=0, finite=True)] = 0.0015
+    min_sigma_m: Annotated[float, Range(gt=0, finite=True)] = 0.0002
+    consistency_sigmas: Annotated[float, Range(gt=0, finite=True)] = 3.0
     fill_holes: bool = True
-    min_support: int = 2
-    min_inlier_fraction: float = 0.5
+    min_support: Annotated[int, Range(ge=1)] = 2
+    min_inlier_fraction: Annotated[float, Range(ge=0, le=1)] = 0.5
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
-        """Check every field.
+        """Check every field (again: a config may be changed after it was made).
 
         Raises:
             ValueError: a field is out of range.
         """
-        if int(self.max_neighbours) != self.max_neighbours or self.max_neighbours < 0:
-            raise ValueError(f"max_neighbours must be an integer >= 0, got {self.max_neighbours}")
-        if not np.isfinite(self.sigma_coeff) or self.sigma_coeff <= 0:
-            raise ValueError(f"sigma_coeff must be > 0, got {self.sigma_coeff}")
-        if not np.isfinite(self.min_sigma_m) or self.min_sigma_m <= 0:
-            raise ValueError(f"min_sigma_m must be > 0, got {self.min_sigma_m}")
-        if not np.isfinite(self.consistency_sigmas) or self.consistency_sigmas <= 0:
-            raise ValueError(f"consistency_sigmas must be > 0, got {self.consistency_sigmas}")
-        if int(self.min_support) != self.min_support or self.min_support < 1:
-            raise ValueError(f"min_support must be an integer >= 1, got {self.min_support}")
-        if not 0.0 <= self.min_inlier_fraction <= 1.0:
-            raise ValueError(f"min_inlier_fraction must be in [0, 1], got {self.min_inlier_fraction}")
+        validation.validate(self)
 
 
 def _check_intrinsics(intrinsics: np.ndarray | tuple[float, ...] | list[float]) -> np.ndarray:

@@ -28,12 +28,20 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 
 from cemslam.geometry.lie import rotation_angle_deg, se3_inv
+from cemslam.validation import Length, Range, validate
 
 log = logging.getLogger(__name__)
+
+
+_Positive = Annotated[float, Range(gt=0, finite=True)]
+"""A size, threshold or standard deviation: a finite number > 0."""
+_Count = Annotated[int, Range(ge=1)]
+"""A count: an integer >= 1."""
 
 
 @dataclass
@@ -95,55 +103,29 @@ class ModelTrackingConfig:
     """
 
     enabled: bool = True
-    voxel_m: float = 0.01
-    block_resolution: int = 8
-    initial_blocks: int = 4000
-    max_blocks: int = 20000
-    depth_max_m: float = 3.0
-    trunc_voxels: float = 8.0
-    weight_threshold: float = 3.0
-    iterations: list[int] = field(default_factory=lambda: [10, 5, 3])
-    max_correspondence_m: float = 0.03
-    huber_m: float = 0.025
-    min_fitness: float = 0.3
-    max_correction_m: float = 0.1
-    max_correction_deg: float = 5.0
-    sigma_trans_m: float = 0.002
-    sigma_rot_deg: float = 0.1
-    integration_pixel_offset: float = 0.0
-    integration_voxel_offset: float = 0.0
-    min_width: int = 320
+    voxel_m: _Positive = 0.01
+    block_resolution: _Count = 8
+    initial_blocks: _Count = 4000
+    max_blocks: _Count = 20000
+    depth_max_m: _Positive = 3.0
+    trunc_voxels: _Positive = 8.0
+    weight_threshold: Annotated[float, Range(ge=0)] = 3.0
+    iterations: Annotated[list[int], Length(1), Range(ge=1)] = field(default_factory=lambda: [10, 5, 3])
+    max_correspondence_m: _Positive = 0.03
+    huber_m: _Positive = 0.025
+    min_fitness: Annotated[float, Range(ge=0, le=1)] = 0.3
+    max_correction_m: _Positive = 0.1
+    max_correction_deg: _Positive = 5.0
+    sigma_trans_m: _Positive = 0.002
+    sigma_rot_deg: _Positive = 0.1
+    integration_pixel_offset: Annotated[float, Range(finite=True)] = 0.0
+    integration_voxel_offset: Annotated[float, Range(finite=True)] = 0.0
+    min_width: Annotated[int, Range(ge=0)] = 320
     every_frame: bool = False
 
     def __post_init__(self) -> None:
-        """Validate the settings.
-
-        Raises:
-            ValueError: On a non-positive size, threshold or count.
-        """
-        for name in ("voxel_m", "depth_max_m", "trunc_voxels", "max_correspondence_m", "huber_m",
-                     "max_correction_m", "max_correction_deg", "sigma_trans_m", "sigma_rot_deg"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
-                raise ValueError(f"model.{name} must be a positive number, got {v!r}")
-        if isinstance(self.min_width, bool) or not isinstance(self.min_width, (int, np.integer)) or self.min_width < 0:
-            raise ValueError(f"model.min_width must be an integer >= 0, got {self.min_width!r}")
-        for name in ("block_resolution", "initial_blocks", "max_blocks"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"model.{name} must be an integer >= 1, got {v!r}")
-        its = list(self.iterations)
-        if not its or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1 for k in its):
-            raise ValueError(f"model.iterations must be non-empty positive integers, got {self.iterations!r}")
-        self.iterations = its
-        if not (isinstance(self.min_fitness, (int, float)) and 0.0 <= self.min_fitness <= 1.0):
-            raise ValueError(f"model.min_fitness must be in [0, 1], got {self.min_fitness!r}")
-        for name in ("integration_pixel_offset", "integration_voxel_offset"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-                raise ValueError(f"model.{name} must be a finite number, got {v!r}")
-        if not (isinstance(self.weight_threshold, (int, float)) and self.weight_threshold >= 0):
-            raise ValueError(f"model.weight_threshold must be >= 0, got {self.weight_threshold!r}")
+        validate(self, "model")
+        self.iterations = list(self.iterations)
 
     def covariance_v_omega(self) -> np.ndarray:
         """(6, 6) covariance of a model factor, cemslam order ``[v (m), omega (rad)]``."""

@@ -1,8 +1,10 @@
 """Run configuration: dataclasses with defaults in code, overridden by a TOML file, then by ``--set``.
 
 Each component owns its config dataclass (`DatasetConfig`, `OdometryConfig`, `PoseGraphConfig`); this
-module composes them into `Config`, merges overrides with type checks, and writes the resolved config.
-Keys are dotted paths: ``frontend.flow.preset``, ``backend.robust_k``, ``keyframes.max_translation_m``.
+module composes them into `Config`, loads any config dataclass from TOML plus ``--set`` overrides
+(`load_dataclass`) and writes the resolved config (`config_to_toml`). Keys are dotted paths:
+``frontend.flow.preset``, ``backend.robust_k``, ``keyframes.max_translation_m``. Values are checked by
+the constraints each dataclass declares (`cemslam.validation`).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, TypeVar
 
 from cemslam.backend.depth_fusion import DepthFusionConfig
 from cemslam.backend.loop_closure import LoopClosureConfig
@@ -24,6 +26,9 @@ from cemslam.frontend.flow_classical import ClassicalFlowConfig
 from cemslam.frontend.odometry import OdometryConfig
 from cemslam.frontend.odometry_open3d import Open3dOdometryConfig
 from cemslam.io.tum import DatasetConfig
+from cemslam.validation import Choice, FieldError, Range, field_types, validate
+
+T = TypeVar("T")
 
 
 @dataclass
@@ -32,26 +37,23 @@ class KeyframeConfig:
 
     enabled: bool = True
     """Track each frame from the current keyframe as well as from its predecessor."""
-    max_translation_m: float = 0.08
+    max_translation_m: Annotated[float, Range(gt=0)] = 0.08
     """New keyframe once the camera is this far from the keyframe, metres."""
-    max_rotation_deg: float = 6.0
+    max_rotation_deg: Annotated[float, Range(gt=0)] = 6.0
     """New keyframe once the camera has turned this much from the keyframe, degrees."""
-    max_frames: int = 12
+    max_frames: Annotated[int, Range(ge=2)] = 12
     """New keyframe after this many frames at most."""
     min_inlier_ratio: float = 0.5
     """New keyframe when tracking from the keyframe has fewer inliers than this."""
     cov_scale: float = 10.0
     """Factor on the covariance of keyframe-to-frame edges in the graph. With the keyframe model
-    (``model.enabled``) the model factors should dominate them; measured on 7-Scenes (600 frames, model on):
-    optimized ATE 0.0278 m at 1, 0.0265 at 10 (model sigma 2 mm / 0.1 deg), 0.0266 at 100. Without the model
-    (session 1): 0.0443 m at 1, 0.0450 at 4, 0.0465 at 20."""
+    (``model.enabled``) the model factors should dominate them. Measured effect: docs/tuning/config.md."""
     use_flow: bool = False
     """Compute flow for keyframe edges too; by default they are refined (photometric + depth) from the
     chained frame-to-frame estimate, which is already within the refinement's reach and costs no flow."""
 
     def __post_init__(self) -> None:
-        if self.max_translation_m <= 0 or self.max_rotation_deg <= 0 or self.max_frames < 2:
-            raise ValueError("keyframes.max_translation_m/max_rotation_deg must be > 0 and max_frames >= 2")
+        validate(self, "keyframes")
 
 
 @dataclass
@@ -63,24 +65,19 @@ class TrackingLossConfig:
     reference frame becomes a new keyframe, so nothing is tracked across the gap.
     """
 
-    bridge: str = "constant_velocity"
+    bridge: Annotated[str, Choice("constant_velocity", "identity")] = "constant_velocity"
     """Motion assumed over a lost pair: ``constant_velocity`` (the last good frame-to-frame motion) or
     ``identity`` (camera still)."""
-    sigma_trans_m: float = 0.5
+    sigma_trans_m: Annotated[float, Range(gt=0)] = 0.5
     """Standard deviation of the bridging factor's translation, metres per lost frame."""
-    sigma_rot_deg: float = 30.0
+    sigma_rot_deg: Annotated[float, Range(gt=0, le=90)] = 30.0
     """Standard deviation of the bridging factor's rotation, degrees per lost frame."""
-    min_image_std: float = 2.0
+    min_image_std: Annotated[float, Range(ge=0)] = 2.0
     """A pair is lost when either grey image (working resolution) has a smaller standard deviation, grey
     levels (0-255): an all-black or uniform frame gives zero flow, which would read as a still camera."""
 
     def __post_init__(self) -> None:
-        if self.bridge not in ("constant_velocity", "identity"):
-            raise ValueError(f"tracking_loss.bridge must be constant_velocity or identity, got {self.bridge!r}")
-        if not (self.sigma_trans_m > 0 and 0 < self.sigma_rot_deg <= 90):
-            raise ValueError("tracking_loss.sigma_trans_m must be > 0 and sigma_rot_deg in (0, 90]")
-        if not self.min_image_std >= 0:
-            raise ValueError(f"tracking_loss.min_image_std must be >= 0, got {self.min_image_std}")
+        validate(self, "tracking_loss")
 
 
 @dataclass
@@ -101,19 +98,21 @@ class LoopRefinementConfig:
     """DIS flow for the dense verification: views of a loop are far apart, so it keeps the more thorough preset
     even where the frame-to-frame flow uses a faster one."""
 
+    def __post_init__(self) -> None:
+        validate(self, "loop_refinement")
+
 
 @dataclass
 class EvalConfig:
     """How estimates are compared with ground truth."""
 
-    align: str = "se3"
+    align: Annotated[str, Choice("se3", "sim3", "none")] = "se3"
     """ATE alignment: ``se3`` (rigid, the default), ``sim3`` (with scale) or ``none``."""
     max_diff_s: float = 0.02
     """Largest estimate/ground-truth timestamp difference, seconds."""
 
     def __post_init__(self) -> None:
-        if self.align not in ("se3", "sim3", "none"):
-            raise ValueError(f"eval.align must be se3, sim3 or none, got {self.align!r}")
+        validate(self, "eval")
 
 
 @dataclass
@@ -125,42 +124,41 @@ class OutputConfig:
     keyframe_marginals: bool = True
     """Report the marginal standard deviations of every keyframe pose (GTSAM ``Marginals``)."""
 
+    def __post_init__(self) -> None:
+        validate(self, "output")
+
 
 @dataclass
 class RuntimeConfig:
     """Process-wide settings applied by the pipeline."""
 
-    torch_threads: int = 1
+    torch_threads: Annotated[int, Range(ge=1)] = 1
     """Threads for torch's CPU kernels. The front end's small solves are fastest single-threaded; more
     threads here fight OpenCV's pool for the same cores."""
-    opencv_threads: int = 1
+    opencv_threads: Annotated[int, Range(ge=0)] = 1
     """Threads for OpenCV (0: OpenCV's default)."""
-    prefetch_frames: int = 3
+    prefetch_frames: Annotated[int, Range(ge=0)] = 3
     """Frames read, prepared and given flow ahead of tracking by a worker thread (0: no worker)."""
 
     def __post_init__(self) -> None:
-        if self.torch_threads < 1 or self.opencv_threads < 0 or self.prefetch_frames < 0:
-            raise ValueError("runtime.torch_threads must be >= 1, opencv_threads and prefetch_frames >= 0")
+        validate(self, "runtime")
 
 
 @dataclass
 class MapConfig:
     """The fused map written with ``cemslam run --map OUT.ply`` (optimized poses)."""
 
-    kind: str = "mesh"
+    kind: Annotated[str, Choice("mesh", "points")] = "mesh"
     """``mesh`` (TSDF fusion, Open3D) or ``points`` (voxel-downsampled point cloud, faster)."""
-    voxel_m: float = 0.01
+    voxel_m: Annotated[float, Range(gt=0)] = 0.01
     """Voxel size, metres."""
-    frame_stride: int = 5
+    frame_stride: Annotated[int, Range(ge=1)] = 5
     """Integrate every n-th frame."""
-    depth_trunc_m: float = 4.0
+    depth_trunc_m: Annotated[float, Range(gt=0)] = 4.0
     """Depths beyond this are ignored, metres."""
 
     def __post_init__(self) -> None:
-        if self.kind not in ("mesh", "points"):
-            raise ValueError(f"map.kind must be mesh or points, got {self.kind!r}")
-        if self.voxel_m <= 0 or self.frame_stride < 1 or self.depth_trunc_m <= 0:
-            raise ValueError("map.voxel_m and map.depth_trunc_m must be > 0, map.frame_stride >= 1")
+        validate(self, "map")
 
 
 @dataclass
@@ -169,6 +167,9 @@ class MonoDepthConfig:
 
     checkpoint: str = ""
     """Depth network checkpoint (``depth_net.pt`` from ``cemslam train-depth``); empty: the bundled one."""
+
+    def __post_init__(self) -> None:
+        validate(self, "mono_depth")
 
 
 @dataclass
@@ -184,8 +185,7 @@ class Config:
     backend: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     loops: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     depth_fusion: DepthFusionConfig = field(default_factory=lambda: DepthFusionConfig(enabled=False))
-    """Off by default for runs: on 7-Scenes (600 frames) fusing keyframe depth raised ATE 0.0496 -> 0.0510 m
-    (raw) and 0.0443 -> 0.0476 m (optimized) at equal per-frame RPE (0.0048 m)."""
+    """Off by default for runs. Measured effect: docs/tuning/config.md."""
     loop_refinement: LoopRefinementConfig = field(default_factory=LoopRefinementConfig)
     model: ModelTrackingConfig = field(default_factory=ModelTrackingConfig)
     """Keyframe-to-model alignment in the back end (`cemslam.backend.model_tracking`)."""
@@ -195,6 +195,9 @@ class Config:
     map: MapConfig = field(default_factory=MapConfig)
     mono_depth: MonoDepthConfig = field(default_factory=MonoDepthConfig)
     """Depth prediction replacing sensor depth everywhere when ``dataset.rgb_only`` is on."""
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 def _coerce(value: Any, tp: Any, key: str) -> Any:
@@ -251,13 +254,12 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
 
 def _merge(obj: Any, data: dict[str, Any], prefix: str) -> Any:
     """A copy of dataclass ``obj`` with ``data`` merged in (recursively), validated by ``__post_init__``."""
-    hints = typing.get_type_hints(type(obj))
-    names = {f.name for f in dataclasses.fields(obj)}
+    types_ = field_types(type(obj))
     changes: dict[str, Any] = {}
     for k, v in data.items():
         key = f"{prefix}{k}"
-        if k not in names:
-            known = ', '.join(sorted(names))
+        if k not in types_:
+            known = ', '.join(sorted(types_))
             raise ConfigError(f"unknown config key {key!r} (known under {prefix or 'top level'}: {known})")
         current = getattr(obj, k)
         if dataclasses.is_dataclass(current):
@@ -265,9 +267,12 @@ def _merge(obj: Any, data: dict[str, Any], prefix: str) -> Any:
                 raise ConfigError(f"{key}: expected a table of settings, got {v!r}")
             changes[k] = _merge(current, v, f"{key}.")
         else:
-            changes[k] = _coerce(v, hints[k], key)
+            changes[k] = _coerce(v, types_[k][0], key)
     try:
         return dataclasses.replace(obj, **changes)
+    except FieldError as e:  # named by its full dotted key here, wherever the section is mounted
+        message = e.message(prefix + e.name) if e.owner is type(obj) else str(e)
+        raise ConfigError(f"invalid configuration: {message}") from None
     except ValueError as e:
         raise ConfigError(f"invalid configuration: {e}") from None
 
@@ -293,25 +298,47 @@ def parse_override(item: str) -> dict[str, Any]:
     return out
 
 
-def load_config(path: Path | str | None = None, overrides: list[str] | None = None, base: Config | None = None) -> Config:
-    """Defaults, then the TOML file at ``path`` (if any), then each ``key=value`` override in order.
+def _read_toml(path: Path) -> dict[str, Any]:
+    """The tables of the TOML file ``path``; `ConfigError` naming it when it is missing or not TOML."""
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        return tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: invalid TOML ({e})") from None
+
+
+def _update(dst: dict[str, Any], src: dict[str, Any]) -> None:
+    """Deep-merge the nested dict ``src`` into ``dst`` (tables merge, anything else replaces)."""
+    for k, v in src.items():
+        if isinstance(v, dict) and isinstance(dst.get(k), dict):
+            _update(dst[k], v)
+        else:
+            dst[k] = v
+
+
+def load_dataclass(cls: type[T], path: Path | str | None = None, overrides: list[str] | None = None,
+                   base: T | None = None) -> T:
+    """A config dataclass ``cls``: its defaults (or ``base``), then the TOML file at ``path`` (if any), then
+    each ``key=value`` override in order (later wins).
+
+    The file and the overrides are combined first and validated once, so interdependent keys (e.g.
+    ``range_unit`` and the ranges of a training config) may be given in any order.
 
     Raises:
         ConfigError: unreadable file, unknown key, wrong type or invalid value.
     """
-    cfg = base or Config()
+    data: dict[str, Any] = {}
     if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"{p}: config file not found")
-        try:
-            data = tomllib.loads(p.read_text())
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise ConfigError(f"{p}: invalid TOML ({e})") from None
-        cfg = _merge(cfg, data, "")
+        _update(data, _read_toml(Path(path)))
     for item in overrides or []:
-        cfg = _merge(cfg, parse_override(item), "")
-    return cfg
+        _update(data, parse_override(item))
+    return _merge(base if base is not None else cls(), data, "")
+
+
+def load_config(path: Path | str | None = None, overrides: list[str] | None = None, base: Config | None = None) -> Config:
+    """The run `Config` (see `load_dataclass`)."""
+    return load_dataclass(Config, path, overrides, base)
 
 
 def _toml_value(v: Any) -> str:

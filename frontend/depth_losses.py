@@ -16,11 +16,14 @@ An empty mask gives a zero loss (still differentiable).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 import torch
 from torch import Tensor
+
+from cemslam.validation import Range, validate
 
 __all__ = ["DepthLossWeights", "valid_mask", "scale_invariant_loss", "berhu_loss", "depth_losses", "depth_metrics"]
 
@@ -29,19 +32,15 @@ __all__ = ["DepthLossWeights", "valid_mask", "scale_invariant_loss", "berhu_loss
 class DepthLossWeights:
     """Weights of the depth training loss ``si * L_SI + metric * L_berHu``."""
 
-    si: float = 1.0
+    si: Annotated[float, Range(ge=0)] = 1.0
     """Weight of the scale-invariant term (log space, no unit)."""
-    si_lambda: float = 1.0
+    si_lambda: Annotated[float, Range(ge=0, le=1)] = 1.0
     """Eigen's ``lambda`` in [0, 1]: 1 makes the term exactly scale invariant, 0 is plain log-MSE."""
-    metric: float = 1.0
+    metric: Annotated[float, Range(ge=0)] = 1.0
     """Weight of the berHu term (metres)."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            if not getattr(self, f.name) >= 0.0:
-                raise ValueError(f"loss.{f.name} must be >= 0, got {getattr(self, f.name)}")
-        if self.si_lambda > 1.0:
-            raise ValueError(f"loss.si_lambda must be in [0, 1], got {self.si_lambda}")
+        validate(self, "loss")
 
 
 def _check_shapes(pred: Tensor, gt: Tensor, valid: Tensor | None) -> None:

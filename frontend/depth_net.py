@@ -26,23 +26,26 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from cemslam.validation import Range, validate
 
 
 @dataclass
 class DepthNetConfig:
     """DepthNet hyper-parameters."""
 
-    base_channels: int = 16
+    base_channels: Annotated[int, Range(ge=1)] = 16
     """Channels of the first (half-resolution) level."""
     max_channels: int = 96
     """Cap on the channels of the deeper levels."""
-    levels: int = 5
+    levels: Annotated[int, Range(ge=2, le=7)] = 5
     """Number of stride-2 encoder levels (input sides must be divisible by ``2**levels``)."""
-    min_depth_m: float = 0.1
+    min_depth_m: Annotated[float, Range(gt=0)] = 0.1
     """Smallest depth the network can output, metres."""
     max_depth_m: float = 10.0
     """Largest depth the network can output, metres."""
@@ -50,10 +53,12 @@ class DepthNetConfig:
     """Depth the untrained network predicts everywhere (bias of the head), metres."""
 
     def __post_init__(self) -> None:
-        if self.base_channels < 1 or self.max_channels < self.base_channels or not 2 <= self.levels <= 7:
-            raise ValueError("base_channels >= 1, max_channels >= base_channels and 2 <= levels <= 7 required")
-        if not 0 < self.min_depth_m < self.init_depth_m < self.max_depth_m:
-            raise ValueError("need 0 < min_depth_m < init_depth_m < max_depth_m")
+        validate(self)
+        if self.max_channels < self.base_channels:
+            raise ValueError(f"max_channels must be >= base_channels ({self.base_channels}), got {self.max_channels}")
+        if not self.min_depth_m < self.init_depth_m < self.max_depth_m:
+            raise ValueError("need 0 < min_depth_m < init_depth_m < max_depth_m, got "
+                             f"{self.min_depth_m}, {self.init_depth_m}, {self.max_depth_m}")
 
 
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:

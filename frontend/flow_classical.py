@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import cv2
 import numpy as np
+
+from cemslam.validation import Choice, validate
 
 _PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -18,16 +21,14 @@ _PRESETS = {
 class ClassicalFlowConfig:
     """OpenCV DIS optical flow settings."""
 
-    preset: str = "fast"
+    preset: Annotated[str, Choice(*_PRESETS)] = "fast"
     """DIS preset: ``ultrafast`` | ``fast`` | ``medium``. The refinement after the flow stage makes the front end's
-    accuracy independent of it (7-Scenes, per-frame RPE, frames 0-299 / 300-599: 0.00389 / 0.00517 m with each
-    of the three), while DIS takes 0.6 / 1.2 / 6.6 ms per 320x240 pair (one core): ``fast`` is the default."""
+    accuracy independent of it, and ``fast`` costs little: the default. Measured effect: docs/tuning/frontend.md."""
     variational_iterations: int = -1
     """Override of the variational refinement iterations (-1: keep the preset's)."""
 
     def __post_init__(self) -> None:
-        if self.preset not in _PRESETS:
-            raise ValueError(f"flow preset must be one of {sorted(_PRESETS)}, got {self.preset!r}")
+        validate(self, "flow")
 
 
 class ClassicalFlow:

@@ -66,36 +66,32 @@ flows back with ``flow[..., :240, :320]``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from cemslam.validation import Range, validate
 
 
 @dataclass
 class FlowNetConfig:
     """Net_OF hyper-parameters."""
 
-    base_channels: int = 16
+    base_channels: Annotated[int, Range(ge=2)] = 16
     """Channels at the first downsampled level (the full-resolution stem has half of this)."""
-    levels: int = 4
+    levels: Annotated[int, Range(ge=1, le=8)] = 4
     """Number of stride-2 encoder downsamplings; the output has ``levels + 1`` scales; H, W must be
     divisible by ``2**levels``."""
     use_depth: bool = False
     """Add the two inverse-depth maps (1/m, 0 where invalid) as input channels."""
-    max_displacement_px: float = 64.0
+    max_displacement_px: Annotated[float, Range(gt=0)] = 64.0
     """Bound on each flow component at full resolution (pixels): ``flow_0 = max_displacement_px * tanh(z)``
     (``max_displacement_px / 2**k`` at level ``k``)."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.base_channels, int) or self.base_channels < 2:
-            raise ValueError(f"base_channels must be an int >= 2, got {self.base_channels!r}")
-        if not isinstance(self.levels, int) or not 1 <= self.levels <= 8:
-            raise ValueError(f"levels must be an int in [1, 8], got {self.levels!r}")
-        if not isinstance(self.use_depth, bool):
-            raise ValueError(f"use_depth must be a bool, got {self.use_depth!r}")
-        if not float(self.max_displacement_px) > 0.0:
-            raise ValueError(f"max_displacement_px must be > 0, got {self.max_displacement_px!r}")
+        validate(self)
 
 
 def count_parameters(model: nn.Module) -> int:

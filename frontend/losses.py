@@ -26,10 +26,13 @@ sum, so the weights do not depend on the image size). An empty mask gives 0.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 from torch import Tensor
+
+from cemslam.validation import Range, validate
 
 from .motion_field import fit_twist, motion_field
 from .se3_torch import se3_exp, se3_inv, so3_angle
@@ -54,6 +57,10 @@ def _check(cond: bool, msg: str) -> None:
         raise ValueError(msg)
 
 
+_Weight = Annotated[float, Range(ge=0)]
+"""A loss weight: a number >= 0."""
+
+
 @dataclass
 class LossWeights:
     """Weights ``lambda`` of the combined loss (paper: ``lambda_OF, lambda_MF, lambda_OP = 1, 0.1, 0.1``).
@@ -67,18 +74,15 @@ class LossWeights:
         smooth: weight of the edge-aware flow smoothness, an addition beyond the paper; 0 switches it off.
     """
 
-    of: float = 1.0
-    mf: float = 0.1
-    op: float = 0.1
-    trans: float = 1.0
-    rot: float = 1.0
-    smooth: float = 0.0
+    of: _Weight = 1.0
+    mf: _Weight = 0.1
+    op: _Weight = 0.1
+    trans: _Weight = 1.0
+    rot: _Weight = 1.0
+    smooth: _Weight = 0.0
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if not value >= 0.0:
-                raise ValueError(f"LossWeights.{f.name} must be >= 0, got {value}")
+        validate(self, "LossWeights")
 
 
 def masked_mean(error: Tensor, mask: Tensor | None = None) -> Tensor:

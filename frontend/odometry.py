@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import cv2
 import numpy as np
@@ -21,7 +22,9 @@ import torch
 
 from cemslam.frontend import motion_field as mf
 from cemslam.frontend.flow_classical import ClassicalFlow, ClassicalFlowConfig
+from cemslam.frontend.registry import FLOW_SOURCES
 from cemslam.geometry.lie import se3_exp, se3_inv
+from cemslam.validation import Choice, Range, validate
 
 log = logging.getLogger(__name__)
 
@@ -32,10 +35,10 @@ _ROBUST = ("huber", "cauchy", "none")
 class OdometryConfig:
     """Settings of the two-frame front end."""
 
-    max_width: int = 320
+    max_width: Annotated[int, Range(ge=32)] = 320
     """Working resolution: images wider than this are shrunk by the integer factor ``round(W / max_width)``
     (640x480 -> 320x240; 320x240 stays as it is)."""
-    flow_source: str = "classical"
+    flow_source: Annotated[str, Choice(*FLOW_SOURCES)] = "classical"
     """Flow of the first stage: ``classical`` (OpenCV DIS), ``cemnet`` (the learned Net_OF) or ``cemnet2``
     (CeMNet^2: Net_OF + the static/dynamic Net_SEG; pixels of the dynamic layer are left out of the
     estimate and reported as `Odometry.dynamic_mask`). ``open3d_legacy`` / ``open3d_tensor`` replace this
@@ -45,21 +48,20 @@ class OdometryConfig:
     """Checkpoint for ``flow_source = "cemnet"`` / ``"cemnet2"`` (empty: the one bundled with the package)."""
     flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
     """Classical flow settings."""
-    pixel_stride: int = 4
-    """Use every n-th pixel (in x and y) of the working image in the WLS. Measured on 7-Scenes (per-frame RPE,
-    m; frames 0-299 / 300-599): stride 2 -> 0.00391 / -, 3 -> 0.00392 / 0.00516, 4 -> 0.00389 / 0.00517,
-    5 -> - / 0.00516; the fits cost is proportional to the number of points (stride 4: ~4,000 at 320x240)."""
-    min_depth_m: float = 0.1
+    pixel_stride: Annotated[int, Range(ge=1)] = 4
+    """Use every n-th pixel (in x and y) of the working image in the WLS; the fit's cost is proportional to the
+    number of points (stride 4: ~4,000 at 320x240). Measured effect: docs/tuning/frontend.md."""
+    min_depth_m: Annotated[float, Range(gt=0)] = 0.1
     """Reference depths below this are ignored, metres."""
     max_depth_m: float = 6.0
     """Reference depths above this are ignored, metres."""
     border_px: int = 4
     """Pixels this close to the border (working resolution), or whose flow leaves it, are ignored."""
-    robust: str = "huber"
+    robust: Annotated[str, Choice(*_ROBUST)] = "huber"
     """IRLS kernel on the flow residual norm: ``huber`` | ``cauchy`` | ``none``."""
-    robust_k_px: float = 1.0
+    robust_k_px: Annotated[float, Range(gt=0)] = 1.0
     """Kernel width, pixels at working resolution."""
-    max_iterations: int = 15
+    max_iterations: Annotated[int, Range(ge=1)] = 15
     """Gauss-Newton iterations at most."""
     tol: float = 1e-4
     """Stop when the update's norm (metres + radians) is below this."""
@@ -86,44 +88,24 @@ class OdometryConfig:
     same motion-field Jacobian (as in hybrid RGB-D odometry). Each term is whitened by its robust scale."""
     depth_weight: float = 4.0
     """Relative weight of the (whitened) depth term against the photometric one. More weight lowers the
-    per-frame noise but adds drift to the frame-to-frame chain. 7-Scenes, 600 frames, ``cemslam run`` (keyframe
-    model on, re-sent images interpolated: ``dataset.repeated_images``); per-frame RPE of the optimized
-    trajectory m, raw / optimized ATE m: 2 -> 0.0044, 0.0452 / 0.0257; 4 -> 0.0040, 0.0473 / 0.0263; 8 -> 0.0038,
-    0.0538 / 0.0262; 16 -> 0.0036, 0.0614 / 0.0261; 32 -> 0.0036, 0.0670 / 0.0269; 64 -> 0.0036, 0.0706 / 0.0295.
-    (Before repeated images were handled, 16 made the optimized ATE worse, 0.0270 -> 0.0291 m, hence 4 then.)
-    7-Scenes' ground truth is itself depth tracking (KinectFusion), which favours depth-heavy estimates; on
-    synthetic sequences with exact ground truth, noise-free images and 3 mm depth noise, more weight is worse
-    at 160x120 (optimized RPE/frame 4 -> 0.0019, 8 -> 0.0022, 16 -> 0.0028 m; the robustness test's clean
-    10-frame raw RPE 0.0086 -> 0.0101 m at 8) and neutral at 320x240 and 640x480. So 4 stays: the 7-Scenes gain
-    of 8 or 16 (RPE 0.0040 -> 0.0038 / 0.0036 m, same optimized ATE) may be agreement with its ground truth's
-    tracker as much as accuracy. Tuned on the only real sequence with ground truth here."""
+    per-frame noise but adds drift to the frame-to-frame chain. Measured effect: docs/tuning/frontend.md."""
     esm_gradient: bool = False
     """Use the mean of the reference and the warped current gradient (ESM) in the photometric Jacobian."""
     refine_flow_inliers: bool = False
     """Run the photometric/depth refinement on the flow stage's IRLS inliers only (flow residual below
     ``3 robust_k_px`` and passing the depth check) instead of on every point: moving objects, which the flow
     stage flags as outliers, then take no part in the refinement either (see the README's dynamic table)."""
-    cov_inflation: float = 3000.0
+    cov_inflation: Annotated[float, Range(gt=0)] = 3000.0
     """Factor applied to the WLS covariance ``sigma^2 (Q^T W Q)^-1``. Pixel errors are spatially correlated
-    and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic:
-    on 7-Scenes frames 0-199 the median chi^2 of the frame-to-frame edges against ground truth was ~2e4
-    (a calibrated 6-DoF covariance gives ~5.3). 3000 brings real-data edges near calibration, which lets
-    the pose graph's Huber kernel work as intended (LM then converges in ~10 iterations, not 100)."""
+    and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic;
+    the default brings real-data edges near calibration, which lets the pose graph's Huber kernel work as
+    intended. Measured effect: docs/tuning/frontend.md."""
 
     def __post_init__(self) -> None:
-        if self.flow_source not in ("classical", "cemnet", "cemnet2", "open3d_legacy", "open3d_tensor"):
-            raise ValueError("frontend.flow_source must be classical, cemnet, cemnet2, open3d_legacy or open3d_tensor, "
-                             f"got {self.flow_source!r}")
-        if self.max_width < 32:
-            raise ValueError(f"frontend.max_width must be >= 32, got {self.max_width}")
-        if self.pixel_stride < 1:
-            raise ValueError(f"frontend.pixel_stride must be >= 1, got {self.pixel_stride}")
-        if self.robust not in _ROBUST:
-            raise ValueError(f"frontend.robust must be one of {_ROBUST}, got {self.robust!r}")
-        if self.robust_k_px <= 0 or self.max_iterations < 1 or self.cov_inflation <= 0:
-            raise ValueError("frontend.robust_k_px and frontend.cov_inflation must be > 0, max_iterations >= 1")
-        if not 0 < self.min_depth_m < self.max_depth_m:
-            raise ValueError("need 0 < frontend.min_depth_m < frontend.max_depth_m")
+        validate(self, "frontend")
+        if not self.min_depth_m < self.max_depth_m:
+            raise ValueError(f"need frontend.min_depth_m < frontend.max_depth_m, got {self.min_depth_m!r} and "
+                             f"{self.max_depth_m!r}")
 
 
 @dataclass
@@ -354,7 +336,13 @@ def shrink(img: np.ndarray, factor: int, shape: tuple[int, ...]) -> np.ndarray:
 
 
 class RgbdOdometry:
-    """The classical front end: `prepare` each frame once, then `track` any pair of prepared frames."""
+    """The classical front end: `prepare` each frame once, then `track` any pair of prepared frames.
+
+    A `cemslam.frontend.protocol.FrontEnd`.
+    """
+
+    uses_flow = True
+    """`track` computes dense flow of ``config.flow_source`` (`make_flow`)."""
 
     def __init__(self, config: OdometryConfig | None = None) -> None:
         self.config = config or OdometryConfig()

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
 import cv2
 import numpy as np
@@ -41,13 +41,11 @@ from cemslam.frontend.odometry import (
     shrink,
     working_resolution,
 )
+from cemslam.frontend.registry import OPEN3D_SOURCES
 from cemslam.geometry.lie import hat, se3_inv
+from cemslam.validation import Length, Range, validate
 
 log = logging.getLogger(__name__)
-
-OPEN3D_SOURCES = ("open3d_legacy", "open3d_tensor")
-"""The ``frontend.flow_source`` values served by `Open3dOdometry`."""
-
 
 @dataclass
 class Open3dOdometryConfig:
@@ -56,44 +54,35 @@ class Open3dOdometryConfig:
     The defaults are Open3D's own, except the depth range (4 m for both, the legacy default).
     """
 
-    max_width: int = 640
+    max_width: Annotated[int, Range(ge=32)] = 640
     """Working resolution: images wider than this are shrunk by ``round(W / max_width)`` (640: 640x480 runs
     at full resolution, as Open3D is normally used)."""
-    depth_min_m: float = 0.0
+    depth_min_m: Annotated[float, Range(ge=0)] = 0.0
     """Depths below this are ignored, metres (legacy only)."""
     depth_max_m: float = 4.0
     """Depths above this are ignored, metres."""
-    legacy_iterations: list[int] = field(default_factory=lambda: [20, 10, 5])
+    legacy_iterations: Annotated[list[int], Length(1), Range(ge=1)] = field(default_factory=lambda: [20, 10, 5])
     """Gauss-Newton iterations per pyramid level, fine to coarse (legacy ``OdometryOption``)."""
-    legacy_depth_diff_max_m: float = 0.03
+    legacy_depth_diff_max_m: Annotated[float, Range(gt=0)] = 0.03
     """Largest depth difference of a correspondence, metres (legacy ``OdometryOption.depth_diff_max``)."""
-    tensor_iterations: list[int] = field(default_factory=lambda: [10, 5, 3])
+    tensor_iterations: Annotated[list[int], Length(1), Range(ge=1)] = field(default_factory=lambda: [10, 5, 3])
     """Iterations per pyramid level, fine to coarse (tensor ``OdometryConvergenceCriteria``)."""
-    tensor_depth_outlier_trunc_m: float = 0.07
+    tensor_depth_outlier_trunc_m: Annotated[float, Range(gt=0)] = 0.07
     """Depth residuals beyond this are outliers, metres (tensor ``OdometryLossParams``); also the
     correspondence distance of its information matrix."""
-    min_fitness: float = 0.3
+    min_fitness: Annotated[float, Range(ge=0, le=1)] = 0.3
     """An estimate whose fraction of valid current pixels with a correspondence is below this is flagged
     as failed."""
-    cov_scale: float = 0.25
+    cov_scale: Annotated[float, Range(gt=0)] = 0.25
     """Variance per unit of Open3D's information (its point noise is 1 m): ``cov = cov_scale * info^-1``.
-    Its hundreds of thousands of correspondences are far from independent: on 7-Scenes frames 0-99
-    (tensor, frame to frame, 99 pairs) the median chi^2 of the edges against ground truth was 1.34 at
-    scale 1, so 0.25 brings it to 5.35, a calibrated 6-DoF Gaussian's median."""
+    Its hundreds of thousands of correspondences are far from independent, so less than 1 calibrates it.
+    Measured effect: docs/tuning/frontend.md."""
 
     def __post_init__(self) -> None:
-        if self.max_width < 32:
-            raise ValueError(f"open3d.max_width must be >= 32, got {self.max_width}")
-        if not 0 <= self.depth_min_m < self.depth_max_m:
-            raise ValueError("need 0 <= open3d.depth_min_m < open3d.depth_max_m")
-        for name in ("legacy_iterations", "tensor_iterations"):
-            its = getattr(self, name)
-            if not its or any(int(n) < 1 for n in its):
-                raise ValueError(f"open3d.{name} must be a non-empty list of integers >= 1, got {its!r}")
-        if self.legacy_depth_diff_max_m <= 0 or self.tensor_depth_outlier_trunc_m <= 0 or self.cov_scale <= 0:
-            raise ValueError("open3d.legacy_depth_diff_max_m, tensor_depth_outlier_trunc_m and cov_scale must be > 0")
-        if not 0 <= self.min_fitness <= 1:
-            raise ValueError(f"open3d.min_fitness must be in [0, 1], got {self.min_fitness}")
+        validate(self, "open3d")
+        if not self.depth_min_m < self.depth_max_m:
+            raise ValueError(f"need open3d.depth_min_m < open3d.depth_max_m, got {self.depth_min_m!r} and "
+                             f"{self.depth_max_m!r}")
 
 
 @dataclass

@@ -13,43 +13,34 @@ inverse (``cemslam.geometry.lie.se3_inv``). The raw outputs are multiplied by ``
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 from torch import Tensor, nn
 
 from cemslam.frontend.flow_net import _check_inputs, _conv, _SepRes, _stack_inputs
+from cemslam.validation import Range, validate
 
 
 @dataclass
 class PoseNetConfig:
     """Net_POSE hyper-parameters."""
 
-    base_channels: int = 16
+    base_channels: Annotated[int, Range(ge=1)] = 16
     """Channels after the first downsampling; doubled at each level, capped at ``16 * base_channels``."""
     use_depth: bool = True
     """Add the two inverse-depth maps (1/m, 0 where invalid) as input channels."""
-    translation_scale: float = 0.01
+    translation_scale: Annotated[float, Range(gt=0)] = 0.01
     """Multiplier on the three raw translation outputs, metres."""
-    rotation_scale: float = 0.01
+    rotation_scale: Annotated[float, Range(gt=0)] = 0.01
     """Multiplier on the three raw rotation outputs, radians."""
-    levels: int = 5
+    levels: Annotated[int, Range(ge=1, le=8)] = 5
     """Number of stride-2 encoder levels; H and W must be at least ``2**levels``."""
-    hidden: int = 128
+    hidden: Annotated[int, Range(ge=1)] = 128
     """Width of the hidden fully connected layer."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.base_channels, int) or self.base_channels < 1:
-            raise ValueError(f"base_channels must be an int >= 1, got {self.base_channels!r}")
-        if not isinstance(self.use_depth, bool):
-            raise ValueError(f"use_depth must be a bool, got {self.use_depth!r}")
-        if not float(self.translation_scale) > 0.0 or not float(self.rotation_scale) > 0.0:
-            raise ValueError(
-                f"translation_scale and rotation_scale must be > 0, got {self.translation_scale!r}, {self.rotation_scale!r}"
-            )
-        if not isinstance(self.levels, int) or not 1 <= self.levels <= 8:
-            raise ValueError(f"levels must be an int in [1, 8], got {self.levels!r}")
-        if not isinstance(self.hidden, int) or self.hidden < 1:
-            raise ValueError(f"hidden must be an int >= 1, got {self.hidden!r}")
+        validate(self)
 
 
 class PoseNet(nn.Module):

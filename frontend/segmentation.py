@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn.functional as F
@@ -38,6 +39,7 @@ from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
 from cemslam.frontend.losses import LossWeights, loss_of, loss_rot, loss_smooth, loss_trans, masked_mean
 from cemslam.frontend.se3_torch import se3_exp
 from cemslam.frontend.warp import backward_warp, rigid_flow
+from cemslam.validation import Range, validate
 
 STATIC, DYNAMIC = 0, 1
 """Layer indices of the segmentation."""
@@ -227,27 +229,20 @@ def two_layer_fit(
 class SegNetConfig:
     """Net_SEG hyper-parameters."""
 
-    base_channels: int = 8
+    base_channels: Annotated[int, Range(ge=2)] = 8
     """Channels of the first level (doubled per level, capped at 4x)."""
-    levels: int = 3
+    levels: Annotated[int, Range(ge=1, le=6)] = 3
     """Stride-2 downsamplings of the U-net after its stride-2 stem (the logits are predicted at half
     resolution and upsampled bilinearly); H, W must be divisible by ``2**(levels + 1)``."""
     use_residual: bool = True
     """Feed the residual of the flow against its robust single-motion fit (see the module docstring)."""
-    flow_scale_px: float = 8.0
+    flow_scale_px: Annotated[float, Range(gt=0)] = 8.0
     """Flow and residual inputs are divided by this, pixels."""
-    init_dynamic_prob: float = 0.018
+    init_dynamic_prob: Annotated[float, Range(gt=0, lt=1)] = 0.018
     """Probability of the dynamic layer at initialisation (bias of the last layer), in (0, 1)."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.base_channels, int) or self.base_channels < 2:
-            raise ValueError(f"base_channels must be an int >= 2, got {self.base_channels!r}")
-        if not isinstance(self.levels, int) or not 1 <= self.levels <= 6:
-            raise ValueError(f"levels must be an int in [1, 6], got {self.levels!r}")
-        if not float(self.flow_scale_px) > 0:
-            raise ValueError(f"flow_scale_px must be > 0, got {self.flow_scale_px!r}")
-        if not 0.0 < float(self.init_dynamic_prob) < 1.0:
-            raise ValueError(f"init_dynamic_prob must be in (0, 1), got {self.init_dynamic_prob!r}")
+        validate(self)
 
 
 def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:

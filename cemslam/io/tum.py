@@ -11,31 +11,37 @@ import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import cv2
 import numpy as np
 
 from cemslam.errors import CalibrationError, DatasetError, FrameReadError
 from cemslam.io.association import associate
+from cemslam.validation import Choice, Length, Range, validate
 
 log = logging.getLogger(__name__)
+
+
+REPEATED_IMAGE_MODES = ("interpolate", "track")
+"""Values of `DatasetConfig.repeated_images`."""
 
 
 @dataclass
 class DatasetConfig:
     """How a sequence is read."""
 
-    depth_scale: float = 5000.0
+    depth_scale: Annotated[float, Range(gt=0, finite=True)] = 5000.0
     """Depth PNG units per metre (TUM: 5000)."""
-    max_time_diff_s: float = 0.02
+    max_time_diff_s: Annotated[float, Range(gt=0)] = 0.02
     """Largest rgb/depth timestamp difference accepted by the association, seconds."""
-    intrinsics: list[float] | None = None
+    intrinsics: Annotated[list[float] | None, Length(4, 4)] = None
     """``[fx, fy, cx, cy]`` in pixels; overrides ``calibration.txt`` when set."""
-    start: int = 0
+    start: Annotated[int, Range(ge=0)] = 0
     """First associated frame to use."""
-    max_frames: int = 0
+    max_frames: Annotated[int, Range(ge=0)] = 0
     """Number of frames to use (0: all)."""
-    stride: int = 1
+    stride: Annotated[int, Range(ge=1)] = 1
     """Use every n-th associated frame."""
     rgb_only: bool = False
     """Colour only: ``depth.txt`` and ``depth/`` are never read (they may be absent); frames carry
@@ -44,9 +50,9 @@ class DatasetConfig:
     """Skip a frame whose images are missing, truncated, unreadable or of the wrong size (with a warning;
     listed under ``skipped_frames`` in the report) instead of stopping the run. Skipped frames get no pose:
     the next good frame is tracked from the previous good one."""
-    max_consecutive_bad_frames: int = 10
+    max_consecutive_bad_frames: Annotated[int, Range(ge=1)] = 10
     """Stop the run (the trajectory so far is saved as partial) when this many frames in a row are bad."""
-    repeated_images: str = "interpolate"
+    repeated_images: Annotated[str, Choice(*REPEATED_IMAGE_MODES)] = "interpolate"
     """What to do with a frame whose colour or depth file is byte-for-byte the previous frame's (a sensor
     driver re-sending its last image for a dropped one; 7-Scenes has ~60 in 600 frames, and its colour and
     depth repeats often fall on different frames). ``"interpolate"``: the frame is not tracked (one of its
@@ -56,23 +62,7 @@ class DatasetConfig:
     ``"track"``: track it like any other frame."""
 
     def __post_init__(self) -> None:
-        if not self.depth_scale > 0 or not np.isfinite(self.depth_scale):
-            raise ValueError(f"dataset.depth_scale must be a finite number > 0, got {self.depth_scale}")
-        if not self.max_time_diff_s > 0:
-            raise ValueError(f"dataset.max_time_diff_s must be > 0, got {self.max_time_diff_s}")
-        if self.start < 0 or self.max_frames < 0 or self.stride < 1:
-            raise ValueError("dataset.start and dataset.max_frames must be >= 0 and dataset.stride >= 1")
-        if self.max_consecutive_bad_frames < 1:
-            raise ValueError(
-                f"dataset.max_consecutive_bad_frames must be >= 1, got {self.max_consecutive_bad_frames}")
-        if self.intrinsics is not None and len(self.intrinsics) != 4:
-            raise ValueError(f"dataset.intrinsics must be [fx, fy, cx, cy], got {self.intrinsics}")
-        if self.repeated_images not in REPEATED_IMAGE_MODES:
-            raise ValueError(f"dataset.repeated_images must be one of {REPEATED_IMAGE_MODES}, "
-                             f"got {self.repeated_images!r}")
-
-
-REPEATED_IMAGE_MODES = ("interpolate", "track")
+        validate(self, "dataset")
 
 
 @dataclass(frozen=True)

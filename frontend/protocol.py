@@ -1,0 +1,68 @@
+"""`FrontEnd`: what the pipeline tracks with, and `make_frontend`, the one place that picks the class for a name.
+
+Two classes satisfy it: `RgbdOdometry` (flow -> motion-field IRLS -> refinement, ``uses_flow`` True) and
+`Open3dOdometry` (Open3D's direct hybrid odometry, ``uses_flow`` False). The names are listed in
+`cemslam.frontend.registry`.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from cemslam.frontend.odometry import Odometry, OdometryConfig, PreparedFrame, RgbdOdometry
+from cemslam.frontend.odometry_open3d import Open3dOdometry, Open3dOdometryConfig
+from cemslam.frontend.registry import OPEN3D_SOURCES
+
+
+@runtime_checkable
+class FrontEnd(Protocol):
+    """A two-frame RGB-D front end: `prepare` each frame once, then `track` any pair of prepared frames."""
+
+    config: OdometryConfig
+    """Its settings (``flow_source`` names it)."""
+    uses_flow: bool
+    """True: `track` computes dense flow, so a caller may compute it ahead (``make_flow(config)``) and call
+    `track_with_flow`. False: a direct method; `track_with_flow` ignores the flow."""
+
+    def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
+                timestamp_s: float = 0.0) -> PreparedFrame:
+        """A full-resolution frame at working resolution.
+
+        Args:
+            rgb: (H, W, 3) uint8 RGB.
+            depth_m: (H, W) float32 metres, 0 = invalid.
+            intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
+        """
+        ...
+
+    def prepare_working(self, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
+                        timestamp_s: float = 0.0, rgb: np.ndarray | None = None) -> PreparedFrame:
+        """A frame from images already at working resolution.
+
+        Args:
+            gray: (h, w) uint8; depth_m: (h, w) float32 metres (0 = invalid); intrinsics: (4,) at that size;
+            rgb: (h, w, 3) uint8 or None.
+        """
+        ...
+
+    def track(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray | None = None) -> Odometry:
+        """The camera motion ``T_ref_cur`` (4, 4) from ``ref`` to ``cur`` (``T_ref_cur_init``: (4, 4) guess)."""
+        ...
+
+    def track_with_flow(self, ref: PreparedFrame, cur: PreparedFrame, flow: np.ndarray,
+                        T_ref_cur_init: np.ndarray | None = None, dynamic_mask: np.ndarray | None = None) -> Odometry:
+        """`track` with a given flow: (h, w, 2) float32 pixels, ``ref`` to ``cur``; ``dynamic_mask`` (h, w) bool."""
+        ...
+
+    def refine(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray) -> Odometry:
+        """`track` from a good initial guess ``T_ref_cur_init`` (4, 4) (keyframe edges)."""
+        ...
+
+
+def make_frontend(config: OdometryConfig, o3d_config: Open3dOdometryConfig | None = None) -> FrontEnd:
+    """The front end named by ``config.flow_source``: `RgbdOdometry` or, for an Open3D peer, `Open3dOdometry`."""
+    if config.flow_source in OPEN3D_SOURCES:
+        return Open3dOdometry(config, o3d_config)
+    return RgbdOdometry(config)
