@@ -36,7 +36,7 @@ from cemslam.errors import ConfigError, DatasetError
 from cemslam.frontend.depth_losses import DepthLossWeights, depth_losses, depth_metrics, valid_mask
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
 from cemslam.io.tum import DatasetConfig, TumSequence
-from cemslam.train.flow import load_train_config, metric_series, read_metrics, resolve_range, write_metrics
+from cemslam.train.flow import metric_series, read_metrics, resolve_range, write_metrics
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +126,9 @@ def load_depth_train_config(path: Path | str | None = None, overrides: list[str]
     Raises:
         ConfigError: unreadable file, unknown key, wrong type or invalid value.
     """
-    return load_train_config(path, overrides, base=DepthTrainConfig())  # type: ignore[return-value]
+    from cemslam.config import load_dataclass
+
+    return load_dataclass(DepthTrainConfig, path, overrides)
 
 
 def resize_for_net(rgb: np.ndarray, depth_m: np.ndarray | None, width: int, height: int) -> tuple[

@@ -29,7 +29,6 @@ import logging
 import math
 import os
 import random
-import tomllib
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -197,29 +196,9 @@ def load_train_config(
     Raises:
         ConfigError: unreadable file, unknown key, wrong type or invalid value.
     """
-    from cemslam.config import _merge, parse_override
+    from cemslam.config import load_dataclass
 
-    def update(dst: dict[str, Any], src: dict[str, Any]) -> None:
-        for k, v in src.items():
-            if isinstance(v, dict) and isinstance(dst.get(k), dict):
-                update(dst[k], v)
-            else:
-                dst[k] = v
-
-    # File and overrides are combined first and validated once, so that interdependent keys (``range_unit``
-    # and the ranges) may be given in any order.
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"{p}: config file not found")
-        try:
-            update(data, tomllib.loads(p.read_text()))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise ConfigError(f"{p}: invalid TOML ({e})") from None
-    for item in overrides or []:
-        update(data, parse_override(item))
-    return _merge(base if base is not None else TrainConfig(), data, "")
+    return load_dataclass(TrainConfig, path, overrides, base)
 
 
 def resolve_range(rng: list[float], unit: str, n_frames: int) -> tuple[int, int]:
