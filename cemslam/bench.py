@@ -28,11 +28,9 @@ from typing import Any
 import numpy as np
 
 from cemslam.errors import CemslamError
+from cemslam.frontend.registry import FLOW_SOURCES
 
 log = logging.getLogger(__name__)
-
-FRONTENDS = ("classical", "cemnet", "open3d_legacy", "open3d_tensor")
-"""Front ends `cemslam bench` knows (``frontend.flow_source`` values)."""
 
 ACCURACY_PEER = "open3d_legacy"
 SPEED_PEER = "open3d_tensor"
@@ -365,7 +363,7 @@ def run_bench(
 
     Args:
         sequences: TUM RGB-D folders.
-        frontends: ``frontend.flow_source`` values (see `FRONTENDS`).
+        frontends: ``frontend.flow_source`` values (`cemslam.frontend.registry.FLOW_SOURCES`).
         max_frames: use only the first N frames of each sequence.
         overrides: ``key=value`` config overrides for every run.
         scaling: a long sequence for the scaling run (or None).
@@ -376,9 +374,9 @@ def run_bench(
     """
     from cemslam.config import load_config
 
-    bad = [f for f in frontends if f not in FRONTENDS]
+    bad = [f for f in [*frontends, *([scaling_frontend] if scaling else [])] if f not in FLOW_SOURCES]
     if bad:
-        raise CemslamError(f"unknown front end(s) {', '.join(bad)}; choose from {', '.join(FRONTENDS)}")
+        raise CemslamError(f"unknown front end(s) {', '.join(bad)}; choose from {', '.join(FLOW_SOURCES)}")
     overrides = list(overrides or [])
     config = load_config(None, overrides)  # validate the overrides once, before any run
     for s in [*sequences, *([scaling] if scaling else [])]:

@@ -9,35 +9,62 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TypeVar
 
 from cemslam.errors import CemslamError
+from cemslam.frontend.registry import BENCH_DEFAULT, FLOW_SOURCES, FRONT_ENDS
+
+T = TypeVar("T")
 
 
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, help="TOML file overriding the defaults (see configs/)")
+def _add_config_args(p: argparse.ArgumentParser, name: str = "", example: str = "frontend.flow.preset=fast",
+                     config_file: bool = True) -> None:
+    """Add ``--config FILE`` (unless ``config_file`` is False) and the repeatable ``--set KEY=VALUE``.
+
+    Args:
+        name: the config dataclass the keys belong to, for the help text (empty: the run `Config`).
+        example: a ``KEY=VALUE`` for the help text.
+    """
+    keys = f"{name} " if name else ""
+    if config_file:
+        p.add_argument("--config", type=Path, help=f"TOML file of {name} keys overriding the defaults" if name
+                       else "TOML file overriding the defaults (see configs/)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one setting, e.g. --set frontend.flow.preset=fast (repeatable)")
+                   help=f"override one {keys}setting, e.g. --set {example} (repeatable; later wins)")
+
+
+def _config_from_args(cls: type[T], args: argparse.Namespace, before: Sequence[str] = (),
+                      after: Sequence[str] = ()) -> T:
+    """The config dataclass ``cls`` from ``--config`` and ``--set``, between a command's own options turned into
+    ``before`` and ``after`` overrides (later wins: ``before`` yields to ``--set``, ``after`` overrides it).
+
+    Raises:
+        ConfigError: unreadable file, unknown key, wrong type or invalid value.
+    """
+    from cemslam.config import load_dataclass
+
+    return load_dataclass(cls, getattr(args, "config", None), [*before, *args.overrides, *after])
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from cemslam.config import load_config
+    from cemslam.config import Config
     from cemslam.slam.pipeline import run_sequence
 
-    overrides = list(args.overrides)
+    after = []
     if args.intrinsics:
-        overrides.append("dataset.intrinsics=" + "[" + ",".join(args.intrinsics.replace(",", " ").split()) + "]")
-    if args.frontend is not None:
-        overrides.insert(0, f"frontend.flow_source={args.frontend}")
+        after.append("dataset.intrinsics=" + "[" + ",".join(args.intrinsics.replace(",", " ").split()) + "]")
     if args.max_frames is not None:
-        overrides.append(f"dataset.max_frames={args.max_frames}")
+        after.append(f"dataset.max_frames={args.max_frames}")
     if args.rgb_only:
-        overrides.append("dataset.rgb_only=true")
+        after.append("dataset.rgb_only=true")
     if args.depth_checkpoint is not None:
-        overrides.append(f"mono_depth.checkpoint={str(args.depth_checkpoint)!r}")
-    config = load_config(args.config, overrides)
+        after.append(f"mono_depth.checkpoint={str(args.depth_checkpoint)!r}")
+    before = [f"frontend.flow_source={args.frontend}"] if args.frontend is not None else []
+    config = _config_from_args(Config, args, before, after)
     result = run_sequence(
         args.sequence, args.out, config, map_path=args.map,
         progress=None if args.quiet else (lambda total: tqdm(total=total, unit="frame", desc="tracking")),
@@ -110,16 +137,16 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     import os
 
-    from cemslam.train.flow import load_train_config, train
+    from cemslam.train.flow import TrainConfig, train
 
-    overrides = list(args.overrides)
+    after = []
     if args.model is not None:
-        overrides.append(f"model={args.model}")
+        after.append(f"model={args.model}")
     if args.steps is not None:
-        overrides.append(f"steps={args.steps}")
+        after.append(f"steps={args.steps}")
     if args.supervised_fraction is not None:
-        overrides.append(f"supervised_fraction={args.supervised_fraction}")
-    config = load_train_config(args.config, overrides)
+        after.append(f"supervised_fraction={args.supervised_fraction}")
+    config = _config_from_args(TrainConfig, args, after=after)
     result = train(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
     if int(os.environ.get("RANK", "0")) == 0:
         v = result["val"]
@@ -130,12 +157,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_train_depth(args: argparse.Namespace) -> int:
-    from cemslam.train.depth import load_depth_train_config, train_depth
+    from cemslam.train.depth import DepthTrainConfig, train_depth
 
-    overrides = list(args.overrides)
-    if args.steps is not None:
-        overrides.append(f"steps={args.steps}")
-    config = load_depth_train_config(args.config, overrides)
+    config = _config_from_args(DepthTrainConfig, args, after=[f"steps={args.steps}"] if args.steps is not None else [])
     result = train_depth(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
     v = result["val"]
     val = (f"; val AbsRel {v['abs_rel']:.4f}, RMSE {v['rmse_m']:.4f} m, delta<1.25 {v['delta1']:.3f}"
@@ -181,9 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder (created if needed)")
     p.add_argument("--intrinsics", help="'fx fy cx cy' in pixels (instead of calibration.txt)")
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
-    p.add_argument("--frontend", choices=["classical", "cemnet", "cemnet2", "open3d_legacy", "open3d_tensor"], default=None,
-                   help="flow source of the front end (default: classical, or the config's frontend.flow_source; "
-                        "cemnet2: CeMNet^2, moving objects segmented out)")
+    p.add_argument("--frontend", choices=FLOW_SOURCES, default=None,
+                   help="front end (default: classical, or the config's frontend.flow_source): "
+                        + "; ".join(f"{k.name}: {k.summary}" for k in FRONT_ENDS))
     p.add_argument("--map", type=Path, help="also write a fused map (.ply; mesh or, with --set map.kind=points, points)")
     p.add_argument("--rgb-only", action="store_true",
                    help="colour only: ignore depth.txt/depth/ (may be absent) and predict depth with the depth network")
@@ -234,9 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--supervised-fraction", type=float, help="fraction of training frames with pose supervision")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint_last.pt")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--config", type=Path, help="TOML file of TrainConfig keys overriding the defaults")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one TrainConfig setting, e.g. --set batch_size=4 --set loss.mf=0.2 (repeatable)")
+    _add_config_args(p, "TrainConfig", "batch_size=4 --set loss.mf=0.2")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("train-depth", help="train the monocular depth network of the RGB-only mode on TUM folders")
@@ -246,24 +268,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, help="total optimisation steps")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint_last.pt")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--config", type=Path, help="TOML file of DepthTrainConfig keys overriding the defaults")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one DepthTrainConfig setting, e.g. --set batch_size=4 (repeatable)")
+    _add_config_args(p, "DepthTrainConfig", "batch_size=4")
     p.set_defaults(func=_cmd_train_depth)
 
     p = sub.add_parser("bench", help="accuracy, speed and memory of each front end (and the Open3D peers), one table")
     p.add_argument("sequences", type=Path, nargs="*", help="TUM RGB-D folders")
     p.add_argument("--out", type=Path, required=True, help="output folder: bench.json, bench.md, plots, runs/")
-    p.add_argument("--frontends", default="classical,cemnet,open3d_legacy,open3d_tensor",
-                   help="comma-separated front ends (default: classical,cemnet,open3d_legacy,open3d_tensor)")
+    p.add_argument("--frontends", default=",".join(BENCH_DEFAULT),
+                   help=f"comma-separated front ends, of {', '.join(FLOW_SOURCES)} (default: {','.join(BENCH_DEFAULT)})")
     p.add_argument("--max-frames", type=int, help="use only the first N frames of each sequence")
     p.add_argument("--scaling", type=Path, metavar="LONG_SEQ",
                    help="also run the scaling test on this long sequence (first 100, 1000, 10000 frames)")
     p.add_argument("--scaling-frames", help="frame counts of the scaling run (default 100,1000,10000)")
-    p.add_argument("--scaling-frontend", default="classical", help="front end of the scaling run (default classical)")
+    p.add_argument("--scaling-frontend", choices=FLOW_SOURCES, default="classical",
+                   help="front end of the scaling run (default classical)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one setting for every run (repeatable)")
+    _add_config_args(p, config_file=False)  # the same overrides for every run
     p.set_defaults(func=_cmd_bench)
     return parser
 

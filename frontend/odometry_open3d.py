@@ -7,9 +7,9 @@ Two methods, selected by ``frontend.flow_source``:
 * ``open3d_tensor``: ``o3d.t.pipelines.odometry.rgbd_odometry_multi_scale`` with ``Method.Hybrid``, the
   fast one.
 
-Both are direct methods (no flow): `Open3dOdometry` offers the interface the pipeline's `Tracker` uses
-from `RgbdOdometry` (``prepare``, ``prepare_working``, ``track``, ``track_with_flow``, ``refine``) and
-returns the same `Odometry` records, so the peers run inside the same keyframe logic, pose graph and loop
+Both are direct methods (no flow): `Open3dOdometry` is a `cemslam.frontend.protocol.FrontEnd` like
+`RgbdOdometry` (``prepare``, ``prepare_working``, ``track``, ``track_with_flow``, ``refine``; ``uses_flow``
+False) and returns the same `Odometry` records, so the peers run inside the same keyframe logic, pose graph and loop
 closure as our own front ends.
 
 Frames: Open3D estimates ``T_target_source``; we pass the current frame as the source and the reference
@@ -137,7 +137,7 @@ def covariance_from_open3d_information(info_omega_v: np.ndarray, T_ref_cur: np.n
 
 
 class Open3dOdometry:
-    """Open3D's RGB-D odometry (legacy hybrid or tensor hybrid) behind the `RgbdOdometry` interface."""
+    """Open3D's RGB-D odometry (legacy hybrid or tensor hybrid), a `cemslam.frontend.protocol.FrontEnd`."""
 
     uses_flow = False
     """The pipeline computes no flow for this front end (``track_with_flow`` ignores a given one)."""
