@@ -191,7 +191,7 @@ def _describe(tp: Any) -> str:
         plural = {bool: "true/false values", int: "integers", float: "numbers", str: "strings"}
         return f"a list of {plural.get(inner, 'values')}"
     names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
-    return names.get(tp, f"a {getattr(tp, '__name__', tp)}")
+    return names.get(tp, f"an instance of {getattr(tp, '__name__', tp)}")
 
 
 def _is_instance(value: Any, tp: Any) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import shutil
 import subprocess
@@ -149,3 +150,59 @@ def test_missing_checkpoint_is_one_line(tmp_path: Path, capsys: pytest.CaptureFi
     err = _run_err(["run", str(SAMPLE), "--out", str(tmp_path / "o"), "--frontend", "cemnet", "--set",
                     f"frontend.checkpoint={tmp_path / 'none.pt'}"], capsys)
     assert "none.pt" in err and "not found" in err
+
+
+# --------------------------------------------------------------------------------------------------
+# Config arguments and the front-end registry
+
+
+def _subcommand(name: str) -> argparse.ArgumentParser:
+    from cemslam.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices[name]
+
+
+def _option(command: str, flag: str) -> argparse.Action:
+    return next(a for a in _subcommand(command)._actions if flag in a.option_strings)
+
+
+@pytest.mark.parametrize(("command", "has_file"), [("run", True), ("train", True), ("train-depth", True),
+                                                    ("bench", False)])
+def test_every_config_command_has_the_same_config_args(command: str, has_file: bool) -> None:
+    """--set (and --config where a command reads a file) are declared once, the same way everywhere."""
+    s = _option(command, "--set")
+    assert (s.dest, s.default, s.metavar) == ("overrides", [], "KEY=VALUE")
+    assert any("--config" in a.option_strings for a in _subcommand(command)._actions) is has_file
+
+
+def test_config_from_args_order() -> None:
+    """A command's own ``before`` overrides yield to --set, its ``after`` overrides win over --set."""
+    from cemslam.cli import _config_from_args
+    from cemslam.config import Config
+
+    args = argparse.Namespace(config=None, overrides=["dataset.stride=2", "dataset.start=4"])
+    cfg = _config_from_args(Config, args, before=["dataset.stride=3", "dataset.max_frames=7"], after=["dataset.start=5"])
+    assert (cfg.dataset.stride, cfg.dataset.max_frames, cfg.dataset.start) == (2, 7, 5)
+
+
+def test_registry_is_the_single_list_of_front_ends(tmp_path: Path) -> None:
+    """cli --frontend choices == registry names == OdometryConfig's accepted values == bench's front ends."""
+    from cemslam import bench
+    from cemslam.errors import CemslamError
+    from cemslam.frontend.odometry import OdometryConfig
+    from cemslam.frontend.registry import BENCH_DEFAULT, FLOW_SOURCES, FRONT_ENDS
+    from cemslam.validation import Choice, field_types
+
+    names = tuple(k.name for k in FRONT_ENDS)
+    assert FLOW_SOURCES == names and len(set(names)) == len(names)
+    assert tuple(_option("run", "--frontend").choices) == names
+    assert tuple(_option("bench", "--scaling-frontend").choices) == names
+    assert _option("bench", "--frontends").default == ",".join(BENCH_DEFAULT)
+    (choice,) = field_types(OdometryConfig)["flow_source"][1]
+    assert isinstance(choice, Choice) and choice.options == names
+    # bench accepts every registry name (it fails later, on the missing folder) and lists them all otherwise.
+    with pytest.raises(CemslamError, match="sequence folder not found"):
+        bench.run_bench([tmp_path / "none"], tmp_path / "b", list(names))
+    with pytest.raises(CemslamError, match="choose from " + ", ".join(names)):
+        bench.run_bench([tmp_path / "none"], tmp_path / "b", ["orbslam"])

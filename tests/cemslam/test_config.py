@@ -5,11 +5,13 @@ from __future__ import annotations
 import dataclasses
 import tomllib
 from pathlib import Path
+from typing import Annotated
 
 import pytest
 
-from cemslam.config import Config, config_to_toml, load_config, parse_override
+from cemslam.config import Config, config_to_toml, load_config, load_dataclass, parse_override
 from cemslam.errors import ConfigError
+from cemslam.validation import Range, validate
 
 REPO = Path(__file__).resolve().parents[2]
 REPO_CONFIGS = sorted((REPO / "configs").glob("*.toml"))
@@ -288,3 +290,62 @@ def test_default_toml_matches_the_code_defaults() -> None:
 
     path = Path(__file__).resolve().parents[2] / "configs" / "default.toml"
     assert load_config(path) == Config()
+
+
+# --------------------------------------------------------------------------------------------------
+# Full dotted keys, one validation of file plus overrides, any config dataclass
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        # A section that does not know where it is mounted is named by its full key.
+        ("loop_refinement.flow.preset=slow",
+         "invalid configuration: loop_refinement.flow.preset must be one of 'ultrafast', 'fast', 'medium', got 'slow'"),
+        ("depth_fusion.min_support=0", "invalid configuration: depth_fusion.min_support must be >= 1, got 0"),
+        ("model.min_fitness=1.5", "invalid configuration: model.min_fitness must be in [0, 1], got 1.5"),
+        ("dataset.depth_scale=inf", "invalid configuration: dataset.depth_scale must be a finite number > 0, got inf"),
+    ],
+)
+def test_invalid_value_names_the_full_key(item: str, message: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_config(overrides=[item])
+    assert str(info.value) == message
+
+
+def test_cross_field_rule_is_checked_after_all_overrides(tmp_path: Path) -> None:
+    """File and overrides are combined before validation: interdependent keys may come in any order."""
+    cfg = load_config(overrides=["frontend.min_depth_m=7", "frontend.max_depth_m=8"])
+    assert (cfg.frontend.min_depth_m, cfg.frontend.max_depth_m) == (7.0, 8.0)
+    p = _write(tmp_path / "c.toml", "[frontend]\nmin_depth_m = 7.0\n")
+    assert load_config(p, ["frontend.max_depth_m=8"]).frontend.max_depth_m == 8.0
+    with pytest.raises(ConfigError, match=r"invalid configuration: need frontend\.min_depth_m < frontend\.max_depth_m"):
+        load_config(p)
+
+
+@dataclasses.dataclass
+class _Part:
+    n: Annotated[int, Range(ge=1)] = 1
+
+    def __post_init__(self) -> None:
+        validate(self, "part")
+
+
+@dataclasses.dataclass
+class _Whole:
+    name: str = "x"
+    part: _Part = dataclasses.field(default_factory=_Part)
+    mounted: _Part = dataclasses.field(default_factory=_Part)
+
+
+def test_load_dataclass_any_config(tmp_path: Path) -> None:
+    """`load_dataclass` loads any config dataclass, with the errors of `load_config`."""
+    p = _write(tmp_path / "w.toml", 'name = "y"\n[part]\nn = 2\n')
+    assert load_dataclass(_Whole, p, ["mounted.n=3"]) == _Whole("y", _Part(2), _Part(3))
+    assert load_dataclass(_Whole, None, ["name=z"], base=_Whole(part=_Part(5))) == _Whole("z", _Part(5))
+    with pytest.raises(ConfigError, match=r"^invalid configuration: mounted\.n must be >= 1, got 0$"):
+        load_dataclass(_Whole, p, ["mounted.n=0"])
+    with pytest.raises(ConfigError, match=r"^unknown config key 'part\.m' \(known under part\.: n\)$"):
+        load_dataclass(_Whole, p, ["part.m=0"])
+    with pytest.raises(ConfigError, match=r"^name: expected a string, got 3$"):
+        load_dataclass(_Whole, None, ["name=3"])
