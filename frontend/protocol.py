@@ -28,23 +28,14 @@ class FrontEnd(Protocol):
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
                 timestamp_s: float = 0.0) -> PreparedFrame:
-        """A full-resolution frame at working resolution.
-
-        Args:
-            rgb: (H, W, 3) uint8 RGB.
-            depth_m: (H, W) float32 metres, 0 = invalid.
-            intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
-        """
+        """The frame ``rgb`` (H, W, 3) uint8, ``depth_m`` (H, W) float32 metres (0 = invalid), ``intrinsics`` (4,)
+        ``fx, fy, cx, cy`` pixels, all at full resolution, brought to the working resolution."""
         ...
 
     def prepare_working(self, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
                         timestamp_s: float = 0.0, rgb: np.ndarray | None = None) -> PreparedFrame:
-        """A frame from images already at working resolution.
-
-        Args:
-            gray: (h, w) uint8; depth_m: (h, w) float32 metres (0 = invalid); intrinsics: (4,) at that size;
-            rgb: (h, w, 3) uint8 or None.
-        """
+        """A frame from images already at working resolution: ``gray`` (h, w) uint8, ``depth_m`` (h, w) float32
+        metres (0 = invalid), ``intrinsics`` (4,) pixels at that size, ``rgb`` (h, w, 3) uint8 or None."""
         ...
 
     def track(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray | None = None) -> Odometry:
