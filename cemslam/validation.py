@@ -11,9 +11,9 @@ A config field states what it accepts in its annotation; ``__post_init__`` calls
             validate(self, "map")
 
 `validate` checks every field against its type (``bool``, ``int``, ``float``, ``str``, ``list[X]``,
-``X | None``, a nested config dataclass, ``Any``) and against its constraints (`Range`, `Choice`, `Length`),
-and raises `FieldError`, a `ValueError` naming the field by its dotted key:
-``map.voxel_m must be > 0, got -1.0``. Rules between fields stay explicit checks after the call.
+``tuple[X, Y]``, ``tuple[X, ...]``, ``X | None``, a nested config dataclass, ``Any``) and against its
+constraints (`Range`, `Choice`, `Length`), and raises `FieldError`, a `ValueError` naming the field by its
+dotted key: ``map.voxel_m must be > 0, got -1.0``. Rules between fields stay explicit checks after the call.
 
 Types are checked, never converted: an ``int`` is a valid ``float`` (numpy scalars count as numbers, ``bool``
 does not), a tuple a valid ``list``. Turning TOML and ``--set`` text into these types is the job of
@@ -186,10 +186,15 @@ def _describe(tp: Any) -> str:
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         return " or ".join("None" if a is type(None) else _describe(a) for a in typing.get_args(tp))
+    plural = {bool: "true/false values", int: "integers", float: "numbers", str: "strings"}
     if origin is list:
         (inner,) = typing.get_args(tp) or (Any,)
-        plural = {bool: "true/false values", int: "integers", float: "numbers", str: "strings"}
         return f"a list of {plural.get(inner, 'values')}"
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a tuple of {plural.get(args[0], 'values')}"
+        return f"a tuple ({', '.join(_describe(a) for a in args)})"
     names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
     return names.get(tp, f"an instance of {getattr(tp, '__name__', tp)}")
 
@@ -202,6 +207,12 @@ def _is_instance(value: Any, tp: Any) -> bool:
     if origin is list:
         (inner,) = typing.get_args(tp) or (Any,)
         return isinstance(value, list | tuple) and all(_is_instance(v, inner) for v in value)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return isinstance(value, tuple) and all(_is_instance(v, args[0]) for v in value)
+        return (isinstance(value, tuple) and len(value) == len(args)
+                and all(_is_instance(v, a) for v, a in zip(value, args, strict=True)))
     if tp is Any:
         return True
     if tp is type(None):

@@ -166,3 +166,24 @@ def test_bad_declarations() -> None:
         Range(ge=0, gt=0)
     with pytest.raises(TypeError):
         Choice()
+
+
+def test_tuples() -> None:
+    @dataclass
+    class Pairs:
+        pair: Annotated[tuple[float, float], Range(gt=0)] = (0.1, 0.2)
+        span: tuple[int, int] | None = None
+        many: tuple[str, ...] = ()
+
+        def __post_init__(self) -> None:
+            validate(self, "p")
+
+    assert Pairs((1, 2.5), (3, 4), ("a", "b")).pair == (1, 2.5)
+    with pytest.raises(FieldError, match=r"^p\.pair items must be > 0, got \(0\.0, 1\.0\)$"):
+        Pairs((0.0, 1.0))
+    with pytest.raises(FieldError, match=r"^p\.pair must be a tuple \(a number, a number\), got \(1\.0,\)$"):
+        Pairs((1.0,))  # type: ignore[arg-type]
+    with pytest.raises(FieldError, match=r"^p\.span must be a tuple \(an integer, an integer\) or None, got \[3, 4\]$"):
+        Pairs(span=[3, 4])  # type: ignore[arg-type]
+    with pytest.raises(FieldError, match=r"^p\.many must be a tuple of strings, got \('a', 1\)$"):
+        Pairs(many=("a", 1))  # type: ignore[arg-type]
