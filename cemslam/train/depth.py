@@ -35,7 +35,6 @@ from cemslam.frontend.depth_losses import DepthLossWeights, depth_losses, depth_
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
 from cemslam.io.tum import DatasetConfig, TumSequence
 from cemslam.train.data import resolve_range
-from cemslam.train.flow import load_train_config
 from cemslam.train.loop import (
     CHECKPOINT_NAME,
     TrainingRun,
@@ -140,7 +139,9 @@ def load_depth_train_config(path: Path | str | None = None, overrides: list[str]
     Raises:
         ConfigError: unreadable file, unknown key, wrong type or invalid value.
     """
-    return load_train_config(path, overrides, base=DepthTrainConfig())  # type: ignore[return-value]
+    from cemslam.config import load_dataclass
+
+    return load_dataclass(DepthTrainConfig, path, overrides)
 
 
 def resize_for_net(rgb: np.ndarray, depth_m: np.ndarray | None, width: int, height: int) -> tuple[
