@@ -15,7 +15,7 @@ from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
 log = logging.getLogger(__name__)
 
 BUNDLED_DEPTH_CHECKPOINT = Path(__file__).resolve().parent / "models" / "depth_net.pt"
-"""The depth checkpoint shipped inside the package (see README, RGB-only mode: how it was trained)."""
+"""The depth checkpoint shipped inside the package (how it was trained: docs/rgb_only.md)."""
 
 
 class DepthPredictor:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -15,10 +16,34 @@ from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
 log = logging.getLogger(__name__)
 
 BUNDLED_CHECKPOINT = Path(__file__).resolve().parent / "models" / "cemnet_flow.pt"
-"""The checkpoint shipped inside the package (see README: how it was trained)."""
+"""The checkpoint shipped inside the package (how it was trained: docs/training.md)."""
 
 
-class LearnedFlow:
+class _CheckpointNet:
+    """A network loaded from an inference checkpoint that runs at the checkpoint's training resolution."""
+
+    net: torch.nn.Module
+    width: int
+    height: int
+    device: str
+    path: Path
+
+    def _load(self, net: torch.nn.Module, state: dict[str, Any], cfg: dict[str, Any], path: Path, device: str,
+              what: str) -> None:
+        net.load_state_dict(state["model"])
+        self.net = net.eval().to(device)
+        self.width, self.height = int(cfg["width"]), int(cfg["height"])
+        self.device = device
+        self.path = path
+        log.info("loaded %s from %s (%dx%d, step %s)", what, path, self.width, self.height, state.get("step"))
+
+    def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
+        """(H, W, 3) uint8 RGB -> (1, 3, height, width) float in [0, 1] at the network's resolution."""
+        small = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(small).permute(2, 0, 1)[None].float().div_(255.0).to(self.device)
+
+
+class LearnedFlow(_CheckpointNet):
     """Dense flow from a trained Net_OF.
 
     The network runs at its training resolution (stored in the checkpoint); inputs are resized to it and
@@ -36,17 +61,7 @@ class LearnedFlow:
     def __init__(self, checkpoint: Path | str | None = None, device: str = "cpu") -> None:
         path = Path(checkpoint) if checkpoint else BUNDLED_CHECKPOINT
         state, cfg = load_inference_checkpoint(path, "cemnet", "CeMNet flow network", device)
-        self.net = FlowNet(FlowNetConfig(**cfg["flownet"]))
-        self.net.load_state_dict(state["model"])
-        self.net.eval().to(device)
-        self.width, self.height = int(cfg["width"]), int(cfg["height"])
-        self.device = device
-        self.path = path
-        log.info("loaded Net_OF from %s (%dx%d, step %s)", path, self.width, self.height, state.get("step"))
-
-    def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
-        small = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
-        return torch.from_numpy(small).permute(2, 0, 1)[None].float().div_(255.0).to(self.device)
+        self._load(FlowNet(FlowNetConfig(**cfg["flownet"])), state, cfg, path, device, "Net_OF")
 
     @torch.no_grad()
     def __call__(self, rgb0: np.ndarray, rgb1: np.ndarray) -> np.ndarray:
@@ -69,10 +84,10 @@ class LearnedFlow:
 
 
 BUNDLED_CEMNET2 = Path(__file__).resolve().parent / "models" / "cemnet2.pt"
-"""The CeMNet^2 (Net_OF + Net_SEG) checkpoint shipped inside the package (see README: how it was trained)."""
+"""The CeMNet^2 (Net_OF + Net_SEG) checkpoint shipped inside the package (how it was trained: docs/cemnet2.md)."""
 
 
-class LearnedFlowSeg:
+class LearnedFlowSeg(_CheckpointNet):
     """Dense flow and a static/dynamic segmentation from a trained CeMNet^2 (`cemslam.frontend.segmentation`).
 
     Like `LearnedFlow`, the networks run at the training resolution stored in the checkpoint; the flow is
@@ -93,17 +108,8 @@ class LearnedFlowSeg:
 
         path = Path(checkpoint) if checkpoint else BUNDLED_CEMNET2
         state, cfg = load_inference_checkpoint(path, "cemnet2", "CeMNet^2", device)
-        self.net = CeMNet2(FlowNetConfig(**cfg["flownet"]), SegNetConfig(**cfg["segnet"]))
-        self.net.load_state_dict(state["model"])
-        self.net.eval().to(device)
-        self.width, self.height = int(cfg["width"]), int(cfg["height"])
-        self.device = device
-        self.path = path
-        log.info("loaded CeMNet^2 from %s (%dx%d, step %s)", path, self.width, self.height, state.get("step"))
-
-    def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
-        small = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
-        return torch.from_numpy(small).permute(2, 0, 1)[None].float().div_(255.0).to(self.device)
+        net = CeMNet2(FlowNetConfig(**cfg["flownet"]), SegNetConfig(**cfg["segnet"]))
+        self._load(net, state, cfg, path, device, "CeMNet^2")
 
     @torch.no_grad()
     def predict(self, rgb0: np.ndarray, rgb1: np.ndarray, depth0_m: np.ndarray, intrinsics: np.ndarray

@@ -188,14 +188,27 @@ def fit_twist(inv_depth: Tensor, flow: Tensor, weights: Tensor, intrinsics: Tens
     Returns:
         twist: (B, 6) ``[tau, omega]`` (see module docstring for the sign convention).
     """
+    _, _, _, H, g = _weighted_system(inv_depth, flow, weights, intrinsics)
+    return solve_normal_equations(H, g)
+
+
+def _weighted_system(
+    inv_depth: Tensor, flow: Tensor, weights: Tensor, intrinsics: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Check the inputs of `fit_twist` and build its weighted least-squares system.
+
+    Returns:
+        ``(Q (B, N, 2, 6), U (B, N, 2) pixels, w (B, N), H (B, 6, 6), g (B, 6))`` with ``N = H * W``.
+    """
     b, h, w = _check_image_inputs(inv_depth, intrinsics)
     _check(flow.shape == (b, 2, h, w), f"flow must be ({b}, 2, {h}, {w}), got {tuple(flow.shape)}")
     _check(weights.shape == (b, 1, h, w), f"weights must be ({b}, 1, {h}, {w}), got {tuple(weights.shape)}")
     x, y = pixel_grid(h, w, intrinsics.to(inv_depth.dtype))
     Q = motion_field_matrix(x.expand(b, -1), y.expand(b, -1), inv_depth.reshape(b, -1), intrinsics)
     U = flow.reshape(b, 2, -1).permute(0, 2, 1)
-    H, g = normal_equations(Q, U, weights.reshape(b, -1))
-    return solve_normal_equations(H, g)
+    wf = weights.reshape(b, -1)
+    H, g = normal_equations(Q, U, wf)
+    return Q, U, wf, H, g
 
 
 def project_onto_motion_fields(
@@ -237,14 +250,7 @@ def fit_twist_with_covariance(
     Returns:
         ``(twist (B, 6), covariance (B, 6, 6))``, both in ``[tau, omega]`` order.
     """
-    b, h, w = _check_image_inputs(inv_depth, intrinsics)
-    _check(flow.shape == (b, 2, h, w), f"flow must be ({b}, 2, {h}, {w}), got {tuple(flow.shape)}")
-    _check(weights.shape == (b, 1, h, w), f"weights must be ({b}, 1, {h}, {w}), got {tuple(weights.shape)}")
-    x, y = pixel_grid(h, w, intrinsics.to(inv_depth.dtype))
-    Q = motion_field_matrix(x.expand(b, -1), y.expand(b, -1), inv_depth.reshape(b, -1), intrinsics)
-    U = flow.reshape(b, 2, -1).permute(0, 2, 1)
-    wf = weights.reshape(b, -1)
-    H, g = normal_equations(Q, U, wf)
+    Q, U, wf, H, g = _weighted_system(inv_depth, flow, weights, intrinsics)
     twist = solve_normal_equations(H, g)
     r = U - torch.einsum("bnij,bj->bni", Q, twist)
     cov = twist_covariance(H, (wf * (r * r).sum(-1)).sum(-1), wf.sum(-1))
