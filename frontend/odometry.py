@@ -7,199 +7,37 @@ pixel, and fit a twist to it with ``MF†`` at the warped points (``Q`` there is
 projection under a left perturbation, see `cemslam.frontend.motion_field`). The first iteration from the
 identity is the paper's ``MF†(rho, U, w)``. Weights are IRLS (Huber or Cauchy), masked by depth validity,
 image borders and, optionally, agreement with the current frame's depth.
+
+The settings are `cemslam.frontend.odometry_config.OdometryConfig`, the records (`PreparedFrame`, `Odometry`,
+`TrackingQuality`) live in `cemslam.frontend.frames` and the working resolution in `cemslam.frontend.resolution`;
+all are importable from here too.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Annotated
 
 import cv2
 import numpy as np
 import torch
 
 from cemslam.frontend import motion_field as mf
-from cemslam.frontend.flow_classical import ClassicalFlow, ClassicalFlowConfig
-from cemslam.frontend.registry import FLOW_SOURCES
+from cemslam.frontend.flow_classical import ClassicalFlow
+from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
+from cemslam.frontend.odometry_config import OdometryConfig
+from cemslam.frontend.resolution import downsample_depth, shrink, working_factor, working_resolution
 from cemslam.geometry.lie import se3_exp, se3_inv
-from cemslam.validation import Choice, Range, validate
+
+__all__ = ["FlowFn", "Odometry", "OdometryConfig", "PreparedFrame", "RgbdOdometry", "TrackingQuality",
+           "downsample_depth", "make_flow", "shrink", "warp_mask_forward", "working_factor", "working_resolution"]
 
 log = logging.getLogger(__name__)
-
-_ROBUST = ("huber", "cauchy", "none")
-
-
-@dataclass
-class OdometryConfig:
-    """Settings of the two-frame front end."""
-
-    max_width: Annotated[int, Range(ge=32)] = 320
-    """Working resolution: images wider than this are shrunk by the integer factor ``round(W / max_width)``
-    (640x480 -> 320x240; 320x240 stays as it is)."""
-    flow_source: Annotated[str, Choice(*FLOW_SOURCES)] = "classical"
-    """Flow of the first stage: ``classical`` (OpenCV DIS), ``cemnet`` (the learned Net_OF) or ``cemnet2``
-    (CeMNet^2: Net_OF + the static/dynamic Net_SEG; pixels of the dynamic layer are left out of the
-    estimate and reported as `Odometry.dynamic_mask`). ``open3d_legacy`` / ``open3d_tensor`` replace this
-    whole front end by Open3D's hybrid RGB-D odometry (the peers of `cemslam bench`, no flow; see
-    `cemslam.frontend.odometry_open3d`)."""
-    checkpoint: str = ""
-    """Checkpoint for ``flow_source = "cemnet"`` / ``"cemnet2"`` (empty: the one bundled with the package)."""
-    flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
-    """Classical flow settings."""
-    pixel_stride: Annotated[int, Range(ge=1)] = 4
-    """Use every n-th pixel (in x and y) of the working image in the WLS; the fit's cost is proportional to the
-    number of points (stride 4: ~4,000 at 320x240). Measured effect: docs/tuning/frontend.md."""
-    min_depth_m: Annotated[float, Range(gt=0)] = 0.1
-    """Reference depths below this are ignored, metres."""
-    max_depth_m: float = 6.0
-    """Reference depths above this are ignored, metres."""
-    border_px: int = 4
-    """Pixels this close to the border (working resolution), or whose flow leaves it, are ignored."""
-    robust: Annotated[str, Choice(*_ROBUST)] = "huber"
-    """IRLS kernel on the flow residual norm: ``huber`` | ``cauchy`` | ``none``."""
-    robust_k_px: Annotated[float, Range(gt=0)] = 1.0
-    """Kernel width, pixels at working resolution."""
-    max_iterations: Annotated[int, Range(ge=1)] = 15
-    """Gauss-Newton iterations at most."""
-    tol: float = 1e-4
-    """Stop when the update's norm (metres + radians) is below this."""
-    depth_check: bool = True
-    """Drop points whose warped depth disagrees with the current frame's depth (occlusion, motion)."""
-    depth_check_abs_m: float = 0.05
-    depth_check_rel: float = 0.05
-    """Depth disagreement accepted: ``abs + rel * depth``, metres."""
-    min_points: int = 200
-    """Fewer usable points than this flags the estimate as failed."""
-    min_inlier_ratio: float = 0.3
-    """A smaller fraction of points within ``3 robust_k_px`` flags the estimate as failed."""
-    max_condition: float = 1e8
-    """A larger condition number of the (equilibrated) normal matrix flags the estimate as failed."""
-    photometric_iterations: int = 8
-    """Final refinement on the residual flow measured by brightness constancy (0: off): after warping
-    with the flow-based estimate the remaining flow is sub-pixel, where the optical-flow constraint
-    ``grad(I1) . u = -(I1(warp) - I0)`` measures it better than a dense matcher. Each iteration fits a twist
-    to that constraint with the same motion-field matrix ``Q``."""
-    photometric_huber_k: float = 1.345
-    """Huber width on the intensity (and depth) residuals, in robust standard deviations (MAD scale)."""
-    depth_term: bool = True
-    """Add the current frame's depth to the refinement: residual ``D_cur(warp(x)) - Z_warped(x)`` with the
-    same motion-field Jacobian (as in hybrid RGB-D odometry). Each term is whitened by its robust scale."""
-    depth_weight: float = 4.0
-    """Relative weight of the (whitened) depth term against the photometric one. More weight lowers the
-    per-frame noise but adds drift to the frame-to-frame chain. Measured effect: docs/tuning/frontend.md."""
-    esm_gradient: bool = False
-    """Use the mean of the reference and the warped current gradient (ESM) in the photometric Jacobian."""
-    refine_flow_inliers: bool = False
-    """Run the photometric/depth refinement on the flow stage's IRLS inliers only (flow residual below
-    ``3 robust_k_px`` and passing the depth check) instead of on every point: moving objects, which the flow
-    stage flags as outliers, then take no part in the refinement either (see the README's dynamic table)."""
-    cov_inflation: Annotated[float, Range(gt=0)] = 3000.0
-    """Factor applied to the WLS covariance ``sigma^2 (Q^T W Q)^-1``. Pixel errors are spatially correlated
-    and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic;
-    the default brings real-data edges near calibration, which lets the pose graph's Huber kernel work as
-    intended. Measured effect: docs/tuning/frontend.md."""
-
-    def __post_init__(self) -> None:
-        validate(self, "frontend")
-        if not self.min_depth_m < self.max_depth_m:
-            raise ValueError(f"need frontend.min_depth_m < frontend.max_depth_m, got {self.min_depth_m!r} and "
-                             f"{self.max_depth_m!r}")
-
-
-@dataclass
-class PreparedFrame:
-    """A frame at working resolution, ready to be tracked (made by `RgbdOdometry.prepare`)."""
-
-    gray: np.ndarray
-    """(h, w) uint8."""
-    depth_m: np.ndarray
-    """(h, w) float32 metres, 0 = invalid."""
-    intrinsics: np.ndarray
-    """(4,) ``fx, fy, cx, cy`` at working resolution, pixels."""
-    index: int = -1
-    timestamp_s: float = 0.0
-    rgb: np.ndarray | None = field(default=None, repr=False)
-    """(h, w, 3) uint8 RGB at working resolution (for learned flow)."""
-    gray_f32: np.ndarray | None = field(default=None, repr=False)
-    """(h, w) float32 grey levels (0-255)."""
-    grad: np.ndarray | None = field(default=None, repr=False)
-    """(h, w, 2) float32 image gradient (d/du, d/dv), grey levels per pixel."""
-    interp: np.ndarray | None = field(default=None, repr=False)
-    """(h, w, 4) float32 ``[grey, d/du, d/dv, depth]``: what the refinement samples (OpenCV's remap is many times
-    faster on 4 channels than on 6)."""
-    interp_depth: np.ndarray | None = field(default=None, repr=False)
-    """(h, w, 4) float32 ``[depth d/du, depth d/dv, valid, 0]`` (depth gradient in metres per pixel; valid is 1 where
-    the depth and its gradient can be interpolated): the refinement's depth-term lookup."""
-    dynamic_mask: np.ndarray | None = field(default=None, repr=False)
-    """(h, w) bool, True on pixels of independently moving objects (set by the pipeline from the
-    ``cemnet2`` front end); None when unknown."""
-
-
-@dataclass
-class TrackingQuality:
-    """Diagnostics of one two-frame estimate."""
-
-    n_points: int = 0
-    inlier_ratio: float = 0.0
-    rms_residual_px: float = float("nan")
-    condition_number: float = float("inf")
-    iterations: int = 0
-    converged: bool = False
-    ok: bool = False
-    reason: str = ""
-
-
-@dataclass
-class Odometry:
-    """Relative camera motion between a reference and a current frame."""
-
-    T_ref_cur: np.ndarray
-    """(4, 4) maps current-camera points into the reference camera."""
-    cov_v_omega: np.ndarray
-    """(6, 6) covariance of ``delta`` in ``T_true = T_ref_cur @ exp(delta)``, order ``[v, omega]`` (m, rad)."""
-    quality: TrackingQuality
-    dynamic_mask: np.ndarray | None = None
-    """(h, w) bool at working resolution, True on the *current* frame's pixels of independently moving
-    objects (``cemnet2``: the dynamic layer of the reference frame carried along the flow); None when the
-    flow source does not segment."""
-
-
-def downsample_depth(depth_m: np.ndarray, factor: int, max_spread_m: float = 0.1) -> np.ndarray:
-    """Block-average valid depths over ``factor x factor`` blocks; blocks straddling an edge become invalid.
-
-    Args:
-        depth_m: (H, W) metres, 0 = invalid.
-        factor: integer block size.
-        max_spread_m: blocks whose valid depths span more than this are set to 0.
-
-    Returns:
-        (H // factor, W // factor) float32 metres.
-    """
-    h, w = depth_m.shape[0] // factor, depth_m.shape[1] // factor
-    d = np.asarray(depth_m[: h * factor, : w * factor], dtype=np.float32)
-    # Element-wise over the factor^2 strided sub-images: much faster than reductions over small axes.
-    total = np.zeros((h, w), np.float32)
-    count = np.zeros((h, w), np.float32)
-    hi = np.zeros((h, w), np.float32)
-    lo = np.full((h, w), np.float32(1e6))
-    for dv in range(factor):
-        for du in range(factor):
-            q = d[dv::factor, du::factor]
-            valid = q > 0
-            total += q
-            count += valid
-            np.maximum(hi, q, out=hi)
-            np.minimum(lo, np.where(valid, q, np.float32(1e6)), out=lo)
-    bad = (count <= 0.5 * factor * factor) | (hi - lo > max_spread_m)
-    return np.where(bad, np.float32(0.0), total / np.maximum(count, 1.0)).astype(np.float32)
 
 
 def _sobel(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(h, w) float32 -> ``(d/du, d/dv)``, each (h, w) float32: the smoothed central-difference (Sobel) gradient."""
     return cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8), cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
-
 
 
 def _robust_scale(r: np.ndarray) -> float:
@@ -292,47 +130,6 @@ def make_flow(config: OdometryConfig) -> FlowFn:
     return lambda ref, cur: dis(ref.gray, cur.gray)
 
 
-def working_factor(width: int, max_width: int) -> int:
-    """Integer shrink factor from a ``width``-pixel image to the working resolution (see `working_resolution`);
-    the working image is ``width // factor`` pixels wide."""
-    return max(1, round(width / max_width))
-
-
-def working_resolution(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, max_width: int
-                       ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Check a full-resolution frame and bring its depth and intrinsics to the working resolution.
-
-    Images wider than ``max_width`` are shrunk by the integer factor ``f = round(W / max_width)``.
-
-    Args:
-        rgb: (H, W, 3) uint8 RGB.
-        depth_m: (H, W) float32 metres, 0 = invalid.
-        intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
-
-    Returns:
-        ``(depth (h, w) float32 metres, intrinsics (4,) at that size, f)``; shrink images with `shrink`.
-    """
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    if depth_m.shape != rgb.shape[:2]:
-        raise ValueError(f"depth_m must be {rgb.shape[:2]}, got {depth_m.shape}")
-    K = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
-    if K.shape != (4,):
-        raise ValueError(f"intrinsics must be (4,) fx, fy, cx, cy, got {K.shape}")
-    f = working_factor(rgb.shape[1], max_width)
-    depth = downsample_depth(depth_m, f) if f > 1 else depth_m.astype(np.float32, copy=False)
-    h, w = depth.shape
-    sx, sy = w / rgb.shape[1], h / rgb.shape[0]
-    Ks = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5])
-    return depth, Ks, f
-
-
-def shrink(img: np.ndarray, factor: int, shape: tuple[int, ...]) -> np.ndarray:
-    """``img`` (H, W[, C]) area-averaged by ``factor`` to ``shape[:2]`` = (h, w) (unchanged when ``factor`` is 1)."""
-    if factor == 1:
-        return img
-    h, w = shape[:2]
-    return cv2.resize(img[: h * factor, : w * factor], (w, h), interpolation=cv2.INTER_AREA)
 
 
 class RgbdOdometry:

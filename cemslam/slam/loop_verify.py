@@ -51,7 +51,7 @@ class LoopVerifier:
         else:
             log.debug("loop %d-%d not verified densely: the keyframe's images are gone", closure.i, closure.j)
             return None
-        if getattr(self.odometry, "uses_flow", True):
+        if self.odometry.uses_flow:
             # Loop verification always uses the classical flow: stored keyframes keep grey and depth only.
             if self._flow is None:
                 self._flow = ClassicalFlow(cfg.flow)

@@ -37,7 +37,7 @@ def prepared_stream(
 
     The flow is (h, w, 2) pixels at working resolution (from ``cemnet2``: ``(flow, dynamic mask (h, w) bool)``).
     """
-    flow = make_flow(odometry.config) if getattr(odometry, "uses_flow", True) else None
+    flow = make_flow(odometry.config) if odometry.uses_flow else None
 
     def produce() -> Iterator[tuple[PreparedFrame, np.ndarray | None]]:
         prev: PreparedFrame | None = None

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cemslam.frontend.odometry import OdometryConfig, PreparedFrame, RgbdOdometry, downsample_depth
+from cemslam.frontend.odometry import OdometryConfig, PreparedFrame, RgbdOdometry
 from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
 from cemslam.geometry.trajectory import read_tum
 from cemslam.io.tum import TumSequence
@@ -116,12 +116,3 @@ def test_bad_inputs_raise_value_error(sample: tuple[TumSequence, np.ndarray]) ->
         odo.track_with_flow(ref, ref, np.zeros((3, 3, 2), np.float32))
     with pytest.raises(ValueError):
         OdometryConfig(robust="l3")
-
-
-def test_downsample_depth_blocks() -> None:
-    d = np.array(
-        [[1.0, 1.2, 2.0, 0.0], [1.0, 1.2, 0.0, 0.0], [3.0, 3.0, 1.0, 5.0], [3.0, 0.0, 1.0, 1.0]], np.float32
-    )
-    out = downsample_depth(d, 2, max_spread_m=0.5)
-    # block (0,0): mean 1.1; (0,1): 1 of 4 valid -> 0; (1,0): 3 of 4 valid, mean 3; (1,1): spread 4 m -> 0
-    assert np.allclose(out, [[1.1, 0.0], [3.0, 0.0]])

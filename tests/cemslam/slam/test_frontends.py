@@ -23,3 +23,15 @@ def test_frontend_name() -> None:
     seg = load_config(None, ["frontend.flow_source=cemnet2", "frontend.photometric_iterations=0"])
     assert frontend_name(seg) == "cemnet2: CeMNet^2 Net_OF + Net_SEG static layer (bundled) flow -> motion-field IRLS"
     assert frontend_name(load_config(None, ["frontend.flow_source=open3d_tensor"])).startswith("open3d_tensor: Open3D t.")
+
+
+def test_every_registry_front_end_is_built_and_named_by_the_frontend_package() -> None:
+    from cemslam.frontend.protocol import FrontEnd
+    from cemslam.frontend.registry import FRONT_ENDS, describe
+
+    for kind in FRONT_ENDS:
+        cfg = load_config(None, [f"frontend.flow_source={kind.name}"])
+        fe = make_odometry(cfg)
+        assert isinstance(fe, FrontEnd) and fe.uses_flow is kind.uses_flow
+        assert frontend_name(cfg) == describe(cfg.frontend)
+        assert frontend_name(cfg).startswith(f"{kind.name}: ")

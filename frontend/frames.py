@@ -1,0 +1,67 @@
+"""The records of the two-frame front end: a frame ready to be tracked and the estimate between two of them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Odometry", "PreparedFrame", "TrackingQuality"]
+
+
+@dataclass
+class PreparedFrame:
+    """A frame at working resolution, ready to be tracked (made by `RgbdOdometry.prepare`)."""
+
+    gray: np.ndarray
+    """(h, w) uint8."""
+    depth_m: np.ndarray
+    """(h, w) float32 metres, 0 = invalid."""
+    intrinsics: np.ndarray
+    """(4,) ``fx, fy, cx, cy`` at working resolution, pixels."""
+    index: int = -1
+    timestamp_s: float = 0.0
+    rgb: np.ndarray | None = field(default=None, repr=False)
+    """(h, w, 3) uint8 RGB at working resolution (for learned flow)."""
+    gray_f32: np.ndarray | None = field(default=None, repr=False)
+    """(h, w) float32 grey levels (0-255)."""
+    grad: np.ndarray | None = field(default=None, repr=False)
+    """(h, w, 2) float32 image gradient (d/du, d/dv), grey levels per pixel."""
+    interp: np.ndarray | None = field(default=None, repr=False)
+    """(h, w, 4) float32 ``[grey, d/du, d/dv, depth]``: what the refinement samples (OpenCV's remap is many times
+    faster on 4 channels than on 6)."""
+    interp_depth: np.ndarray | None = field(default=None, repr=False)
+    """(h, w, 4) float32 ``[depth d/du, depth d/dv, valid, 0]`` (depth gradient in metres per pixel; valid is 1 where
+    the depth and its gradient can be interpolated): the refinement's depth-term lookup."""
+    dynamic_mask: np.ndarray | None = field(default=None, repr=False)
+    """(h, w) bool, True on pixels of independently moving objects (set by the pipeline from the
+    ``cemnet2`` front end); None when unknown."""
+
+
+@dataclass
+class TrackingQuality:
+    """Diagnostics of one two-frame estimate."""
+
+    n_points: int = 0
+    inlier_ratio: float = 0.0
+    rms_residual_px: float = float("nan")
+    condition_number: float = float("inf")
+    iterations: int = 0
+    converged: bool = False
+    ok: bool = False
+    reason: str = ""
+
+
+@dataclass
+class Odometry:
+    """Relative camera motion between a reference and a current frame."""
+
+    T_ref_cur: np.ndarray
+    """(4, 4) maps current-camera points into the reference camera."""
+    cov_v_omega: np.ndarray
+    """(6, 6) covariance of ``delta`` in ``T_true = T_ref_cur @ exp(delta)``, order ``[v, omega]`` (m, rad)."""
+    quality: TrackingQuality
+    dynamic_mask: np.ndarray | None = None
+    """(h, w) bool at working resolution, True on the *current* frame's pixels of independently moving
+    objects (``cemnet2``: the dynamic layer of the reference frame carried along the flow); None when the
+    flow source does not segment."""

@@ -1,0 +1,92 @@
+"""`OdometryConfig`: the settings of the two-frame front end (``[frontend]`` of a run config)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Annotated
+
+from cemslam.frontend.flow_classical import ClassicalFlowConfig
+from cemslam.frontend.registry import FLOW_SOURCES
+from cemslam.validation import Choice, Range, validate
+
+__all__ = ["ROBUST_KERNELS", "OdometryConfig"]
+
+ROBUST_KERNELS = ("huber", "cauchy", "none")
+"""The IRLS kernels of ``OdometryConfig.robust``."""
+
+
+@dataclass
+class OdometryConfig:
+    """Settings of the two-frame front end."""
+
+    max_width: Annotated[int, Range(ge=32)] = 320
+    """Working resolution: images wider than this are shrunk by the integer factor ``round(W / max_width)``
+    (640x480 -> 320x240; 320x240 stays as it is)."""
+    flow_source: Annotated[str, Choice(*FLOW_SOURCES)] = "classical"
+    """Flow of the first stage: ``classical`` (OpenCV DIS), ``cemnet`` (the learned Net_OF) or ``cemnet2``
+    (CeMNet^2: Net_OF + the static/dynamic Net_SEG; pixels of the dynamic layer are left out of the
+    estimate and reported as `Odometry.dynamic_mask`). ``open3d_legacy`` / ``open3d_tensor`` replace this
+    whole front end by Open3D's hybrid RGB-D odometry (the peers of `cemslam bench`, no flow; see
+    `cemslam.frontend.odometry_open3d`)."""
+    checkpoint: str = ""
+    """Checkpoint for ``flow_source = "cemnet"`` / ``"cemnet2"`` (empty: the one bundled with the package)."""
+    flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
+    """Classical flow settings."""
+    pixel_stride: Annotated[int, Range(ge=1)] = 4
+    """Use every n-th pixel (in x and y) of the working image in the WLS; the fit's cost is proportional to the
+    number of points (stride 4: ~4,000 at 320x240). Measured effect: docs/tuning/frontend.md."""
+    min_depth_m: Annotated[float, Range(gt=0)] = 0.1
+    """Reference depths below this are ignored, metres."""
+    max_depth_m: float = 6.0
+    """Reference depths above this are ignored, metres."""
+    border_px: int = 4
+    """Pixels this close to the border (working resolution), or whose flow leaves it, are ignored."""
+    robust: Annotated[str, Choice(*ROBUST_KERNELS)] = "huber"
+    """IRLS kernel on the flow residual norm: ``huber`` | ``cauchy`` | ``none``."""
+    robust_k_px: Annotated[float, Range(gt=0)] = 1.0
+    """Kernel width, pixels at working resolution."""
+    max_iterations: Annotated[int, Range(ge=1)] = 15
+    """Gauss-Newton iterations at most."""
+    tol: float = 1e-4
+    """Stop when the update's norm (metres + radians) is below this."""
+    depth_check: bool = True
+    """Drop points whose warped depth disagrees with the current frame's depth (occlusion, motion)."""
+    depth_check_abs_m: float = 0.05
+    depth_check_rel: float = 0.05
+    """Depth disagreement accepted: ``abs + rel * depth``, metres."""
+    min_points: int = 200
+    """Fewer usable points than this flags the estimate as failed."""
+    min_inlier_ratio: float = 0.3
+    """A smaller fraction of points within ``3 robust_k_px`` flags the estimate as failed."""
+    max_condition: float = 1e8
+    """A larger condition number of the (equilibrated) normal matrix flags the estimate as failed."""
+    photometric_iterations: int = 8
+    """Final refinement on the residual flow measured by brightness constancy (0: off): after warping
+    with the flow-based estimate the remaining flow is sub-pixel, where the optical-flow constraint
+    ``grad(I1) . u = -(I1(warp) - I0)`` measures it better than a dense matcher. Each iteration fits a twist
+    to that constraint with the same motion-field matrix ``Q``."""
+    photometric_huber_k: float = 1.345
+    """Huber width on the intensity (and depth) residuals, in robust standard deviations (MAD scale)."""
+    depth_term: bool = True
+    """Add the current frame's depth to the refinement: residual ``D_cur(warp(x)) - Z_warped(x)`` with the
+    same motion-field Jacobian (as in hybrid RGB-D odometry). Each term is whitened by its robust scale."""
+    depth_weight: float = 4.0
+    """Relative weight of the (whitened) depth term against the photometric one. More weight lowers the
+    per-frame noise but adds drift to the frame-to-frame chain. Measured effect: docs/tuning/frontend.md."""
+    esm_gradient: bool = False
+    """Use the mean of the reference and the warped current gradient (ESM) in the photometric Jacobian."""
+    refine_flow_inliers: bool = False
+    """Run the photometric/depth refinement on the flow stage's IRLS inliers only (flow residual below
+    ``3 robust_k_px`` and passing the depth check) instead of on every point: moving objects, which the flow
+    stage flags as outliers, then take no part in the refinement either (see the README's dynamic table)."""
+    cov_inflation: Annotated[float, Range(gt=0)] = 3000.0
+    """Factor applied to the WLS covariance ``sigma^2 (Q^T W Q)^-1``. Pixel errors are spatially correlated
+    and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic;
+    the default brings real-data edges near calibration, which lets the pose graph's Huber kernel work as
+    intended. Measured effect: docs/tuning/frontend.md."""
+
+    def __post_init__(self) -> None:
+        validate(self, "frontend")
+        if not self.min_depth_m < self.max_depth_m:
+            raise ValueError(f"need frontend.min_depth_m < frontend.max_depth_m, got {self.min_depth_m!r} and "
+                             f"{self.max_depth_m!r}")

@@ -1,0 +1,86 @@
+"""The working resolution of the front end: full-resolution frames shrunk by an integer factor.
+
+Images wider than ``max_width`` are shrunk by ``f = round(W / max_width)``: RGB and grey by area averaging
+(`shrink`), depth by averaging the valid depths of each ``f x f`` block (`downsample_depth`), and the
+intrinsics to match (`working_resolution`).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["downsample_depth", "shrink", "working_factor", "working_resolution"]
+
+
+def downsample_depth(depth_m: np.ndarray, factor: int, max_spread_m: float = 0.1) -> np.ndarray:
+    """Block-average valid depths over ``factor x factor`` blocks; blocks straddling an edge become invalid.
+
+    Args:
+        depth_m: (H, W) metres, 0 = invalid.
+        factor: integer block size.
+        max_spread_m: blocks whose valid depths span more than this are set to 0.
+
+    Returns:
+        (H // factor, W // factor) float32 metres.
+    """
+    h, w = depth_m.shape[0] // factor, depth_m.shape[1] // factor
+    d = np.asarray(depth_m[: h * factor, : w * factor], dtype=np.float32)
+    # Element-wise over the factor^2 strided sub-images: much faster than reductions over small axes.
+    total = np.zeros((h, w), np.float32)
+    count = np.zeros((h, w), np.float32)
+    hi = np.zeros((h, w), np.float32)
+    lo = np.full((h, w), np.float32(1e6))
+    for dv in range(factor):
+        for du in range(factor):
+            q = d[dv::factor, du::factor]
+            valid = q > 0
+            total += q
+            count += valid
+            np.maximum(hi, q, out=hi)
+            np.minimum(lo, np.where(valid, q, np.float32(1e6)), out=lo)
+    bad = (count <= 0.5 * factor * factor) | (hi - lo > max_spread_m)
+    return np.where(bad, np.float32(0.0), total / np.maximum(count, 1.0)).astype(np.float32)
+
+
+def working_factor(width: int, max_width: int) -> int:
+    """Integer shrink factor from a ``width``-pixel image to the working resolution (see `working_resolution`);
+    the working image is ``width // factor`` pixels wide."""
+    return max(1, round(width / max_width))
+
+
+def working_resolution(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, max_width: int
+                       ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Check a full-resolution frame and bring its depth and intrinsics to the working resolution.
+
+    Images wider than ``max_width`` are shrunk by the integer factor ``f = round(W / max_width)``.
+
+    Args:
+        rgb: (H, W, 3) uint8 RGB.
+        depth_m: (H, W) float32 metres, 0 = invalid.
+        intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
+
+    Returns:
+        ``(depth (h, w) float32 metres, intrinsics (4,) at that size, f)``; shrink images with `shrink`.
+    """
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    if depth_m.shape != rgb.shape[:2]:
+        raise ValueError(f"depth_m must be {rgb.shape[:2]}, got {depth_m.shape}")
+    K = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
+    if K.shape != (4,):
+        raise ValueError(f"intrinsics must be (4,) fx, fy, cx, cy, got {K.shape}")
+    f = working_factor(rgb.shape[1], max_width)
+    depth = downsample_depth(depth_m, f) if f > 1 else depth_m.astype(np.float32, copy=False)
+    h, w = depth.shape
+    sx, sy = w / rgb.shape[1], h / rgb.shape[0]
+    Ks = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5])
+    return depth, Ks, f
+
+
+def shrink(img: np.ndarray, factor: int, shape: tuple[int, ...]) -> np.ndarray:
+    """``img`` (H, W[, C]) area-averaged by ``factor`` to ``shape[:2]`` = (h, w) (unchanged when ``factor`` is 1)."""
+    if factor == 1:
+        return img
+    h, w = shape[:2]
+    return cv2.resize(img[: h * factor, : w * factor], (w, h), interpolation=cv2.INTER_AREA)

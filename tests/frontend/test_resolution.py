@@ -1,0 +1,45 @@
+"""Tests for cemslam.frontend.resolution: the shrink factor, block-averaged depth, intrinsics at working size."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cemslam.frontend.resolution import downsample_depth, shrink, working_factor, working_resolution
+
+
+def test_downsample_depth_blocks() -> None:
+    d = np.array(
+        [[1.0, 1.2, 2.0, 0.0], [1.0, 1.2, 0.0, 0.0], [3.0, 3.0, 1.0, 5.0], [3.0, 0.0, 1.0, 1.0]], np.float32
+    )
+    out = downsample_depth(d, 2, max_spread_m=0.5)
+    # block (0,0): mean 1.1; (0,1): 1 of 4 valid -> 0; (1,0): 3 of 4 valid, mean 3; (1,1): spread 4 m -> 0
+    assert np.allclose(out, [[1.1, 0.0], [3.0, 0.0]])
+
+
+def test_working_factor() -> None:
+    assert working_factor(640, 320) == 2
+    assert working_factor(320, 320) == 1
+    assert working_factor(100, 320) == 1
+    assert working_factor(1280, 320) == 4
+
+
+def test_working_resolution_scales_intrinsics_about_pixel_centres() -> None:
+    rgb = np.zeros((8, 8, 3), np.uint8)
+    depth = np.full((8, 8), 2.0, np.float32)
+    d, K, f = working_resolution(rgb, depth, np.array([100.0, 110.0, 3.5, 3.5]), max_width=4)
+    assert f == 2 and d.shape == (4, 4) and np.allclose(d, 2.0)
+    # the image centre (3.5 at full size) stays the centre (1.5 at half size)
+    assert np.allclose(K, [50.0, 55.0, 1.5, 1.5])
+    assert shrink(rgb, f, d.shape).shape == (4, 4, 3)
+    assert shrink(rgb, 1, d.shape) is rgb
+
+
+def test_working_resolution_rejects_bad_inputs() -> None:
+    rgb = np.zeros((8, 8, 3), np.uint8)
+    with pytest.raises(ValueError, match="rgb"):
+        working_resolution(rgb[..., 0], np.zeros((8, 8), np.float32), np.ones(4), 4)
+    with pytest.raises(ValueError, match="depth_m"):
+        working_resolution(rgb, np.zeros((4, 8), np.float32), np.ones(4), 4)
+    with pytest.raises(ValueError, match="intrinsics"):
+        working_resolution(rgb, np.zeros((8, 8), np.float32), np.ones(3), 4)
