@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
-import numpy as np
+from cemslam.validation import Choice, Range, validate
 
 _ROBUST_KERNELS = ("huber", "cauchy", "none")
+
+_Positive = Annotated[float, Range(gt=0, finite=True)]
+"""A threshold or standard deviation: a finite number > 0."""
+_Tolerance = Annotated[float, Range(ge=0, finite=True)]
+"""A stopping tolerance: a finite number >= 0."""
 
 
 @dataclass
@@ -30,8 +36,8 @@ class PoseGraphConfig:
             information matrix infinite and break the solver. Same units as the sigmas (m / rad).
     """
 
-    robust_kernel: str = "huber"
-    robust_k: float = 1.345
+    robust_kernel: Annotated[str, Choice(*_ROBUST_KERNELS)] = "huber"
+    robust_k: _Positive = 1.345
     incremental: bool = True
     """Run ISAM2 during the run (at every keyframe) so keyframe poses are re-anchored on the current optimum."""
     final_batch: bool = True
@@ -40,39 +46,12 @@ class PoseGraphConfig:
     """Only keyframes (`PoseGraph.add_keyframe`) are graph variables; the frames between two keyframes are
     marginalised into one factor between them and recovered after the optimisation (bounded memory per
     frame, see the module docstring). False: every pose is a variable of the graph and of ISAM2."""
-    prior_sigma_rot_rad: float = 1e-4
-    prior_sigma_trans_m: float = 1e-4
-    max_iterations: int = 100
-    relative_error_tol: float = 1e-6
-    absolute_error_tol: float = 1e-9
-    min_sigma: float = 1e-5
+    prior_sigma_rot_rad: _Positive = 1e-4
+    prior_sigma_trans_m: _Positive = 1e-4
+    max_iterations: Annotated[int, Range(ge=1)] = 100
+    relative_error_tol: _Tolerance = 1e-6
+    absolute_error_tol: _Tolerance = 1e-9
+    min_sigma: _Positive = 1e-5
 
     def __post_init__(self) -> None:
-        """Validate the settings.
-
-        Raises:
-            ValueError: If a value is of the wrong kind, non-finite or out of range.
-        """
-        if self.robust_kernel not in _ROBUST_KERNELS:
-            raise ValueError(f"robust_kernel must be one of {_ROBUST_KERNELS}, got {self.robust_kernel!r}")
-        for name in ("robust_k", "prior_sigma_rot_rad", "prior_sigma_trans_m", "min_sigma"):
-            _check_positive_float(name, getattr(self, name))
-        for name in ("relative_error_tol", "absolute_error_tol"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-            if value < 0:
-                raise ValueError(f"{name} must be >= 0, got {value!r}")
-        if (
-            isinstance(self.max_iterations, bool)
-            or not isinstance(self.max_iterations, (int, np.integer))
-            or self.max_iterations < 1
-        ):
-            raise ValueError(f"max_iterations must be an integer >= 1, got {self.max_iterations!r}")
-
-
-def _check_positive_float(name: str, value: object) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if value <= 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
+        validate(self, "backend")

@@ -3,10 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
-import numpy as np
+from cemslam.validation import Choice, Range, validate
 
 _COVARIANCE_MODES = ("pnp", "fixed")
+
+_Gate = Annotated[float, Range(ge=0, finite=True)]
+"""A gate or threshold that may be 0: a finite number >= 0."""
+_Positive = Annotated[float, Range(gt=0, finite=True)]
+"""A threshold or standard deviation: a finite number > 0."""
+_Fraction = Annotated[float, Range(ge=0, le=1)]
+"""A fraction in [0, 1]."""
+_Count = Annotated[int, Range(ge=0)]
+"""A count, 0 allowed (usually: no limit)."""
 
 
 @dataclass
@@ -75,69 +85,34 @@ class LoopClosureConfig:
     """
 
     enabled: bool = True
-    n_features: int = 1000
-    min_frame_gap: int = 30
-    max_distance_m: float = 1.0
-    max_angle_deg: float = 45.0
-    ratio_test: float = 0.8
-    min_appearance_score: float = 0.08
-    max_candidates: int = 3
-    min_inliers: int = 40
-    min_inlier_ratio: float = 0.2
-    ransac_reproj_px: float = 3.0
-    ransac_iterations: int = 200
-    ransac_confidence: float = 0.999
-    min_depth_m: float = 0.1
-    max_depth_m: float = 8.0
-    max_depth_jump_rel: float = 0.05
-    max_translation_jump_m: float = 0.5
-    max_rotation_jump_deg: float = 20.0
-    covariance: str = "pnp"
-    min_reproj_sigma_px: float = 0.3
-    cov_inflation: float = 4.0
-    cov_sigma_trans_m: float = 0.02
-    cov_sigma_rot_rad: float = 0.01
-    max_appearance_checks: int = 20
-    keep_images: int = 20
-    max_keyframes: int = 500
-    min_keyframes_between_closures: int = 3
+    n_features: Annotated[int, Range(ge=10)] = 1000
+    min_frame_gap: Annotated[int, Range(ge=1)] = 30
+    max_distance_m: _Gate = 1.0
+    max_angle_deg: _Gate = 45.0
+    ratio_test: Annotated[float, Range(gt=0, le=1)] = 0.8
+    min_appearance_score: _Fraction = 0.08
+    max_candidates: Annotated[int, Range(ge=1)] = 3
+    min_inliers: Annotated[int, Range(ge=6)] = 40
+    min_inlier_ratio: _Fraction = 0.2
+    ransac_reproj_px: _Positive = 3.0
+    ransac_iterations: Annotated[int, Range(ge=1)] = 200
+    ransac_confidence: Annotated[float, Range(gt=0, lt=1)] = 0.999
+    min_depth_m: _Gate = 0.1
+    max_depth_m: _Positive = 8.0
+    max_depth_jump_rel: _Gate = 0.05
+    max_translation_jump_m: _Gate = 0.5
+    max_rotation_jump_deg: _Gate = 20.0
+    covariance: Annotated[str, Choice(*_COVARIANCE_MODES)] = "pnp"
+    min_reproj_sigma_px: _Positive = 0.3
+    cov_inflation: Annotated[float, Range(ge=1, finite=True)] = 4.0
+    cov_sigma_trans_m: _Positive = 0.02
+    cov_sigma_rot_rad: _Positive = 0.01
+    max_appearance_checks: _Count = 20
+    keep_images: _Count = 20
+    max_keyframes: _Count = 500
+    min_keyframes_between_closures: _Count = 3
 
     def __post_init__(self) -> None:
-        """Validate the settings.
-
-        Raises:
-            ValueError: If a value is of the wrong kind, non-finite or out of range.
-        """
-        if not isinstance(self.enabled, bool):
-            raise ValueError(f"enabled must be a bool, got {self.enabled!r}")
-        for name, low in (("n_features", 10), ("min_frame_gap", 1), ("max_candidates", 1), ("min_inliers", 6),
-                          ("ransac_iterations", 1), ("max_appearance_checks", 0), ("keep_images", 0),
-                          ("max_keyframes", 0), ("min_keyframes_between_closures", 0)):  # fmt: skip
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-        for name in ("max_distance_m", "max_angle_deg", "max_translation_jump_m", "max_rotation_jump_deg",
-                     "min_depth_m", "max_depth_jump_rel"):  # fmt: skip
-            _check_float(name, getattr(self, name), 0.0, np.inf)
-        for name in ("ransac_reproj_px", "max_depth_m", "min_reproj_sigma_px", "cov_sigma_trans_m", "cov_sigma_rot_rad"):
-            _check_float(name, getattr(self, name), 0.0, np.inf, strict_low=True)
-        for name in ("min_appearance_score", "min_inlier_ratio"):
-            _check_float(name, getattr(self, name), 0.0, 1.0)
-        _check_float("ratio_test", self.ratio_test, 0.0, 1.0, strict_low=True)
-        _check_float("ransac_confidence", self.ransac_confidence, 0.0, 1.0, strict_low=True)
-        if self.ransac_confidence >= 1.0:
-            raise ValueError(f"ransac_confidence must be < 1, got {self.ransac_confidence!r}")
-        _check_float("cov_inflation", self.cov_inflation, 1.0, np.inf)
+        validate(self, "loops")
         if self.max_depth_m <= self.min_depth_m:
-            raise ValueError(f"max_depth_m ({self.max_depth_m}) must exceed min_depth_m ({self.min_depth_m})")
-        if self.covariance not in _COVARIANCE_MODES:
-            raise ValueError(f"covariance must be one of {_COVARIANCE_MODES}, got {self.covariance!r}")
-
-
-def _check_float(name: str, value: object, low: float, high: float, strict_low: bool = False) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    v = float(value)
-    if not np.isfinite(v) or v > high or v < low or (strict_low and v <= low):
-        op = ">" if strict_low else ">="
-        raise ValueError(f"{name} must be finite, {op} {low} and <= {high}, got {value!r}")
+            raise ValueError(f"loops.max_depth_m ({self.max_depth_m}) must exceed loops.min_depth_m ({self.min_depth_m})")

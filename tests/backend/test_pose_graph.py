@@ -431,3 +431,12 @@ def test_release_incremental_then_batch_is_unchanged() -> None:
     for call in (b.optimize, lambda: b.add_pose(100, np.eye(4)), lambda: b.marginal_covariance(5)):
         with pytest.raises(RuntimeError, match="released"):
             call()
+
+
+def test_bad_config_message_names_the_dotted_key() -> None:
+    with pytest.raises(ValueError, match=r"^backend\.robust_kernel must be one of 'huber', 'cauchy', 'none', got 'tukey'$"):
+        PoseGraphConfig(robust_kernel="tukey")
+    with pytest.raises(ValueError, match=r"^backend\.min_sigma must be a finite number > 0, got 0\.0$"):
+        PoseGraphConfig(min_sigma=0.0)
+    with pytest.raises(ValueError, match=r"^backend\.max_iterations must be an integer, got 2\.5$"):
+        PoseGraphConfig(max_iterations=2.5)

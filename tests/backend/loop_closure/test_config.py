@@ -28,3 +28,16 @@ def test_defaults_and_boundaries_are_valid() -> None:
 def test_bad_values_raise(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         LoopClosureConfig(**kwargs)
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"n_features": 9}, r"^loops\.n_features must be >= 10, got 9$"),
+    ({"ransac_confidence": 1.0}, r"^loops\.ransac_confidence must be in \(0, 1\), got 1\.0$"),
+    ({"cov_inflation": 0.5}, r"^loops\.cov_inflation must be a finite number >= 1, got 0\.5$"),
+    ({"max_distance_m": float("inf")}, r"^loops\.max_distance_m must be a finite number >= 0, got inf$"),
+    ({"covariance": "bow"}, r"^loops\.covariance must be one of 'pnp', 'fixed', got 'bow'$"),
+    ({"max_depth_m": 0.1}, r"^loops\.max_depth_m \(0\.1\) must exceed loops\.min_depth_m \(0\.1\)$"),
+])
+def test_messages_name_the_dotted_key(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        LoopClosureConfig(**kwargs)
