@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
-import numpy as np
+from cemslam import validation
+from cemslam.validation import Choice, Range
 
 DEPTH_SCALE = 5000.0
 """Depth PNG units per metre (TUM convention)."""
+
+_Speed = Annotated[float, Range(ge=0, finite=True)]
+"""A speed or noise level: a finite number >= 0."""
+_FrequencyRange = Annotated[tuple[float, float], Range(gt=0)]
+"""``(low, high)`` Hz, both > 0 (and ``low <= high < fps / 2``, checked by `SynthConfig.validate`)."""
+_FrameRange = Annotated[tuple[int, int] | None, Range(ge=0)]
+"""``(start, end)`` frames, both >= 0 (and ``start < end``, checked by `SynthConfig.validate`), or None."""
 
 
 @dataclass
@@ -52,33 +61,33 @@ class SynthConfig:
         whip_pan_deg: peak angle of the whip pan, degrees.
     """
 
-    width: int = 320
-    height: int = 240
-    fx: float | None = None
-    fy: float | None = None
-    cx: float | None = None
-    cy: float | None = None
-    n_frames: int = 60
-    fps: float = 30.0
-    seed: int = 0
-    rgb_format: str = "jpg"
-    jpeg_quality: int = 95
-    mean_speed_mps: float = 0.45
-    mean_rot_speed_dps: float = 20.0
-    motion_freq_hz: tuple[float, float] = (0.08, 0.3)
-    n_sinusoids: int = 3
-    n_static_objects: int = 6
-    moving_objects: int = 0
-    moving_object_speed_mps: float = 0.3
-    moving_object_size_m: tuple[float, float] = (0.1, 0.22)
-    moving_object_freq_hz: tuple[float, float] = (0.15, 0.4)
-    depth_noise_m: float = 0.0
-    max_depth_m: float = 6.5
-    supersample: int = 1
-    start_time_s: float = 1000000000.0
-    blackout: tuple[int, int] | None = None
-    whip_pan: tuple[int, int] | None = None
-    whip_pan_deg: float = 90.0
+    width: Annotated[int, Range(ge=8)] = 320
+    height: Annotated[int, Range(ge=8)] = 240
+    fx: Annotated[float | None, Range(gt=0, finite=True)] = None
+    fy: Annotated[float | None, Range(gt=0, finite=True)] = None
+    cx: Annotated[float | None, Range(finite=True)] = None
+    cy: Annotated[float | None, Range(finite=True)] = None
+    n_frames: Annotated[int, Range(ge=1)] = 60
+    fps: Annotated[float, Range(gt=0, finite=True)] = 30.0
+    seed: Annotated[int, Range(ge=0)] = 0
+    rgb_format: Annotated[str, Choice("jpg", "png")] = "jpg"
+    jpeg_quality: Annotated[int, Range(ge=1, le=100)] = 95
+    mean_speed_mps: _Speed = 0.45
+    mean_rot_speed_dps: _Speed = 20.0
+    motion_freq_hz: _FrequencyRange = (0.08, 0.3)
+    n_sinusoids: Annotated[int, Range(ge=1)] = 3
+    n_static_objects: Annotated[int, Range(ge=0)] = 6
+    moving_objects: Annotated[int, Range(ge=0)] = 0
+    moving_object_speed_mps: _Speed = 0.3
+    moving_object_size_m: Annotated[tuple[float, float], Range(gt=0, le=1)] = (0.1, 0.22)
+    moving_object_freq_hz: _FrequencyRange = (0.15, 0.4)
+    depth_noise_m: _Speed = 0.0
+    max_depth_m: Annotated[float, Range(gt=0, le=65535 / DEPTH_SCALE)] = 6.5
+    supersample: Annotated[int, Range(ge=1, le=4)] = 1
+    start_time_s: Annotated[float, Range(ge=0, finite=True)] = 1000000000.0
+    blackout: _FrameRange = None
+    whip_pan: _FrameRange = None
+    whip_pan_deg: Annotated[float, Range(gt=0, le=180)] = 90.0
 
     def __post_init__(self) -> None:
         if self.fx is None:
@@ -99,66 +108,23 @@ class SynthConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Check every field.
+        """Check every field: its declared type and range, then the rules between fields.
 
         Raises:
             ValueError: a field is out of range or of the wrong kind.
         """
-        if int(self.width) != self.width or self.width < 8 or int(self.height) != self.height or self.height < 8:
-            raise ValueError(f"width/height must be integers >= 8, got {self.width}x{self.height}")
-        for name in ("fx", "fy"):
-            v = getattr(self, name)
-            if v is None or not np.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a positive number, got {v}")
-        for name in ("cx", "cy"):
-            v = getattr(self, name)
-            if v is None or not np.isfinite(v):
-                raise ValueError(f"{name} must be a finite number, got {v}")
-        if int(self.n_frames) != self.n_frames or self.n_frames < 1:
-            raise ValueError(f"n_frames must be an integer >= 1, got {self.n_frames}")
-        if not np.isfinite(self.fps) or self.fps <= 0:
-            raise ValueError(f"fps must be positive, got {self.fps}")
-        if int(self.seed) != self.seed or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
-        if self.rgb_format not in ("jpg", "png"):
-            raise ValueError(f"rgb_format must be 'jpg' or 'png', got {self.rgb_format!r}")
-        if int(self.jpeg_quality) != self.jpeg_quality or not 1 <= self.jpeg_quality <= 100:
-            raise ValueError(f"jpeg_quality must be an integer in 1..100, got {self.jpeg_quality}")
-        if not np.isfinite(self.mean_speed_mps) or self.mean_speed_mps < 0:
-            raise ValueError(f"mean_speed_mps must be >= 0, got {self.mean_speed_mps}")
-        if not np.isfinite(self.mean_rot_speed_dps) or self.mean_rot_speed_dps < 0:
-            raise ValueError(f"mean_rot_speed_dps must be >= 0, got {self.mean_rot_speed_dps}")
-        lo, hi = self.motion_freq_hz
-        if not (0 < lo <= hi < 0.5 * self.fps):
-            raise ValueError(f"motion_freq_hz must satisfy 0 < low <= high < fps/2, got {self.motion_freq_hz}")
-        if int(self.n_sinusoids) != self.n_sinusoids or self.n_sinusoids < 1:
-            raise ValueError(f"n_sinusoids must be an integer >= 1, got {self.n_sinusoids}")
-        for name in ("n_static_objects", "moving_objects"):
-            v = getattr(self, name)
-            if int(v) != v or v < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {v}")
-        if not np.isfinite(self.moving_object_speed_mps) or self.moving_object_speed_mps < 0:
-            raise ValueError(f"moving_object_speed_mps must be >= 0, got {self.moving_object_speed_mps}")
+        validation.validate(self)
+        for name in ("motion_freq_hz", "moving_object_freq_hz"):
+            lo, hi = getattr(self, name)
+            if not lo <= hi < 0.5 * self.fps:
+                raise ValueError(f"{name} must satisfy 0 < low <= high < fps/2, got {getattr(self, name)}")
         slo, shi = self.moving_object_size_m
-        if not (0 < slo <= shi <= 1.0):
+        if not slo <= shi:
             raise ValueError(f"moving_object_size_m must satisfy 0 < low <= high <= 1, got {self.moving_object_size_m}")
-        flo, fhi = self.moving_object_freq_hz
-        if not (0 < flo <= fhi < 0.5 * self.fps):
-            raise ValueError(f"moving_object_freq_hz must satisfy 0 < low <= high < fps/2, got {self.moving_object_freq_hz}")
-        if not np.isfinite(self.depth_noise_m) or self.depth_noise_m < 0:
-            raise ValueError(f"depth_noise_m must be >= 0, got {self.depth_noise_m}")
-        if not (0 < self.max_depth_m <= 65535 / DEPTH_SCALE):
-            raise ValueError(f"max_depth_m must be in (0, {65535 / DEPTH_SCALE}], got {self.max_depth_m}")
-        if int(self.supersample) != self.supersample or not 1 <= self.supersample <= 4:
-            raise ValueError(f"supersample must be an integer in 1..4, got {self.supersample}")
-        if not np.isfinite(self.start_time_s) or self.start_time_s < 0:
-            raise ValueError(f"start_time_s must be >= 0, got {self.start_time_s}")
         for name in ("blackout", "whip_pan"):
             v = getattr(self, name)
-            if v is not None and (len(v) != 2 or any(int(x) != x for x in v) or not 0 <= v[0] < v[1]):
+            if v is not None and not v[0] < v[1]:
                 raise ValueError(f"{name} must be None or (start, end) frames with 0 <= start < end, got {v}")
-        if not np.isfinite(self.whip_pan_deg) or not 0 < self.whip_pan_deg <= 180:
-            raise ValueError(f"whip_pan_deg must be in (0, 180], got {self.whip_pan_deg}")
 
     def intrinsics(self) -> tuple[float, float, float, float]:
         """``(fx, fy, cx, cy)``, pixels."""

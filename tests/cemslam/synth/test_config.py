@@ -51,3 +51,20 @@ def test_validate_after_change() -> None:
     c.seed = -1
     with pytest.raises(ValueError, match="seed"):
         c.validate()
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"width": 4}, r"^width must be >= 8, got 4$"),
+    ({"width": 320.5}, r"^width must be an integer, got 320\.5$"),
+    ({"fps": float("inf")}, r"^fps must be a finite number > 0, got inf$"),
+    ({"max_depth_m": 13.2}, r"^max_depth_m must be in \(0, 13\.107\], got 13\.2$"),
+    ({"motion_freq_hz": (0.0, 0.1)}, r"^motion_freq_hz items must be > 0, got \(0\.0, 0\.1\)$"),
+    ({"motion_freq_hz": (0.1, 15.0)}, r"^motion_freq_hz must satisfy 0 < low <= high < fps/2, got \(0\.1, 15\.0\)$"),
+    ({"moving_object_size_m": (0.3, 0.2)}, r"^moving_object_size_m must satisfy 0 < low <= high <= 1"),
+    ({"blackout": (-1, 3)}, r"^blackout items must be >= 0, got \(-1, 3\)$"),
+    ({"whip_pan": (4, 2)}, r"^whip_pan must be None or \(start, end\) frames with 0 <= start < end, got \(4, 2\)$"),
+    ({"blackout": (1.5, 3)}, r"^blackout must be a tuple \(an integer, an integer\) or None"),
+])
+def test_messages(kwargs: dict[str, object], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        SynthConfig(**kwargs)  # type: ignore[arg-type]
