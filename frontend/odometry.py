@@ -147,12 +147,10 @@ class RgbdOdometry:
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
                 timestamp_s: float = 0.0) -> PreparedFrame:
-        """Convert a full-resolution frame to the working resolution.
+        """Convert a full-resolution frame to the working resolution (`working_resolution`, `shrink`).
 
-        Args:
-            rgb: (H, W, 3) uint8 RGB.
-            depth_m: (H, W) float32 metres, 0 = invalid.
-            intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
+        ``rgb`` is (H, W, 3) uint8 RGB, ``depth_m`` (H, W) float32 metres (0 = invalid) and ``intrinsics`` (4,)
+        ``fx, fy, cx, cy`` of the full-resolution image, pixels.
         """
         depth, Ks, f = working_resolution(rgb, depth_m, intrinsics, self.config.max_width)
         gray = shrink(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), f, depth.shape)

@@ -15,8 +15,6 @@ _Positive = Annotated[float, Range(gt=0, finite=True)]
 """A threshold or standard deviation: a finite number > 0."""
 _Fraction = Annotated[float, Range(ge=0, le=1)]
 """A fraction in [0, 1]."""
-_Count = Annotated[int, Range(ge=0)]
-"""A count, 0 allowed (usually: no limit)."""
 
 
 @dataclass
@@ -107,10 +105,10 @@ class LoopClosureConfig:
     cov_inflation: Annotated[float, Range(ge=1, finite=True)] = 4.0
     cov_sigma_trans_m: _Positive = 0.02
     cov_sigma_rot_rad: _Positive = 0.01
-    max_appearance_checks: _Count = 20
-    keep_images: _Count = 20
-    max_keyframes: _Count = 500
-    min_keyframes_between_closures: _Count = 3
+    max_appearance_checks: Annotated[int, Range(ge=0)] = 20
+    keep_images: Annotated[int, Range(ge=0)] = 20
+    max_keyframes: Annotated[int, Range(ge=0)] = 500
+    min_keyframes_between_closures: Annotated[int, Range(ge=0)] = 3
 
     def __post_init__(self) -> None:
         validate(self, "loops")
