@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import cv2
 import numpy as np
@@ -23,6 +23,30 @@ from cemslam.geometry.lie import se3_inv
 from cemslam.geometry.trajectory import read_tum
 from cemslam.io.association import associate
 from cemslam.io.tum import DatasetConfig, TumSequence
+from cemslam.validation import Choice, Length, Range
+
+RANGE_UNITS = ("fraction", "frame")
+"""Units of ``train_range`` / ``val_range`` (``range_unit``)."""
+
+RangeUnit = Annotated[str, Choice(*RANGE_UNITS)]
+"""A ``range_unit`` config field."""
+
+FrameRange = Annotated[list[float], Length(2, 2), Range(ge=0)]
+"""A ``train_range`` / ``val_range`` config field: ``[start, end)``, both >= 0 (see `check_ranges`)."""
+
+
+def check_ranges(range_unit: str, train_range: list[float], val_range: list[float]) -> None:
+    """The rules between a training config's frame-range fields (their types and bounds are declared).
+
+    Raises:
+        ValueError: a range is empty (``start >= end``), a fraction beyond 1, or the two ranges overlap.
+    """
+    for name, r in (("train_range", train_range), ("val_range", val_range)):
+        if not r[0] < r[1] or (range_unit == "fraction" and r[1] > 1.0):
+            raise ValueError(f"{name} must be [start, end) with 0 <= start < end (<= 1 for fractions), got {r}")
+    (a0, a1), (b0, b1) = train_range, val_range
+    if a0 < b1 and b0 < a1:
+        raise ValueError(f"train_range {train_range} and val_range {val_range} overlap")
 
 
 def resolve_range(rng: list[float], unit: str, n_frames: int) -> tuple[int, int]:

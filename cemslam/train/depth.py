@@ -23,7 +23,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import cv2
 import numpy as np
@@ -34,9 +34,10 @@ from cemslam.errors import DatasetError
 from cemslam.frontend.depth_losses import DepthLossWeights, depth_losses, depth_metrics, valid_mask
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
 from cemslam.io.tum import DatasetConfig, TumSequence
-from cemslam.train.data import resolve_range
+from cemslam.train.data import FrameRange, RangeUnit, check_ranges, resolve_range
 from cemslam.train.loop import (
     CHECKPOINT_NAME,
+    Device,
     TrainingRun,
     is_due,
     optimisation_step,
@@ -45,11 +46,12 @@ from cemslam.train.loop import (
     save_inference_checkpoint,
     select_device,
 )
+from cemslam.validation import Choice, Range, validate
 
 __all__ = [
-    "CHECKPOINT_NAME", "METRIC_COLUMNS", "MODEL_NAME", "DepthFrameDataset", "DepthTrainConfig", "augment",
-    "evaluate_depth", "export_depth_checkpoint", "learning_rate", "load_depth_train_config", "plot_depth_curves",
-    "resize_for_net", "train_depth",
+    "CHECKPOINT_NAME", "METRIC_COLUMNS", "MODEL_NAME", "DepthFrameDataset", "DepthTrainConfig",
+    "augment", "evaluate_depth", "export_depth_checkpoint", "learning_rate",
+    "load_depth_train_config", "plot_depth_curves", "resize_for_net", "train_depth",
 ]
 
 log = logging.getLogger(__name__)
@@ -62,39 +64,39 @@ METRIC_COLUMNS = ("step", "lr", "total", "si", "metric", "val_abs_rel", "val_rms
 class DepthTrainConfig:
     """Everything a depth training run needs (keys of ``--set`` and of the TOML file)."""
 
-    model: str = MODEL_NAME
+    model: Annotated[str, Choice(MODEL_NAME)] = MODEL_NAME
     """Always ``depthnet`` (recorded in checkpoints)."""
     width: int = 160
     """Training (and inference) width, pixels; divisible by ``2**net.levels``."""
     height: int = 128
     """Training (and inference) height, pixels; divisible by ``2**net.levels``."""
-    batch_size: int = 8
+    batch_size: Annotated[int, Range(ge=1)] = 8
     """Images per optimisation step."""
-    lr: float = 1e-3
+    lr: Annotated[float, Range(gt=0)] = 1e-3
     """Initial Adam learning rate."""
-    lr_final_fraction: float = 0.05
+    lr_final_fraction: Annotated[float, Range(gt=0, le=1)] = 0.05
     """The learning rate decays along a cosine to this fraction of ``lr`` at ``steps``."""
-    weight_decay: float = 1e-5
+    weight_decay: Annotated[float, Range(ge=0)] = 1e-5
     """Adam L2 weight decay."""
-    steps: int = 2000
+    steps: Annotated[int, Range(ge=0)] = 2000
     """Total optimisation steps (a resumed run continues up to this number)."""
-    val_every: int = 250
+    val_every: Annotated[int, Range(ge=0)] = 250
     """Validate every this many steps (and at the last step); 0: only at the last step."""
-    ckpt_every: int = 250
+    ckpt_every: Annotated[int, Range(ge=0)] = 250
     """Write ``checkpoint_last.pt`` every this many steps (and at the last step)."""
     seed: int = 0
     """Seed of the initialisation, the batches and the augmentation."""
-    range_unit: str = "fraction"
+    range_unit: RangeUnit = "fraction"
     """Unit of ``train_range`` / ``val_range``: ``fraction`` (of each sequence's length) or ``frame``."""
-    train_range: list[float] = field(default_factory=lambda: [0.0, 0.75])
+    train_range: FrameRange = field(default_factory=lambda: [0.0, 0.75])
     """Half-open ``[start, end)`` frames of each sequence used for training."""
-    val_range: list[float] = field(default_factory=lambda: [0.75, 1.0])
+    val_range: FrameRange = field(default_factory=lambda: [0.75, 1.0])
     """Half-open ``[start, end)`` frames of each sequence used for validation (disjoint from training)."""
     augment: bool = True
     """Random horizontal flips and brightness/contrast jitter."""
-    brightness: float = 0.1
+    brightness: Annotated[float, Range(ge=0)] = 0.1
     """Brightness jitter: an offset uniform in ``[-brightness, brightness]`` (image units, [0, 1])."""
-    contrast: float = 0.15
+    contrast: Annotated[float, Range(ge=0, lt=1)] = 0.15
     """Contrast jitter: a gain uniform in ``[1 - contrast, 1 + contrast]`` about the image mean."""
     loss: DepthLossWeights = field(default_factory=DepthLossWeights)
     """Loss weights."""
@@ -102,35 +104,18 @@ class DepthTrainConfig:
     """Network hyper-parameters."""
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     """How each sequence is read (depth scale, intrinsics override, start/max_frames/stride)."""
-    device: str = "auto"
+    device: Device = "auto"
     """``auto`` (CUDA when available, else CPU), ``cpu`` or ``cuda``."""
-    torch_threads: int = 0
+    torch_threads: Annotated[int, Range(ge=0)] = 0
     """``torch.set_num_threads`` for the run; 0 leaves torch's default."""
 
     def __post_init__(self) -> None:
-        if self.model != MODEL_NAME:
-            raise ValueError(f"model must be {MODEL_NAME!r}, got {self.model!r}")
+        validate(self)
         m = 2**self.net.levels
         if self.width < m or self.height < m or self.width % m or self.height % m:
             raise ValueError(f"width and height must be positive multiples of 2**net.levels = {m}, "
                              f"got {self.width}x{self.height}")
-        if self.batch_size < 1 or self.steps < 0 or self.val_every < 0 or self.ckpt_every < 0:
-            raise ValueError("batch_size must be >= 1; steps, val_every and ckpt_every >= 0")
-        if not self.lr > 0 or not 0 < self.lr_final_fraction <= 1 or self.weight_decay < 0:
-            raise ValueError("lr must be > 0, lr_final_fraction in (0, 1], weight_decay >= 0")
-        if self.range_unit not in ("fraction", "frame"):
-            raise ValueError(f"range_unit must be fraction or frame, got {self.range_unit!r}")
-        for name in ("train_range", "val_range"):
-            r = getattr(self, name)
-            if len(r) != 2 or not 0 <= r[0] < r[1] or (self.range_unit == "fraction" and r[1] > 1.0):
-                raise ValueError(f"{name} must be [start, end) with 0 <= start < end (<= 1 for fractions), got {r}")
-        (a0, a1), (b0, b1) = self.train_range, self.val_range
-        if a0 < b1 and b0 < a1:
-            raise ValueError(f"train_range {self.train_range} and val_range {self.val_range} overlap")
-        if self.brightness < 0 or not 0 <= self.contrast < 1:
-            raise ValueError("brightness must be >= 0 and contrast in [0, 1)")
-        if self.torch_threads < 0 or self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError("torch_threads must be >= 0 and device auto, cpu or cuda")
+        check_ranges(self.range_unit, self.train_range, self.val_range)
 
 
 def load_depth_train_config(path: Path | str | None = None, overrides: list[str] | None = None) -> DepthTrainConfig:

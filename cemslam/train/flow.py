@@ -29,7 +29,7 @@ import os
 import random
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
@@ -44,9 +44,10 @@ from cemslam.frontend.pose_net import PoseNet, PoseNetConfig
 from cemslam.frontend.se3_torch import se3_exp, se3_inv, so3_angle
 from cemslam.frontend.segmentation import CeMNet2, SegNetConfig, cemnet2_losses
 from cemslam.io.tum import DatasetConfig
-from cemslam.train.data import PairDataset, resolve_range
+from cemslam.train.data import FrameRange, PairDataset, RangeUnit, check_ranges, resolve_range
 from cemslam.train.loop import (
     CHECKPOINT_NAME,
+    Device,
     TrainingRun,
     is_due,
     metric_series,
@@ -60,6 +61,7 @@ from cemslam.train.loop import (
     set_rng_states,
     write_metrics,
 )
+from cemslam.validation import Choice, Length, Range, validate
 
 __all__ = [
     "CHECKPOINT_NAME", "METRIC_COLUMNS", "PairDataset", "TrainConfig", "build_model", "evaluate_rpe",
@@ -68,6 +70,11 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+_Count = Annotated[int, Range(ge=0)]
+"""A number of steps, pairs, workers or threads (0 allowed: its field says what 0 means)."""
+_Weight = Annotated[float, Range(ge=0)]
+"""A loss weight or jitter amplitude: a number >= 0 (0: off)."""
 
 METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "rot", "smooth",
                   "area", "boot", "pose_seg", "dyn_fraction",
@@ -78,45 +85,45 @@ METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "
 class TrainConfig:
     """Everything a training run needs (keys of ``--set`` and of the TOML file)."""
 
-    model: str = "cemnet"
+    model: Annotated[str, Choice("cemnet", "cemnet2", "posenet")] = "cemnet"
     """``cemnet`` (Net_OF flow network + ``MF†``, losses ``L_OF, L_MF, L_OP`` (+ supervised)) or ``posenet``
     (Net_POSE direct twist regression, loss ``L_3DWARP`` (+ supervised)) or ``cemnet2`` (CeMNet^2: Net_OF +
     Net_SEG static/dynamic layers, `cemslam.frontend.segmentation`; supervised losses on the static layer)."""
-    width: int = 160
+    width: Annotated[int, Range(ge=1)] = 160
     """Training image width, pixels (frames are resized, intrinsics scaled). For ``cemnet`` it must be
     divisible by ``2**flownet.levels``."""
-    height: int = 128
+    height: Annotated[int, Range(ge=1)] = 128
     """Training image height, pixels (same requirement as ``width``)."""
-    gaps: list[int] = field(default_factory=lambda: [1])
+    gaps: Annotated[list[int], Length(1), Range(ge=1)] = field(default_factory=lambda: [1])
     """Frame gaps of the training pairs ``(i, i + gap)`` (validation always uses gap 1: RPE per frame)."""
-    batch_size: int = 8
+    batch_size: Annotated[int, Range(ge=1)] = 8
     """Pairs per optimisation step *per process*."""
-    lr: float = 1e-3
+    lr: Annotated[float, Range(gt=0)] = 1e-3
     """Adam learning rate."""
-    steps: int = 1000
+    steps: _Count = 1000
     """Total optimisation steps (a resumed run continues up to this number)."""
-    val_every: int = 100
+    val_every: _Count = 100
     """Validate every this many steps (and at the last step); 0: only at the last step."""
-    ckpt_every: int = 100
+    ckpt_every: _Count = 100
     """Write ``checkpoint_last.pt`` every this many steps (and at the last step)."""
     seed: int = 0
     """Seed of the initialisation, the sample order, the augmentation and the supervised subset."""
-    supervised_fraction: float = 0.0
+    supervised_fraction: Annotated[float, Range(ge=0, le=1)] = 0.0
     """Fraction in [0, 1] of the training reference frames (over all sequences with ground truth) whose
     ground-truth relative pose feeds ``L_trans`` / ``L_rot``; ``round(f * n)`` frames, chosen from ``seed``."""
-    range_unit: str = "fraction"
+    range_unit: RangeUnit = "fraction"
     """Unit of ``train_range`` / ``val_range``: ``fraction`` (of each sequence's length) or ``frame``."""
-    train_range: list[float] = field(default_factory=lambda: [0.0, 0.75])
+    train_range: FrameRange = field(default_factory=lambda: [0.0, 0.75])
     """Half-open ``[start, end)`` frames of each sequence used for training (see the module docstring)."""
-    val_range: list[float] = field(default_factory=lambda: [0.75, 1.0])
+    val_range: FrameRange = field(default_factory=lambda: [0.75, 1.0])
     """Half-open ``[start, end)`` frames of each sequence used for validation (disjoint from training)."""
-    val_max_pairs: int = 0
+    val_max_pairs: _Count = 0
     """Validate on at most this many (evenly spaced) validation pairs; 0: all."""
     augment: bool = True
     """Random brightness/contrast jitter, the same for both images of a pair."""
-    brightness: float = 0.1
+    brightness: _Weight = 0.1
     """Brightness jitter: an offset uniform in ``[-brightness, brightness]`` (image units, [0, 1])."""
-    contrast: float = 0.1
+    contrast: Annotated[float, Range(ge=0, lt=1)] = 0.1
     """Contrast jitter: a gain uniform in ``[1 - contrast, 1 + contrast]`` about the image mean."""
     loss: LossWeights = field(default_factory=LossWeights)
     """Loss weights (``of, mf, op`` for cemnet; ``trans, rot`` supervised; posenet's ``L_3DWARP`` has weight 1)."""
@@ -126,22 +133,22 @@ class TrainConfig:
     """Net_POSE hyper-parameters (``model = "posenet"``)."""
     segnet: SegNetConfig = field(default_factory=SegNetConfig)
     """Net_SEG hyper-parameters (``model = "cemnet2"``)."""
-    seg_area: float = 0.01
+    seg_area: _Weight = 0.01
     """``cemnet2``: weight of the area prior on the dynamic layer (keeps it the smaller layer; 0: off)."""
-    gumbel_tau: float = 1.0
+    gumbel_tau: Annotated[float, Range(gt=0)] = 1.0
     """``cemnet2``: temperature of the straight-through Gumbel-softmax."""
-    seg_bootstrap: float = 1.0
+    seg_bootstrap: _Weight = 1.0
     """``cemnet2``: initial weight of the segmentation bootstrap (pseudo-labels from the robust single-motion
     fit's outliers, `cemslam.frontend.segmentation.cemnet2_losses`), decayed linearly to 0 over
     ``seg_bootstrap_steps``; 0: off."""
-    seg_bootstrap_steps: int = 300
+    seg_bootstrap_steps: _Count = 300
     """``cemnet2``: steps over which ``seg_bootstrap`` decays to 0."""
     seg_bootstrap_px: float = 1.0
     """``cemnet2``: pseudo-label threshold on the robust fit's flow residual, pixels (training resolution)."""
     seg_detach: bool = False
     """``cemnet2``: the warp losses do not back-propagate into Net_SEG through the hard assignment (Net_SEG
     then learns only from ``seg_area``, ``seg_bootstrap`` and ``seg_pose``); see `CeMNet2.forward`."""
-    seg_pose: float = 0.0
+    seg_pose: _Weight = 0.0
     """``cemnet2``: weight of the pose-label segmentation term on the supervised samples (pseudo-labels from
     the rigid warp by the ground-truth pose, `cemslam.frontend.segmentation.pose_consistency_labels`); 0: off."""
     init_checkpoint: str = ""
@@ -151,20 +158,17 @@ class TrainConfig:
     """How each sequence is read (depth scale, intrinsics override, start/max_frames/stride)."""
     gt_max_diff_s: float = 0.02
     """Largest frame/ground-truth timestamp difference, seconds."""
-    frame_cache: int = 64
+    frame_cache: Annotated[int, Range(ge=2)] = 64
     """Decoded (resized) frames kept in each dataset's LRU cache."""
-    num_workers: int = 0
+    num_workers: _Count = 0
     """DataLoader worker processes."""
-    device: str = "auto"
+    device: Device = "auto"
     """``auto`` (CUDA when available, else CPU), ``cpu`` or ``cuda``."""
-    torch_threads: int = 0
+    torch_threads: _Count = 0
     """``torch.set_num_threads`` for the run; 0 leaves torch's default."""
 
     def __post_init__(self) -> None:
-        if self.model not in ("cemnet", "cemnet2", "posenet"):
-            raise ValueError(f"model must be cemnet, cemnet2 or posenet, got {self.model!r}")
-        if self.width < 1 or self.height < 1:
-            raise ValueError(f"width and height must be >= 1, got {self.width}x{self.height}")
+        validate(self)
         if self.model in ("cemnet", "cemnet2"):
             m = 2**self.flownet.levels
             if self.model == "cemnet2":
@@ -175,32 +179,7 @@ class TrainConfig:
                 )
         elif min(self.width, self.height) < 2**self.posenet.levels:
             raise ValueError(f"width and height must be >= 2**posenet.levels = {2**self.posenet.levels}")
-        if not self.gaps or any(g < 1 for g in self.gaps):
-            raise ValueError(f"gaps must be a non-empty list of ints >= 1, got {self.gaps}")
-        if self.batch_size < 1 or self.steps < 0 or self.val_every < 0 or self.ckpt_every < 0:
-            raise ValueError("batch_size must be >= 1; steps, val_every and ckpt_every >= 0")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
-        if not 0.0 <= self.supervised_fraction <= 1.0:
-            raise ValueError(f"supervised_fraction must be in [0, 1], got {self.supervised_fraction}")
-        if self.range_unit not in ("fraction", "frame"):
-            raise ValueError(f"range_unit must be fraction or frame, got {self.range_unit!r}")
-        for name in ("train_range", "val_range"):
-            r = getattr(self, name)
-            if len(r) != 2 or not 0 <= r[0] < r[1] or (self.range_unit == "fraction" and r[1] > 1.0):
-                raise ValueError(f"{name} must be [start, end) with 0 <= start < end (<= 1 for fractions), got {r}")
-        (a0, a1), (b0, b1) = self.train_range, self.val_range
-        if a0 < b1 and b0 < a1:
-            raise ValueError(f"train_range {self.train_range} and val_range {self.val_range} overlap")
-        if self.brightness < 0 or not 0 <= self.contrast < 1:
-            raise ValueError("brightness must be >= 0 and contrast in [0, 1)")
-        if self.frame_cache < 2 or self.num_workers < 0 or self.torch_threads < 0 or self.val_max_pairs < 0:
-            raise ValueError("frame_cache must be >= 2; num_workers, torch_threads, val_max_pairs >= 0")
-        if (self.seg_area < 0 or not self.gumbel_tau > 0 or self.seg_bootstrap < 0 or self.seg_bootstrap_steps < 0
-                or self.seg_pose < 0):
-            raise ValueError("seg_area, seg_bootstrap, seg_bootstrap_steps must be >= 0 and gumbel_tau > 0")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        check_ranges(self.range_unit, self.train_range, self.val_range)
 
 
 def load_train_config(

@@ -24,7 +24,7 @@ import math
 import random
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
@@ -33,6 +33,7 @@ from torch import nn
 from cemslam.errors import ConfigError
 from cemslam.evaluation.plots import pyplot
 from cemslam.io.atomic import write_atomic
+from cemslam.validation import Choice
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +41,13 @@ CHECKPOINT_NAME = "checkpoint_last.pt"
 """File name of the training checkpoint in a run's output folder."""
 
 Rows = list[dict[str, Any]]
+
+
+DEVICES = ("auto", "cpu", "cuda")
+"""Values of a training config's ``device`` (`select_device`)."""
+
+Device = Annotated[str, Choice(*DEVICES)]
+"""A ``device`` config field."""
 
 
 def select_device(name: str) -> torch.device:

@@ -12,7 +12,7 @@ from cemslam.errors import DatasetError
 from cemslam.geometry.lie import se3_inv
 from cemslam.geometry.trajectory import read_tum
 from cemslam.synth import SynthConfig, generate_sequence
-from cemslam.train.data import PairDataset, resolve_range
+from cemslam.train.data import PairDataset, check_ranges, resolve_range
 
 
 def test_resolve_range_known_values() -> None:
@@ -53,3 +53,14 @@ def test_empty_range_is_an_error(seq: Path) -> None:
         PairDataset([seq], 32, 24, [6, 7], "frame", [2])
     with pytest.raises(DatasetError, match="no training data"):
         PairDataset([], 32, 24, [0, 1], "fraction")
+
+
+def test_check_ranges() -> None:
+    check_ranges("fraction", [0.0, 0.75], [0.75, 1.0])  # touching ends do not overlap
+    check_ranges("frame", [0, 100], [100, 120])  # frame ranges may exceed 1
+    with pytest.raises(ValueError, match=r"^train_range must be \[start, end\) with 0 <= start < end"):
+        check_ranges("fraction", [0.5, 0.5], [0.75, 1.0])
+    with pytest.raises(ValueError, match=r"^val_range must be .*\(<= 1 for fractions\), got \[0\.8, 1\.5\]$"):
+        check_ranges("fraction", [0.0, 0.75], [0.8, 1.5])
+    with pytest.raises(ValueError, match=r"^train_range \[0, 20\] and val_range \[10, 30\] overlap$"):
+        check_ranges("frame", [0, 20], [10, 30])

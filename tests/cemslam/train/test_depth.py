@@ -116,3 +116,16 @@ def test_cli_train_depth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert "trained depthnet to step 2" in capsys.readouterr().out
     assert main(args + ["--set", "nope=1"]) == 1
     assert "unknown config key" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    ("model=\"unet\"", r"model must be one of 'depthnet', got 'unet'$"),
+    ("lr_final_fraction=0", r"lr_final_fraction must be in \(0, 1\], got 0\.0$"),
+    ("weight_decay=-1e-3", r"weight_decay must be >= 0, got -0\.001$"),
+    ("contrast=1.0", r"contrast must be in \[0, 1\), got 1\.0$"),
+    ("device=\"tpu\"", r"device must be one of 'auto', 'cpu', 'cuda', got 'tpu'$"),
+    ("train_range=[5, 5]", r"train_range must be \[start, end\) with 0 <= start < end"),
+])
+def test_config_messages(extra: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        _cfg(extra)

@@ -204,3 +204,32 @@ def test_exported_checkpoint_drives_the_front_end(tmp_path: Path) -> None:
                              "output.plot=false"])
     res = run_sequence(SAMPLE, tmp_path / "out", cfg)
     assert "cemnet" in res.report["frontend"]["name"] and len(res.raw) == 6
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"model": "raft"}, r"^model must be one of 'cemnet', 'cemnet2', 'posenet', got 'raft'$"),
+    ({"width": 60}, r"^width and height must be divisible by 16 \(flownet/segnet levels\), got 60x128$"),
+    ({"gaps": []}, r"^gaps must not be empty, got \[\]$"),
+    ({"gaps": [1, 0]}, r"^gaps items must be >= 1, got \[1, 0\]$"),
+    ({"train_range": [0.0]}, r"^train_range must have 2 items, got \[0\.0\]$"),
+    ({"val_range": [-0.1, 0.5], "train_range": [0.5, 1.0]}, r"^val_range items must be >= 0"),
+    ({"train_range": [0.0, 0.8]}, r"^train_range \[0\.0, 0\.8\] and val_range \[0\.75, 1\.0\] overlap$"),
+    ({"lr": 0.0}, r"^lr must be > 0, got 0\.0$"),
+    ({"supervised_fraction": 1.5}, r"^supervised_fraction must be in \[0, 1\], got 1\.5$"),
+    ({"contrast": 1.0}, r"^contrast must be in \[0, 1\), got 1\.0$"),
+    ({"gumbel_tau": 0.0}, r"^gumbel_tau must be > 0, got 0\.0$"),
+    ({"frame_cache": 1}, r"^frame_cache must be >= 2, got 1$"),
+    ({"device": "tpu"}, r"^device must be one of 'auto', 'cpu', 'cuda', got 'tpu'$"),
+    ({"range_unit": "second"}, r"^range_unit must be one of 'fraction', 'frame', got 'second'$"),
+])
+def test_config_messages(kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**kwargs)
+
+
+def test_set_errors_are_one_line_config_errors() -> None:
+    with pytest.raises(ConfigError, match=r"steps must be >= 0, got -1$") as e:
+        load_train_config(None, ["steps=-1"])
+    assert "\n" not in str(e.value)
+    assert load_train_config(None, ['range_unit="frame"', "train_range=[0, 100]", "val_range=[100, 150]"]).val_range == [
+        100, 150]
