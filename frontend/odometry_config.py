@@ -51,12 +51,12 @@ class OdometryConfig:
     """Stop when the update's norm (metres + radians) is below this."""
     depth_check: bool = True
     """Drop points whose warped depth disagrees with the current frame's depth (occlusion, motion)."""
-    depth_check_abs_m: float = 0.05
-    depth_check_rel: float = 0.05
+    depth_check_abs_m: Annotated[float, Range(ge=0)] = 0.05
+    depth_check_rel: Annotated[float, Range(ge=0)] = 0.05
     """Depth disagreement accepted: ``abs + rel * depth``, metres."""
-    min_points: int = 200
+    min_points: Annotated[int, Range(ge=0)] = 200
     """Fewer usable points than this flags the estimate as failed."""
-    min_inlier_ratio: float = 0.3
+    min_inlier_ratio: Annotated[float, Range(ge=0, le=1)] = 0.3
     """A smaller fraction of points within ``3 robust_k_px`` flags the estimate as failed."""
     max_condition: float = 1e8
     """A larger condition number of the (equilibrated) normal matrix flags the estimate as failed."""

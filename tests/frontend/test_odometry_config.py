@@ -19,6 +19,9 @@ def test_defaults_are_valid_and_reexported() -> None:
     ({"max_width": 16}, r"^frontend\.max_width must be >= 32, got 16$"),
     ({"pixel_stride": 0}, r"^frontend\.pixel_stride must be >= 1, got 0$"),
     ({"min_depth_m": 0.0}, r"^frontend\.min_depth_m must be > 0, got 0\.0$"),
+    ({"depth_check_abs_m": -0.01}, r"^frontend\.depth_check_abs_m must be >= 0, got -0\.01$"),
+    ({"min_points": -1}, r"^frontend\.min_points must be >= 0, got -1$"),
+    ({"min_inlier_ratio": 1.5}, r"^frontend\.min_inlier_ratio must be in \[0, 1\], got 1\.5$"),
     ({"min_depth_m": 2.0, "max_depth_m": 1.0}, r"^need frontend\.min_depth_m < frontend\.max_depth_m"),
 ])
 def test_invalid_values_are_rejected(kwargs: dict, message: str) -> None:
