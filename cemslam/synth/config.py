@@ -114,6 +114,9 @@ class SynthConfig:
             ValueError: a field is out of range or of the wrong kind.
         """
         validation.validate(self)
+        for name in ("fx", "fy", "cx", "cy"):
+            if getattr(self, name) is None:  # None is filled in when the config is made, not afterwards
+                raise ValueError(f"{name} must be a number, got None")
         for name in ("motion_freq_hz", "moving_object_freq_hz"):
             lo, hi = getattr(self, name)
             if not lo <= hi < 0.5 * self.fps:

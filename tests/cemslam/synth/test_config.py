@@ -51,6 +51,9 @@ def test_validate_after_change() -> None:
     c.seed = -1
     with pytest.raises(ValueError, match="seed"):
         c.validate()
+    c.seed, c.fx = 0, None
+    with pytest.raises(ValueError, match="^fx must be a number, got None$"):
+        c.validate()
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
