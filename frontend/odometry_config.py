@@ -78,7 +78,7 @@ class OdometryConfig:
     refine_flow_inliers: bool = False
     """Run the photometric/depth refinement on the flow stage's IRLS inliers only (flow residual below
     ``3 robust_k_px`` and passing the depth check) instead of on every point: moving objects, which the flow
-    stage flags as outliers, then take no part in the refinement either (see the README's dynamic table)."""
+    stage flags as outliers, then take no part in the refinement either (measured in docs/cemnet2.md)."""
     cov_inflation: Annotated[float, Range(gt=0)] = 3000.0
     """Factor applied to the WLS covariance ``sigma^2 (Q^T W Q)^-1``. Pixel errors are spatially correlated
     and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic;
