@@ -15,7 +15,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, ClassVar, TypeVar
 
 from cemslam.backend.depth_fusion import DepthFusionConfig
 from cemslam.backend.loop_closure import LoopClosureConfig
@@ -26,14 +26,16 @@ from cemslam.frontend.flow_classical import ClassicalFlowConfig
 from cemslam.frontend.odometry import OdometryConfig
 from cemslam.frontend.odometry_open3d import Open3dOdometryConfig
 from cemslam.io.tum import DatasetConfig
-from cemslam.validation import Choice, FieldError, Range, field_types, validate
+from cemslam.validation import Choice, FieldError, Range, Validated, field_types, validate
 
 T = TypeVar("T")
 
 
 @dataclass
-class KeyframeConfig:
+class KeyframeConfig(Validated):
     """When the pipeline starts a new keyframe (the reference that later frames are also tracked from)."""
+
+    SECTION: ClassVar[str] = "keyframes"
 
     enabled: bool = True
     """Track each frame from the current keyframe as well as from its predecessor."""
@@ -52,18 +54,17 @@ class KeyframeConfig:
     """Compute flow for keyframe edges too; by default they are refined (photometric + depth) from the
     chained frame-to-frame estimate, which is already within the refinement's reach and costs no flow."""
 
-    def __post_init__(self) -> None:
-        validate(self, "keyframes")
-
 
 @dataclass
-class TrackingLossConfig:
+class TrackingLossConfig(Validated):
     """What the pipeline does when the front end reports a failed pair (tracking loss).
 
     A lost frame gets its pose from a weak bridging factor, the run goes on, the gap (frame range and
     reason) is logged and listed in the report, and the first good pair after the gap re-anchors: its
     reference frame becomes a new keyframe, so nothing is tracked across the gap.
     """
+
+    SECTION: ClassVar[str] = "tracking_loss"
 
     bridge: Annotated[str, Choice("constant_velocity", "identity")] = "constant_velocity"
     """Motion assumed over a lost pair: ``constant_velocity`` (the last good frame-to-frame motion) or
@@ -76,13 +77,12 @@ class TrackingLossConfig:
     """A pair is lost when either grey image (working resolution) has a smaller standard deviation, grey
     levels (0-255): an all-black or uniform frame gives zero flow, which would read as a still camera."""
 
-    def __post_init__(self) -> None:
-        validate(self, "tracking_loss")
-
 
 @dataclass
-class LoopRefinementConfig:
+class LoopRefinementConfig(Validated):
     """Dense verification of feature-based loop closures with the front end (flow + refinement)."""
+
+    SECTION: ClassVar[str] = "loop_refinement"
 
     enabled: bool = True
     min_inlier_ratio: float = 0.6
@@ -98,39 +98,36 @@ class LoopRefinementConfig:
     """DIS flow for the dense verification: views of a loop are far apart, so it keeps the more thorough preset
     even where the frame-to-frame flow uses a faster one."""
 
-    def __post_init__(self) -> None:
-        validate(self, "loop_refinement")
-
 
 @dataclass
-class EvalConfig:
+class EvalConfig(Validated):
     """How estimates are compared with ground truth."""
+
+    SECTION: ClassVar[str] = "eval"
 
     align: Annotated[str, Choice("se3", "sim3", "none")] = "se3"
     """ATE alignment: ``se3`` (rigid, the default), ``sim3`` (with scale) or ``none``."""
     max_diff_s: float = 0.02
     """Largest estimate/ground-truth timestamp difference, seconds."""
 
-    def __post_init__(self) -> None:
-        validate(self, "eval")
-
 
 @dataclass
-class OutputConfig:
+class OutputConfig(Validated):
     """What a run writes besides trajectories and reports."""
+
+    SECTION: ClassVar[str] = "output"
 
     plot: bool = True
     """Write ``trajectory.png``."""
     keyframe_marginals: bool = True
     """Report the marginal standard deviations of every keyframe pose (GTSAM ``Marginals``)."""
 
-    def __post_init__(self) -> None:
-        validate(self, "output")
-
 
 @dataclass
-class RuntimeConfig:
+class RuntimeConfig(Validated):
     """Process-wide settings applied by the pipeline."""
+
+    SECTION: ClassVar[str] = "runtime"
 
     torch_threads: Annotated[int, Range(ge=1)] = 1
     """Threads for torch's CPU kernels. The front end's small solves are fastest single-threaded; more
@@ -140,13 +137,12 @@ class RuntimeConfig:
     prefetch_frames: Annotated[int, Range(ge=0)] = 3
     """Frames read, prepared and given flow ahead of tracking by a worker thread (0: no worker)."""
 
-    def __post_init__(self) -> None:
-        validate(self, "runtime")
-
 
 @dataclass
-class MapConfig:
+class MapConfig(Validated):
     """The fused map written with ``cemslam run --map OUT.ply`` (optimized poses)."""
+
+    SECTION: ClassVar[str] = "map"
 
     kind: Annotated[str, Choice("mesh", "points")] = "mesh"
     """``mesh`` (TSDF fusion, Open3D) or ``points`` (voxel-downsampled point cloud, faster)."""
@@ -157,19 +153,15 @@ class MapConfig:
     depth_trunc_m: Annotated[float, Range(gt=0)] = 4.0
     """Depths beyond this are ignored, metres."""
 
-    def __post_init__(self) -> None:
-        validate(self, "map")
-
 
 @dataclass
-class MonoDepthConfig:
+class MonoDepthConfig(Validated):
     """The monocular depth network of the RGB-only mode (``dataset.rgb_only = true``, ``cemslam run --rgb-only``)."""
+
+    SECTION: ClassVar[str] = "mono_depth"
 
     checkpoint: str = ""
     """Depth network checkpoint (``depth_net.pt`` from ``cemslam train-depth``); empty: the bundled one."""
-
-    def __post_init__(self) -> None:
-        validate(self, "mono_depth")
 
 
 @dataclass

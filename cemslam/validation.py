@@ -37,7 +37,7 @@ import numbers
 import types
 import typing
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 __all__ = ["Choice", "FieldError", "Length", "Range", "field_types", "validate"]
 
@@ -250,3 +250,13 @@ def validate(obj: Any, section: str = "") -> None:
             broken = c.check(value)
             if broken is not None:
                 raise FieldError(cls, section, name, broken, value)
+
+
+class Validated:
+    """Base of config dataclasses whose only check is `validate`: ``__post_init__`` runs it under ``SECTION``."""
+
+    SECTION: ClassVar[str] = ""
+    """Dotted name of the section in messages (``"map"`` gives ``map.voxel_m must be ...``)."""
+
+    def __post_init__(self) -> None:
+        validate(self, self.SECTION)
