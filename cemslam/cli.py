@@ -47,6 +47,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     trouble = (f"; {len(gaps)} tracking gaps ({sum(g['n_frames'] for g in gaps)} frames bridged)" if gaps else "") + (
         f"; {len(skipped)} unreadable frames skipped" if skipped else "") + (
         f"; {r['repeated_frames']['n']} repeated frames interpolated" if r.get("repeated_frames", {}).get("n") else "")
+    failed_checks = [c["check"] for c in r.get("input_checks") or [] if not c["ok"]]
+    trouble += f"; input warnings: {', '.join(failed_checks)} (see report.md)" if failed_checks else ""
     print(f"{r['n_frames']} frames, {r['keyframes']} keyframes, {r['timing']['fps']:.1f} frames/s{trouble}; "
           f"outputs in {result.out_dir}")
     if r["metrics"]:

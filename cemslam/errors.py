@@ -11,6 +11,10 @@ class DatasetError(CemslamError):
     """A sequence folder, list file or image is missing, unreadable or inconsistent."""
 
 
+class DepthUnitError(DatasetError):
+    """The depth images are not depth in any usual unit: no ``dataset.depth_scale`` gives a plausible median."""
+
+
 class FrameReadError(DatasetError):
     """One frame cannot be used (missing, truncated or unreadable image, wrong size or depth format).
 
@@ -38,6 +42,10 @@ class TrajectoryError(CemslamError):
 
 class OutputError(CemslamError):
     """The output folder or a map path cannot be created or written."""
+
+
+class OutputLockedError(OutputError):
+    """Another run is writing to the output folder (it holds the folder's lock file)."""
 
 
 class TrackingError(CemslamError):

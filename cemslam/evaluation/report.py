@@ -48,6 +48,7 @@ def markdown_report(report: dict[str, Any]) -> str:
         _skipped_lines(report.get("skipped_frames") or []),
         _repeated_line(report.get("repeated_frames") or {}),
         _model_line(report.get("model") or {}),
+        *_input_check_lines(report.get("input_checks") or []),
         f"- loop closures: {len(report.get('loop_closures', []))}"
         + "".join(f"\n  - keyframe {c['i']} <-> {c['j']}: {c['n_inliers']} inliers, "
                   f"{c['rms_reproj_px']:.2f} px rms" for c in report.get("loop_closures", [])),
@@ -68,6 +69,15 @@ def markdown_report(report: dict[str, Any]) -> str:
         lines += ["No ground truth (groundtruth.txt) in the sequence: no accuracy metrics.", ""]
     lines += ["## Files", ""] + [f"- `{name}`: {desc}" for name, desc in report["files"].items()] + [""]
     return "\n".join(lines)
+
+
+def _input_check_lines(checks: list[dict[str, Any]]) -> list[str]:
+    """One line listing the failed input checks, or none when every check passed."""
+    failed = [c for c in checks if not c.get("ok", True)]
+    if not failed:
+        return []
+    return [f"- input checks: {len(failed)} warnings (the input reads fine but looks wrong)"
+            + "".join(f"\n  - {c['check']}: {c['message']}" for c in failed)]
 
 
 def _gaps_lines(gaps: list[dict[str, Any]]) -> str:

@@ -1,6 +1,6 @@
 """The run: TUM folder -> front end (frame-to-frame and keyframe-to-frame) -> pose graph -> outputs.
 
-`run_sequence` reads as its steps: read the sequence, track it (`Tracker`), optimize, evaluate against the
+`run_sequence` reads as its steps: read the sequence, lock the output folder, check the input, track it (`Tracker`), optimize, evaluate against the
 ground truth, write the outputs (and the map). This package is the only one that knows both the front end
 and the back end.
 """
@@ -22,6 +22,8 @@ from cemslam.errors import CemslamError, TrajectoryError
 from cemslam.evaluation.metrics import ate, evaluate
 from cemslam.evaluation.report import markdown_report, plot_top_view, write_json
 from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
+from cemslam.io.input_checks import run_input_checks
+from cemslam.io.run_lock import output_lock
 from cemslam.io.tum import TumSequence
 from cemslam.slam.depth import TimedDepthPredictor, frame_depth
 from cemslam.slam.frontends import FrontEnd, apply_runtime, frontend_name, make_odometry
@@ -68,7 +70,10 @@ def run_sequence(
 
     Files are first written to a hidden staging folder inside ``out_dir`` and moved into place only
     when everything has succeeded, so a failed run leaves no half-written outputs and an earlier run's
-    files untouched. Whether ``out_dir`` (and the map's folder) can be written is checked before tracking.
+    files untouched. Whether ``out_dir`` (and the map's folder) can be written is checked before tracking;
+    the run then holds the folder's lock (`output_lock`: one run per folder) until it ends. Input that reads
+    fine but looks wrong (depth unit, timestamp unit, intrinsics, swapped lists, ground truth of other times)
+    is warned about before tracking (`run_input_checks`, listed under ``input_checks``).
     If tracking is interrupted (Ctrl-C) or fails, the poses so far are saved under the `PARTIAL_FILES`
     names and the exception is re-raised with a ``partial_message`` attribute saying where.
 
@@ -81,8 +86,9 @@ def run_sequence(
             with ``update(n)`` and ``close()`` (e.g. ``lambda total: tqdm(total=total)``).
 
     Raises:
-        CemslamError: bad input (see `TumSequence`), an empty sequence, too many bad frames in a row,
-            or an output folder that cannot be written (`OutputError`).
+        CemslamError: bad input (see `TumSequence`; depth in no usual unit, `DepthUnitError`), an empty
+            sequence, too many bad frames in a row, an output folder that cannot be written (`OutputError`)
+            or that another run is writing to (`OutputLockedError`).
         KeyboardInterrupt: Ctrl-C (after saving the partial trajectory).
     """
     sequence_dir, out_dir = Path(sequence_dir), Path(out_dir)
@@ -90,13 +96,21 @@ def run_sequence(
     apply_runtime(config)
     seq, gt = _read(sequence_dir, config)
     check_outputs_writable(out_dir, map_file)
+    with output_lock(out_dir):  # one run per output folder
+        return _run_locked(seq, gt, out_dir, config, progress, map_file)
+
+
+def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: Config,
+                progress: Callable[[int], Any] | None, map_file: Path | None) -> RunResult:
+    """`run_sequence` once the sequence is read and the output folder is checked and locked."""
+    input_checks = run_input_checks(seq, gt, config.eval.max_diff_s)  # (warnings only; the data is unchanged)
     frame_ids = array.array("q")  # sequence position of each tracked frame (bad frames are skipped)
     # RGB-only: the depth network's prediction replaces sensor depth everywhere (tracking, keyframes, depth
     # fusion, loop closure, map), since all of them take the depth of the prepared frames.
     depth_fn = TimedDepthPredictor(config) if config.dataset.rgb_only else None
     # (sets up the keyframe model, importing Open3D: ~1 s)
     tracker = Tracker(config, frame_loader=_frame_loader(seq, frame_ids, depth_fn), image_width=seq.intrinsics.width)
-    log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", sequence_dir, len(seq),
+    log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", seq.root, len(seq),
              *seq.intrinsics.as_array())
 
     T_world_cam_opt, timing = _track_and_optimize(seq, tracker, frame_ids, depth_fn, progress, out_dir)
@@ -106,6 +120,7 @@ def run_sequence(
     raw = with_repeated_frames(Trajectory(ts, tracker.T_world_cam_raw.array()), seq.repeated)
     optimized = with_repeated_frames(optimized_tracked, seq.repeated)
     report = _report(seq, tracker, frame_ids, timing, depth_fn, len(optimized))  # (frees the pose graph)
+    report.input_checks = [c.to_dict() for c in input_checks]
 
     T_gt_est = _evaluate(raw, optimized, gt, config, report)
     report_dict = report.to_dict()
@@ -113,7 +128,7 @@ def run_sequence(
     if map_file is not None:
         files.append(write_fused_map(seq, optimized_tracked, config, map_file, depth_fn, frame_ids,
                                      tracker.dynamic_mask))
-        log.info("map written to %s", map_path)
+        log.info("map written to %s", map_file)
     return RunResult(out_dir, raw, optimized, report_dict, files)
 
 

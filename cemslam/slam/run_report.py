@@ -74,6 +74,9 @@ class RunReport:
     repeated_frames: dict[str, Any]
     keyframe_marginals: list[dict[str, Any]]
     loop_closures: list[dict[str, Any]]
+    input_checks: list[dict[str, Any]] = field(default_factory=list)
+    """`CheckResult.to_dict` of each check on the input (`cemslam.io.input_checks`): ``check``, ``ok``,
+    ``message``, ``details``."""
     metrics: dict[str, Any] | None = None
     """``{"raw": ..., "optimized": ...}`` (`cemslam.evaluation.metrics.evaluate`), None without ground truth."""
     metrics_error: str | None = None
@@ -101,6 +104,7 @@ class RunReport:
             "repeated_frames": self.repeated_frames,
             "keyframe_marginals": self.keyframe_marginals,
             "loop_closures": self.loop_closures,
+            "input_checks": self.input_checks,
             "metrics": self.metrics,
             "files": self.files,
         }

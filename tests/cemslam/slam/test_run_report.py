@@ -11,7 +11,7 @@ from cemslam.slam.run_report import TIMING_NOTE, RunReport, RunTiming, loop_clos
 
 KEYS = ["cemslam_version", "sequence", "n_frames", "n_frames_in_sequence", "n_poses_written", "keyframes", "timing",
         "frontend", "backend", "model", "depth", "tracking_gaps", "skipped_frames", "repeated_frames",
-        "keyframe_marginals", "loop_closures", "metrics", "files"]
+        "keyframe_marginals", "loop_closures", "input_checks", "metrics", "files"]
 
 
 def _report(**kw) -> RunReport:  # noqa: ANN003

@@ -1,0 +1,292 @@
+"""Checks on a TUM sequence before tracking: input that reads fine but is probably wrong.
+
+Each check reads at most a few images (first, middle and last frame) and returns a `CheckResult`; a failed
+check logs one warning saying what looks wrong and the setting that fixes it. Checks never change the data
+or the run: the run report lists their results under ``input_checks``. The one fatal case is depth that no
+depth scale makes plausible (`DepthUnitError`).
+
+Checks: depth unit (``dataset.depth_scale``), timestamp unit, intrinsics against the image size, colour and
+depth lists swapped, ground truth covering the images' time range.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from cemslam.errors import CalibrationError, DepthUnitError
+from cemslam.geometry.trajectory import Trajectory
+from cemslam.io.tum import Intrinsics, TumSequence, read_calibration
+
+log = logging.getLogger(__name__)
+
+PLAUSIBLE_DEPTH_M = (0.2, 10.0)
+"""Median valid depth, metres, that passes the depth-unit check."""
+SUGGESTED_DEPTH_M = (0.3, 8.0)
+"""Median depth, metres, a suggested ``dataset.depth_scale`` must give (the one closest to 2 m in log scale wins)."""
+DEPTH_SCALES = (5000.0, 1000.0, 10000.0, 100.0, 1.0)
+"""Depth PNG units per metre tried for a suggestion: TUM (0.2 mm), millimetres, 0.1 mm, centimetres, metres."""
+PLAUSIBLE_RATE_HZ = (0.5, 1000.0)
+"""Frame rate (1 / median frame interval) that passes the timestamp-unit check."""
+TIME_UNITS = (("milliseconds", 1e-3), ("microseconds", 1e-6), ("nanoseconds", 1e-9))
+"""Timestamp units tried when the frame rate is implausibly low, with their factor to seconds."""
+PLAUSIBLE_HFOV_DEG = (30.0, 150.0)
+"""Horizontal field of view 2 atan(W / 2 fx) that passes the intrinsics check, degrees."""
+MAX_CENTRE_OFFSET = 0.2
+"""Largest distance of the principal point from the image centre, as a fraction of the width (height)."""
+SCALED_CENTRE_OFFSET = 0.1
+"""Intrinsics scaled by 2 or 0.5 are suggested when their principal point is this close to the centre."""
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """The outcome of one input check."""
+
+    check: str
+    """Name of the check, e.g. ``"depth_unit"``."""
+    ok: bool
+    message: str
+    """What was found; when not ok, what looks wrong and the setting that fixes it."""
+    details: dict[str, Any] = field(default_factory=dict)
+    """Measured values (plain numbers and strings, for ``report.json``)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"check", "ok", "message", "details"}`` for the report."""
+        return {"check": self.check, "ok": self.ok, "message": self.message, "details": dict(self.details)}
+
+
+def _sample_indices(n: int) -> list[int]:
+    """First, middle and last frame of an ``n``-frame sequence (distinct, in order)."""
+    return sorted({0, n // 2, n - 1})
+
+
+def _read_raw(path: Path) -> np.ndarray | None:
+    """The image at ``path`` as stored (any depth, any channels), or None when it cannot be read."""
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError:
+        return None
+    return cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+
+
+def _is_depth_like(image: np.ndarray | None) -> bool:
+    """Whether ``image`` is a 16-bit single-channel image (what a depth PNG is)."""
+    return image is not None and image.ndim == 2 and image.dtype == np.uint16
+
+
+def _is_colour_like(image: np.ndarray | None) -> bool:
+    """Whether ``image`` is an 8-bit image (what a colour image is)."""
+    return image is not None and image.dtype == np.uint8
+
+
+def check_depth_unit(seq: TumSequence) -> CheckResult:
+    """Median valid depth of a few frames against `PLAUSIBLE_DEPTH_M` for ``dataset.depth_scale``.
+
+    Raises:
+        DepthUnitError: the depth is implausible and no scale in `DEPTH_SCALES` makes it plausible.
+    """
+    name, scale = "depth_unit", float(seq.config.depth_scale)
+    if seq.config.rgb_only:
+        return CheckResult(name, True, "colour only: depth not read")
+    values = []
+    for i in _sample_indices(len(seq)):
+        raw = _read_raw(seq._depth_paths[i])  # noqa: SLF001 (same package: the sequence's file list)
+        if _is_depth_like(raw):
+            values.append(raw[raw > 0])
+    valid = np.concatenate(values) if values else np.zeros(0, np.uint16)
+    if valid.size == 0:  # unreadable, not 16-bit (see check_swapped_lists) or empty: nothing to judge
+        return CheckResult(name, True, "no valid depth in the sampled frames", {"frames_read": len(values)})
+    raw_median = float(np.median(valid))
+    median_m = raw_median / scale
+    details: dict[str, Any] = {"depth_scale": scale, "median_raw": raw_median, "median_m": median_m}
+    if PLAUSIBLE_DEPTH_M[0] <= median_m <= PLAUSIBLE_DEPTH_M[1]:
+        return CheckResult(name, True, f"median depth {median_m:.2f} m", details)
+    fits = [s for s in DEPTH_SCALES if SUGGESTED_DEPTH_M[0] <= raw_median / s <= SUGGESTED_DEPTH_M[1]]
+    if not fits:
+        raise DepthUnitError(
+            f"{seq.root}: median depth {median_m:.3g} m with dataset.depth_scale={scale:g} (raw median "
+            f"{raw_median:g}), and no depth scale among {', '.join(f'{s:g}' for s in DEPTH_SCALES)} gives a "
+            "plausible 0.3-8 m: are the depth images depth maps?")
+    best = min(fits, key=lambda s: abs(math.log(raw_median / s / 2.0)))
+    details["suggested_depth_scale"] = best
+    return CheckResult(
+        name, False,
+        f"median depth {median_m:.3g} m with dataset.depth_scale={scale:g} is implausible (expected "
+        f"{PLAUSIBLE_DEPTH_M[0]:g}-{PLAUSIBLE_DEPTH_M[1]:g} m); with --set dataset.depth_scale={best:g} it is "
+        f"{raw_median / best:.2f} m", details)
+
+
+def check_timestamp_unit(seq: TumSequence) -> CheckResult:
+    """Frame rate from the median frame interval against `PLAUSIBLE_RATE_HZ` (timestamps must be seconds)."""
+    name = "timestamp_unit"
+    dt = np.diff(np.asarray(seq.timestamps_s, dtype=np.float64))
+    if dt.size == 0:
+        return CheckResult(name, True, "one frame: no frame interval")
+    interval = float(np.median(dt))
+    rate = 1.0 / interval if interval > 0 else math.inf
+    details: dict[str, Any] = {"median_interval": interval, "frame_rate_hz": rate}
+    if PLAUSIBLE_RATE_HZ[0] <= rate <= PLAUSIBLE_RATE_HZ[1]:
+        return CheckResult(name, True, f"{rate:.1f} frames/s", details)
+    unit = ""
+    if rate < PLAUSIBLE_RATE_HZ[0]:
+        fits = [(u, f) for u, f in TIME_UNITS if PLAUSIBLE_RATE_HZ[0] <= rate / f <= PLAUSIBLE_RATE_HZ[1]]
+        if fits:
+            u, f = min(fits, key=lambda uf: abs(math.log(rate / uf[1] / 30.0)))
+            details.update(implied_unit=u, factor_to_s=f)
+            unit = (f"; the timestamps look like {u} (x {f:g} gives {rate / f:.1f} frames/s): convert rgb.txt, "
+                    "depth.txt and groundtruth.txt to seconds")
+    return CheckResult(
+        name, False,
+        f"median frame interval {interval:.6g} 'seconds' means {rate:.3g} frames/s, implausible for a camera "
+        f"(expected {PLAUSIBLE_RATE_HZ[0]:g}-{PLAUSIBLE_RATE_HZ[1]:g}){unit or '; timestamps must be seconds'}",
+        details)
+
+
+def _fov_deg(f: float, size: int) -> float:
+    return math.degrees(2.0 * math.atan(size / 2.0 / f))
+
+
+def _centre_offset(c: float, size: int) -> float:
+    """Distance of the principal point coordinate ``c`` from the image centre, as a fraction of ``size``."""
+    return abs(c - (size - 1) / 2.0) / size
+
+
+def _intrinsics_problems(fx: float, fy: float, cx: float, cy: float, w: int, h: int, max_offset: float
+                         ) -> list[str]:
+    """What is implausible about ``fx fy cx cy`` (pixels) for a ``w`` x ``h`` image ([] when nothing)."""
+    problems = []
+    hfov = _fov_deg(fx, w)
+    if not PLAUSIBLE_HFOV_DEG[0] <= hfov <= PLAUSIBLE_HFOV_DEG[1]:
+        problems.append(f"horizontal field of view {hfov:.0f} deg (fx={fx:g} for width {w})")
+    if not PLAUSIBLE_HFOV_DEG[0] * h / w <= _fov_deg(fy, h) <= PLAUSIBLE_HFOV_DEG[1]:
+        problems.append(f"vertical field of view {_fov_deg(fy, h):.0f} deg (fy={fy:g} for height {h})")
+    if _centre_offset(cx, w) > max_offset or _centre_offset(cy, h) > max_offset:
+        problems.append(f"principal point ({cx:g}, {cy:g}) far from the centre of the {w}x{h} image")
+    return problems
+
+
+def check_intrinsics_fit(fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> CheckResult:
+    """Field of view (`PLAUSIBLE_HFOV_DEG`) and principal point (`MAX_CENTRE_OFFSET`) of ``fx fy cx cy`` (pixels)
+    for a ``width`` x ``height`` image; suggests the values scaled by 2 or 0.5 when those fit (a calibration of
+    another resolution)."""
+    name = "intrinsics"
+    details: dict[str, Any] = {"intrinsics": [fx, fy, cx, cy], "image_size": [width, height],
+                               "hfov_deg": _fov_deg(fx, width)}
+    problems = _intrinsics_problems(fx, fy, cx, cy, width, height, MAX_CENTRE_OFFSET)
+    if not problems:
+        return CheckResult(name, True, f"horizontal field of view {details['hfov_deg']:.0f} deg", details)
+    hint = " (set the right ones with --intrinsics \"fx fy cx cy\" or calibration.txt)"
+    for factor in (0.5, 2.0):
+        K = Intrinsics(fx, fy, cx, cy, round(width / factor), round(height / factor)).scaled(factor)
+        if not _intrinsics_problems(K.fx, K.fy, K.cx, K.cy, width, height, SCALED_CENTRE_OFFSET):
+            values = f"{K.fx:.6g} {K.fy:.6g} {K.cx:.6g} {K.cy:.6g}"
+            details.update(calibration_scale=1.0 / factor, suggested_intrinsics=[K.fx, K.fy, K.cx, K.cy])
+            hint = (f"; they look like the calibration of images {'twice' if factor < 1 else 'half'} this size: "
+                    f"try --intrinsics \"{values}\"")
+            break
+    return CheckResult(name, False, f"intrinsics do not fit the {width}x{height} images: "
+                       + "; ".join(problems) + hint, details)
+
+
+def check_sequence_intrinsics(seq: TumSequence) -> CheckResult:
+    """`check_intrinsics_fit` on the sequence's intrinsics (``calibration.txt`` or ``dataset.intrinsics``)."""
+    K = seq.intrinsics
+    return check_intrinsics_fit(K.fx, K.fy, K.cx, K.cy, K.width, K.height)
+
+
+def explain_calibration_error(seq: TumSequence, error: CalibrationError) -> CalibrationError:
+    """``error`` (from `TumSequence.intrinsics`) with the scaled intrinsics appended when the calibration looks
+    like that of a 2x larger or smaller image (its principal point then lies outside the image); else ``error``."""
+    try:
+        if seq.config.intrinsics is not None:
+            fx, fy, cx, cy = (float(v) for v in seq.config.intrinsics)
+        else:
+            fx, fy, cx, cy = read_calibration(seq.root / "calibration.txt")
+    except CalibrationError:
+        return error
+    image = _read_raw(seq._rgb_paths[0])  # noqa: SLF001 (same package: the sequence's file list)
+    if image is None or not all(np.isfinite([fx, fy, cx, cy])) or fx <= 0 or fy <= 0:
+        return error
+    fit = check_intrinsics_fit(fx, fy, cx, cy, image.shape[1], image.shape[0])
+    if "suggested_intrinsics" not in fit.details:
+        return error
+    return CalibrationError(f"{error}{fit.message[fit.message.index('; they look like'):]}")
+
+
+def check_swapped_lists(seq: TumSequence) -> CheckResult:
+    """Whether ``depth.txt`` lists 8-bit (colour) images or ``rgb.txt`` 16-bit single-channel (depth) images.
+
+    The reader rejects such depth frames anyway (as unreadable, then 10 in a row stop the run): this check
+    says why first.
+    """
+    name = "colour_depth_lists"
+    if seq.config.rgb_only:
+        return CheckResult(name, True, "colour only: depth not read")
+    i = 0
+    rgb = _read_raw(seq._rgb_paths[i])  # noqa: SLF001 (same package: the sequence's file lists)
+    depth = _read_raw(seq._depth_paths[i])  # noqa: SLF001
+    rgb_is_depth, depth_is_colour = _is_depth_like(rgb), _is_colour_like(depth)
+    details = {"rgb_dtype": None if rgb is None else str(rgb.dtype), "rgb_channels": _channels(rgb),
+               "depth_dtype": None if depth is None else str(depth.dtype), "depth_channels": _channels(depth)}
+    if rgb_is_depth and depth_is_colour:
+        what = ("rgb.txt and depth.txt look swapped: rgb.txt lists 16-bit single-channel images and depth.txt "
+                "8-bit ones; swap the two file names (or the filename columns)")
+    elif depth_is_colour:
+        what = "depth.txt lists 8-bit images (colour?): depth must be 16-bit PNGs (metres x dataset.depth_scale)"
+    elif rgb_is_depth:
+        what = "rgb.txt lists 16-bit single-channel images (depth?): colour images must be 8-bit"
+    else:
+        return CheckResult(name, True, "rgb.txt lists colour images, depth.txt 16-bit depth images", details)
+    return CheckResult(name, False, f"frame {i}: {what}", details)
+
+
+def _channels(image: np.ndarray | None) -> int | None:
+    return None if image is None else (1 if image.ndim == 2 else int(image.shape[2]))
+
+
+def check_groundtruth_overlap(seq: TumSequence, gt: Trajectory | None, max_diff_s: float) -> CheckResult:
+    """Whether the ground truth's time range covers any frame (within ``max_diff_s`` seconds)."""
+    name = "groundtruth_overlap"
+    if gt is None or len(gt) == 0:
+        return CheckResult(name, True, "no ground truth")
+    t = np.asarray(seq.timestamps_s, dtype=np.float64)
+    g0, g1 = float(np.min(gt.timestamps_s)), float(np.max(gt.timestamps_s))
+    covered = int(np.count_nonzero((t >= g0 - max_diff_s) & (t <= g1 + max_diff_s)))
+    details = {"images_s": [float(t[0]), float(t[-1])], "groundtruth_s": [g0, g1], "frames_covered": covered}
+    if covered:
+        return CheckResult(name, True, f"ground truth covers {covered} of {t.size} frames", details)
+    return CheckResult(
+        name, False,
+        f"groundtruth.txt covers {g0:.6f}-{g1:.6f} s but the images {t[0]:.6f}-{t[-1]:.6f} s: no frame has "
+        "ground truth, so there will be no accuracy metrics (is it the ground truth of this sequence, in seconds?)",
+        details)
+
+
+def run_input_checks(seq: TumSequence, gt: Trajectory | None, max_diff_s: float) -> list[CheckResult]:
+    """Every check, in order; one warning per failed check.
+
+    Args:
+        gt: the sequence's ground truth, or None.
+        max_diff_s: the evaluation's timestamp tolerance (``eval.max_diff_s``), seconds.
+
+    Raises:
+        DepthUnitError: see `check_depth_unit`.
+        CalibrationError: the intrinsics are missing or invalid (`TumSequence.intrinsics`; with the scaled
+            values when they look like another resolution's, see `explain_calibration_error`).
+    """
+    try:
+        intrinsics = check_sequence_intrinsics(seq)
+    except CalibrationError as e:
+        raise explain_calibration_error(seq, e) from None
+    results = [check_swapped_lists(seq), check_depth_unit(seq), check_timestamp_unit(seq), intrinsics,
+               check_groundtruth_overlap(seq, gt, max_diff_s)]
+    for r in results:
+        if not r.ok:
+            log.warning("%s: %s", seq.root, r.message)
+    return results
