@@ -1,8 +1,8 @@
 """The run: TUM folder -> front end (frame-to-frame and keyframe-to-frame) -> pose graph -> outputs.
 
-`run_sequence` reads as its steps: read the sequence, lock the output folder, check the input, track it (`Tracker`), optimize, evaluate against the
-ground truth, write the outputs (and the map). This package is the only one that knows both the front end
-and the back end.
+`run_sequence` reads as its steps: read the sequence, lock the output folder, check the input (warnings
+only), track it (`Tracker`), optimize, evaluate against the ground truth, write the outputs (and the map).
+This package is the only one that knows both the front end and the back end.
 """
 
 from __future__ import annotations
