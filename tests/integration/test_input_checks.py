@@ -1,0 +1,66 @@
+"""Input checks in a whole run: listed in report.json, a report.md line and a summary note only when one failed;
+the run itself goes on unchanged."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cemslam.cli import main
+from cemslam.config import load_config
+from cemslam.slam.pipeline import run_sequence
+
+SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
+N = 6
+
+
+def _copy(dst: Path, gt_offset_s: float = 0.0) -> Path:
+    """The first N frames of the sample; ground-truth timestamps shifted by ``gt_offset_s``."""
+    dst.mkdir(parents=True)
+    for sub in ("rgb", "depth"):
+        (dst / sub).mkdir()
+        lines = [ln for ln in (SAMPLE / f"{sub}.txt").read_text().splitlines() if ln and not ln.startswith("#")][:N]
+        (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
+        for ln in lines:
+            shutil.copy(SAMPLE / ln.split()[1], dst / ln.split()[1])
+    shutil.copy(SAMPLE / "calibration.txt", dst / "calibration.txt")
+    gt = [ln.split(maxsplit=1) for ln in (SAMPLE / "groundtruth.txt").read_text().splitlines()
+          if ln and not ln.startswith("#")]
+    (dst / "groundtruth.txt").write_text("".join(f"{float(t) + gt_offset_s:.6f} {rest}\n" for t, rest in gt))
+    return dst
+
+
+def test_checks_are_listed_and_silent_on_good_input(tmp_path: Path) -> None:
+    result = run_sequence(_copy(tmp_path / "seq"), tmp_path / "out", load_config(None, ["output.plot=false"]))
+    checks = json.loads((tmp_path / "out" / "report.json").read_text())["input_checks"]
+    assert [c["check"] for c in checks] == ["colour_depth_lists", "depth_unit", "timestamp_unit", "intrinsics",
+                                            "groundtruth_overlap"]
+    assert all(c["ok"] for c in checks) and checks == result.report["input_checks"]
+    assert "input checks" not in (tmp_path / "out" / "report.md").read_text()
+    assert not (tmp_path / "out" / ".cemslam.lock").exists()
+
+
+def test_a_failed_check_warns_and_the_run_goes_on(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                 caplog: pytest.LogCaptureFixture) -> None:
+    good = run_sequence(_copy(tmp_path / "good"), tmp_path / "good_out", load_config(None, ["output.plot=false"]))
+    seq = _copy(tmp_path / "seq", gt_offset_s=1000.0)
+    rc = main(["run", str(seq), "--out", str(tmp_path / "out"), "-q", "--set", "output.plot=false"])
+    assert rc == 0
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    failed = [c for c in report["input_checks"] if not c["ok"]]
+    assert [c["check"] for c in failed] == ["groundtruth_overlap"]
+    assert f"- input checks: 1 warnings (the input reads fine but looks wrong)\n  - groundtruth_overlap: " \
+           f"{failed[0]['message']}" in (tmp_path / "out" / "report.md").read_text()
+    assert "input warnings: groundtruth_overlap (see report.md)" in capsys.readouterr().out
+    warnings = [r.getMessage() for r in caplog.records if r.name == "cemslam.io.input_checks"]
+    assert len(warnings) == 1 and "groundtruth.txt covers" in warnings[0]
+    # The checks only warn: the trajectories are those of the same images with good ground truth.
+    # (the optimized one up to the keyframe model's run-to-run noise: Open3D's TSDF integration)
+    np.testing.assert_array_equal(np.loadtxt(tmp_path / "out" / "trajectory_raw.tum"),
+                                  np.loadtxt(good.out_dir / "trajectory_raw.tum"))
+    np.testing.assert_allclose(np.loadtxt(tmp_path / "out" / "trajectory_optimized.tum"),
+                               np.loadtxt(good.out_dir / "trajectory_optimized.tum"), rtol=0, atol=1e-4)
