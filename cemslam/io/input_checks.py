@@ -20,9 +20,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cemslam.errors import CalibrationError, DepthUnitError
+from cemslam.errors import CalibrationError, DatasetError, DepthUnitError
 from cemslam.geometry.trajectory import Trajectory
-from cemslam.io.tum import Intrinsics, TumSequence, read_calibration
+from cemslam.io.tum import Intrinsics, TumSequence, read_calibration, read_list_file
 
 log = logging.getLogger(__name__)
 
@@ -124,8 +124,13 @@ def check_depth_unit(seq: TumSequence) -> CheckResult:
 
 def check_timestamp_unit(seq: TumSequence) -> CheckResult:
     """Frame rate from the median frame interval against `PLAUSIBLE_RATE_HZ` (timestamps must be seconds)."""
+    return check_timestamps(seq.timestamps_s)
+
+
+def check_timestamps(timestamps: np.ndarray) -> CheckResult:
+    """`check_timestamp_unit` on the increasing frame timestamps ``timestamps`` ((N,), supposedly seconds)."""
     name = "timestamp_unit"
-    dt = np.diff(np.asarray(seq.timestamps_s, dtype=np.float64))
+    dt = np.diff(np.asarray(timestamps, dtype=np.float64))
     if dt.size == 0:
         return CheckResult(name, True, "one frame: no frame interval")
     interval = float(np.median(dt))
@@ -217,6 +222,19 @@ def explain_calibration_error(seq: TumSequence, error: CalibrationError) -> Cali
     if "suggested_intrinsics" not in fit.details:
         return error
     return CalibrationError(f"{error}{fit.message[fit.message.index('; they look like'):]}")
+
+
+def explain_sequence_error(root: Path, error: DatasetError) -> DatasetError:
+    """``error`` (from opening the TUM folder ``root``, e.g. no rgb/depth timestamps match) with a note when the
+    timestamps of ``rgb.txt`` are not seconds (`check_timestamps`); else ``error`` itself."""
+    if type(error) is not DatasetError:
+        return error
+    try:
+        timestamps, _ = read_list_file(root / "rgb.txt")
+    except DatasetError:
+        return error
+    check = check_timestamps(timestamps)
+    return error if check.ok else DatasetError(f"{error} ({check.message})")
 
 
 def check_swapped_lists(seq: TumSequence) -> CheckResult:

@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 
 from cemslam.config import Config, config_to_toml
-from cemslam.errors import CemslamError, TrajectoryError
+from cemslam.errors import CemslamError, DatasetError, TrajectoryError
 from cemslam.evaluation.metrics import ate, evaluate
 from cemslam.evaluation.report import markdown_report, plot_top_view, write_json
 from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
-from cemslam.io.input_checks import run_input_checks
+from cemslam.io.input_checks import explain_sequence_error, run_input_checks
 from cemslam.io.run_lock import output_lock
 from cemslam.io.tum import TumSequence
 from cemslam.slam.depth import TimedDepthPredictor, frame_depth
@@ -134,7 +134,10 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
 
 def _read(sequence_dir: Path, config: Config) -> tuple[TumSequence, Trajectory | None]:
     """The sequence (at least 2 frames) and its ground truth, if any."""
-    seq = TumSequence(sequence_dir, config.dataset)
+    try:
+        seq = TumSequence(sequence_dir, config.dataset)
+    except DatasetError as e:  # (with a note when the timestamps are not seconds)
+        raise explain_sequence_error(sequence_dir, e) from None
     n = len(seq)
     if n < 2:
         raise CemslamError(f"{sequence_dir}: need at least 2 frames, found {n}")

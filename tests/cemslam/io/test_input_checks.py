@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cemslam.errors import CalibrationError, DepthUnitError
+from cemslam.errors import CalibrationError, DatasetError, DepthUnitError
 from cemslam.geometry.trajectory import read_tum
 from cemslam.io.input_checks import (
     CheckResult,
@@ -21,6 +21,7 @@ from cemslam.io.input_checks import (
     check_sequence_intrinsics,
     check_swapped_lists,
     check_timestamp_unit,
+    explain_sequence_error,
     run_input_checks,
 )
 from cemslam.io.tum import DatasetConfig, TumSequence
@@ -242,3 +243,16 @@ def test_rgb_only_skips_the_depth_checks(tmp_path: Path) -> None:
 def test_result_dict() -> None:
     r = CheckResult("x", False, "looks wrong", {"a": 1.0})
     assert r.to_dict() == {"check": "x", "ok": False, "message": "looks wrong", "details": {"a": 1.0}}
+
+
+def test_no_matching_timestamps_in_milliseconds_says_so(tmp_path: Path) -> None:
+    root = _copy(tmp_path / "seq")
+    _scale_times(root, 1e3, files=("rgb.txt",))
+    _scale_times(root, 1e3, files=("depth.txt",), offset=5.0)  # 5 ms after the colour: no match within 0.02
+    with pytest.raises(DatasetError) as e:
+        TumSequence(root)
+    err = explain_sequence_error(root, e.value)
+    assert str(err).startswith(f"{e.value} (median frame interval 33.3")
+    assert "look like milliseconds" in str(err) and "\n" not in str(err)
+    bad_list = DatasetError("depth.txt:3: bad timestamp")
+    assert explain_sequence_error(_copy(tmp_path / "ok"), bad_list) is bad_list  # seconds: unchanged
