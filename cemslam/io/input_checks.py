@@ -20,7 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cemslam.errors import CalibrationError, DatasetError, DepthUnitError
+from cemslam.errors import CalibrationError, CemslamError, DatasetError, DepthUnitError
 from cemslam.geometry.trajectory import Trajectory
 from cemslam.io.tum import Intrinsics, TumSequence, read_calibration, read_list_file
 
@@ -284,6 +284,14 @@ def check_groundtruth_overlap(seq: TumSequence, gt: Trajectory | None, max_diff_
         f"groundtruth.txt covers {g0:.6f}-{g1:.6f} s but the images {t[0]:.6f}-{t[-1]:.6f} s: no frame has "
         "ground truth, so there will be no accuracy metrics (is it the ground truth of this sequence, in seconds?)",
         details)
+
+
+def note_likely_cause(error: BaseException, results: list[CheckResult]) -> None:
+    """Append the failed swapped-lists check (`check_swapped_lists`) of ``results`` to ``error``'s message: the
+    likely cause of a run stopped by unreadable depth frames. The error keeps its type and attributes."""
+    swapped = [r for r in results if r.check == "colour_depth_lists" and not r.ok]
+    if swapped and isinstance(error, CemslamError) and error.args and isinstance(error.args[0], str):
+        error.args = (f"{error.args[0]}; likely cause: {swapped[0].message}", *error.args[1:])
 
 
 def run_input_checks(seq: TumSequence, gt: Trajectory | None, max_diff_s: float) -> list[CheckResult]:

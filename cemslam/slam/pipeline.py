@@ -22,7 +22,7 @@ from cemslam.errors import CemslamError, DatasetError, TrajectoryError
 from cemslam.evaluation.metrics import ate, evaluate
 from cemslam.evaluation.report import markdown_report, plot_top_view, write_json
 from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
-from cemslam.io.input_checks import explain_sequence_error, run_input_checks
+from cemslam.io.input_checks import explain_sequence_error, note_likely_cause, run_input_checks
 from cemslam.io.run_lock import output_lock
 from cemslam.io.tum import TumSequence
 from cemslam.slam.depth import TimedDepthPredictor, frame_depth
@@ -113,7 +113,11 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
     log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", seq.root, len(seq),
              *seq.intrinsics.as_array())
 
-    T_world_cam_opt, timing = _track_and_optimize(seq, tracker, frame_ids, depth_fn, progress, out_dir)
+    try:
+        T_world_cam_opt, timing = _track_and_optimize(seq, tracker, frame_ids, depth_fn, progress, out_dir)
+    except CemslamError as e:  # e.g. every depth frame unreadable: say when swapped lists are the likely cause
+        note_likely_cause(e, input_checks)
+        raise
     ts = np.array(tracker.timestamps_s)
     optimized_tracked = Trajectory(ts, np.stack([T_world_cam_opt[i] for i in range(len(ts))]))
     del T_world_cam_opt  # (one (4, 4) array per frame: ~3 MiB at 10,000 frames, freed before the evaluation)

@@ -64,3 +64,17 @@ def test_a_failed_check_warns_and_the_run_goes_on(tmp_path: Path, capsys: pytest
                                   np.loadtxt(good.out_dir / "trajectory_raw.tum"))
     np.testing.assert_allclose(np.loadtxt(tmp_path / "out" / "trajectory_optimized.tum"),
                                np.loadtxt(good.out_dir / "trajectory_optimized.tum"), rtol=0, atol=1e-4)
+
+
+def test_swapped_lists_are_named_as_the_likely_cause_of_the_error(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    seq = _copy(tmp_path / "seq")
+    rgb, depth = (seq / "rgb.txt").read_text(), (seq / "depth.txt").read_text()
+    (seq / "rgb.txt").write_text(depth)
+    (seq / "depth.txt").write_text(rgb)
+    rc = main(["run", str(seq), "--out", str(tmp_path / "out"), "-q"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1
+    assert err[0].startswith(f"cemslam: error: {seq}: need at least 2 readable frames, found 0; likely cause: "
+                             "frame 0: rgb.txt and depth.txt look swapped")
+    assert not (tmp_path / "out" / ".cemslam.lock").exists()

@@ -22,6 +22,7 @@ from cemslam.io.input_checks import (
     check_swapped_lists,
     check_timestamp_unit,
     explain_sequence_error,
+    note_likely_cause,
     run_input_checks,
 )
 from cemslam.io.tum import DatasetConfig, TumSequence
@@ -256,3 +257,15 @@ def test_no_matching_timestamps_in_milliseconds_says_so(tmp_path: Path) -> None:
     assert "look like milliseconds" in str(err) and "\n" not in str(err)
     bad_list = DatasetError("depth.txt:3: bad timestamp")
     assert explain_sequence_error(_copy(tmp_path / "ok"), bad_list) is bad_list  # seconds: unchanged
+
+
+def test_note_likely_cause_names_swapped_lists_only() -> None:
+    swapped = CheckResult("colour_depth_lists", False, "rgb.txt and depth.txt look swapped: ...")
+    e = DatasetError("frames 0-9: 10 bad frames in a row")
+    e.partial_message = "stopped"  # type: ignore[attr-defined]
+    note_likely_cause(e, [CheckResult("depth_unit", False, "x"), swapped])
+    assert str(e) == "frames 0-9: 10 bad frames in a row; likely cause: rgb.txt and depth.txt look swapped: ..."
+    assert e.partial_message == "stopped"  # type: ignore[attr-defined]
+    other = DatasetError("frames 0-9: 10 bad frames in a row")
+    note_likely_cause(other, [CheckResult("depth_unit", False, "x")])
+    assert str(other) == "frames 0-9: 10 bad frames in a row"
