@@ -11,7 +11,7 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from cemslam.errors import CemslamError
 from cemslam.frontend.registry import BENCH_DEFAULT, FLOW_SOURCES, FRONT_ENDS
@@ -141,33 +141,35 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     from cemslam.train.flow import TrainConfig, train
 
-    after = []
-    if args.model is not None:
-        after.append(f"model={args.model}")
-    if args.steps is not None:
-        after.append(f"steps={args.steps}")
-    if args.supervised_fraction is not None:
-        after.append(f"supervised_fraction={args.supervised_fraction}")
+    after = _option_overrides(args, "model", "steps", "supervised_fraction")
     config = _config_from_args(TrainConfig, args, after=after)
     result = train(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
     if int(os.environ.get("RANK", "0")) == 0:
-        v = result["val"]
-        val = (f"; val RPE/frame {v['trans_rmse_m']:.4f} m {v['rot_rmse_deg']:.3f} deg over {v['n_pairs']} pairs"
-               if v else "")
-        print(f"trained {config.model} to step {result['step']}{val}; outputs in {result['out_dir']}")
+        _print_trained(config.model, result, "RPE/frame {trans_rmse_m:.4f} m {rot_rmse_deg:.3f} deg over {n_pairs} pairs",
+                       f"outputs in {result['out_dir']}")
     return 0
 
 
 def _cmd_train_depth(args: argparse.Namespace) -> int:
     from cemslam.train.depth import DepthTrainConfig, train_depth
 
-    config = _config_from_args(DepthTrainConfig, args, after=[f"steps={args.steps}"] if args.steps is not None else [])
+    config = _config_from_args(DepthTrainConfig, args, after=_option_overrides(args, "steps"))
     result = train_depth(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
-    v = result["val"]
-    val = (f"; val AbsRel {v['abs_rel']:.4f}, RMSE {v['rmse_m']:.4f} m, delta<1.25 {v['delta1']:.3f}"
-           if v else "")
-    print(f"trained depthnet to step {result['step']}{val}; inference checkpoint {result['exported']}")
+    _print_trained("depthnet", result, "AbsRel {abs_rel:.4f}, RMSE {rmse_m:.4f} m, delta<1.25 {delta1:.3f}",
+                   f"inference checkpoint {result['exported']}")
     return 0
+
+
+def _option_overrides(args: argparse.Namespace, *names: str) -> list[str]:
+    """``name=value`` overrides for the command-line options among ``names`` that were given."""
+    return [f"{n}={getattr(args, n)}" for n in names if getattr(args, n) is not None]
+
+
+def _print_trained(what: str, result: dict[str, Any], val_format: str, outputs: str) -> None:
+    """The one-line summary of a training run; ``val_format`` formats ``result["val"]`` (when validated)."""
+    v = result["val"]
+    val = f"; val {val_format.format(**v)}" if v else ""
+    print(f"trained {what} to step {result['step']}{val}; {outputs}")
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:

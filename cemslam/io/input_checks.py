@@ -96,7 +96,7 @@ def check_depth_unit(seq: TumSequence) -> CheckResult:
         return CheckResult(name, True, "colour only: depth not read")
     values = []
     for i in _sample_indices(len(seq)):
-        raw = _read_raw(seq._depth_paths[i])  # noqa: SLF001 (same package: the sequence's file list)
+        raw = _read_raw(seq.depth_path(i))
         if _is_depth_like(raw):
             values.append(raw[raw > 0])
     valid = np.concatenate(values) if values else np.zeros(0, np.uint16)
@@ -215,7 +215,7 @@ def explain_calibration_error(seq: TumSequence, error: CalibrationError) -> Cali
             fx, fy, cx, cy = read_calibration(seq.root / "calibration.txt")
     except CalibrationError:
         return error
-    image = _read_raw(seq._rgb_paths[0])  # noqa: SLF001 (same package: the sequence's file list)
+    image = _read_raw(seq.rgb_path(0))
     if image is None or not all(np.isfinite([fx, fy, cx, cy])) or fx <= 0 or fy <= 0:
         return error
     fit = check_intrinsics_fit(fx, fy, cx, cy, image.shape[1], image.shape[0])
@@ -247,8 +247,8 @@ def check_swapped_lists(seq: TumSequence) -> CheckResult:
     if seq.config.rgb_only:
         return CheckResult(name, True, "colour only: depth not read")
     i = 0
-    rgb = _read_raw(seq._rgb_paths[i])  # noqa: SLF001 (same package: the sequence's file lists)
-    depth = _read_raw(seq._depth_paths[i])  # noqa: SLF001
+    rgb = _read_raw(seq.rgb_path(i))
+    depth = _read_raw(seq.depth_path(i))
     rgb_is_depth, depth_is_colour = _is_depth_like(rgb), _is_colour_like(depth)
     details = {"rgb_dtype": None if rgb is None else str(rgb.dtype), "rgb_channels": _channels(rgb),
                "depth_dtype": None if depth is None else str(depth.dtype), "depth_channels": _channels(depth)}

@@ -326,6 +326,14 @@ class TumSequence:
     def __len__(self) -> int:
         return len(self._rgb_paths)
 
+    def rgb_path(self, i: int) -> Path:
+        """The colour image file of associated frame ``i``."""
+        return self._rgb_paths[i]
+
+    def depth_path(self, i: int) -> Path:
+        """The depth image file of associated frame ``i`` (listed even with ``rgb_only``)."""
+        return self._depth_paths[i]
+
     @property
     def intrinsics(self) -> Intrinsics:
         """Intrinsics of the full-resolution images (from the config or ``calibration.txt``).
