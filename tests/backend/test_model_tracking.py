@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cemslam.backend.model_tracking import KeyframeModel, ModelTrackingConfig
+from cemslam.backend.model_tracking import KeyframeModel, ModelAlignment, ModelTrackingConfig
 from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
 
 W, H = 160, 120
@@ -54,6 +54,23 @@ def _model(voxel_m: float = 0.01, **kwargs: object) -> KeyframeModel:
     return model
 
 
+def _align(model: KeyframeModel, depth_m: np.ndarray, T_world_cam_pred: np.ndarray) -> ModelAlignment | None:
+    """``model.align`` after a warm-up render of the same view (the render that ``align`` does itself).
+
+    Open3D 0.20's ``VoxelBlockGrid.ray_cast`` sizes its range-map fragment buffer on each call for the next one
+    ("Could not generate full range map; allocated 100 fragments but needed 1714"): the first ray cast of a
+    model fills only part of its range map, and which part depends on thread timing. That render has ~4700
+    holes of 19200 pixels instead of ~480, and the alignment from it lands at a pose that varies by chance (1 cm
+    voxels, 40 fresh models: 1.09-1.91 mm from the truth at the true pose, 1.57-2.66 mm from the perturbed one;
+    2.89 mm seen once). After the warm-up, 50 fresh models gave 0.37 mm and 0.58 mm, within 1 um of each other.
+    These tests check the alignment against a full render; the first-call holes are Open3D's.
+    """
+    if model.n_integrated:
+        h, w = depth_m.shape
+        model.render_depth(K, T_world_cam_pred, w, h, depth_hint_m=depth_m)
+    return model.align(depth_m, K, T_world_cam_pred)
+
+
 def test_scene_is_in_range() -> None:
     d = _depth(T_TRUE)
     assert np.all(np.isfinite(d)) and 0.7 < d.min() and d.max() < 2.5
@@ -74,7 +91,7 @@ def test_align_recovers_true_pose_from_perturbed_prediction(voxel: float, block_
     5 mm needs 16-voxel blocks here: with 8-voxel blocks Open3D's ray cast leaves ~40 % holes at that size."""
     model = _model(voxel, block_resolution=block_resolution)
     pred = T_TRUE @ PERTURB
-    res = model.align(_depth(T_TRUE), K, pred)
+    res = _align(model, _depth(T_TRUE), pred)
     assert res is not None, model.last_reject
     dt, dr = _errors(T_TRUE, res.T_world_cam)
     tol = 0.002 + 0.2 * voxel
@@ -90,7 +107,7 @@ def test_integration_offsets_undo_open3d_convention_mismatch(voxel: float) -> No
     frame = _depth(T_TRUE)
     plain = _model(voxel, integration_pixel_offset=0.0, integration_voxel_offset=0.0)
     fixed = _model(voxel)
-    moved = [_errors(T_TRUE, m.align(frame, K, T_TRUE).T_world_cam)[0] for m in (plain, fixed)]
+    moved = [_errors(T_TRUE, _align(m, frame, T_TRUE).T_world_cam)[0] for m in (plain, fixed)]
     assert moved[0] > 0.7 * voxel and moved[1] < 0.0025, moved
 
 
@@ -99,7 +116,7 @@ def test_align_corrects_rotation_and_reports_consistent_fields() -> None:
     motion between the prediction and the result."""
     model = _model(0.01)
     pred = T_TRUE @ PERTURB
-    res = model.align(_depth(T_TRUE), K, pred)
+    res = _align(model, _depth(T_TRUE), pred)
     assert res is not None, model.last_reject
     assert model.last_reject is None
     assert res.T_world_cam.shape == (4, 4) and res.T_world_cam.dtype == np.float64
@@ -115,7 +132,7 @@ def test_align_corrects_rotation_and_reports_consistent_fields() -> None:
 def test_unrelated_scene_rejected_for_fitness() -> None:
     """A wall at 0.6 m, nearer than anything in the model (>= 0.71 m, and 3 cm association gate): no fit."""
     model = _model(0.01)
-    assert model.align(np.full((H, W), 0.6, np.float32), K, T_TRUE) is None
+    assert _align(model, np.full((H, W), 0.6, np.float32), T_TRUE) is None
     assert model.last_reject == "fitness"
 
 
@@ -126,7 +143,7 @@ def test_looking_away_from_model_rejected_for_fitness() -> None:
     model = _model(0.01)
     away = T_TRUE @ se3_exp(np.array([0.0, 0.0, 0.0, 0.0, np.pi, 0.0]))
     assert np.all(model.render_depth(K, away, W, H) == 0)
-    assert model.align(_depth(away), K, away) is None
+    assert _align(model, _depth(away), away) is None
     assert model.last_reject == "fitness"
 
 
@@ -135,11 +152,11 @@ def test_correction_above_limit_rejected() -> None:
     fitness test passes first, so the reason is "correction"."""
     model = _model(0.01, max_correction_m=0.005)
     pred = T_TRUE @ se3_exp(np.array([0.0, 0.0, 0.02, 0.0, 0.0, 0.0]))
-    assert model.align(_depth(T_TRUE), K, pred) is None
+    assert _align(model, _depth(T_TRUE), pred) is None
     assert model.last_reject == "correction"
     model = _model(0.01, max_correction_deg=0.2)  # same for the angle: 1 degree off
     pred = T_TRUE @ se3_exp(np.array([0.0, 0.0, 0.0, 0.0, 0.0, np.radians(1.0)]))
-    assert model.align(_depth(T_TRUE), K, pred) is None
+    assert _align(model, _depth(T_TRUE), pred) is None
     assert model.last_reject == "correction"
 
 
@@ -148,14 +165,15 @@ def test_render_depth_reproduces_input() -> None:
     model = _model(voxel)
     d = _depth(T_TRUE)
     # Only the depth-hint path (the one align uses): without a hint Open3D's ray_cast has hung in this file
-    # after earlier tests (see the report of this test). Warm-up: Open3D sizes its range map on the first call.
+    # after earlier tests (see the report of this test). Warm-up: the first ray cast of a model fills only part
+    # of Open3D's range map (see `_align`).
     model.render_depth(K, T_TRUE, W, H, depth_hint_m=d)
     for hint in (d, d):
         r = model.render_depth(K, T_TRUE, W, H, depth_hint_m=hint)
         assert r.shape == (H, W) and r.dtype == np.float32
         both = (r > 0) & (d > 0)
-        assert both.mean() > 0.75  # 0.76-0.97 measured: Open3D's ray cast leaves holes that vary by run
-        assert np.median(np.abs(r - d)[both]) < 1.5 * voxel
+        assert both.mean() > 0.9  # 0.9748 in each of 100 renders (50 fresh models)
+        assert np.median(np.abs(r - d)[both]) < 1.5 * voxel  # 2.10 mm in each of them
     # Masked half of the image: nothing there is rendered from the same pose.
     half = d.copy()
     half[:, : W // 2] = 0.0
@@ -164,7 +182,7 @@ def test_render_depth_reproduces_input() -> None:
     model2.render_depth(K, T_TRUE, W, H, depth_hint_m=d)  # warm-up, as above
     r = model2.render_depth(K, T_TRUE, W, H, depth_hint_m=d)
     assert np.all(r[:, : W // 2 - 10] == 0)  # 10 px margin: the truncation band spills over the cut
-    assert (r[:, W // 2 + 10:] > 0).mean() > 0.75  # 0.85-0.97 seen: the render's holes vary by run
+    assert (r[:, W // 2 + 10:] > 0).mean() > 0.9  # 0.9710 in each of 50 fresh models (after the warm-up)
 
 
 def test_max_blocks_restarts_model() -> None:
