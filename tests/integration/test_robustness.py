@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
@@ -293,18 +293,32 @@ def test_ctrl_c_prints_one_line_and_exits_130(tmp_path: Path, monkeypatch: pytes
     assert not (out / "trajectory_raw.tum").exists()
 
 
+# The child's SIGINT handler is Python's own (KeyboardInterrupt) whatever the test runner inherited: a runner
+# started in the background by a non-interactive shell (``bash .ci/run &``) has SIGINT ignored, its children too,
+# and Python keeps an inherited SIG_IGN. (A launcher instead of ``preexec_fn``, which is unsafe with threads.)
+_CLI_WITH_SIGINT = ("import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                    "runpy.run_module('cemslam.cli', run_name='__main__', alter_sys=True)")
+_TRACKED = re.compile(r"tracking:.*?\b(\d+)/(\d+)\b")  # tqdm's progress line, e.g. "tracking:  5%|..| 3/60 [..]"
+
+
 def test_real_sigint_in_a_subprocess(tmp_path: Path) -> None:
-    """An actual SIGINT to ``cemslam run`` (prefetch thread running): exit 130, one line, partial saved."""
+    """An actual SIGINT to ``cemslam run`` (prefetch thread running) once it has tracked a few frames: exit 130,
+    one line, partial saved with at least those frames."""
     out = tmp_path / "out"
     # Slowed down (many refinement iterations per frame) so tracking is still running when the signal arrives.
     slow = ["--set", "frontend.photometric_iterations=150", "--set", "frontend.tol=1e-12"]
-    p = subprocess.Popen([sys.executable, "-m", "cemslam.cli", "-v", "run", str(SAMPLE), "--out", str(out), "-q", *slow],
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen([sys.executable, "-c", _CLI_WITH_SIGINT, "run", str(SAMPLE), "--out", str(out), *slow],
+                         stderr=subprocess.PIPE, text=True)  # (text mode reads tqdm's "\r" updates as lines)
     assert p.stderr is not None
-    for line in p.stderr:  # the INFO line logged just before tracking starts
-        if "running on" in line:
+    seen = []
+    tracked = 0
+    for line in p.stderr:  # the progress bar: signal once 3 frames are tracked (not after a sleep: load varies)
+        seen.append(line)
+        m = _TRACKED.search(line)
+        if m and int(m.group(1)) >= 3:
+            tracked = int(m.group(1))
             break
-    time.sleep(1.0)
+    assert tracked, "".join(seen)  # the run ended before tracking 3 frames
     p.send_signal(signal.SIGINT)
     rest = p.stderr.read()
     assert p.wait(timeout=60) == 130, rest
@@ -312,7 +326,7 @@ def test_real_sigint_in_a_subprocess(tmp_path: Path) -> None:
     (line,) = [ln for ln in rest.splitlines() if ln.startswith("cemslam: interrupted")]
     assert "partial trajectory saved to" in line
     n = len(read_tum(out / "trajectory_raw.partial.tum"))
-    assert 1 <= n < 60 and json.loads((out / "report.partial.json").read_text())["frames_tracked"] == n
+    assert tracked <= n < 60 and json.loads((out / "report.partial.json").read_text())["frames_tracked"] == n
 
 
 def test_bad_stretch_mid_run_is_one_line_with_the_partial(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
