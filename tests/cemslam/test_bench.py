@@ -7,12 +7,10 @@ from pathlib import Path
 
 from cemslam.cli import main
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 
-
-def test_bench_smoke(tmp_path: Path) -> None:
+def test_bench_smoke(sample_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "bench"
-    rc = main(["bench", str(SAMPLE), "--out", str(out), "--frontends", "classical,open3d_tensor", "--max-frames", "6",
+    rc = main(["bench", str(sample_dir), "--out", str(out), "--frontends", "classical,open3d_tensor", "--max-frames", "6",
                "-q"])
     assert rc == 0
     res = json.loads((out / "bench.json").read_text())
@@ -39,7 +37,7 @@ def test_bench_smoke(tmp_path: Path) -> None:
     assert "| classical | raw |" in md and "Machine:" in md
 
 
-def test_scaling_summary_and_plot(tmp_path: Path, monkeypatch) -> None:
+def test_scaling_summary_and_plot(sample_dir: Path, tmp_path: Path, monkeypatch) -> None:
     """The scaling run's bookkeeping (children replaced by a fake with known numbers)."""
     from cemslam import bench
 
@@ -50,7 +48,7 @@ def test_scaling_summary_and_plot(tmp_path: Path, monkeypatch) -> None:
                 "loop_closures": 0}
 
     monkeypatch.setattr(bench, "_run_child", fake_child)
-    sc = bench.run_scaling(SAMPLE, tmp_path, [1000, 100, 10000], "classical", [])
+    sc = bench.run_scaling(sample_dir, tmp_path, [1000, 100, 10000], "classical", [])
     assert [r["n_frames"] for r in sc["rows"]] == [100, 1000, 10000]
     assert abs(sc["peak_rss_change"] - 9.0 / 501.0) < 1e-9
     assert abs(sc["time_per_frame_ratio"] - 1.0) < 1e-9
@@ -60,6 +58,6 @@ def test_scaling_summary_and_plot(tmp_path: Path, monkeypatch) -> None:
     assert "| 10000 |" in md and "Scaling" in md
 
 
-def test_bench_rejects_unknown_frontend(tmp_path: Path, capsys) -> None:
-    assert main(["bench", str(SAMPLE), "--out", str(tmp_path / "b"), "--frontends", "classical,orbslam"]) == 1
+def test_bench_rejects_unknown_frontend(sample_dir: Path, tmp_path: Path, capsys) -> None:
+    assert main(["bench", str(sample_dir), "--out", str(tmp_path / "b"), "--frontends", "classical,orbslam"]) == 1
     assert "orbslam" in capsys.readouterr().err

@@ -13,27 +13,25 @@ import pytest
 from cemslam.cli import main
 from cemslam.geometry.trajectory import read_tum
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 
-
-def _small_copy(dst: Path, n: int) -> Path:
+def _small_copy(sample_dir: Path, dst: Path, n: int) -> Path:
     """The first ``n`` frames of the sample, as a TUM folder of its own."""
     dst.mkdir(parents=True)
     for sub in ("rgb", "depth"):
         (dst / sub).mkdir()
-        lines = [ln for ln in (SAMPLE / f"{sub}.txt").read_text().splitlines() if ln and not ln.startswith("#")][:n]
+        lines = [ln for ln in (sample_dir / f"{sub}.txt").read_text().splitlines() if ln and not ln.startswith("#")][:n]
         (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
         for ln in lines:
             name = ln.split()[1]
-            shutil.copy(SAMPLE / name, dst / name)
+            shutil.copy(sample_dir / name, dst / name)
     for name in ("groundtruth.txt", "calibration.txt"):
-        shutil.copy(SAMPLE / name, dst / name)
+        shutil.copy(sample_dir / name, dst / name)
     return dst
 
 
-def test_run_writes_every_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_run_writes_every_output(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "out"
-    rc = main(["run", str(SAMPLE), "--out", str(out), "--max-frames", "25", "-q"])
+    rc = main(["run", str(sample_dir), "--out", str(out), "--max-frames", "25", "-q"])
     assert rc == 0
     for name in ("trajectory_raw.tum", "trajectory_optimized.tum", "report.json", "report.md", "trajectory.png",
                  "config.toml"):
@@ -58,18 +56,18 @@ def test_run_writes_every_output(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert "frames/s" in capsys.readouterr().out
 
 
-def test_eval_matches_the_run_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_eval_matches_the_run_report(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "out"
-    assert main(["run", str(SAMPLE), "--out", str(out), "--max-frames", "12", "-q", "--set", "output.plot=false"]) == 0
+    assert main(["run", str(sample_dir), "--out", str(out), "--max-frames", "12", "-q", "--set", "output.plot=false"]) == 0
     assert not (out / "trajectory.png").exists()
     js = tmp_path / "m.json"
-    rc = main(["eval", str(out / "trajectory_raw.tum"), str(SAMPLE / "groundtruth.txt"), "--json", str(js)])
+    rc = main(["eval", str(out / "trajectory_raw.tum"), str(sample_dir / "groundtruth.txt"), "--json", str(js)])
     assert rc == 0
     res = json.loads(js.read_text())
     report = json.loads((out / "report.json").read_text())
     assert res["ate"]["rmse"] == pytest.approx(report["metrics"]["raw"]["ate"]["rmse"], abs=1e-6)
     assert "ATE rmse" in capsys.readouterr().out
-    rc = main(["eval", str(out / "trajectory_raw.tum"), str(SAMPLE / "groundtruth.txt"), "--delta", "3", "--delta-unit",
+    rc = main(["eval", str(out / "trajectory_raw.tum"), str(sample_dir / "groundtruth.txt"), "--delta", "3", "--delta-unit",
                "f", "--align", "sim3"])
     assert rc == 0
     assert "delta 3" in capsys.readouterr().out
@@ -88,8 +86,8 @@ def test_missing_folder_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "nope" in err and "not found" in err
 
 
-def test_bad_calibration_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    seq = _small_copy(tmp_path / "seq", 4)
+def test_bad_calibration_is_one_line(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    seq = _small_copy(sample_dir, tmp_path / "seq", 4)
     (seq / "calibration.txt").write_text("300 300 160\n")
     err = _run_err(["run", str(seq), "--out", str(tmp_path / "o")], capsys)
     assert "calibration.txt" in err
@@ -100,8 +98,8 @@ def test_bad_calibration_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert main(["run", str(seq), "--out", str(tmp_path / "o"), "-q", "--intrinsics", "292.5 292.5 160 120"]) == 0
 
 
-def test_unreadable_image_mid_run_is_skipped(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    seq = _small_copy(tmp_path / "seq", 6)
+def test_unreadable_image_mid_run_is_skipped(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    seq = _small_copy(sample_dir, tmp_path / "seq", 6)
     bad = sorted((seq / "rgb").iterdir())[4]
     bad.write_bytes(b"not an image")
     out = tmp_path / "o"
@@ -117,8 +115,8 @@ def test_unreadable_image_mid_run_is_skipped(tmp_path: Path, capsys: pytest.Capt
     assert bad.name in err and "partial trajectory" in err
 
 
-def test_no_timestamp_matches(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    seq = _small_copy(tmp_path / "seq", 4)
+def test_no_timestamp_matches(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    seq = _small_copy(sample_dir, tmp_path / "seq", 4)
     lines = (seq / "depth.txt").read_text().splitlines()
     shifted = [f"{float(ln.split()[0]) + 100:.6f} {ln.split()[1]}" for ln in lines]
     (seq / "depth.txt").write_text("\n".join(shifted) + "\n")
@@ -126,8 +124,8 @@ def test_no_timestamp_matches(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert "no rgb.txt/depth.txt timestamps match" in err
 
 
-def test_bad_override_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    err = _run_err(["run", str(SAMPLE), "--out", str(tmp_path / "o"), "--set", "frontend.nonsense=1"], capsys)
+def test_bad_override_is_one_line(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    err = _run_err(["run", str(sample_dir), "--out", str(tmp_path / "o"), "--set", "frontend.nonsense=1"], capsys)
     assert "frontend.nonsense" in err
 
 
@@ -136,16 +134,16 @@ def test_console_script_help() -> None:
     assert res.returncode == 0 and "run" in res.stdout and "eval" in res.stdout
 
 
-def test_run_with_the_bundled_cemnet_checkpoint(tmp_path: Path) -> None:
+def test_run_with_the_bundled_cemnet_checkpoint(sample_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    assert main(["run", str(SAMPLE), "--out", str(out), "--max-frames", "8", "-q", "--frontend", "cemnet",
+    assert main(["run", str(sample_dir), "--out", str(out), "--max-frames", "8", "-q", "--frontend", "cemnet",
                  "--set", "output.plot=false"]) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["frontend"]["name"].startswith("cemnet")
     assert report["metrics"]["raw"]["rpe_per_frame"]["trans_m"]["rmse"] < 0.005
 
 
-def test_missing_checkpoint_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    err = _run_err(["run", str(SAMPLE), "--out", str(tmp_path / "o"), "--frontend", "cemnet", "--set",
+def test_missing_checkpoint_is_one_line(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    err = _run_err(["run", str(sample_dir), "--out", str(tmp_path / "o"), "--frontend", "cemnet", "--set",
                     f"frontend.checkpoint={tmp_path / 'none.pt'}"], capsys)
     assert "none.pt" in err and "not found" in err

@@ -12,13 +12,11 @@ from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
 from cemslam.geometry.trajectory import read_tum
 from cemslam.io.tum import TumSequence
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
-
 
 @pytest.fixture(scope="module")
-def sample() -> tuple[TumSequence, np.ndarray]:
-    seq = TumSequence(SAMPLE)
-    gt = read_tum(SAMPLE / "groundtruth.txt")
+def sample(sample_dir: Path) -> tuple[TumSequence, np.ndarray]:
+    seq = TumSequence(sample_dir)
+    gt = read_tum(sample_dir / "groundtruth.txt")
     return seq, gt.T_world_cam
 
 

@@ -19,12 +19,10 @@ from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
 from cemslam.geometry.trajectory import read_tum
 from cemslam.io.tum import TumSequence
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
-
 
 @pytest.fixture(scope="module")
-def sample() -> tuple[TumSequence, np.ndarray]:
-    return TumSequence(SAMPLE), read_tum(SAMPLE / "groundtruth.txt").T_world_cam
+def sample(sample_dir: Path) -> tuple[TumSequence, np.ndarray]:
+    return TumSequence(sample_dir), read_tum(sample_dir / "groundtruth.txt").T_world_cam
 
 
 def _frames(odo: Open3dOdometry, seq: TumSequence, idx: tuple[int, ...]) -> list[Open3dFrame]:

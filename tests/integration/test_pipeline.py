@@ -17,18 +17,16 @@ from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
 from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
 from cemslam.slam.pipeline import run_sequence
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 
-
-def _there_and_back(dst: Path, n: int = 60) -> Path:
+def _there_and_back(sample_dir: Path, dst: Path, n: int = 60) -> Path:
     """The sample forward then backward (frame 2n-2-k shows frame k): the second half revisits the first."""
     dst.mkdir(parents=True)
     (dst / "rgb").mkdir()
     (dst / "depth").mkdir()
-    gt = read_tum(SAMPLE / "groundtruth.txt")
+    gt = read_tum(sample_dir / "groundtruth.txt")
     names = {}
     for sub in ("rgb", "depth"):
-        names[sub] = [ln.split()[1] for ln in (SAMPLE / f"{sub}.txt").read_text().splitlines()
+        names[sub] = [ln.split()[1] for ln in (sample_dir / f"{sub}.txt").read_text().splitlines()
                       if ln and not ln.startswith("#")][:n]
     order = list(range(n)) + list(range(n - 2, -1, -1))
     t0 = float(gt.timestamps_s[0])
@@ -37,11 +35,11 @@ def _there_and_back(dst: Path, n: int = 60) -> Path:
         lines = []
         for k, src in enumerate(order):
             name = f"{sub}/{k:04d}{Path(names[sub][src]).suffix}"
-            shutil.copy(SAMPLE / names[sub][src], dst / name)
+            shutil.copy(sample_dir / names[sub][src], dst / name)
             lines.append(f"{stamps[k]:.6f} {name}")
         (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
     write_tum(dst / "groundtruth.txt", Trajectory(stamps, gt.T_world_cam[order]))
-    shutil.copy(SAMPLE / "calibration.txt", dst / "calibration.txt")
+    shutil.copy(sample_dir / "calibration.txt", dst / "calibration.txt")
     return dst
 
 
@@ -54,8 +52,8 @@ def _untrained_cemnet(path: Path) -> Path:
 
 
 @pytest.mark.parametrize("flow_source", ["classical", "cemnet"])
-def test_revisit_gets_loop_closures(tmp_path: Path, flow_source: str) -> None:
-    seq = _there_and_back(tmp_path / "seq")
+def test_revisit_gets_loop_closures(sample_dir: Path, tmp_path: Path, flow_source: str) -> None:
+    seq = _there_and_back(sample_dir, tmp_path / "seq")
     overrides = ["output.plot=false"]
     if flow_source == "cemnet":  # loop verification must work whatever the flow source (stored keyframes have no rgb)
         overrides += ["frontend.flow_source=cemnet", f"frontend.checkpoint={_untrained_cemnet(tmp_path / 'c.pt')}"]
@@ -70,27 +68,27 @@ def test_revisit_gets_loop_closures(tmp_path: Path, flow_source: str) -> None:
     assert saved["loop_closures"] == loops
 
 
-def test_no_revisit_no_loop_closure_and_map(tmp_path: Path) -> None:
+def test_no_revisit_no_loop_closure_and_map(sample_dir: Path, tmp_path: Path) -> None:
     cfg = load_config(None, ["output.plot=false", "dataset.max_frames=25", "map.kind=points"])
-    result = run_sequence(SAMPLE, tmp_path / "out", cfg, map_path=tmp_path / "map.ply")
+    result = run_sequence(sample_dir, tmp_path / "out", cfg, map_path=tmp_path / "map.ply")
     assert result.report["loop_closures"] == []
     cloud = o3d.io.read_point_cloud(str(tmp_path / "map.ply"))
     assert len(cloud.points) > 1000
     pts = np.asarray(cloud.points)
-    gt = read_tum(SAMPLE / "groundtruth.txt")
+    gt = read_tum(sample_dir / "groundtruth.txt")
     # The first pose is the identity in the estimate: the map lies within a few metres of the camera.
     assert np.all(np.linalg.norm(pts, axis=1) < 8.0)
     assert len(gt) == 60
 
 
-def test_repeated_frames_get_interpolated_poses(tmp_path: Path) -> None:
+def test_repeated_frames_get_interpolated_poses(sample_dir: Path, tmp_path: Path) -> None:
     """A re-sent colour image (frame 10) and a re-sent depth image (frame 16): neither is tracked, both get a pose.
 
     The depth repeat gets exactly the pose of the frame whose depth it carries (15); the colour repeat, whose
     depth is fresh, a pose between its neighbours, close to the ground truth at its own time.
     """
     seq = tmp_path / "seq"
-    shutil.copytree(SAMPLE, seq)
+    shutil.copytree(sample_dir, seq)
     for list_name, frame in (("rgb.txt", 10), ("depth.txt", 16)):
         names = [ln.split()[1] for ln in (seq / list_name).read_text().splitlines() if ln and not ln.startswith("#")]
         (seq / names[frame]).write_bytes((seq / names[frame - 1]).read_bytes())

@@ -8,8 +8,6 @@ from pathlib import Path
 from cemslam.config import load_config
 from cemslam.slam.pipeline import run_sequence
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
-
 
 class _Bar:
     def __init__(self, total: int) -> None:
@@ -22,9 +20,9 @@ class _Bar:
         self.closed = True
 
 
-def test_progress_counts_skipped_frames(tmp_path: Path) -> None:
+def test_progress_counts_skipped_frames(sample_dir: Path, tmp_path: Path) -> None:
     seq = tmp_path / "seq"
-    shutil.copytree(SAMPLE, seq)
+    shutil.copytree(sample_dir, seq)
     rgb = sorted((seq / "rgb").iterdir())[5]
     rgb.write_bytes(rgb.read_bytes()[: len(rgb.read_bytes()) // 2])  # truncated JPEG: skipped with a warning
     bars: list[_Bar] = []

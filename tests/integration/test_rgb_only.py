@@ -19,18 +19,16 @@ from cemslam.frontend.depth_predictor import BUNDLED_DEPTH_CHECKPOINT
 from cemslam.io.tum import DatasetConfig, TumSequence
 from cemslam.slam.pipeline import run_sequence
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
 
-
-def _rgb_only_copy(dst: Path, n: int) -> Path:
+def _rgb_only_copy(sample_dir: Path, dst: Path, n: int) -> Path:
     """The first ``n`` colour frames of the sample as a TUM folder with no depth.txt and no depth/ at all."""
     (dst / "rgb").mkdir(parents=True)
-    lines = [ln for ln in (SAMPLE / "rgb.txt").read_text().splitlines() if ln and not ln.startswith("#")][:n]
+    lines = [ln for ln in (sample_dir / "rgb.txt").read_text().splitlines() if ln and not ln.startswith("#")][:n]
     (dst / "rgb.txt").write_text("# timestamp filename\n" + "\n".join(lines) + "\n")
     for ln in lines:
-        shutil.copy(SAMPLE / ln.split()[1], dst / ln.split()[1])
+        shutil.copy(sample_dir / ln.split()[1], dst / ln.split()[1])
     for name in ("groundtruth.txt", "calibration.txt"):
-        shutil.copy(SAMPLE / name, dst / name)
+        shutil.copy(sample_dir / name, dst / name)
     return dst
 
 
@@ -43,8 +41,8 @@ def _constant_depth_checkpoint(path: Path, depth_m: float) -> Path:
     return path
 
 
-def test_loader_without_depth(tmp_path: Path) -> None:
-    seq_dir = _rgb_only_copy(tmp_path / "seq", 8)
+def test_loader_without_depth(sample_dir: Path, tmp_path: Path) -> None:
+    seq_dir = _rgb_only_copy(sample_dir, tmp_path / "seq", 8)
     assert not (seq_dir / "depth.txt").exists() and not (seq_dir / "depth").exists()
     seq = TumSequence(seq_dir, DatasetConfig(rgb_only=True, start=2, max_frames=5))
     assert len(seq) == 5
@@ -59,17 +57,17 @@ def test_loader_without_depth(tmp_path: Path) -> None:
         TumSequence(seq_dir)
 
 
-def test_rgb_only_ignores_existing_depth() -> None:
-    seq = TumSequence(SAMPLE, DatasetConfig(rgb_only=True, max_frames=3))
+def test_rgb_only_ignores_existing_depth(sample_dir: Path) -> None:
+    seq = TumSequence(sample_dir, DatasetConfig(rgb_only=True, max_frames=3))
     assert all(f.depth_m is None for f in seq)
-    assert TumSequence(SAMPLE, DatasetConfig(max_frames=3)).frame(0).depth_m is not None
+    assert TumSequence(sample_dir, DatasetConfig(max_frames=3)).frame(0).depth_m is not None
 
 
-def test_predicted_depth_replaces_sensor_depth_everywhere(tmp_path: Path) -> None:
+def test_predicted_depth_replaces_sensor_depth_everywhere(sample_dir: Path, tmp_path: Path) -> None:
     """With a network that predicts a constant depth, tracking and the map both use that depth."""
     import open3d as o3d
 
-    seq_dir = _rgb_only_copy(tmp_path / "seq", 6)
+    seq_dir = _rgb_only_copy(sample_dir, tmp_path / "seq", 6)
     ckpt = _constant_depth_checkpoint(tmp_path / "const.pt", 1.7)
     cfg = load_config(None, ["dataset.rgb_only=true", f"mono_depth.checkpoint='{ckpt}'", "output.plot=false",
                              "map.kind='points'", "map.frame_stride=5", "loops.enabled=false"])
@@ -84,8 +82,8 @@ def test_predicted_depth_replaces_sensor_depth_everywhere(tmp_path: Path) -> Non
 
 
 @pytest.mark.skipif(not BUNDLED_DEPTH_CHECKPOINT.is_file(), reason="no bundled depth checkpoint")
-def test_cli_run_rgb_only_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    seq_dir = _rgb_only_copy(tmp_path / "seq", 8)
+def test_cli_run_rgb_only_end_to_end(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    seq_dir = _rgb_only_copy(sample_dir, tmp_path / "seq", 8)
     out = tmp_path / "out"
     assert main(["run", str(seq_dir), "--out", str(out), "--rgb-only", "-q"]) == 0
     assert "8 frames" in capsys.readouterr().out

@@ -26,8 +26,6 @@ from cemslam.io.tum import TumSequence
 from cemslam.slam.pipeline import PARTIAL_FILES, Tracker, prepared_stream, run_sequence
 from cemslam.synth import SynthConfig, generate_sequence
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
-
 N = 70
 BLACKOUT = (20, 30)  # frames 20..29 black, zero depth
 WHIP = (45, 51)  # frames 45..50 pan up to 90 deg away and back
@@ -171,17 +169,17 @@ def test_identity_bridge(runs: dict) -> None:
     np.testing.assert_allclose(sig, [0.5] * 3 + [np.radians(30.0)] * 3)
 
 
-def _copy(dst: Path, n: int) -> Path:
+def _copy(sample_dir: Path, dst: Path, n: int) -> Path:
     """The first ``n`` frames of the bundled sample as a TUM folder of its own."""
     dst.mkdir(parents=True)
     for sub in ("rgb", "depth"):
         (dst / sub).mkdir()
-        lines = [ln for ln in (SAMPLE / f"{sub}.txt").read_text().splitlines() if ln and not ln.startswith("#")][:n]
+        lines = [ln for ln in (sample_dir / f"{sub}.txt").read_text().splitlines() if ln and not ln.startswith("#")][:n]
         (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
         for ln in lines:
-            shutil.copy(SAMPLE / ln.split()[1], dst / ln.split()[1])
+            shutil.copy(sample_dir / ln.split()[1], dst / ln.split()[1])
     for name in ("groundtruth.txt", "calibration.txt"):
-        shutil.copy(SAMPLE / name, dst / name)
+        shutil.copy(sample_dir / name, dst / name)
     return dst
 
 
@@ -189,9 +187,9 @@ def _depth_files(seq: Path) -> list[Path]:
     return [seq / ln.split()[1] for ln in (seq / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
 
 
-def test_all_zero_depth_frames_are_bridged(tmp_path: Path) -> None:
+def test_all_zero_depth_frames_are_bridged(sample_dir: Path, tmp_path: Path) -> None:
     """Frames 8-10 have no depth at all: the run completes, the pairs from them are bridged, no NaN anywhere."""
-    seq = _copy(tmp_path / "seq", 18)
+    seq = _copy(sample_dir, tmp_path / "seq", 18)
     depth = _depth_files(seq)
     for i in (8, 9, 10):
         assert cv2.imwrite(str(depth[i]), np.zeros((240, 320), np.uint16))
@@ -204,9 +202,9 @@ def test_all_zero_depth_frames_are_bridged(tmp_path: Path) -> None:
     assert np.isfinite(m["ate"]["rmse"]) and m["ate"]["rmse"] < 0.1
 
 
-def test_nan_estimate_never_reaches_the_graph(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_nan_estimate_never_reaches_the_graph(sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A front-end result with NaNs but ok=True (a numerical bug) is treated as a tracking failure."""
-    seq = _copy(tmp_path / "seq", 10)
+    seq = _copy(sample_dir, tmp_path / "seq", 10)
     orig = RgbdOdometry.track_with_flow
 
     def nan_at_5(self, ref, cur, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
@@ -244,9 +242,9 @@ def _fail_at(monkeypatch: pytest.MonkeyPatch, frame: int, exc: BaseException) ->
 
 @pytest.mark.parametrize("prefetch", [0, 3])
 def test_crash_keeps_earlier_outputs_and_saves_the_partial_trajectory(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, prefetch: int
+    sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, prefetch: int
 ) -> None:
-    seq = _copy(tmp_path / "seq", 12)
+    seq = _copy(sample_dir, tmp_path / "seq", 12)
     out = tmp_path / "out"
     cfg = load_config(None, FAST + [f"runtime.prefetch_frames={prefetch}"])
     run_sequence(seq, out, cfg)
@@ -278,9 +276,9 @@ def test_crash_keeps_earlier_outputs_and_saves_the_partial_trajectory(
     assert set(_snapshot(out)) == set(before)
 
 
-def test_ctrl_c_prints_one_line_and_exits_130(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+def test_ctrl_c_prints_one_line_and_exits_130(sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                              capsys: pytest.CaptureFixture[str]) -> None:
-    seq = _copy(tmp_path / "seq", 10)
+    seq = _copy(sample_dir, tmp_path / "seq", 10)
     out = tmp_path / "out"
     _fail_at(monkeypatch, 4, KeyboardInterrupt())
     rc = main(["run", str(seq), "--out", str(out), "-q", "--set", "output.plot=false"])
@@ -301,13 +299,13 @@ _CLI_WITH_SIGINT = ("import runpy, signal; signal.signal(signal.SIGINT, signal.d
 _TRACKED = re.compile(r"tracking:.*?\b(\d+)/(\d+)\b")  # tqdm's progress line, e.g. "tracking:  5%|..| 3/60 [..]"
 
 
-def test_real_sigint_in_a_subprocess(tmp_path: Path) -> None:
+def test_real_sigint_in_a_subprocess(sample_dir: Path, tmp_path: Path) -> None:
     """An actual SIGINT to ``cemslam run`` (prefetch thread running) once it has tracked a few frames: exit 130,
     one line, partial saved with at least those frames."""
     out = tmp_path / "out"
     # Slowed down (many refinement iterations per frame) so tracking is still running when the signal arrives.
     slow = ["--set", "frontend.photometric_iterations=150", "--set", "frontend.tol=1e-12"]
-    p = subprocess.Popen([sys.executable, "-c", _CLI_WITH_SIGINT, "run", str(SAMPLE), "--out", str(out), *slow],
+    p = subprocess.Popen([sys.executable, "-c", _CLI_WITH_SIGINT, "run", str(sample_dir), "--out", str(out), *slow],
                          stderr=subprocess.PIPE, text=True)  # (text mode reads tqdm's "\r" updates as lines)
     assert p.stderr is not None
     seen = []
@@ -329,9 +327,10 @@ def test_real_sigint_in_a_subprocess(tmp_path: Path) -> None:
     assert tracked <= n < 60 and json.loads((out / "report.partial.json").read_text())["frames_tracked"] == n
 
 
-def test_bad_stretch_mid_run_is_one_line_with_the_partial(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_stretch_mid_run_is_one_line_with_the_partial(sample_dir: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
     """Unreadable frames 6-8 with max_consecutive_bad_frames=3: exit 1, one line naming the frames and the partial."""
-    seq = _copy(tmp_path / "seq", 12)
+    seq = _copy(sample_dir, tmp_path / "seq", 12)
     for p in _depth_files(seq)[6:9]:
         p.write_bytes(b"")
     out = tmp_path / "out"
@@ -345,9 +344,10 @@ def test_bad_stretch_mid_run_is_one_line_with_the_partial(tmp_path: Path, capsys
     assert [s["frame"] for s in info["skipped_frames"]] == [6, 7, 8]
 
 
-def test_frame_source_error_in_the_prefetch_thread(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_frame_source_error_in_the_prefetch_thread(sample_dir: Path, tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     """An error raised while reading frame 5 in the worker thread reaches the caller, after frames 0-4 are saved."""
-    seq = _copy(tmp_path / "seq", 10)
+    seq = _copy(sample_dir, tmp_path / "seq", 10)
     orig = TumSequence._frame_bytes
 
     def frame_bytes(self, i):  # noqa: ANN001, ANN202
@@ -373,20 +373,20 @@ def _no_tracking(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(Tracker, "add_prepared", fail)
 
 
-def test_output_folder_is_a_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+def test_output_folder_is_a_file(sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                  capsys: pytest.CaptureFixture[str]) -> None:
     _no_tracking(monkeypatch)
     out = tmp_path / "out"
     out.write_text("I am a file")
-    rc = main(["run", str(SAMPLE), "--out", str(out), "-q"])
+    rc = main(["run", str(sample_dir), "--out", str(out), "-q"])
     err = capsys.readouterr().err.strip()
     assert rc == 1 and "\n" not in err
     assert err.startswith(f"cemslam: error: {out}: cannot write to the output folder") and "choose another --out" in err
     with pytest.raises(OutputError):
-        run_sequence(SAMPLE, out / "sub", load_config(None, FAST))
+        run_sequence(sample_dir, out / "sub", load_config(None, FAST))
 
 
-def test_output_folder_not_writable(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_output_folder_not_writable(sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A permission error (simulated: the tests may run as root) is an OutputError before tracking."""
     _no_tracking(monkeypatch)
 
@@ -395,25 +395,25 @@ def test_output_folder_not_writable(tmp_path: Path, monkeypatch: pytest.MonkeyPa
 
     monkeypatch.setattr(tempfile, "mkdtemp", denied)
     with pytest.raises(OutputError, match=r"cannot write to the output folder \(Permission denied\)"):
-        run_sequence(SAMPLE, tmp_path / "out", load_config(None, FAST))
+        run_sequence(sample_dir, tmp_path / "out", load_config(None, FAST))
 
 
-def test_map_path_not_writable(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_map_path_not_writable(sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     _no_tracking(monkeypatch)
     blocker = tmp_path / "file"
     blocker.write_text("")
     with pytest.raises(OutputError, match="map"):
-        run_sequence(SAMPLE, tmp_path / "out", load_config(None, FAST), map_path=blocker / "map.ply")
+        run_sequence(sample_dir, tmp_path / "out", load_config(None, FAST), map_path=blocker / "map.ply")
     (tmp_path / "adir.ply").mkdir()
     with pytest.raises(OutputError, match="map"):
-        run_sequence(SAMPLE, tmp_path / "out", load_config(None, FAST), map_path=tmp_path / "adir.ply")
+        run_sequence(sample_dir, tmp_path / "out", load_config(None, FAST), map_path=tmp_path / "adir.ply")
 
 
 @pytest.mark.parametrize(("intrinsics", "pattern"), [("nan 292.5 160 120", "finite"),
                                                       ("-292.5 292.5 160 120", "focal lengths must be > 0")])
-def test_bad_intrinsics_on_the_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], intrinsics: str,
-                                            pattern: str) -> None:
-    rc = main(["run", str(SAMPLE), "--out", str(tmp_path / "o"), "-q", "--intrinsics", intrinsics])
+def test_bad_intrinsics_on_the_command_line(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                            intrinsics: str, pattern: str) -> None:
+    rc = main(["run", str(sample_dir), "--out", str(tmp_path / "o"), "-q", "--intrinsics", intrinsics])
     err = capsys.readouterr().err.strip()
     assert rc == 1 and "\n" not in err and "dataset.intrinsics" in err and pattern in err
 

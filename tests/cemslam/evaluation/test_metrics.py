@@ -22,7 +22,6 @@ from cemslam.evaluation.metrics import (
 from cemslam.geometry.lie import make_T, se3_exp, so3_exp
 from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
 
-DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
 TOL = 1e-6
 
 
@@ -317,10 +316,9 @@ def _compare_with_evo(gt_path: Path, est: Trajectory, tmp_path: Path) -> int:
             assert abs(getattr(ours_stats, name) - getattr(theirs, name)) <= TOL
 
 
-def test_cross_check_evo_7scenes(tmp_path: Path) -> None:
-    gt_path = DATA / "7scenes_seq_a" / "groundtruth.txt"
-    if not gt_path.is_file():
-        pytest.skip(f"{gt_path} not available")
+@pytest.mark.needs_data("7scenes_seq_a/groundtruth.txt")
+def test_cross_check_evo_7scenes(shared_data: Path, tmp_path: Path) -> None:
+    gt_path = shared_data / "7scenes_seq_a" / "groundtruth.txt"
     gt = read_tum(gt_path)
     keep = np.array([k for k in range(len(gt)) if k % 7 != 3])  # drop every 7th frame
     stamps = gt.timestamps_s[keep] + 0.004  # shifted clock, within the 0.02 s window
@@ -328,11 +326,10 @@ def test_cross_check_evo_7scenes(tmp_path: Path) -> None:
     assert _compare_with_evo(gt_path, est, tmp_path) == keep.size
 
 
-def test_cross_check_evo_tum_fr1_xyz(tmp_path: Path) -> None:
-    root = DATA / "tum_fr1_xyz_index"
+@pytest.mark.needs_data("tum_fr1_xyz_index/groundtruth.txt", "tum_fr1_xyz_index/rgb.txt")
+def test_cross_check_evo_tum_fr1_xyz(shared_data: Path, tmp_path: Path) -> None:
+    root = shared_data / "tum_fr1_xyz_index"
     gt_path, rgb_path = root / "groundtruth.txt", root / "rgb.txt"
-    if not (gt_path.is_file() and rgb_path.is_file()):
-        pytest.skip(f"{root} not available")
     gt = read_tum(gt_path)
     rgb_stamps = np.array([float(line.split()[0]) for line in rgb_path.read_text().splitlines() if line and line[0] != "#"])
     # Estimate at the camera timestamps (~30 Hz) against the 100 Hz ground truth: the pose of the gt

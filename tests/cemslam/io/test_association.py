@@ -9,9 +9,6 @@ import pytest
 
 from cemslam.io.association import associate
 
-DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
-TUM_INDEX = DATA / "tum_fr1_xyz_index"
-
 
 def _pairs(idx_a: np.ndarray, idx_b: np.ndarray) -> list[tuple[int, int]]:
     """Matches as a list of (i, j) tuples."""
@@ -113,11 +110,12 @@ def test_random_against_reference() -> None:
         assert _pairs(ia, ib) == _reference_associate(a.tolist(), b.tolist(), max_diff)
 
 
-@pytest.mark.skipif(not TUM_INDEX.is_dir(), reason="shared TUM index files not available")
-def test_real_tum_fr1_xyz_matches_reference() -> None:
+@pytest.mark.needs_data("tum_fr1_xyz_index")
+def test_real_tum_fr1_xyz_matches_reference(shared_data: Path) -> None:
     """rgb.txt vs depth.txt of fr1/xyz: the same matches as TUM associate.py (max difference 0.02 s)."""
-    a = _read_stamps(TUM_INDEX / "rgb.txt")
-    b = _read_stamps(TUM_INDEX / "depth.txt")
+    tum_index = shared_data / "tum_fr1_xyz_index"
+    a = _read_stamps(tum_index / "rgb.txt")
+    b = _read_stamps(tum_index / "depth.txt")
     assert len(a) == 798 and len(b) == 798
     ref = _reference_associate(a, b, 0.02)
     ia, ib = associate(np.array(a), np.array(b), 0.02)

@@ -11,9 +11,6 @@ import pytest
 from cemslam.errors import CalibrationError, CemslamError, DatasetError
 from cemslam.io.tum import DatasetConfig, Intrinsics, TumSequence, read_calibration, read_list_file
 
-DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
-SEVEN_SCENES = DATA / "7scenes_seq_a"
-
 W, H = 8, 6
 N_FRAMES = 5
 T0 = 1305031102.0
@@ -400,10 +397,10 @@ def test_intrinsics_scaled_uses_rounded_size() -> None:
 # Real sequence
 
 
-@pytest.mark.skipif(not SEVEN_SCENES.is_dir(), reason="shared 7scenes_seq_a not available")
-def test_real_7scenes_sequence() -> None:
+@pytest.mark.needs_data("7scenes_seq_a")
+def test_real_7scenes_sequence(shared_data: Path) -> None:
     """600 frames, 585/585/320/240, 640x480, depth below 10 m, ground truth present."""
-    seq = TumSequence(SEVEN_SCENES)
+    seq = TumSequence(shared_data / "7scenes_seq_a")
     assert len(seq) == 600
     K = seq.intrinsics
     assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (585.0, 585.0, 320.0, 240.0, 640, 480)
@@ -412,7 +409,7 @@ def test_real_7scenes_sequence() -> None:
     assert fr.depth_m.shape == (480, 640) and fr.depth_m.dtype == np.float32
     assert 0.0 < float(fr.depth_m.max()) < 10.0
     assert 0.5 < float((fr.depth_m > 0).mean()) <= 1.0
-    assert seq.groundtruth_path == SEVEN_SCENES / "groundtruth.txt"
+    assert seq.groundtruth_path == shared_data / "7scenes_seq_a" / "groundtruth.txt"
     assert seq.timestamps_s[1] - seq.timestamps_s[0] == pytest.approx(1.0 / 30.0, abs=1e-5)
 
 
@@ -481,10 +478,10 @@ def test_repeated_images_config_validated() -> None:
         DatasetConfig(repeated_images="drop")
 
 
-@pytest.mark.skipif(not SEVEN_SCENES.is_dir(), reason="shared 7scenes_seq_a not available")
-def test_7scenes_repeats_found() -> None:
+@pytest.mark.needs_data("7scenes_seq_a")
+def test_7scenes_repeats_found(shared_data: Path) -> None:
     """The 7-Scenes excerpt re-sends colour and depth images, often on different frames (checked byte-wise)."""
-    seq = TumSequence(SEVEN_SCENES, DatasetConfig(max_frames=260))
+    seq = TumSequence(shared_data / "7scenes_seq_a", DatasetConfig(max_frames=260))
     n = sum(1 for _ in seq.frames())
     kinds = {r["repeats"] for r in seq.repeated}
     assert n + len(seq.repeated) == 260

@@ -21,7 +21,6 @@ from cemslam.train.depth import (
     train_depth,
 )
 
-SAMPLE = Path(__file__).resolve().parents[3] / "samples" / "synth_room"
 TINY = ["width=64", "height=48", "batch_size=2", "torch_threads=1", "val_every=2", "ckpt_every=0",
         "train_range=[0, 12]", "val_range=[50, 54]", 'range_unit="frame"', "net.levels=4", "net.base_channels=4",
         "net.max_channels=8"]
@@ -42,8 +41,8 @@ def test_config_validation() -> None:
     assert learning_rate(c, 0) == pytest.approx(0.01) and learning_rate(c, 10) == pytest.approx(0.001)
 
 
-def test_dataset_keeps_frames_in_range_at_training_resolution() -> None:
-    ds = DepthFrameDataset([SAMPLE], 64, 48, [0, 12], "frame")
+def test_dataset_keeps_frames_in_range_at_training_resolution(sample_dir: Path) -> None:
+    ds = DepthFrameDataset([sample_dir], 64, 48, [0, 12], "frame")
     assert len(ds) == 12 and ds.rgb.shape == (12, 48, 64, 3) and ds.depth.shape == (12, 48, 64)
     assert ds.index[:, 1].tolist() == list(range(12))
     rgb, depth = ds.batch([0, 3])
@@ -51,9 +50,9 @@ def test_dataset_keeps_frames_in_range_at_training_resolution() -> None:
     assert 0.0 <= float(rgb.min()) and float(rgb.max()) <= 1.0 and float(depth.max()) > 0.5
 
 
-def test_train_writes_outputs(tmp_path: Path) -> None:
+def test_train_writes_outputs(sample_dir: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
-    res = train_depth([SAMPLE], run, _cfg("steps=6", "lr=0.005"), progress=False)
+    res = train_depth([sample_dir], run, _cfg("steps=6", "lr=0.005"), progress=False)
     assert res["step"] == 6 and res["n_train_frames"] == 12 and res["n_val_frames"] == 4
     for name in ("checkpoint_last.pt", "depth_net.pt", "metrics.csv", "curves.png", "config.toml"):
         assert (run / name).is_file(), name
@@ -70,12 +69,12 @@ def test_train_writes_outputs(tmp_path: Path) -> None:
     assert state["model"]["head.weight"].dtype == torch.float16
 
 
-def test_resume_continues_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_resume_continues_exactly(sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import cemslam.train.depth as td
 
     full, part = tmp_path / "full", tmp_path / "part"
     cfg = _cfg("steps=4", "ckpt_every=2")
-    train_depth([SAMPLE], full, cfg, progress=False)
+    train_depth([sample_dir], full, cfg, progress=False)
     calls = {"n": 0}
     real = td.depth_losses
 
@@ -87,10 +86,10 @@ def test_resume_continues_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
 
     monkeypatch.setattr(td, "depth_losses", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        train_depth([SAMPLE], part, cfg, progress=False)
+        train_depth([sample_dir], part, cfg, progress=False)
     monkeypatch.setattr(td, "depth_losses", real)
     assert torch.load(part / "checkpoint_last.pt", weights_only=False)["step"] == 2
-    res = train_depth([SAMPLE], part, cfg, resume=True, progress=False)
+    res = train_depth([sample_dir], part, cfg, resume=True, progress=False)
     assert res["step"] == 4
     a = torch.load(full / "checkpoint_last.pt", weights_only=False)["model"]
     b = torch.load(part / "checkpoint_last.pt", weights_only=False)["model"]
@@ -100,16 +99,16 @@ def test_resume_continues_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
         assert [int(r["step"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
 
 
-def test_resume_without_checkpoint_and_bad_export(tmp_path: Path) -> None:
+def test_resume_without_checkpoint_and_bad_export(sample_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="no checkpoint"):
-        train_depth([SAMPLE], tmp_path / "none", _cfg("steps=1"), resume=True, progress=False)
+        train_depth([sample_dir], tmp_path / "none", _cfg("steps=1"), resume=True, progress=False)
     torch.save({"model": {}, "config": {"model": "cemnet"}}, tmp_path / "flow.pt")
     with pytest.raises(ConfigError, match="not a depth network"):
         export_depth_checkpoint(tmp_path / "flow.pt", tmp_path / "out.pt")
 
 
-def test_cli_train_depth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    args = ["train-depth", str(SAMPLE), "--out", str(tmp_path / "run"), "--steps", "2", "-q"]
+def test_cli_train_depth(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["train-depth", str(sample_dir), "--out", str(tmp_path / "run"), "--steps", "2", "-q"]
     for item in TINY:
         args += ["--set", item]
     assert main(args) == 0

@@ -17,7 +17,6 @@ from cemslam.errors import ConfigError
 from cemslam.geometry.lie import se3_inv, se3_log
 from cemslam.train.flow import PairDataset, TrainConfig, evaluate_rpe, load_train_config, train
 
-SAMPLE = Path(__file__).resolve().parents[3] / "samples" / "synth_room"
 TINY = ["width=64", "height=48", "batch_size=2", "val_max_pairs=4", "torch_threads=1", "val_every=2",
         "ckpt_every=2", "train_range=[0, 20]", "val_range=[50, 60]", 'range_unit="frame"']
 
@@ -31,9 +30,9 @@ def _rows(run: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def test_train_writes_outputs(tmp_path: Path) -> None:
+def test_train_writes_outputs(sample_dir: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
-    res = train([SAMPLE], run, _cfg("steps=3"), progress=False)
+    res = train([sample_dir], run, _cfg("steps=3"), progress=False)
     assert res["step"] == 3
     for name in ("checkpoint_last.pt", "metrics.csv", "curves.png", "config.toml"):
         assert (run / name).is_file(), name
@@ -47,10 +46,10 @@ def test_train_writes_outputs(tmp_path: Path) -> None:
     assert load_train_config(run / "config.toml") == _cfg("steps=3")
 
 
-def test_resume_equals_uninterrupted_run(tmp_path: Path) -> None:
-    full = train([SAMPLE], tmp_path / "full", _cfg("steps=4"), progress=False)
-    train([SAMPLE], tmp_path / "part", _cfg("steps=2"), progress=False)
-    res = train([SAMPLE], tmp_path / "part", _cfg("steps=4"), resume=True, progress=False)
+def test_resume_equals_uninterrupted_run(sample_dir: Path, tmp_path: Path) -> None:
+    full = train([sample_dir], tmp_path / "full", _cfg("steps=4"), progress=False)
+    train([sample_dir], tmp_path / "part", _cfg("steps=2"), progress=False)
+    res = train([sample_dir], tmp_path / "part", _cfg("steps=4"), resume=True, progress=False)
     assert res["step"] == 4
     assert [int(r["step"]) for r in _rows(tmp_path / "part")] == [1, 2, 3, 4]
     a = torch.load(tmp_path / "full" / "checkpoint_last.pt", weights_only=False)
@@ -62,15 +61,15 @@ def test_resume_equals_uninterrupted_run(tmp_path: Path) -> None:
     assert full["losses"]["total"] == pytest.approx(res["losses"]["total"], abs=1e-6)
 
 
-def test_resume_without_checkpoint_is_config_error(tmp_path: Path) -> None:
+def test_resume_without_checkpoint_is_config_error(sample_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(ConfigError):
-        train([SAMPLE], tmp_path / "none", _cfg("steps=1"), resume=True, progress=False)
+        train([sample_dir], tmp_path / "none", _cfg("steps=1"), resume=True, progress=False)
 
 
-def test_no_leakage_and_fraction_ranges() -> None:
+def test_no_leakage_and_fraction_ranges(sample_dir: Path) -> None:
     cfg = TrainConfig(width=64, height=48, gaps=[1, 3])
-    tr = PairDataset([SAMPLE], 64, 48, cfg.train_range, cfg.range_unit, cfg.gaps)
-    va = PairDataset([SAMPLE], 64, 48, cfg.val_range, cfg.range_unit, [1])
+    tr = PairDataset([sample_dir], 64, 48, cfg.train_range, cfg.range_unit, cfg.gaps)
+    va = PairDataset([sample_dir], 64, 48, cfg.val_range, cfg.range_unit, [1])
     assert tr.ranges == [(0, 45)] and va.ranges == [(45, 60)]
     train_frames = {f for _, i, j in tr.pairs for f in (i, j)}
     val_frames = {f for _, i, j in va.pairs for f in (i, j)}
@@ -80,9 +79,9 @@ def test_no_leakage_and_fraction_ranges() -> None:
         TrainConfig(train_range=[0.0, 0.8], val_range=[0.75, 1.0])
 
 
-def test_supervised_fraction_count_and_determinism() -> None:
+def test_supervised_fraction_count_and_determinism(sample_dir: Path) -> None:
     def ds(f: float, seed: int = 0) -> PairDataset:
-        return PairDataset([SAMPLE], 64, 48, [0, 40], "frame", [1], supervised_fraction=f, seed=seed)
+        return PairDataset([sample_dir], 64, 48, [0, 40], "frame", [1], supervised_fraction=f, seed=seed)
 
     assert len(ds(0.0).supervised_frames) == 0
     assert len(ds(0.25).supervised_frames) == round(0.25 * 39)
@@ -94,8 +93,8 @@ def test_supervised_fraction_count_and_determinism() -> None:
     assert sum(flags) == 10
 
 
-def test_pair_item_shapes_and_ground_truth() -> None:
-    d = PairDataset([SAMPLE], 64, 48, [0, 10], "frame", [2])
+def test_pair_item_shapes_and_ground_truth(sample_dir: Path) -> None:
+    d = PairDataset([sample_dir], 64, 48, [0, 10], "frame", [2])
     item = d[3]
     assert item["rgb0"].shape == (3, 48, 64) and item["rgb0"].dtype == torch.float32
     assert 0.0 <= float(item["rgb0"].min()) and float(item["rgb1"].max()) <= 1.0
@@ -119,9 +118,9 @@ class _OraclePose(torch.nn.Module):
         return self.twists.pop(0)
 
 
-def test_evaluate_rpe_is_zero_for_exact_twist_and_motion_for_identity() -> None:
+def test_evaluate_rpe_is_zero_for_exact_twist_and_motion_for_identity(sample_dir: Path) -> None:
     cfg = TrainConfig(model="posenet", width=64, height=48, batch_size=4)
-    d = PairDataset([SAMPLE], 64, 48, [0, 5], "frame", [1])
+    d = PairDataset([sample_dir], 64, 48, [0, 5], "frame", [1])
     gt = [d[k]["T_cur_ref"].double().numpy() for k in range(len(d))]
     oracle = _OraclePose()
     oracle.twists = [torch.tensor(np.stack([se3_log(T) for T in gt]), dtype=torch.float32)]
@@ -132,17 +131,17 @@ def test_evaluate_rpe_is_zero_for_exact_twist_and_motion_for_identity() -> None:
     assert res["trans_rmse_m"] == pytest.approx(float(np.sqrt(np.mean(np.square(motion)))), rel=1e-4)
 
 
-def test_posenet_trains_with_supervision(tmp_path: Path) -> None:
-    res = train([SAMPLE], tmp_path / "pose", _cfg("steps=2", 'model="posenet"', "supervised_fraction=1.0"),
+def test_posenet_trains_with_supervision(sample_dir: Path, tmp_path: Path) -> None:
+    res = train([sample_dir], tmp_path / "pose", _cfg("steps=2", 'model="posenet"', "supervised_fraction=1.0"),
                 progress=False)
     rows = _rows(tmp_path / "pose")
     assert res["step"] == 2 and rows[0]["warp"] and float(rows[0]["trans"]) > 0
     assert res["n_supervised_frames"] == 19
 
 
-def test_cli_train_and_resume(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_train_and_resume(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     run = tmp_path / "cli"
-    args = ["train", str(SAMPLE), "--out", str(run), "-q"] + [a for kv in TINY for a in ("--set", kv)]
+    args = ["train", str(sample_dir), "--out", str(run), "-q"] + [a for kv in TINY for a in ("--set", kv)]
     assert main(args + ["--steps", "1", "--supervised-fraction", "0.5"]) == 0
     assert main(args + ["--steps", "2", "--supervised-fraction", "0.5", "--resume"]) == 0
     assert "to step 2" in capsys.readouterr().out
@@ -160,10 +159,10 @@ def _gloo_available() -> bool:
 
 
 @pytest.mark.skipif(not _gloo_available(), reason="torch.distributed with gloo is not available")
-def test_torchrun_two_processes(tmp_path: Path) -> None:
+def test_torchrun_two_processes(sample_dir: Path, tmp_path: Path) -> None:
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "cemslam",
-           "train", str(SAMPLE), "--out", str(run), "--steps", "2", "-q"] + [a for kv in TINY for a in ("--set", kv)]
+           "train", str(sample_dir), "--out", str(run), "--steps", "2", "-q"] + [a for kv in TINY for a in ("--set", kv)]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
@@ -172,20 +171,20 @@ def test_torchrun_two_processes(tmp_path: Path) -> None:
     assert [int(r["step"]) for r in _rows(run)] == [1, 2]
 
 
-def test_sequence_without_ground_truth_gives_identity(tmp_path: Path) -> None:
+def test_sequence_without_ground_truth_gives_identity(sample_dir: Path, tmp_path: Path) -> None:
     seq = tmp_path / "nogt"
     seq.mkdir()
     for name in ("rgb.txt", "depth.txt", "calibration.txt"):
-        (seq / name).write_text((SAMPLE / name).read_text())
+        (seq / name).write_text((sample_dir / name).read_text())
     for sub in ("rgb", "depth"):
-        (seq / sub).symlink_to(SAMPLE / sub)
+        (seq / sub).symlink_to(sample_dir / sub)
     d = PairDataset([seq], 64, 48, [0, 4], "frame", [1], supervised_fraction=1.0)
     item = d[0]
     assert not item["has_gt"] and not item["supervised"] and not d.supervised_frames
     torch.testing.assert_close(item["T_cur_ref"], torch.eye(4))
 
 
-def test_exported_checkpoint_drives_the_front_end(tmp_path: Path) -> None:
+def test_exported_checkpoint_drives_the_front_end(sample_dir: Path, tmp_path: Path) -> None:
     """train -> export -> `LearnedFlow` loads it safely (weights only) -> the pipeline runs with it."""
     from cemslam.config import load_config
     from cemslam.errors import ConfigError
@@ -194,7 +193,7 @@ def test_exported_checkpoint_drives_the_front_end(tmp_path: Path) -> None:
     from cemslam.train.flow import export_checkpoint
 
     run = tmp_path / "run"
-    train([SAMPLE], run, _cfg("steps=2"), progress=False)
+    train([sample_dir], run, _cfg("steps=2"), progress=False)
     with pytest.raises(ConfigError):
         LearnedFlow(run / "checkpoint_last.pt")  # training checkpoints carry RNG states: not weights-only
     model = export_checkpoint(run / "checkpoint_last.pt", tmp_path / "cemnet.pt")
@@ -202,5 +201,5 @@ def test_exported_checkpoint_drives_the_front_end(tmp_path: Path) -> None:
     assert (flow.width, flow.height) == (64, 48)
     cfg = load_config(None, ["frontend.flow_source=cemnet", f"frontend.checkpoint={model}", "dataset.max_frames=6",
                              "output.plot=false"])
-    res = run_sequence(SAMPLE, tmp_path / "out", cfg)
+    res = run_sequence(sample_dir, tmp_path / "out", cfg)
     assert "cemnet" in res.report["frontend"]["name"] and len(res.raw) == 6

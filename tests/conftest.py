@@ -1,0 +1,50 @@
+"""Fixtures of every test: the bundled sample sequence, and the real sequences kept beside the repository.
+
+* ``sample_dir``: the bundled 60-frame synthetic TUM folder ``samples/synth_room`` (320x240, exact ground truth).
+  Read-only: a test that changes files copies it to ``tmp_path`` first.
+* ``@pytest.mark.needs_data("7scenes_seq_a", ...)`` with the ``shared_data`` fixture: real sequences under
+  ``<repo>/../shared/data/<name>`` (not in the repository). A test marked with a name that is missing there is
+  skipped, and the reason names the missing folder (shown by ``-rs``, on in ``addopts``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE_DIR = REPO / "samples" / "synth_room"
+DATA_DIR = REPO.parent / "shared" / "data"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers", "needs_data(*names): needs <repo>/../shared/data/<name> for each name (a folder or a file in "
+        "one); the test is skipped when one is missing")
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    for mark in item.iter_markers("needs_data"):
+        if not mark.args:
+            raise pytest.UsageError(f"{item.nodeid}: needs_data takes the names of the data it needs")
+        for name in mark.args:
+            path = DATA_DIR / name
+            if not path.exists():
+                pytest.skip(f"data folder missing: {path} (real sequences are not in the repository)")
+
+
+@pytest.fixture(scope="session")
+def sample_dir() -> Path:
+    """The bundled synthetic TUM folder ``samples/synth_room`` (read-only: copy it to ``tmp_path`` to change it)."""
+    if not (SAMPLE_DIR / "rgb.txt").is_file():
+        raise FileNotFoundError(f"{SAMPLE_DIR}: the bundled sample is missing")
+    return SAMPLE_DIR
+
+
+@pytest.fixture
+def shared_data(request: pytest.FixtureRequest) -> Path:
+    """``<repo>/../shared/data``: the folder of the real sequences named by the test's ``needs_data`` marker."""
+    if request.node.get_closest_marker("needs_data") is None:
+        raise pytest.UsageError(f"{request.node.nodeid}: shared_data needs @pytest.mark.needs_data(<names>)")
+    return DATA_DIR
