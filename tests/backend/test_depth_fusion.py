@@ -153,17 +153,18 @@ def test_disabled_and_max_neighbours(scene: dict) -> None:
 
 
 def test_add_speed_320x240() -> None:
-    """Target < 10 ms per neighbour at 320x240; asserted loosely (50 ms) since CI machines are busy."""
+    """Target < 10 ms per neighbour at 320x240, timed as CPU time of this thread: the wall time depends on what
+    else runs (median of 5: 14-82 ms over 30 runs with other processes busy on 2 cores; CPU time 10.8-15.9 ms)."""
     yy, xx = np.mgrid[0:240, 0:320]
     depth = (2.0 + 0.002 * xx + 0.001 * yy).astype(np.float32)
     fuser = KeyframeDepthFuser(depth, (292.5, 292.5, 160.0, 120.0), DepthFusionConfig(max_neighbours=10))
     T = se3_exp(np.array([0.02, 0.01, 0.01, 0.01, 0.02, 0.0]))
     times = []
     for _ in range(5):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         assert fuser.add(depth, T)
-        times.append(time.perf_counter() - t0)
-    assert float(np.median(times)) < 0.05
+        times.append(time.thread_time() - t0)
+    assert float(np.median(times)) < 0.04  # max 15.9 ms measured (30 runs); bound 40 ms
 
 
 @pytest.mark.parametrize(
