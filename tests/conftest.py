@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -34,12 +35,23 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
                 pytest.skip(f"data folder missing: {path} (real sequences are not in the repository)")
 
 
+def _snapshot(folder: Path) -> dict[str, tuple[int, int]]:
+    """(size, mtime) of every file under ``folder``, by relative path."""
+    return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns) for p in folder.rglob("*") if p.is_file()}
+
+
 @pytest.fixture(scope="session")
-def sample_dir() -> Path:
-    """The bundled synthetic TUM folder ``samples/synth_room`` (read-only: copy it to ``tmp_path`` to change it)."""
+def sample_dir() -> Iterator[Path]:
+    """The bundled synthetic TUM folder ``samples/synth_room`` (read-only: copy it to ``tmp_path`` to change it;
+    a test session that changed it ends with an error)."""
     if not (SAMPLE_DIR / "rgb.txt").is_file():
         raise FileNotFoundError(f"{SAMPLE_DIR}: the bundled sample is missing")
-    return SAMPLE_DIR
+    before = _snapshot(SAMPLE_DIR)
+    yield SAMPLE_DIR
+    after = _snapshot(SAMPLE_DIR)
+    changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+    if changed:
+        pytest.fail(f"a test changed the bundled sample {SAMPLE_DIR} (copy it to tmp_path first): {changed[:5]}")
 
 
 @pytest.fixture

@@ -136,13 +136,12 @@ def test_unrelated_scene_rejected_for_fitness() -> None:
     assert model.last_reject == "fitness"
 
 
-@pytest.mark.skip(reason="hangs (Open3D ray_cast never returns) when run after test_align_corrects_* and "
-                  "test_unrelated_* in one process; passes alone; see the report of this test")
 def test_looking_away_from_model_rejected_for_fitness() -> None:
-    """Turned 180 degrees the prediction sees none of the integrated surfaces."""
+    """Turned 180 degrees the prediction sees none of the integrated surfaces. (Rendered with the frame's depth as
+    the hint, as `align` does: the ray cast of every block, without a hint, has hung in Open3D in this file.)"""
     model = _model(0.01)
     away = T_TRUE @ se3_exp(np.array([0.0, 0.0, 0.0, 0.0, np.pi, 0.0]))
-    assert np.all(model.render_depth(K, away, W, H) == 0)
+    assert np.all(model.render_depth(K, away, W, H, depth_hint_m=_depth(away)) == 0)
     assert _align(model, _depth(away), away) is None
     assert model.last_reject == "fitness"
 
