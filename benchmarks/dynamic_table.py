@@ -253,10 +253,9 @@ def main() -> None:
         iou = "-" if r["mask_iou"] is None else f"{r['mask_iou']:.3f}"
         lines.append(f"| {name} | {r['resolution']} | {r['trans_rmse_m']:.5f} | {r['trans_mean_m']:.5f} | "
                      f"{r['rot_rmse_deg']:.4f} | {iou} | {r['n_pairs']} |")
-    table = "\n".join(lines)
-    print(table)
-    (args.out / "table.md").write_text(table + "\n")
-    (args.out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
+    from tables import write_table
+
+    write_table(args.out, lines, rows)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ Writes ``table.md`` and ``results.json`` to ``--out``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -108,10 +107,9 @@ def main() -> None:
              "| front end | resolution | RPE trans RMSE (m) | RPE rot RMSE (deg) | pairs |", "|---|---|---|---|---|"]
     for name, r in rows.items():
         lines.append(f"| {name} | {r['resolution']} | {r['trans_rmse_m']:.5f} | {r['rot_rmse_deg']:.4f} | {r['n_pairs']} |")
-    table = "\n".join(lines)
-    print(table)
-    (args.out / "table.md").write_text(table + "\n")
-    (args.out / "results.json").write_text(json.dumps(rows, indent=2) + "\n")
+    from tables import write_table
+
+    write_table(args.out, lines, rows)
 
 
 if __name__ == "__main__":
