@@ -199,6 +199,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_training_args(p: argparse.ArgumentParser, out_help: str) -> None:
+    """The arguments every training command takes: data folders, run folder, steps, resume, quiet."""
+    p.add_argument("data", type=Path, nargs="+", help="TUM RGB-D folders (split by train_range / val_range)")
+    p.add_argument("--out", type=Path, required=True, help=out_help)
+    p.add_argument("--steps", type=int, help="total optimisation steps")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint_last.pt")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cemslam", description="RGB-D visual odometry and SLAM (CeMNet + GTSAM)")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -254,24 +263,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_synth)
 
     p = sub.add_parser("train", help="train Net_OF (cemnet), CeMNet^2 (cemnet2) or Net_POSE (posenet) on TUM folders")
-    p.add_argument("data", type=Path, nargs="+", help="TUM RGB-D folders (split by train_range / val_range)")
-    p.add_argument("--out", type=Path, required=True, help="run folder: checkpoint, metrics.csv, curves.png")
+    _add_training_args(p, "run folder: checkpoint, metrics.csv, curves.png")
     p.add_argument("--model", choices=["cemnet", "cemnet2", "posenet"],
                    help="network to train (default: cemnet; cemnet2: two-layer static/dynamic CeMNet^2)")
-    p.add_argument("--steps", type=int, help="total optimisation steps")
     p.add_argument("--supervised-fraction", type=float, help="fraction of training frames with pose supervision")
-    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint_last.pt")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _add_config_args(p, "TrainConfig", "batch_size=4 --set loss.mf=0.2")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("train-depth", help="train the monocular depth network of the RGB-only mode on TUM folders")
-    p.add_argument("data", type=Path, nargs="+", help="TUM RGB-D folders (split by train_range / val_range)")
-    p.add_argument("--out", type=Path, required=True,
-                   help="run folder: checkpoint_last.pt, depth_net.pt, metrics.csv, curves.png")
-    p.add_argument("--steps", type=int, help="total optimisation steps")
-    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint_last.pt")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_training_args(p, "run folder: checkpoint_last.pt, depth_net.pt, metrics.csv, curves.png")
     _add_config_args(p, "DepthTrainConfig", "batch_size=4")
     p.set_defaults(func=_cmd_train_depth)
 
