@@ -7,8 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "synth_room"
-
 HOLD = """
 import sys
 from cemslam.io.run_lock import output_lock
@@ -18,13 +16,13 @@ with output_lock(sys.argv[1]):
 """
 
 
-def test_second_run_on_a_locked_folder_exits_1_with_one_line(tmp_path: Path) -> None:
+def test_second_run_on_a_locked_folder_exits_1_with_one_line(tmp_path: Path, sample_dir: Path) -> None:
     out = tmp_path / "out"
     holder = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                               text=True)
     try:
         assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
-        res = subprocess.run([sys.executable, "-m", "cemslam.cli", "run", str(SAMPLE), "--out", str(out),
+        res = subprocess.run([sys.executable, "-m", "cemslam.cli", "run", str(sample_dir), "--out", str(out),
                               "--max-frames", "3", "-q"], capture_output=True, text=True, timeout=300,
                              env={**os.environ, "PYTHONWARNINGS": "ignore"})
         assert res.returncode == 1, res.stderr

@@ -13,20 +13,19 @@ from cemslam.io.tum import TumSequence
 from cemslam.slam.frontends import make_odometry
 from cemslam.slam.stream import prepared_stream
 
-SAMPLE = Path(__file__).resolve().parents[3] / "samples" / "synth_room"
 
-
-def _stream(prefetch: int, seq: TumSequence | None = None) -> tuple[list, list[int]]:
+def _stream(sample_dir: Path, prefetch: int) -> tuple[list, list[int]]:
+    """The first 4 prepared frames of ``sample_dir`` and the frame ids, prefetching ``prefetch`` ahead."""
     cfg = load_config(None, ["dataset.max_frames=4"])
-    seq = seq or TumSequence(SAMPLE, cfg.dataset)
+    seq = TumSequence(sample_dir, cfg.dataset)
     ids: list[int] = []
     items = list(prepared_stream(seq, make_odometry(cfg), seq.intrinsics.as_array(), prefetch, frame_ids=ids))
     return items, ids
 
 
-def test_prefetch_gives_the_same_stream() -> None:
-    plain, ids = _stream(0)
-    ahead, ids_ahead = _stream(2)
+def test_prefetch_gives_the_same_stream(sample_dir: Path) -> None:
+    plain, ids = _stream(sample_dir, 0)
+    ahead, ids_ahead = _stream(sample_dir, 2)
     assert ids == ids_ahead == [0, 1, 2, 3]
     assert [f.index for f, _ in plain] == [0, 1, 2, 3]
     assert plain[0][1] is None
@@ -37,9 +36,9 @@ def test_prefetch_gives_the_same_stream() -> None:
         np.testing.assert_array_equal(f.depth_m, g.depth_m)
 
 
-def test_worker_error_is_raised_in_order(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_worker_error_is_raised_in_order(sample_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = load_config(None, ["dataset.max_frames=4"])
-    seq = TumSequence(SAMPLE, cfg.dataset)
+    seq = TumSequence(sample_dir, cfg.dataset)
     orig = TumSequence.frames
 
     def frames(self):  # noqa: ANN001, ANN202
@@ -56,9 +55,9 @@ def test_worker_error_is_raised_in_order(monkeypatch: pytest.MonkeyPatch) -> Non
     assert got == [0, 1]
 
 
-def test_stopping_early_ends_the_worker() -> None:
+def test_stopping_early_ends_the_worker(sample_dir: Path) -> None:
     cfg = load_config(None, [])
-    seq = TumSequence(SAMPLE, cfg.dataset)
+    seq = TumSequence(sample_dir, cfg.dataset)
     it = prepared_stream(seq, make_odometry(cfg), seq.intrinsics.as_array(), 1)
     next(it)
     it.close()

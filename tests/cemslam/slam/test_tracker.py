@@ -12,15 +12,14 @@ from cemslam.geometry.lie import se3_inv
 from cemslam.io.tum import TumSequence
 from cemslam.slam.tracker import Tracker
 
-SAMPLE = Path(__file__).resolve().parents[3] / "samples" / "synth_room"
 FAST = ["model.enabled=false", "loops.enabled=false"]
 
 
 @pytest.fixture(scope="module")
-def tracked() -> Tracker:
+def tracked(sample_dir: Path) -> Tracker:
     """Frames 0-7 of the sample, frames 3 and 4 black (a covered lens)."""
     cfg = load_config(None, FAST)
-    seq = TumSequence(SAMPLE, cfg.dataset)
+    seq = TumSequence(sample_dir, cfg.dataset)
     K = seq.intrinsics.as_array()
     tracker = Tracker(cfg)
     for k in range(8):
@@ -48,9 +47,9 @@ def test_bridge_continues_at_constant_velocity(tracked: Tracker) -> None:
         np.testing.assert_allclose(raw[k], raw[k - 1] @ T_1_2, atol=1e-9)
 
 
-def test_frames_in_order_and_no_frame_after_release() -> None:
+def test_frames_in_order_and_no_frame_after_release(sample_dir: Path) -> None:
     cfg = load_config(None, FAST)
-    seq = TumSequence(SAMPLE, cfg.dataset)
+    seq = TumSequence(sample_dir, cfg.dataset)
     tracker = Tracker(cfg)
     f = seq.frame(0)
     cur = tracker.odometry.prepare(f.rgb, f.depth_m, seq.intrinsics.as_array(), 1, f.timestamp_s)
