@@ -288,7 +288,7 @@ def test_default_toml_matches_the_code_defaults() -> None:
     """configs/default.toml documents every default: it must not drift from the dataclasses."""
     from cemslam.config import Config, load_config
 
-    path = Path(__file__).resolve().parents[2] / "configs" / "default.toml"
+    path = REPO / "configs" / "default.toml"
     assert load_config(path) == Config()
 
 
