@@ -32,6 +32,13 @@ from cemslam.geometry.lie import check_pose, rotation_angle_deg, se3_inv
 
 log = logging.getLogger(__name__)
 
+_RANGE_MAP_DOWN_FACTOR = 8
+"""Open3D's ray cast estimates each pixel's depth range on a map this many times coarser than the image."""
+_FRAGMENT_CELLS = 16
+"""Side of the range-map fragments Open3D 0.20's ray cast splits each block's screen rectangle into, cells."""
+_CUBE_CORNERS = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], np.float64)
+"""(8, 3) corners of the unit cube."""
+
 
 @dataclass
 class ModelTrackingConfig:
@@ -172,6 +179,8 @@ class KeyframeModel:
         self._o3d = o3d
         self._device = o3d.core.Device("CPU:0")
         self._vbg = self._new_grid()
+        self._range_fragments = 0
+        """Fragments Open3D's range-map buffer of ``_vbg`` is known to hold at least (see `_reserve_range_map`)."""
         self.n_integrated = 0
         """Keyframes fused into the current model (since the last restart)."""
         self.n_restarts = 0
@@ -229,6 +238,7 @@ class KeyframeModel:
             log.info("keyframe model: %d blocks > model.max_blocks=%d; restarting the model", self.n_blocks,
                      c.max_blocks)
             self._vbg = self._new_grid()
+            self._range_fragments = 0
             self.n_integrated = 0
             self.n_restarts += 1
         coords = self._vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, float(c.depth_max_m),
@@ -236,9 +246,80 @@ class KeyframeModel:
         self._vbg.integrate(coords, depth, K, extrinsic, 1.0, float(c.depth_max_m), float(c.trunc_voxels))
         self.n_integrated += 1
 
+    def _range_fragments_bound(self, coords: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, width: int,
+                               height: int) -> int:
+        """An upper bound on the range-map fragments Open3D's ray cast of these blocks takes.
+
+        Open3D projects the eight corners of each block (those in front of the camera) onto a range map
+        ``_RANGE_MAP_DOWN_FACTOR`` times coarser than the image, clips their bounding rectangle to it and splits the
+        rectangle into fragments of ``_FRAGMENT_CELLS`` cells a side; here each rectangle is widened by a cell on
+        every side against rounding, and a block reaching within 1 mm of the camera plane counts as the whole map.
+
+        Args:
+            coords: (N, 3) int block coordinates.
+            K: (3, 3) intrinsic matrix, pixels.
+            T_cam_world: (4, 4) world-to-camera transform (metres).
+            width, height: image size, pixels.
+        """
+        h_down, w_down = height // _RANGE_MAP_DOWN_FACTOR, width // _RANGE_MAP_DOWN_FACTOR
+        if len(coords) == 0 or h_down == 0 or w_down == 0:
+            return 0
+        block_m = float(self.config.voxel_m) * int(self.config.block_resolution)
+        corners = (coords[:, None, :].astype(np.float64) + _CUBE_CORNERS) * block_m  # (N, 8, 3) world, metres
+        p_cam = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+        z = p_cam[..., 2]
+        near = (z.min(axis=1) < 1e-3) & (z.max(axis=1) > -1e-3)  # projections unbounded: the whole map
+        front = z.min(axis=1) >= 1e-3
+        zf = z[front]
+        u = (K[0, 0] * p_cam[front, :, 0] / zf + K[0, 2]) / _RANGE_MAP_DOWN_FACTOR
+        v = (K[1, 1] * p_cam[front, :, 1] / zf + K[1, 2]) / _RANGE_MAP_DOWN_FACTOR
+        u_min = np.maximum(np.floor(u.min(axis=1)) - 1, 0)
+        u_max = np.minimum(np.ceil(u.max(axis=1)) + 1, w_down - 1)
+        v_min = np.maximum(np.floor(v.min(axis=1)) - 1, 0)
+        v_max = np.minimum(np.ceil(v.max(axis=1)) + 1, h_down - 1)
+        seen = (u_min < u_max) & (v_min < v_max)
+        n_u = np.ceil((u_max - u_min + 1)[seen] / _FRAGMENT_CELLS)
+        n_v = np.ceil((v_max - v_min + 1)[seen] / _FRAGMENT_CELLS)
+        whole_map = -(-h_down // _FRAGMENT_CELLS) * -(-w_down // _FRAGMENT_CELLS)
+        return int(np.sum(n_u * n_v)) + int(np.count_nonzero(near)) * whole_map
+
+    def _reserve_range_map(self, n_fragments: int) -> None:
+        """Grow Open3D's range-map buffer so that a ray cast taking ``n_fragments`` fragments is complete.
+
+        Open3D 0.20's `VoxelBlockGrid.ray_cast` splits the screen rectangle of each block into fragments of the
+        range map (`_range_fragments_bound`), in a buffer that it enlarges only after a call that overflowed it;
+        the fragments past its end are dropped in thread order, so such a call (the first on a grid, or one that
+        needs more than any before it) renders random holes. A throw-away cast of copies of one block that takes
+        one fragment each grows the buffer beforehand (at least doubling it, so a few times per grid).
+
+        Args:
+            n_fragments: Upper bound on the fragments the next ray cast takes.
+        """
+        needed = n_fragments + 1  # Open3D drops a fragment once the count reaches the buffer size
+        if needed <= self._range_fragments:
+            return
+        n_copies = max(needed, 2 * self._range_fragments)
+        o3c = self._o3d.core
+        # Block (0, 0, 0) centred on the axis of a 16x16 camera, one block size beyond 1 m: a 2x2 range map.
+        size = 2 * _RANGE_MAP_DOWN_FACTOR
+        half_block_m = 0.5 * float(self.config.voxel_m) * int(self.config.block_resolution)
+        T_cam_world = np.eye(4)
+        T_cam_world[:3, 3] = [-half_block_m, -half_block_m, 1.0 + half_block_m]
+        K = np.array([[size, 0.0, size / 2], [0.0, size, size / 2], [0.0, 0.0, 1.0]])
+        with self._quiet():
+            self._vbg.ray_cast(block_coords=o3c.Tensor(np.zeros((n_copies, 3), np.int32)), intrinsic=o3c.Tensor(K),
+                               extrinsic=o3c.Tensor(T_cam_world), width=size, height=size, render_attributes=["depth"],
+                               depth_scale=1.0, depth_min=0.1, depth_max=float(self.config.depth_max_m),
+                               weight_threshold=1.0, trunc_voxel_multiplier=float(self.config.trunc_voxels),
+                               range_map_down_factor=_RANGE_MAP_DOWN_FACTOR)
+        self._range_fragments = n_copies
+
     def render_depth(self, intrinsics: np.ndarray, T_world_cam: np.ndarray, width: int, height: int,
                      depth_hint_m: np.ndarray | None = None) -> np.ndarray:
         """Ray-cast the model's depth seen from ``T_world_cam``.
+
+        The result depends only on the model and the arguments: the same call gives the same depth every time
+        (`_reserve_range_map`).
 
         Args:
             intrinsics: (4,) ``fx, fy, cx, cy`` of the rendered image, pixels.
@@ -257,14 +338,18 @@ class KeyframeModel:
         if depth_hint_m is not None:
             coords = self._vbg.compute_unique_block_coordinates(self._image(depth_hint_m), K, extrinsic, 1.0,
                                                                 float(c.depth_max_m), float(c.trunc_voxels))
-        else:
-            coords = self._vbg.hashmap().key_tensor()
+        else:  # the hash map's key buffer also holds its unused slots
+            hashmap = self._vbg.hashmap()
+            coords = hashmap.key_tensor()[hashmap.active_buf_indices().to(self._o3d.core.int64)]
+        self._reserve_range_map(self._range_fragments_bound(coords.numpy(), K.numpy(), extrinsic.numpy(), int(width),
+                                                            int(height)))
         weight = float(min(c.weight_threshold, self.n_integrated))
         with self._quiet():  # Open3D logs each reallocation of its range map
             result = self._vbg.ray_cast(block_coords=coords, intrinsic=K, extrinsic=extrinsic, width=int(width),
                                         height=int(height), render_attributes=["depth"], depth_scale=1.0,
                                         depth_min=0.1, depth_max=float(c.depth_max_m), weight_threshold=weight,
-                                        trunc_voxel_multiplier=float(c.trunc_voxels), range_map_down_factor=8)
+                                        trunc_voxel_multiplier=float(c.trunc_voxels),
+                                        range_map_down_factor=_RANGE_MAP_DOWN_FACTOR)
         d = result["depth"].numpy().reshape(height, width).astype(np.float32)
         d[~np.isfinite(d)] = 0.0
         return d
