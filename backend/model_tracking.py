@@ -15,7 +15,8 @@ The pipeline turns consecutive aligned poses into between-factors (`kind="model"
 ``inv(T_world_prev_aligned) @ T_world_cur_aligned`` telescopes back to the aligned poses, so the graph follows the
 model instead of the accumulated odometry wherever the two disagree by more than their covariances allow.
 
-Measured effect, and the sequence the defaults were tuned on: docs/tuning/backend.md.
+Measured effect, and the sequence the defaults were tuned on: docs/tuning/backend.md; repeatability and its
+cost: docs/tuning/model.md.
 
 Memory is bounded by ``max_blocks``: when the model holds more blocks than that, it is cleared and restarted from
 the current keyframe (a local model on long explorations; in a room-sized scene the bound is never reached).
@@ -23,7 +24,9 @@ the current keyframe (a local model on long explorations; in a room-sized scene 
 
 from __future__ import annotations
 
+import contextlib
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -170,7 +173,11 @@ def _intrinsic_matrix(intrinsics: np.ndarray) -> np.ndarray:
 
 
 class KeyframeModel:
-    """A sparse TSDF of the keyframes integrated so far, and point-to-plane alignment against it."""
+    """A sparse TSDF of the keyframes integrated so far, and point-to-plane alignment against it.
+
+    Renders and alignments are repeatable: the same calls give bit-identical depths and poses, so two runs of a
+    sequence give the same trajectory (`_reserve_range_map`, `_one_thread`; measured: docs/tuning/model.md).
+    """
 
     def __init__(self, config: ModelTrackingConfig | None = None) -> None:
         import open3d as o3d  # imported here: only runs that use the model pay for it
@@ -199,6 +206,18 @@ class KeyframeModel:
     def _quiet(self) -> object:
         """Context that keeps Open3D's informational messages off the console (errors still raise)."""
         return self._o3d.utility.VerbosityContextManager(self._o3d.utility.VerbosityLevel.Error)
+
+    @contextlib.contextmanager
+    def _one_thread(self) -> Iterator[None]:
+        """Context that runs Open3D on one thread: its ICP sums the normal equations in a parallel reduction whose
+        float32 result depends on the thread schedule, so only a serial one gives the same pose every time."""
+        utility = self._o3d.utility
+        previous = utility.get_max_threads()
+        utility.set_max_threads(1)
+        try:
+            yield
+        finally:
+            utility.set_max_threads(previous)
 
     @property
     def block_bytes(self) -> int:
@@ -344,7 +363,7 @@ class KeyframeModel:
         self._reserve_range_map(self._range_fragments_bound(coords.numpy(), K.numpy(), extrinsic.numpy(), int(width),
                                                             int(height)))
         weight = float(min(c.weight_threshold, self.n_integrated))
-        with self._quiet():  # Open3D logs each reallocation of its range map
+        with self._quiet():  # Open3D logs each growth of its range-map buffer
             result = self._vbg.ray_cast(block_coords=coords, intrinsic=K, extrinsic=extrinsic, width=int(width),
                                         height=int(height), render_attributes=["depth"], depth_scale=1.0,
                                         depth_min=0.1, depth_max=float(c.depth_max_m), weight_threshold=weight,
@@ -390,10 +409,11 @@ class KeyframeModel:
 
         # Source: the frame; target: the model seen from the prediction. T_pred_cam maps the frame into that view.
         try:
-            res = td.rgbd_odometry_multi_scale(
-                rgbd(depth_m), rgbd(target), K, o3c.Tensor(np.eye(4)), 1.0, float(c.depth_max_m),
-                [td.OdometryConvergenceCriteria(int(k)) for k in c.iterations], td.Method.PointToPlane,
-                td.OdometryLossParams(float(c.max_correspondence_m), float(c.huber_m)))
+            with self._one_thread():
+                res = td.rgbd_odometry_multi_scale(
+                    rgbd(depth_m), rgbd(target), K, o3c.Tensor(np.eye(4)), 1.0, float(c.depth_max_m),
+                    [td.OdometryConvergenceCriteria(int(k)) for k in c.iterations], td.Method.PointToPlane,
+                    td.OdometryLossParams(float(c.max_correspondence_m), float(c.huber_m)))
         except RuntimeError as e:  # Open3D raises on a singular system, e.g. no associations at all
             self.last_reject = "fitness"
             log.debug("keyframe model: alignment failed (%s)", e)

@@ -1,10 +1,12 @@
-"""Tests of `KeyframeModel.render_depth` (`cemslam.backend.model_tracking`): the ray cast is complete and repeatable.
+"""Tests of `cemslam.backend.model_tracking`: `KeyframeModel`'s ray cast is complete and repeatable, and so is `align`.
 
 Open3D 0.20's ray cast drops, in thread order, the range-map fragments that do not fit a buffer it only grows after
 a call that overflowed it, so without `KeyframeModel`'s reservation the first render after an integration (and any
-render that needs more fragments than all before it) has thousands of random holes. The scene is analytic: a camera
-inside a closed box room (x in [-1.2, 1.0], y in [-0.9, 0.8], z in [-0.3, 2.2] m) looking at a 0.4 m cube, exact
-z-depth at 160x120 pixels, fx = fy = 140, cx = 80, cy = 60, a 1 cm model.
+render that needs more fragments than all before it) has thousands of random holes; its ICP sums in a parallel
+reduction, so only a serial one repeats to the bit (on a one-core machine `test_align_is_repeatable` cannot
+fail). The scene is analytic: a camera inside a closed box room (x in [-1.2, 1.0], y in [-0.9, 0.8], z in
+[-0.3, 2.2] m) looking at a 0.4 m cube, exact z-depth at 160x120 pixels, fx = fy = 140, cx = 80, cy = 60, a 1 cm
+model.
 """
 
 from __future__ import annotations
@@ -88,3 +90,16 @@ def test_render_matches_the_scene() -> None:
     hit = rendered > 0
     assert np.count_nonzero(hit) > 0.9 * W * H
     assert np.median(np.abs(rendered[hit] - truth[hit])) < 0.005
+
+
+def test_align_is_repeatable() -> None:
+    """Aligning the same frame to the same model from the same prediction gives the same pose, bit for bit."""
+    model = _model()
+    model.integrate(_depth(T_SECOND), K, T_SECOND)
+    T_pred = T_FIRST @ se3_exp(np.array([0.009, -0.012, 0.0, 0.0, 0.0, np.radians(1.0)]))
+    first = model.align(_depth(T_FIRST), K, T_pred)
+    assert first is not None, model.last_reject
+    for _ in range(4):
+        again = model.align(_depth(T_FIRST), K, T_pred)
+        assert again is not None
+        np.testing.assert_array_equal(again.T_world_cam, first.T_world_cam)
