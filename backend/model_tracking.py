@@ -204,7 +204,7 @@ class KeyframeModel:
             block_count=int(c.initial_blocks), device=self._device)
 
     def _quiet(self) -> object:
-        """Context that keeps Open3D's informational messages off the console (errors still raise)."""
+        """Context that keeps Open3D's informational messages and warnings off the console (errors still raise)."""
         return self._o3d.utility.VerbosityContextManager(self._o3d.utility.VerbosityLevel.Error)
 
     @contextlib.contextmanager
