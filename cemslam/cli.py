@@ -301,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except CemslamError as e:
-        # A run that stopped mid-way says where its partial trajectory went (see pipeline.PARTIAL_FILES).
+        # A run that stopped mid-way says where its partial trajectory went (see cemslam.slam.outputs.PARTIAL_FILES).
         partial = getattr(e, "partial_message", None)
         print(f"cemslam: error: {e}" + (f" ({partial})" if partial else ""), file=sys.stderr)
         return 1
