@@ -23,7 +23,7 @@ from cemslam.backend.model_tracking import ModelTrackingConfig
 from cemslam.backend.pose_graph import PoseGraphConfig
 from cemslam.errors import ConfigError
 from cemslam.frontend.flow_classical import ClassicalFlowConfig
-from cemslam.frontend.odometry import OdometryConfig
+from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.frontend.odometry_open3d import Open3dOdometryConfig
 from cemslam.io.tum import DatasetConfig
 from cemslam.validation import Choice, FieldError, Range, Validated, field_types, validate

@@ -19,9 +19,15 @@ Every function works in float32 and float64 and keeps the autograd graph.
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import Tensor
+
+from cemslam.frontend.motion_field_np import motion_field_rows_np
+
+__all__ = [
+    "fit_twist", "fit_twist_with_covariance", "motion_field", "motion_field_matrix", "motion_field_rows_np",
+    "normal_equations", "pixel_grid", "project_onto_motion_fields", "solve_normal_equations", "twist_covariance",
+]
 
 
 def _check(cond: bool, msg: str) -> None:
@@ -80,38 +86,6 @@ def motion_field_matrix(x: Tensor, y: Tensor, inv_depth: Tensor, intrinsics: Ten
         [zero, rho * fy, -rho * y, -fy - y * y / fy, x * y / fx, fy * x / fx], dim=-1
     )
     return torch.stack([row_x, row_y], dim=-2)
-
-
-def motion_field_rows_np(x: np.ndarray, y: np.ndarray, inv_depth: np.ndarray, fx: float, fy: float) -> np.ndarray:
-    """`motion_field_matrix` for many points in NumPy, points last: ``Qt[k, :, i]`` is row k of ``Q`` at point i.
-
-    The layout makes the chain rule of any per-pixel residual cheap: for a residual with image gradient
-    ``(gu, gv)`` (N,), its (6, N) Jacobian with respect to the twist is ``Qt[0] * gu + Qt[1] * gv``.
-
-    Args:
-        x, y: (N,) pixel coordinates relative to the principal point, pixels.
-        inv_depth: (N,) ``rho = 1/Z``, 1/metres.
-        fx, fy: focal lengths, pixels.
-
-    Returns:
-        (2, 6, N) float64, twist order ``[tau, omega]``.
-    """
-    if not (x.shape == y.shape == inv_depth.shape and x.ndim == 1):
-        raise ValueError(f"x, y, inv_depth must share an (N,) shape, got {x.shape}, {y.shape}, {inv_depth.shape}")
-    rho = inv_depth
-    Qt = np.zeros((2, 6, x.size))
-    xy = x * y
-    np.multiply(rho, fx, out=Qt[0, 0])
-    np.multiply(rho, -x, out=Qt[0, 2])
-    np.multiply(xy, -1.0 / fy, out=Qt[0, 3])
-    Qt[0, 4] = fx + x * x * (1.0 / fx)
-    np.multiply(y, -fx / fy, out=Qt[0, 5])
-    np.multiply(rho, fy, out=Qt[1, 1])
-    np.multiply(rho, -y, out=Qt[1, 2])
-    Qt[1, 3] = -fy - y * y * (1.0 / fy)
-    np.multiply(xy, 1.0 / fx, out=Qt[1, 4])
-    np.multiply(x, fy / fx, out=Qt[1, 5])
-    return Qt
 
 
 def _check_image_inputs(inv_depth: Tensor, intrinsics: Tensor) -> tuple[int, int, int]:

@@ -20,11 +20,10 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
-import torch
 
-from cemslam.frontend import motion_field as mf
 from cemslam.frontend.flow_classical import ClassicalFlow
 from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
+from cemslam.frontend.motion_field_np import motion_field_rows_np
 from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.frontend.resolution import downsample_depth, shrink, working_factor, working_resolution
 from cemslam.geometry.lie import se3_exp, se3_inv
@@ -61,6 +60,22 @@ def _solve_equilibrated(H: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Solve ``H x = g`` ((6, 6), (6,)) with Jacobi equilibration (the columns of ``Q`` differ in scale)."""
     d = 1.0 / np.sqrt(np.maximum(np.diag(H), 1e-300))
     return d * np.linalg.solve(H * d[:, None] * d[None, :], d * g)
+
+
+def _twist_covariance(H: np.ndarray, weighted_sq_residual_sum: float, weight_sum: float) -> np.ndarray:
+    """`cemslam.frontend.motion_field.twist_covariance` of one WLS system: (6, 6) ``H`` -> (6, 6) covariance.
+
+    Torch is imported here, not with the module: this is the classical front end's only torch call, reached only
+    when the photometric refinement is off or skipped. (NumPy's inverse differs from torch's in the last bits.)
+    """
+    import torch
+
+    from cemslam.frontend import motion_field as mf
+
+    return mf.twist_covariance(
+        torch.from_numpy(H[None]), torch.tensor([weighted_sq_residual_sum]),
+        torch.tensor([weight_sum], dtype=torch.float64),
+    )[0].numpy()
 
 
 def warp_mask_forward(mask: np.ndarray, flow: np.ndarray, close_px: int = 5) -> np.ndarray:
@@ -262,7 +277,7 @@ class RgbdOdometry:
             if cfg.depth_check:
                 bad = (Zcur > 0) & (np.abs(Zcur - z1) > cfg.depth_check_abs_m + cfg.depth_check_rel * z1)
                 w_all = np.where(bad, 0.0, w_all)
-            Qt = mf.motion_field_rows_np(x1, y1, rho, fx, fy)
+            Qt = motion_field_rows_np(x1, y1, rho, fx, fy)
             Qw = Qt * w_all
             H = Qw[0] @ Qt[0].T + Qw[1] @ Qt[1].T
             if float(w_all.sum()) < 6:
@@ -308,10 +323,7 @@ class RgbdOdometry:
                 q.iterations += n_it
                 return Odometry(se3_inv(T), self._covariance_from_information(H_ref), q)
             log.debug("photometric refinement skipped (too few points inside the image)")
-        cov = mf.twist_covariance(
-            torch.from_numpy(H[None]), torch.tensor([float(np.sum(w_all * err**2))]),
-            torch.tensor([wsum], dtype=torch.float64),
-        )[0].numpy()
+        cov = _twist_covariance(H, float(np.sum(w_all * err**2)), wsum)
         cov = 0.5 * (cov + cov.T) * cfg.cov_inflation
         # The covariance is of the left perturbation of T_cur_ref; for T_ref_cur = inv(T_cur_ref) that is
         # the right perturbation with the opposite sign, so the same matrix.
@@ -413,7 +425,7 @@ class RgbdOdometry:
             r = samples[0] - I0
             sigma = _robust_scale(r[inside])
             wts = _robust_weights(np.abs(r / sigma), "huber", cfg.photometric_huber_k) * inside / sigma**2
-            Qt = mf.motion_field_rows_np(x1, y1, rho, fx, fy)
+            Qt = motion_field_rows_np(x1, y1, rho, fx, fy)
             Jt = Qt[0] * gx + Qt[1] * gy  # (6, N): d I_cur(warp) / d delta
             Jw = Jt * wts
             H = Jw @ Jt.T

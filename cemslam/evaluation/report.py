@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from cemslam.evaluation.metrics import format_metrics_table
+from cemslam.evaluation.plots import pyplot
 from cemslam.geometry.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -134,10 +135,7 @@ def plot_top_view(
     Args:
         T_gt_est: (4, 4) alignment (from ATE) applied to both estimates so they overlay the ground truth.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     def xyz(tr: Trajectory) -> np.ndarray:
         p = tr.positions_xyz

@@ -6,11 +6,13 @@ The front ends themselves are listed in `cemslam.frontend.registry` and built by
 
 from __future__ import annotations
 
+import sys
+
 from cemslam.config import Config
 from cemslam.frontend.protocol import FrontEnd, make_frontend
-from cemslam.frontend.registry import describe
+from cemslam.frontend.registry import OPEN3D_SOURCES, describe
 
-__all__ = ["FrontEnd", "apply_runtime", "frontend_name", "make_odometry"]
+__all__ = ["FrontEnd", "apply_runtime", "frontend_name", "make_odometry", "uses_torch"]
 
 
 def make_odometry(config: Config) -> FrontEnd:
@@ -23,10 +25,20 @@ def frontend_name(config: Config) -> str:
     return describe(config.frontend)
 
 
-def apply_runtime(config: Config) -> None:
-    """Apply `RuntimeConfig` (thread counts) to torch and OpenCV."""
-    import cv2
-    import torch
+def uses_torch(config: Config) -> bool:
+    """Whether a run of ``config`` computes with torch: a learned flow source, or RGB-only (the depth network)."""
+    return config.frontend.flow_source not in ("classical", *OPEN3D_SOURCES) or config.dataset.rgb_only
 
-    torch.set_num_threads(config.runtime.torch_threads)
+
+def apply_runtime(config: Config) -> None:
+    """Apply `RuntimeConfig` (thread counts) to OpenCV, and to torch where the run uses it or it is loaded already.
+
+    (Torch is not imported for a run without a network: the import alone takes about a second.)
+    """
+    import cv2
+
+    if uses_torch(config) or "torch" in sys.modules:
+        import torch
+
+        torch.set_num_threads(config.runtime.torch_threads)
     cv2.setNumThreads(config.runtime.opencv_threads)
