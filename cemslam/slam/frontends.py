@@ -33,7 +33,7 @@ def uses_torch(config: Config) -> bool:
 def apply_runtime(config: Config) -> None:
     """Apply `RuntimeConfig` (thread counts) to OpenCV, and to torch where the run uses it or it is loaded already.
 
-    (Torch is not imported for a run without a network: the import alone takes about a second.)
+    (Torch is not imported for a run without a network. Measured effect: docs/tuning/startup.md.)
     """
     import cv2
 
