@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, TypeVar
 
-from cemslam.backend.depth_fusion import DepthFusionConfig
 from cemslam.backend.loop_closure import LoopClosureConfig
 from cemslam.backend.model_tracking import ModelTrackingConfig
 from cemslam.backend.pose_graph import PoseGraphConfig
@@ -176,8 +175,6 @@ class Config:
     tracking_loss: TrackingLossConfig = field(default_factory=TrackingLossConfig)
     backend: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     loops: LoopClosureConfig = field(default_factory=LoopClosureConfig)
-    depth_fusion: DepthFusionConfig = field(default_factory=lambda: DepthFusionConfig(enabled=False))
-    """Off by default for runs. Measured effect: docs/tuning/config.md."""
     loop_refinement: LoopRefinementConfig = field(default_factory=LoopRefinementConfig)
     model: ModelTrackingConfig = field(default_factory=ModelTrackingConfig)
     """Keyframe-to-model alignment in the back end (`cemslam.backend.model_tracking`)."""

@@ -1,16 +1,11 @@
-"""Keyframes: when a new one starts, the keyframe-to-frame edge, and the keyframe's depth fused from its
-predecessors (``depth_fusion.enabled``)."""
+"""Keyframes: when a new one starts, the keyframe-to-frame edge, and the keyframe's static depth."""
 
 from __future__ import annotations
 
-import collections
-
 import numpy as np
 
-from cemslam.backend.depth_fusion import DepthFusionConfig, KeyframeDepthFuser
 from cemslam.config import KeyframeConfig
 from cemslam.frontend.odometry import Odometry, PreparedFrame, TrackingQuality
-from cemslam.geometry.lie import se3_inv
 from cemslam.slam.depth import static_depth
 from cemslam.slam.edges import motion_size
 from cemslam.slam.frontends import FrontEnd
@@ -45,44 +40,16 @@ def track_from_keyframe(odometry: FrontEnd, config: KeyframeConfig, kf: Prepared
         return Odometry(T_kf_cur_guess, np.eye(6), TrackingQuality(reason=f"front end: {e}"))
 
 
-class KeyframeDepth:
-    """The static depth of the recent frames and their online poses, fused into the next keyframe's depth.
+def static_keyframe(cur: PreparedFrame, odometry: FrontEnd) -> PreparedFrame:
+    """``cur`` as a keyframe: its moving pixels (``cur.dynamic_mask``, if known) removed from its depth.
 
-    Without ``depth_fusion.enabled`` a keyframe keeps its own depth (its moving pixels, if known, removed).
+    Returns ``cur`` itself when it has no dynamic mask, else a frame prepared again at working resolution with the
+    static depth, carrying ``cur``'s dynamic mask (moving objects take no part in keyframe tracking).
     """
-
-    def __init__(self, config: DepthFusionConfig) -> None:
-        self.config = config
-        self._recent: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque(
-            maxlen=max(1, config.max_neighbours))  # (depth_m, T_world_cam estimate) of past frames
-
-    def __len__(self) -> int:
-        return len(self._recent)
-
-    def add(self, depth_m: np.ndarray, T_world_cam: np.ndarray) -> None:
-        """Keep a past frame's static depth ``depth_m`` ((h, w) metres) and its (4, 4) pose estimate."""
-        self._recent.append((depth_m, T_world_cam))
-
-    def clear(self) -> None:
-        """Forget the past frames (a tracking gap: nothing is fused across it; or the end of tracking)."""
-        self._recent.clear()
-
-    def keyframe(self, cur: PreparedFrame, T_world_kf: np.ndarray, odometry: FrontEnd) -> PreparedFrame:
-        """``cur`` as a keyframe: its depth fused from the kept frames (``T_world_kf`` (4, 4) its pose estimate).
-
-        Returns ``cur`` itself when there is nothing to change, else a frame prepared again at working resolution
-        with the fused (or static) depth, carrying ``cur``'s dynamic mask.
-        """
-        dyn = cur.dynamic_mask
-        if not self.config.enabled or not self._recent:
-            if dyn is None:
-                return cur
-            fused = static_depth(cur.depth_m, dyn)  # moving objects take no part in keyframe tracking
-        else:
-            fuser = KeyframeDepthFuser(cur.depth_m, cur.intrinsics, self.config, mask=dyn)
-            for depth, T_world_nb in reversed(self._recent):
-                fuser.add(depth, se3_inv(T_world_kf) @ T_world_nb)
-            fused, _ = fuser.fused()
-        kf = odometry.prepare_working(cur.gray, fused, cur.intrinsics, cur.index, cur.timestamp_s, cur.rgb)
-        kf.dynamic_mask = dyn
-        return kf
+    dyn = cur.dynamic_mask
+    if dyn is None:
+        return cur
+    kf = odometry.prepare_working(cur.gray, static_depth(cur.depth_m, dyn), cur.intrinsics, cur.index,
+                                  cur.timestamp_s, cur.rgb)
+    kf.dynamic_mask = dyn
+    return kf

@@ -18,10 +18,9 @@ from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config
 from cemslam.frontend.odometry import Odometry, PreparedFrame, working_factor
 from cemslam.geometry.trajectory import PoseBuffer
-from cemslam.slam.depth import static_depth
 from cemslam.slam.edges import Edge, EdgeLog, is_finite
 from cemslam.slam.frontends import make_odometry
-from cemslam.slam.keyframes import KeyframeDepth, needs_new_keyframe, track_from_keyframe
+from cemslam.slam.keyframes import needs_new_keyframe, static_keyframe, track_from_keyframe
 from cemslam.slam.loop_search import LoopSearch
 from cemslam.slam.loop_verify import FrameLoader
 from cemslam.slam.model_factors import ModelFactors
@@ -59,10 +58,9 @@ class Tracker:
         working_width = (None if image_width is None
                          else image_width // working_factor(image_width, config.frontend.max_width))
         self.model_factors = ModelFactors(config.model, self.graph, working_width)
-        self.keyframe_depth = KeyframeDepth(config.depth_fusion)
         self.dynamic_masks: dict[int, tuple[tuple[int, int], np.ndarray]] = {}
         """Per frame index, the front end's mask of moving pixels (``cemnet2``) as ``(shape, packed bits)``, kept for
-        every ``map.frame_stride``-th frame (the ones the map fuses); see `dynamic_mask`. Keyframe depth fusion
+        every ``map.frame_stride``-th frame (the ones the map fuses); see `dynamic_mask`. A keyframe's static depth
         uses the mask carried by the frame itself."""
         self._released = False  # `release_tracking_state` was called
         self._prev: PreparedFrame | None = None
@@ -151,13 +149,10 @@ class Tracker:
                 scale = self.config.keyframes.cov_scale if e.kind == "keyframe" else 1.0
                 self.graph.add_between(e.i, e.j, e.odometry.T_ref_cur, e.odometry.cov_v_omega * scale, kind=e.kind)
         self._T_ref_cur_last = odo.T_ref_cur
-        depth_cur = static_depth(cur.depth_m, cur.dynamic_mask)
         if needs_new_keyframe(self.config.keyframes, T_kf_cur, i - kf_idx, kf_inliers):
             cur = self._new_keyframe(cur)
-            self.keyframe_depth.add(depth_cur, T_world_cam_cur)
         else:
             self._T_kf_prev = T_kf_cur
-            self.keyframe_depth.add(depth_cur, T_world_cam_cur)
             if self.config.model.every_frame:
                 self.model_factors.align_frame(cur, kf_idx, self.T_world_cam_est)
         self._prev = cur
@@ -220,7 +215,6 @@ class Tracker:
         self.graph.add_pose(i, T_world_cam_cur)
         self.graph.add_between(i - 1, i, T_prev_cur, odo.cov_v_omega, kind="bridge")
         self._kf = None  # nothing is tracked from a keyframe before the gap
-        self.keyframe_depth.clear()
         self._prev = cur
 
     def _reanchor(self, i: int) -> None:
@@ -230,12 +224,12 @@ class Tracker:
             self._prev = self._new_keyframe(self._prev)
 
     def _new_keyframe(self, cur: PreparedFrame) -> PreparedFrame:
-        """Make ``cur`` the keyframe (depth fused from its predecessors); update the incremental solution.
+        """Make ``cur`` the keyframe (its moving pixels removed from its depth); update the incremental solution.
 
-        Returns the keyframe as it will be tracked from (with fused depth).
+        Returns the keyframe as it will be tracked from (with static depth).
         """
         i = cur.index
-        cur = self.keyframe_depth.keyframe(cur, self.T_world_cam_est[i], self.odometry)
+        cur = static_keyframe(cur, self.odometry)
         self._kf = cur
         self._T_kf_prev = np.eye(4)
         self.keyframe_indices.append(i)
@@ -281,13 +275,12 @@ class Tracker:
 
     def release_tracking_state(self) -> None:
         """Free what only tracking more frames needs: the loop detector's keyframe database, the previous frame
-        and keyframe, the frames kept for depth fusion, the recent edges (their statistics stay) and the
-        keyframe model (its report is kept for `model_report`). Poses, timestamps, the pose graph, the loop
+        and keyframe, the recent edges (their statistics stay) and the keyframe model (its report is kept for
+        `model_report`). Poses, timestamps, the pose graph, the loop
         closures found, the tracking gaps and the dynamic masks stay. No frame may be added afterwards.
         """
         self.model_factors.release()
         self.loop_search.release()
-        self.keyframe_depth.clear()
         self._prev = self._kf = None
         self.edges.drop_recent()
         self._released = True

@@ -162,6 +162,15 @@ def test_unknown_key(item: str) -> None:
         load_config(overrides=[item])
 
 
+def test_unknown_section_names_the_section(tmp_path: Path) -> None:
+    """A whole unknown section (one that no longer exists, say) names the section, from an override or a file."""
+    with pytest.raises(ConfigError, match=r"^unknown config key 'old_section' \(known under top level: .*\bmodel\b"):
+        load_config(overrides=["old_section.enabled=true"])
+    p = _write(tmp_path / "c.toml", "[old_section]\nenabled = true\n")
+    with pytest.raises(ConfigError, match=r"^unknown config key 'old_section' "):
+        load_config(p)
+
+
 def test_unknown_key_in_file(tmp_path: Path) -> None:
     """An unknown key in a TOML file names the dotted key too."""
     p = _write(tmp_path / "c.toml", "[frontend.flow]\npresett = 'fast'\n")
@@ -302,7 +311,7 @@ def test_default_toml_matches_the_code_defaults() -> None:
         # A section that does not know where it is mounted is named by its full key.
         ("loop_refinement.flow.preset=slow",
          "invalid configuration: loop_refinement.flow.preset must be one of 'ultrafast', 'fast', 'medium', got 'slow'"),
-        ("depth_fusion.min_support=0", "invalid configuration: depth_fusion.min_support must be >= 1, got 0"),
+        ("keyframes.max_frames=0", "invalid configuration: keyframes.max_frames must be >= 2, got 0"),
         ("model.min_fitness=1.5", "invalid configuration: model.min_fitness must be in [0, 1], got 1.5"),
         ("dataset.depth_scale=inf", "invalid configuration: dataset.depth_scale must be a finite number > 0, got inf"),
     ],

@@ -1,15 +1,14 @@
-"""Keyframe policy and keyframe depth (fusion off: the frame itself, its moving pixels removed)."""
+"""Keyframe policy and keyframe depth (the frame itself, its moving pixels removed)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from cemslam.backend.depth_fusion import DepthFusionConfig
 from cemslam.config import KeyframeConfig
 from cemslam.frontend.odometry import PreparedFrame
 from cemslam.geometry.lie import se3_exp
-from cemslam.slam.keyframes import KeyframeDepth, needs_new_keyframe
+from cemslam.slam.keyframes import needs_new_keyframe, static_keyframe
 
 CFG = KeyframeConfig(max_translation_m=0.08, max_rotation_deg=6.0, max_frames=12, min_inlier_ratio=0.5)
 
@@ -49,25 +48,15 @@ def _frame(mask: np.ndarray | None = None) -> PreparedFrame:
     return f
 
 
-def test_keyframe_depth_without_fusion() -> None:
-    kd = KeyframeDepth(DepthFusionConfig(enabled=False))
+def test_static_keyframe() -> None:
     cur = _frame()
-    kd.add(np.ones((4, 5), np.float32), np.eye(4))
-    assert len(kd) == 1
-    assert kd.keyframe(cur, np.eye(4), _Prepare()) is cur  # no mask, no fusion: the frame itself
+    assert static_keyframe(cur, _Prepare()) is cur  # no mask: the frame itself
     mask = np.zeros((4, 5), bool)
     mask[1, 2] = True
-    kf = kd.keyframe(_frame(mask), np.eye(4), _Prepare())
+    masked = _frame(mask)
+    kf = static_keyframe(masked, _Prepare())
     expected = np.full((4, 5), 2.0, np.float32)
     expected[1, 2] = 0.0  # moving pixels take no part in keyframe tracking
     np.testing.assert_array_equal(kf.depth_m, expected)
-    assert kf.dynamic_mask is mask and kf.index == 7
-    kd.clear()
-    assert len(kd) == 0
-
-
-def test_keyframe_depth_keeps_the_last_neighbours() -> None:
-    kd = KeyframeDepth(DepthFusionConfig(enabled=True, max_neighbours=2))
-    for k in range(4):
-        kd.add(np.full((4, 5), float(k), np.float32), np.eye(4))
-    assert len(kd) == 2
+    assert kf is not masked and kf.dynamic_mask is mask and kf.index == 7
+    np.testing.assert_array_equal(masked.depth_m, 2.0)  # the frame's own depth is left alone
