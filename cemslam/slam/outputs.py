@@ -1,7 +1,8 @@
 """A run's output files: checked writable up front, staged in a hidden folder and moved into place together;
 the partial trajectory of a run that stops early.
 
-A failed run leaves no half-written outputs and an earlier run's files untouched.
+A failed run leaves no half-written outputs and an earlier run's files untouched. A Ctrl-C while the outputs
+are moved into place waits for the moves to finish: the folder holds the complete old or the complete new set.
 """
 
 from __future__ import annotations
@@ -10,7 +11,9 @@ import contextlib
 import logging
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -95,18 +98,44 @@ def staged_outputs(out_dir: Path) -> Iterator[Path]:
         shutil.rmtree(stage, ignore_errors=True)
 
 
+@contextlib.contextmanager
+def ctrl_c_deferred(message: str) -> Iterator[None]:
+    """Hold a Ctrl-C (SIGINT) that arrives in the body until the body has finished, then raise it.
+
+    The `KeyboardInterrupt` raised then carries ``partial_message = message`` (printed by the CLI). Only in the
+    main thread and while SIGINT raises `KeyboardInterrupt` (Python's default handler); otherwise a plain body.
+    """
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+    received: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if received:
+        e = KeyboardInterrupt()
+        e.partial_message = message  # type: ignore[attr-defined]
+        raise e
+
+
 def publish(stage: Path, out_dir: Path, names: Iterable[str]) -> list[Path]:
     """Move the files ``names`` from ``stage`` into ``out_dir``; remove the `PARTIAL_FILES` an earlier run left.
+
+    A Ctrl-C during the moves is raised once they are done (`ctrl_c_deferred`): never a mix of two runs' files.
 
     Returns:
         The moved files' new paths, in order.
     """
     files = []
-    for name in names:
-        os.replace(stage / name, out_dir / name)
-        files.append(out_dir / name)
-    for name in PARTIAL_FILES:  # left by an earlier run that stopped early
-        (out_dir / name).unlink(missing_ok=True)
+    with ctrl_c_deferred(f"stopped after the outputs were written to {out_dir}"):
+        for name in names:
+            os.replace(stage / name, out_dir / name)
+            files.append(out_dir / name)
+        for name in PARTIAL_FILES:  # left by an earlier run that stopped early
+            (out_dir / name).unlink(missing_ok=True)
     return files
 
 
@@ -116,17 +145,21 @@ def save_partial(out_dir: Path, seq: TumSequence, tracker: Tracker, frame_ids: S
 
     ``frame_ids``: the sequence position of each tracked frame. Sets ``error.partial_message`` (printed by
     the CLI) and adds it as a note (shown in tracebacks). Never raises: a failure here is logged and the
-    original error goes on.
+    original error goes on. Once the online estimates are freed (`Tracker.release_graph`, after the final
+    optimisation) only the raw trajectory and the report are saved.
     """
-    k = min(len(tracker.timestamps_s), len(tracker.T_world_cam_raw), len(tracker.T_world_cam_est), len(frame_ids))
+    k = min(len(tracker.timestamps_s), len(tracker.T_world_cam_raw), len(frame_ids))
+    online = len(tracker.T_world_cam_est) >= k
     reason = "interrupted (Ctrl-C)" if isinstance(error, KeyboardInterrupt) else f"{type(error).__name__}: {error}"
     try:
         saved: list[Path] = []
         if k > 0:
             ts = np.asarray(tracker.timestamps_s[:k])
             head = f"cemslam PARTIAL run, stopped after {k} of {len(seq)} frames: {reason}"
-            for name, T_world_cam in (("trajectory_raw.partial.tum", tracker.T_world_cam_raw),
-                                      ("trajectory_online.partial.tum", tracker.T_world_cam_est)):
+            trajectories = [("trajectory_raw.partial.tum", tracker.T_world_cam_raw)]
+            if online:
+                trajectories.append(("trajectory_online.partial.tum", tracker.T_world_cam_est))
+            for name, T_world_cam in trajectories:
                 tr = Trajectory(ts, np.stack(T_world_cam[:k]))
                 saved.append(write_atomic(out_dir / name,
                                           lambda p, tr=tr: write_tum(p, tr, header=f"{head}\nT_world_cam")))
@@ -138,7 +171,8 @@ def save_partial(out_dir: Path, seq: TumSequence, tracker: Tracker, frame_ids: S
             "tracking_gaps": gaps_report(tracker.gaps, tracker.timestamps_s, frame_ids,
                                          tracker.config.tracking_loss.bridge),
             "skipped_frames": list(seq.skipped),
-            "files": {name: PARTIAL_FILES[name] for name in PARTIAL_FILES if k or name.endswith(".json")},
+            "files": {name: PARTIAL_FILES[name] for name in PARTIAL_FILES
+                      if name.endswith(".json") or (k and (online or "online" not in name))},
         }
         saved.append(write_atomic(out_dir / "report.partial.json", lambda p: write_json(p, info)))
     except Exception as e:  # noqa: BLE001 (never hide the error that stopped the run)
@@ -153,10 +187,13 @@ def save_partial(out_dir: Path, seq: TumSequence, tracker: Tracker, frame_ids: S
 
 
 @contextlib.contextmanager
-def partial_on_error(out_dir: Path, seq: TumSequence, tracker: Tracker, frame_ids: Sequence[int]) -> Iterator[None]:
-    """On any exception in the body (Ctrl-C included): `save_partial`, then let the exception go on."""
+def partial_on_error(out_dir: Path, seq: TumSequence, tracker: Tracker, frame_ids: Sequence[int],
+                     catch: type[BaseException] = BaseException) -> Iterator[None]:
+    """On an exception of type ``catch`` in the body (any, Ctrl-C included, by default): `save_partial`, then let
+    the exception go on. One that already says where the run stopped (``partial_message``) is left as it is."""
     try:
         yield
-    except BaseException as e:  # Ctrl-C or an error: keep what was tracked, then stop
-        save_partial(out_dir, seq, tracker, frame_ids, e)
+    except catch as e:  # Ctrl-C or an error: keep what was tracked, then stop
+        if getattr(e, "partial_message", None) is None:
+            save_partial(out_dir, seq, tracker, frame_ids, e)
         raise

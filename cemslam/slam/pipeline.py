@@ -75,7 +75,9 @@ def run_sequence(
     fine but looks wrong (depth unit, timestamp unit, intrinsics, swapped lists, ground truth of other times)
     is warned about before tracking (`run_input_checks`, listed under ``input_checks``).
     If tracking is interrupted (Ctrl-C) or fails, the poses so far are saved under the `PARTIAL_FILES`
-    names and the exception is re-raised with a ``partial_message`` attribute saying where.
+    names and the exception is re-raised with a ``partial_message`` attribute saying where; so is a Ctrl-C
+    later, until the outputs are in place (a Ctrl-C while they are moved waits for the moves; one while the
+    map is written leaves the outputs complete and no map).
 
     Bad frames are skipped (``dataset.skip_bad_frames``; listed under ``skipped_frames``, no pose); lost
     tracking is bridged (`TrackingLossConfig`; listed under ``tracking_gaps``).
@@ -113,25 +115,31 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
     log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", seq.root, len(seq),
              *seq.intrinsics.as_array())
 
-    try:
-        T_world_cam_opt, timing = _track_and_optimize(seq, tracker, frame_ids, depth_fn, progress, out_dir)
-    except CemslamError as e:  # e.g. every depth frame unreadable: say when swapped lists are the likely cause
-        note_likely_cause(e, input_checks)
-        raise
-    ts = np.array(tracker.timestamps_s)
-    optimized_tracked = Trajectory(ts, np.stack([T_world_cam_opt[i] for i in range(len(ts))]))
-    del T_world_cam_opt  # (one (4, 4) array per frame: ~3 MiB at 10,000 frames, freed before the evaluation)
-    raw = with_repeated_frames(Trajectory(ts, tracker.T_world_cam_raw.array()), seq.repeated)
-    optimized = with_repeated_frames(optimized_tracked, seq.repeated)
-    report = _report(seq, tracker, frame_ids, timing, depth_fn, len(optimized))  # (frees the pose graph)
-    report.input_checks = [c.to_dict() for c in input_checks]
+    # A Ctrl-C until the outputs are in place (tracking's own errors are saved by `_track_and_optimize`).
+    with partial_on_error(out_dir, seq, tracker, frame_ids, catch=KeyboardInterrupt):
+        try:
+            T_world_cam_opt, timing = _track_and_optimize(seq, tracker, frame_ids, depth_fn, progress, out_dir)
+        except CemslamError as e:  # e.g. every depth frame unreadable: say when swapped lists are the likely cause
+            note_likely_cause(e, input_checks)
+            raise
+        ts = np.array(tracker.timestamps_s)
+        optimized_tracked = Trajectory(ts, np.stack([T_world_cam_opt[i] for i in range(len(ts))]))
+        del T_world_cam_opt  # (one (4, 4) array per frame: ~3 MiB at 10,000 frames, freed before the evaluation)
+        raw = with_repeated_frames(Trajectory(ts, tracker.T_world_cam_raw.array()), seq.repeated)
+        optimized = with_repeated_frames(optimized_tracked, seq.repeated)
+        report = _report(seq, tracker, frame_ids, timing, depth_fn, len(optimized))  # (frees the pose graph)
+        report.input_checks = [c.to_dict() for c in input_checks]
 
-    T_gt_est = _evaluate(raw, optimized, gt, config, report)
-    report_dict = report.to_dict()
-    files = _write_outputs(out_dir, raw, optimized, gt, T_gt_est, config, report_dict)
+        T_gt_est = _evaluate(raw, optimized, gt, config, report)
+        report_dict = report.to_dict()
+        files = _write_outputs(out_dir, raw, optimized, gt, T_gt_est, config, report_dict)
     if map_file is not None:
-        files.append(write_fused_map(seq, optimized_tracked, config, map_file, depth_fn, frame_ids,
-                                     tracker.dynamic_mask))
+        try:
+            files.append(write_fused_map(seq, optimized_tracked, config, map_file, depth_fn, frame_ids,
+                                         tracker.dynamic_mask))
+        except KeyboardInterrupt as e:  # (the map is written atomically: no half-written file)
+            e.partial_message = f"stopped after the outputs were written to {out_dir}; no map written"  # type: ignore[attr-defined]
+            raise
         log.info("map written to %s", map_file)
     return RunResult(out_dir, raw, optimized, report_dict, files)
 
