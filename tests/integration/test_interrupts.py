@@ -2,7 +2,8 @@
 
 Each case starts ``cemslam run`` in a child process through a launcher that wraps one function of the run (a
 step of `run_sequence`, the back end's optimisation, an output writer): on its chosen call the wrapper prints a
-marker line and sleeps inside the function. The test waits for the marker, sends one real SIGINT and checks:
+marker line and waits inside the function until the test has sent one real SIGINT (then half a second more,
+so a held signal has its chance to be lost). The test then checks:
 exit code 130, one ``cemslam: interrupted`` line on stderr and no traceback, no staging folder, temporary file
 or lock file left behind, and what the output folder holds:
 
@@ -35,7 +36,7 @@ import functools, importlib, os, runpy, signal, sys, time
 
 # Python's own SIGINT handler whatever the test runner inherited (a background job has SIGINT ignored).
 signal.signal(signal.SIGINT, signal.default_int_handler)
-target, nth, match, sleep_s = sys.argv[1], int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
+target, nth, match, sent = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
 importlib.import_module("cemslam.slam.pipeline")  # bind its imports now, so they are replaced below too
 mod_name, _, attr = target.partition(":")
 owner = importlib.import_module(mod_name)
@@ -51,7 +52,10 @@ def wrapped(*args, **kwargs):
         calls[0] += 1
         if calls[0] == nth:
             print("@@ inside " + target, file=sys.stderr, flush=True)
-            time.sleep(sleep_s)
+            deadline = time.monotonic() + 30
+            while not os.path.exists(sent) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.5)
     return orig(*args, **kwargs)
 
 setattr(owner, name, wrapped)
@@ -67,12 +71,13 @@ NO_MODEL = ["--set", "model.enabled=false"]
 TIMEOUT_S = 60
 
 
-def _interrupt(tmp_path: Path, seq: Path, out: Path, target: str, extra: list[str], nth: int = 1, match: str = "",
-               sleep_s: float = 20.0) -> tuple[int, str]:
-    """Run ``cemslam run seq --out out`` with ``target`` wrapped; SIGINT at the marker. Returns (rc, stderr)."""
-    launcher = tmp_path / "launch.py"
+def _interrupt(tmp_path: Path, seq: Path, out: Path, target: str, extra: list[str], nth: int = 1, match: str = ""
+               ) -> tuple[int, str]:
+    """Run ``cemslam run seq --out out`` with the ``nth`` call of ``target`` whose arguments' repr contains
+    ``match`` wrapped; SIGINT at the marker. Returns (exit code, stderr after the marker)."""
+    launcher, sent = tmp_path / "launch.py", tmp_path / "sigint_sent"
     launcher.write_text(_LAUNCHER)
-    cmd = [sys.executable, str(launcher), target, str(nth), match, str(sleep_s),
+    cmd = [sys.executable, str(launcher), target, str(nth), match, str(sent),
            "run", str(seq), "--out", str(out), "-q", *extra]
     p = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     assert p.stderr is not None
@@ -95,6 +100,7 @@ def _interrupt(tmp_path: Path, seq: Path, out: Path, target: str, extra: list[st
                 break
             seen.append(line)
         p.send_signal(signal.SIGINT)
+        sent.touch()
         rc = p.wait(timeout=TIMEOUT_S)
     except (queue.Empty, subprocess.TimeoutExpired):
         p.kill()
@@ -185,12 +191,13 @@ def test_sigint_before_the_outputs_leaves_the_partial_files(sample_dir: Path, tm
 
 
 def test_sigint_while_moving_the_outputs_gives_the_complete_new_set(sample_dir: Path, tmp_path: Path) -> None:
-    """SIGINT during the first move out of the staging folder: the moves finish, then exit 130."""
+    """SIGINT during the second move out of the staging folder: the moves finish, then exit 130."""
     out = tmp_path / "out"
     out.mkdir()
     for name in [*OUTPUT_FILES, *PARTIAL_FILES]:
         (out / name).write_text("earlier run\n")
-    rc, err = _interrupt(tmp_path, sample_dir, out, "os:replace", [*FAST, *NO_MODEL], match=".cemslam-partial-", sleep_s=3)
+    rc, err = _interrupt(tmp_path, sample_dir, out, "os:replace", [*FAST, *NO_MODEL], nth=2,
+                         match=".cemslam-partial-")
     assert rc == 130, err
     line = _one_line(err)
     assert str(out) in line, line
