@@ -2,6 +2,8 @@
 
 * ``sample_dir``: the bundled 60-frame synthetic TUM folder ``samples/synth_room`` (320x240, exact ground truth).
   Read-only: a test that changes files copies it to ``tmp_path`` first.
+* ``copy_sample(dst, n)``: the first ``n`` frames of the sample as a TUM folder ``dst`` of its own (lists, images,
+  ground truth, calibration), to edit or to run on.
 * ``@pytest.mark.needs_data("7scenes_seq_a", ...)`` with the ``shared_data`` fixture: real sequences under
   ``<repo>/../shared/data/<name>`` (not in the repository). A test marked with a name that is missing there is
   skipped, and the reason names the missing folder (shown by ``-rs``, on in ``addopts``).
@@ -9,7 +11,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import shutil
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -52,6 +55,26 @@ def sample_dir() -> Iterator[Path]:
     changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
     if changed:
         pytest.fail(f"a test changed the bundled sample {SAMPLE_DIR} (copy it to tmp_path first): {changed[:5]}")
+
+
+@pytest.fixture
+def copy_sample(sample_dir: Path) -> Callable[[Path, int], Path]:
+    """``copy(dst, n)``: the first ``n`` frames of the bundled sample as a new TUM folder ``dst``; returns ``dst``."""
+
+    def copy(dst: Path, n: int) -> Path:
+        dst.mkdir(parents=True)
+        for sub in ("rgb", "depth"):
+            (dst / sub).mkdir()
+            lines = [ln for ln in (sample_dir / f"{sub}.txt").read_text().splitlines()
+                     if ln and not ln.startswith("#")][:n]
+            (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
+            for ln in lines:
+                shutil.copy(sample_dir / ln.split()[1], dst / ln.split()[1])
+        for name in ("groundtruth.txt", "calibration.txt"):
+            shutil.copy(sample_dir / name, dst / name)
+        return dst
+
+    return copy
 
 
 @pytest.fixture

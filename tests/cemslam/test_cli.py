@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -14,20 +14,7 @@ import pytest
 from cemslam.cli import main
 from cemslam.geometry.trajectory import read_tum
 
-
-def _small_copy(sample_dir: Path, dst: Path, n: int) -> Path:
-    """The first ``n`` frames of the sample, as a TUM folder of its own."""
-    dst.mkdir(parents=True)
-    for sub in ("rgb", "depth"):
-        (dst / sub).mkdir()
-        lines = [ln for ln in (sample_dir / f"{sub}.txt").read_text().splitlines() if ln and not ln.startswith("#")][:n]
-        (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
-        for ln in lines:
-            name = ln.split()[1]
-            shutil.copy(sample_dir / name, dst / name)
-    for name in ("groundtruth.txt", "calibration.txt"):
-        shutil.copy(sample_dir / name, dst / name)
-    return dst
+CopySample = Callable[[Path, int], Path]  # the conftest fixture `copy_sample`
 
 
 def test_run_writes_every_output(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -87,8 +74,8 @@ def test_missing_folder_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert "nope" in err and "not found" in err
 
 
-def test_bad_calibration_is_one_line(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    seq = _small_copy(sample_dir, tmp_path / "seq", 4)
+def test_bad_calibration_is_one_line(copy_sample: CopySample, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    seq = copy_sample(tmp_path / "seq", 4)
     (seq / "calibration.txt").write_text("300 300 160\n")
     err = _run_err(["run", str(seq), "--out", str(tmp_path / "o")], capsys)
     assert "calibration.txt" in err
@@ -99,8 +86,9 @@ def test_bad_calibration_is_one_line(sample_dir: Path, tmp_path: Path, capsys: p
     assert main(["run", str(seq), "--out", str(tmp_path / "o"), "-q", "--intrinsics", "292.5 292.5 160 120"]) == 0
 
 
-def test_unreadable_image_mid_run_is_skipped(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    seq = _small_copy(sample_dir, tmp_path / "seq", 6)
+def test_unreadable_image_mid_run_is_skipped(copy_sample: CopySample,
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    seq = copy_sample(tmp_path / "seq", 6)
     bad = sorted((seq / "rgb").iterdir())[4]
     bad.write_bytes(b"not an image")
     out = tmp_path / "o"
@@ -116,8 +104,8 @@ def test_unreadable_image_mid_run_is_skipped(sample_dir: Path, tmp_path: Path, c
     assert bad.name in err and "partial trajectory" in err
 
 
-def test_no_timestamp_matches(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    seq = _small_copy(sample_dir, tmp_path / "seq", 4)
+def test_no_timestamp_matches(copy_sample: CopySample, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    seq = copy_sample(tmp_path / "seq", 4)
     lines = (seq / "depth.txt").read_text().splitlines()
     shifted = [f"{float(ln.split()[0]) + 100:.6f} {ln.split()[1]}" for ln in lines]
     (seq / "depth.txt").write_text("\n".join(shifted) + "\n")

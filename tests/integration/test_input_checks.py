@@ -4,7 +4,7 @@ the run itself goes on unchanged."""
 from __future__ import annotations
 
 import json
-import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -14,27 +14,22 @@ from cemslam.cli import main
 from cemslam.config import load_config
 from cemslam.slam.pipeline import run_sequence
 
+CopySample = Callable[[Path, int], Path]  # the conftest fixture `copy_sample`
+
 N = 6
 
 
-def _copy(sample_dir: Path, dst: Path, gt_offset_s: float = 0.0) -> Path:
-    """The first N frames of ``sample_dir``; ground-truth timestamps shifted by ``gt_offset_s``."""
-    dst.mkdir(parents=True)
-    for sub in ("rgb", "depth"):
-        (dst / sub).mkdir()
-        lines = [ln for ln in (sample_dir / f"{sub}.txt").read_text().splitlines() if ln and not ln.startswith("#")][:N]
-        (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
-        for ln in lines:
-            shutil.copy(sample_dir / ln.split()[1], dst / ln.split()[1])
-    shutil.copy(sample_dir / "calibration.txt", dst / "calibration.txt")
-    gt = [ln.split(maxsplit=1) for ln in (sample_dir / "groundtruth.txt").read_text().splitlines()
+def _copy(copy_sample: CopySample, dst: Path, gt_offset_s: float = 0.0) -> Path:
+    """The first N frames of the sample; ground-truth timestamps shifted by ``gt_offset_s``."""
+    copy_sample(dst, N)
+    gt = [ln.split(maxsplit=1) for ln in (dst / "groundtruth.txt").read_text().splitlines()
           if ln and not ln.startswith("#")]
     (dst / "groundtruth.txt").write_text("".join(f"{float(t) + gt_offset_s:.6f} {rest}\n" for t, rest in gt))
     return dst
 
 
-def test_checks_are_listed_and_silent_on_good_input(tmp_path: Path, sample_dir: Path) -> None:
-    result = run_sequence(_copy(sample_dir, tmp_path / "seq"), tmp_path / "out", load_config(None, ["output.plot=false"]))
+def test_checks_are_listed_and_silent_on_good_input(tmp_path: Path, copy_sample: CopySample) -> None:
+    result = run_sequence(_copy(copy_sample, tmp_path / "seq"), tmp_path / "out", load_config(None, ["output.plot=false"]))
     checks = json.loads((tmp_path / "out" / "report.json").read_text())["input_checks"]
     assert [c["check"] for c in checks] == ["colour_depth_lists", "depth_unit", "timestamp_unit", "intrinsics",
                                             "groundtruth_overlap"]
@@ -43,11 +38,12 @@ def test_checks_are_listed_and_silent_on_good_input(tmp_path: Path, sample_dir: 
     assert not (tmp_path / "out" / ".cemslam.lock").exists()
 
 
-def test_a_failed_check_warns_and_the_run_goes_on(tmp_path: Path, sample_dir: Path, capsys: pytest.CaptureFixture[str],
-                                                 caplog: pytest.LogCaptureFixture) -> None:
-    good = run_sequence(_copy(sample_dir, tmp_path / "good"), tmp_path / "good_out",
+def test_a_failed_check_warns_and_the_run_goes_on(tmp_path: Path, copy_sample: CopySample,
+                                                  capsys: pytest.CaptureFixture[str],
+                                                  caplog: pytest.LogCaptureFixture) -> None:
+    good = run_sequence(_copy(copy_sample, tmp_path / "good"), tmp_path / "good_out",
                         load_config(None, ["output.plot=false"]))
-    seq = _copy(sample_dir, tmp_path / "seq", gt_offset_s=1000.0)
+    seq = _copy(copy_sample, tmp_path / "seq", gt_offset_s=1000.0)
     rc = main(["run", str(seq), "--out", str(tmp_path / "out"), "-q", "--set", "output.plot=false"])
     assert rc == 0
     report = json.loads((tmp_path / "out" / "report.json").read_text())
@@ -66,9 +62,9 @@ def test_a_failed_check_warns_and_the_run_goes_on(tmp_path: Path, sample_dir: Pa
                                np.loadtxt(good.out_dir / "trajectory_optimized.tum"), rtol=0, atol=1e-4)
 
 
-def test_swapped_lists_are_named_as_the_likely_cause_of_the_error(tmp_path: Path, sample_dir: Path,
+def test_swapped_lists_are_named_as_the_likely_cause_of_the_error(tmp_path: Path, copy_sample: CopySample,
                                                                    capsys: pytest.CaptureFixture[str]) -> None:
-    seq = _copy(sample_dir, tmp_path / "seq")
+    seq = _copy(copy_sample, tmp_path / "seq")
     rgb, depth = (seq / "rgb.txt").read_text(), (seq / "depth.txt").read_text()
     (seq / "rgb.txt").write_text(depth)
     (seq / "depth.txt").write_text(rgb)

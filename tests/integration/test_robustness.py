@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -28,6 +28,8 @@ from cemslam.slam.pipeline import run_sequence
 from cemslam.slam.stream import prepared_stream
 from cemslam.slam.tracker import Tracker
 from cemslam.synth import SynthConfig, generate_sequence
+
+CopySample = Callable[[Path, int], Path]  # the conftest fixture `copy_sample`
 
 N = 70
 BLACKOUT = (20, 30)  # frames 20..29 black, zero depth
@@ -172,27 +174,13 @@ def test_identity_bridge(runs: dict) -> None:
     np.testing.assert_allclose(sig, [0.5] * 3 + [np.radians(30.0)] * 3)
 
 
-def _copy(sample_dir: Path, dst: Path, n: int) -> Path:
-    """The first ``n`` frames of the bundled sample as a TUM folder of its own."""
-    dst.mkdir(parents=True)
-    for sub in ("rgb", "depth"):
-        (dst / sub).mkdir()
-        lines = [ln for ln in (sample_dir / f"{sub}.txt").read_text().splitlines() if ln and not ln.startswith("#")][:n]
-        (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
-        for ln in lines:
-            shutil.copy(sample_dir / ln.split()[1], dst / ln.split()[1])
-    for name in ("groundtruth.txt", "calibration.txt"):
-        shutil.copy(sample_dir / name, dst / name)
-    return dst
-
-
 def _depth_files(seq: Path) -> list[Path]:
     return [seq / ln.split()[1] for ln in (seq / "depth.txt").read_text().splitlines() if ln and not ln.startswith("#")]
 
 
-def test_all_zero_depth_frames_are_bridged(sample_dir: Path, tmp_path: Path) -> None:
+def test_all_zero_depth_frames_are_bridged(copy_sample: CopySample, tmp_path: Path) -> None:
     """Frames 8-10 have no depth at all: the run completes, the pairs from them are bridged, no NaN anywhere."""
-    seq = _copy(sample_dir, tmp_path / "seq", 18)
+    seq = copy_sample(tmp_path / "seq", 18)
     depth = _depth_files(seq)
     for i in (8, 9, 10):
         assert cv2.imwrite(str(depth[i]), np.zeros((240, 320), np.uint16))
@@ -205,9 +193,10 @@ def test_all_zero_depth_frames_are_bridged(sample_dir: Path, tmp_path: Path) -> 
     assert np.isfinite(m["ate"]["rmse"]) and m["ate"]["rmse"] < 0.1
 
 
-def test_nan_estimate_never_reaches_the_graph(sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_nan_estimate_never_reaches_the_graph(copy_sample: CopySample,
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A front-end result with NaNs but ok=True (a numerical bug) is treated as a tracking failure."""
-    seq = _copy(sample_dir, tmp_path / "seq", 10)
+    seq = copy_sample(tmp_path / "seq", 10)
     orig = RgbdOdometry.track_with_flow
 
     def nan_at_5(self, ref, cur, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
@@ -245,9 +234,9 @@ def _fail_at(monkeypatch: pytest.MonkeyPatch, frame: int, exc: BaseException) ->
 
 @pytest.mark.parametrize("prefetch", [0, 3])
 def test_crash_keeps_earlier_outputs_and_saves_the_partial_trajectory(
-    sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, prefetch: int
+    copy_sample: CopySample, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, prefetch: int
 ) -> None:
-    seq = _copy(sample_dir, tmp_path / "seq", 12)
+    seq = copy_sample(tmp_path / "seq", 12)
     out = tmp_path / "out"
     cfg = load_config(None, FAST + [f"runtime.prefetch_frames={prefetch}"])
     run_sequence(seq, out, cfg)
@@ -279,9 +268,9 @@ def test_crash_keeps_earlier_outputs_and_saves_the_partial_trajectory(
     assert set(_snapshot(out)) == set(before)
 
 
-def test_ctrl_c_prints_one_line_and_exits_130(sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+def test_ctrl_c_prints_one_line_and_exits_130(copy_sample: CopySample, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                              capsys: pytest.CaptureFixture[str]) -> None:
-    seq = _copy(sample_dir, tmp_path / "seq", 10)
+    seq = copy_sample(tmp_path / "seq", 10)
     out = tmp_path / "out"
     _fail_at(monkeypatch, 4, KeyboardInterrupt())
     rc = main(["run", str(seq), "--out", str(out), "-q", "--set", "output.plot=false"])
@@ -330,10 +319,10 @@ def test_real_sigint_in_a_subprocess(sample_dir: Path, tmp_path: Path) -> None:
     assert tracked <= n < 60 and json.loads((out / "report.partial.json").read_text())["frames_tracked"] == n
 
 
-def test_bad_stretch_mid_run_is_one_line_with_the_partial(sample_dir: Path, tmp_path: Path,
+def test_bad_stretch_mid_run_is_one_line_with_the_partial(copy_sample: CopySample, tmp_path: Path,
                                                           capsys: pytest.CaptureFixture[str]) -> None:
     """Unreadable frames 6-8 with max_consecutive_bad_frames=3: exit 1, one line naming the frames and the partial."""
-    seq = _copy(sample_dir, tmp_path / "seq", 12)
+    seq = copy_sample(tmp_path / "seq", 12)
     for p in _depth_files(seq)[6:9]:
         p.write_bytes(b"")
     out = tmp_path / "out"
@@ -347,10 +336,10 @@ def test_bad_stretch_mid_run_is_one_line_with_the_partial(sample_dir: Path, tmp_
     assert [s["frame"] for s in info["skipped_frames"]] == [6, 7, 8]
 
 
-def test_frame_source_error_in_the_prefetch_thread(sample_dir: Path, tmp_path: Path,
+def test_frame_source_error_in_the_prefetch_thread(copy_sample: CopySample, tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     """An error raised while reading frame 5 in the worker thread reaches the caller, after frames 0-4 are saved."""
-    seq = _copy(sample_dir, tmp_path / "seq", 10)
+    seq = copy_sample(tmp_path / "seq", 10)
     orig = TumSequence._frame_bytes
 
     def frame_bytes(self, i):  # noqa: ANN001, ANN202

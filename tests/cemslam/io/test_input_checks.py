@@ -4,7 +4,7 @@ on the sample itself, on the copy and on the real 7-Scenes excerpt."""
 from __future__ import annotations
 
 import logging
-import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -27,22 +27,9 @@ from cemslam.io.input_checks import (
 )
 from cemslam.io.tum import DatasetConfig, TumSequence
 
+CopySample = Callable[[Path, int], Path]  # the conftest fixture `copy_sample`
+
 CHECKS = ["colour_depth_lists", "depth_unit", "timestamp_unit", "intrinsics", "groundtruth_overlap"]
-
-
-def _copy(sample_dir: Path, dst: Path, n: int = 5) -> Path:
-    """The first ``n`` frames of the sample ``sample_dir`` (320x240, 30 Hz, depth / 5000, median ~2.7 m) as a TUM
-    folder."""
-    dst.mkdir(parents=True)
-    for sub in ("rgb", "depth"):
-        (dst / sub).mkdir()
-        lines = [ln for ln in (sample_dir / f"{sub}.txt").read_text().splitlines() if ln and not ln.startswith("#")][:n]
-        (dst / f"{sub}.txt").write_text("\n".join(lines) + "\n")
-        for ln in lines:
-            shutil.copy(sample_dir / ln.split()[1], dst / ln.split()[1])
-    for name in ("groundtruth.txt", "calibration.txt"):
-        shutil.copy(sample_dir / name, dst / name)
-    return dst
 
 
 def _edit_depth(root: Path, fn) -> None:  # noqa: ANN001
@@ -96,8 +83,10 @@ def test_the_sample_passes_every_check(sample_dir: Path, caplog: pytest.LogCaptu
     _all_pass(sample_dir, caplog)
 
 
-def test_a_copy_of_the_sample_passes_every_check(tmp_path: Path, sample_dir: Path, caplog: pytest.LogCaptureFixture) -> None:
-    _all_pass(_copy(sample_dir, tmp_path / "seq"), caplog)
+def test_a_copy_of_the_sample_passes_every_check(tmp_path: Path,
+        copy_sample: CopySample,
+        caplog: pytest.LogCaptureFixture) -> None:
+    _all_pass(copy_sample(tmp_path / "seq", 5), caplog)
 
 
 @pytest.mark.needs_data("7scenes_seq_a")
@@ -105,73 +94,73 @@ def test_the_real_excerpt_passes_every_check(shared_data: Path, caplog: pytest.L
     _all_pass(shared_data / "7scenes_seq_a", caplog)
 
 
-def test_depth_scale_of_another_unit_is_warned_with_the_right_scale(tmp_path: Path, sample_dir: Path,
+def test_depth_scale_of_another_unit_is_warned_with_the_right_scale(tmp_path: Path, copy_sample: CopySample,
                                                                      caplog: pytest.LogCaptureFixture) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+    root = copy_sample(tmp_path / "seq", 5)
     r = _failed(root, "depth_unit", caplog, DatasetConfig(depth_scale=1.0))  # TUM's 1/5000 m read as metres
     assert r.details["suggested_depth_scale"] == 5000.0
     assert "--set dataset.depth_scale=5000" in r.message and r.details["median_m"] > 1000
 
 
-def test_depth_in_metres_read_as_tum_units_suggests_1(tmp_path: Path, sample_dir: Path,
+def test_depth_in_metres_read_as_tum_units_suggests_1(tmp_path: Path, copy_sample: CopySample,
                                                       caplog: pytest.LogCaptureFixture) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+    root = copy_sample(tmp_path / "seq", 5)
     _edit_depth(root, lambda d: np.round(d / 5000.0).astype(np.uint16))  # whole metres, 1 unit = 1 m
     r = _failed(root, "depth_unit", caplog)
     assert r.details["suggested_depth_scale"] == 1.0 and r.details["median_m"] < 0.01
 
 
-def test_millimetre_depth_read_with_5000_in_a_close_scene(tmp_path: Path, sample_dir: Path,
+def test_millimetre_depth_read_with_5000_in_a_close_scene(tmp_path: Path, copy_sample: CopySample,
                                                           caplog: pytest.LogCaptureFixture) -> None:
     """Millimetres read as 1/5000 m: 5x too near, caught when that is below 0.2 m (here a 0.7 m scene)."""
-    root = _copy(sample_dir, tmp_path / "seq")
+    root = copy_sample(tmp_path / "seq", 5)
     _edit_depth(root, lambda d: (d / 4.0 / 5.0).astype(np.uint16))  # a scene 4x nearer, in millimetres
     r = _failed(root, "depth_unit", caplog)
     assert r.details["suggested_depth_scale"] == 1000.0
 
 
-def test_depth_in_no_usual_unit_is_fatal(tmp_path: Path, sample_dir: Path) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_depth_in_no_usual_unit_is_fatal(tmp_path: Path, copy_sample: CopySample) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     _edit_depth(root, lambda d: np.where(d > 0, 15, 0).astype(np.uint16))
     with pytest.raises(DepthUnitError, match="no depth scale among"):
         check_depth_unit(TumSequence(root))
 
 
-def test_depth_unit_passes_at_the_right_scale_after_rescaling(tmp_path: Path, sample_dir: Path) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_depth_unit_passes_at_the_right_scale_after_rescaling(tmp_path: Path, copy_sample: CopySample) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     _edit_depth(root, lambda d: (d / 5.0).astype(np.uint16))  # millimetres
     r = check_depth_unit(TumSequence(root, DatasetConfig(depth_scale=1000.0)))
     assert r.ok and r.details["median_m"] == pytest.approx(2.73, abs=0.05)
 
 
 @pytest.mark.parametrize(("factor", "unit"), [(1e3, "milliseconds"), (1e9, "nanoseconds")])
-def test_timestamps_not_in_seconds(tmp_path: Path, sample_dir: Path, caplog: pytest.LogCaptureFixture, factor: float,
+def test_timestamps_not_in_seconds(tmp_path: Path, copy_sample: CopySample, caplog: pytest.LogCaptureFixture, factor: float,
                                    unit: str) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+    root = copy_sample(tmp_path / "seq", 5)
     _scale_times(root, factor)
     r = _failed(root, "timestamp_unit", caplog)
     assert r.details["implied_unit"] == unit and r.details["factor_to_s"] == pytest.approx(1 / factor)
     assert unit in r.message and "30.0 frames/s" in r.message
 
 
-def test_timestamps_in_seconds_at_a_slow_rate_pass(tmp_path: Path, sample_dir: Path) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_timestamps_in_seconds_at_a_slow_rate_pass(tmp_path: Path, copy_sample: CopySample) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     _scale_times(root, 30.0)  # 1 frame/s
     r = check_timestamp_unit(TumSequence(root))
     assert r.ok and r.details["frame_rate_hz"] == pytest.approx(1.0, rel=1e-3)
 
 
-def test_intrinsics_with_an_implausible_field_of_view(tmp_path: Path, sample_dir: Path,
+def test_intrinsics_with_an_implausible_field_of_view(tmp_path: Path, copy_sample: CopySample,
                                                       caplog: pytest.LogCaptureFixture) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+    root = copy_sample(tmp_path / "seq", 5)
     (root / "calibration.txt").write_text("29.25 29.25 160 120\n")  # 160 deg
     r = _failed(root, "intrinsics", caplog)
     assert "field of view" in r.message and "suggested_intrinsics" not in r.details
 
 
-def test_calibration_of_twice_the_resolution_suggests_the_halved_values(tmp_path: Path, sample_dir: Path,
+def test_calibration_of_twice_the_resolution_suggests_the_halved_values(tmp_path: Path, copy_sample: CopySample,
                                                                         caplog: pytest.LogCaptureFixture) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+    root = copy_sample(tmp_path / "seq", 5)
     (root / "calibration.txt").write_text("585 585 319 239\n")  # of 640x480, for the 320x240 images
     r = _failed(root, "intrinsics", caplog)
     assert r.details["calibration_scale"] == 2.0
@@ -186,21 +175,21 @@ def test_calibration_of_half_the_resolution_suggests_the_doubled_values() -> Non
     assert "of images half this size" in r.message
 
 
-def test_calibration_outside_the_image_names_the_scaled_values(tmp_path: Path, sample_dir: Path) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_calibration_outside_the_image_names_the_scaled_values(tmp_path: Path, copy_sample: CopySample) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     (root / "calibration.txt").write_text("585 585 320.5 240.5\n")  # principal point outside 320x240
     with pytest.raises(CalibrationError, match=r"outside the 320x240 image.*--intrinsics \"292.5 292.5 160 120\""):
         run_input_checks(TumSequence(root), None, 0.02)
 
 
-def test_intrinsics_that_fit_pass(tmp_path: Path, sample_dir: Path) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_intrinsics_that_fit_pass(tmp_path: Path, copy_sample: CopySample) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     assert check_sequence_intrinsics(TumSequence(root)).ok
     assert check_intrinsics_fit(517.3, 516.5, 318.6, 255.3, 640, 480).ok  # TUM fr1
 
 
-def test_swapped_colour_and_depth_lists(tmp_path: Path, sample_dir: Path, caplog: pytest.LogCaptureFixture) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_swapped_colour_and_depth_lists(tmp_path: Path, copy_sample: CopySample, caplog: pytest.LogCaptureFixture) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     rgb, depth = (root / "rgb.txt").read_text(), (root / "depth.txt").read_text()
     (root / "rgb.txt").write_text(depth)
     (root / "depth.txt").write_text(rgb)
@@ -212,32 +201,33 @@ def test_swapped_colour_and_depth_lists(tmp_path: Path, sample_dir: Path, caplog
     assert len([r for r in caplog.records if "look swapped" in r.getMessage()]) == 1
 
 
-def test_depth_list_of_colour_images(tmp_path: Path, sample_dir: Path) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_depth_list_of_colour_images(tmp_path: Path, copy_sample: CopySample) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     (root / "depth.txt").write_text((root / "rgb.txt").read_text())
     r = check_swapped_lists(TumSequence(root))
     assert not r.ok and "depth.txt lists 8-bit images" in r.message
-    assert check_swapped_lists(TumSequence(_copy(sample_dir, tmp_path / "ok"))).ok
+    assert check_swapped_lists(TumSequence(copy_sample(tmp_path / "ok", 5))).ok
 
 
-def test_groundtruth_of_other_times(tmp_path: Path, sample_dir: Path, caplog: pytest.LogCaptureFixture) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_groundtruth_of_other_times(tmp_path: Path, copy_sample: CopySample, caplog: pytest.LogCaptureFixture) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     _scale_times(root, 1.0, files=("groundtruth.txt",), offset=1000.0)
     r = _failed(root, "groundtruth_overlap", caplog)
     assert r.details["frames_covered"] == 0
     assert "1000001000.000000" in r.message and "1000000000.000000" in r.message
 
 
-def test_groundtruth_overlap_passes_on_partial_cover_and_without_ground_truth(tmp_path: Path, sample_dir: Path) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_groundtruth_overlap_passes_on_partial_cover_and_without_ground_truth(tmp_path: Path,
+        copy_sample: CopySample) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     seq = TumSequence(root)
     gt = read_tum(root / "groundtruth.txt")
     assert check_groundtruth_overlap(seq, gt.subset(np.arange(2)), 0.02).details["frames_covered"] == 2
     assert check_groundtruth_overlap(seq, None, 0.02).ok
 
 
-def test_rgb_only_skips_the_depth_checks(tmp_path: Path, sample_dir: Path) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_rgb_only_skips_the_depth_checks(tmp_path: Path, copy_sample: CopySample) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     _edit_depth(root, lambda d: np.where(d > 0, 15, 0).astype(np.uint16))  # fatal when read
     seq = TumSequence(root, DatasetConfig(rgb_only=True))
     assert check_depth_unit(seq).ok and check_swapped_lists(seq).ok
@@ -248,8 +238,8 @@ def test_result_dict() -> None:
     assert r.to_dict() == {"check": "x", "ok": False, "message": "looks wrong", "details": {"a": 1.0}}
 
 
-def test_no_matching_timestamps_in_milliseconds_says_so(tmp_path: Path, sample_dir: Path) -> None:
-    root = _copy(sample_dir, tmp_path / "seq")
+def test_no_matching_timestamps_in_milliseconds_says_so(tmp_path: Path, copy_sample: CopySample) -> None:
+    root = copy_sample(tmp_path / "seq", 5)
     _scale_times(root, 1e3, files=("rgb.txt",))
     _scale_times(root, 1e3, files=("depth.txt",), offset=5.0)  # 5 ms after the colour: no match within 0.02
     with pytest.raises(DatasetError) as e:
@@ -258,7 +248,7 @@ def test_no_matching_timestamps_in_milliseconds_says_so(tmp_path: Path, sample_d
     assert str(err).startswith(f"{e.value} (median frame interval 33.3")
     assert "look like milliseconds" in str(err) and "\n" not in str(err)
     bad_list = DatasetError("depth.txt:3: bad timestamp")
-    assert explain_sequence_error(_copy(sample_dir, tmp_path / "ok"), bad_list) is bad_list  # seconds: unchanged
+    assert explain_sequence_error(copy_sample(tmp_path / "ok", 5), bad_list) is bad_list  # seconds: unchanged
 
 
 def test_note_likely_cause_names_swapped_lists_only() -> None:
