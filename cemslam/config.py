@@ -54,6 +54,31 @@ class KeyframeConfig(Validated):
     chained frame-to-frame estimate, which is already within the refinement's reach and costs no flow."""
 
 
+GATED_KINDS = ("keyframe", "model", "loop")
+
+
+@dataclass
+class GatingConfig(Validated):
+    """The consistency gate (`cemslam.slam.consistency.ChainGate`): factors that disagree with the front-end chain
+    by more than both covariances allow are rejected."""
+
+    SECTION: ClassVar[str] = "gating"
+
+    enabled: bool = True
+    """Test keyframe, model and loop factors against the front-end chain before they enter the graph."""
+    probability: Annotated[float, Range(gt=0, lt=1)] = 0.999
+    """Reject a factor whose normalised squared disagreement with the chain exceeds this quantile of
+    chi-square(6) (0.999: 22.46)."""
+    kinds: list[str] = field(default_factory=lambda: list(GATED_KINDS))
+    """The factor kinds tested, of ``keyframe``, ``model``, ``loop``."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        bad = [k for k in self.kinds if k not in GATED_KINDS]
+        if bad:
+            raise ValueError(f"gating.kinds: unknown kind(s) {bad}; choose from {list(GATED_KINDS)}")
+
+
 @dataclass
 class TrackingLossConfig(Validated):
     """What the pipeline does when the front end reports a failed pair (tracking loss).
@@ -173,6 +198,7 @@ class Config:
     """Settings of the Open3D peers (``frontend.flow_source = "open3d_legacy"`` / ``"open3d_tensor"``)."""
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     tracking_loss: TrackingLossConfig = field(default_factory=TrackingLossConfig)
+    gating: GatingConfig = field(default_factory=GatingConfig)
     backend: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     loops: LoopClosureConfig = field(default_factory=LoopClosureConfig)
     loop_refinement: LoopRefinementConfig = field(default_factory=LoopRefinementConfig)

@@ -21,6 +21,13 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
+from cemslam.frontend.edge_covariance import (
+    correlation_inflation,
+    grid_neighbours,
+    solve_equilibrated,
+    split_inflation,
+    twist_covariance,
+)
 from cemslam.frontend.flow_classical import ClassicalFlow
 from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
 from cemslam.frontend.motion_field_np import motion_field_rows_np
@@ -54,28 +61,6 @@ def _robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
     if kind == "cauchy":
         return 1.0 / (1.0 + (err / k) ** 2)
     return np.ones_like(err)
-
-
-def _solve_equilibrated(H: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Solve ``H x = g`` ((6, 6), (6,)) with Jacobi equilibration (the columns of ``Q`` differ in scale)."""
-    d = 1.0 / np.sqrt(np.maximum(np.diag(H), 1e-300))
-    return d * np.linalg.solve(H * d[:, None] * d[None, :], d * g)
-
-
-def _twist_covariance(H: np.ndarray, weighted_sq_residual_sum: float, weight_sum: float) -> np.ndarray:
-    """`cemslam.frontend.motion_field.twist_covariance` of one WLS system: (6, 6) ``H`` -> (6, 6) covariance.
-
-    Torch is imported here, not with the module: this is the classical front end's only torch call, reached only
-    when the photometric refinement is off or skipped. (NumPy's inverse differs from torch's in the last bits.)
-    """
-    import torch
-
-    from cemslam.frontend import motion_field as mf
-
-    return mf.twist_covariance(
-        torch.from_numpy(H[None]), torch.tensor([weighted_sq_residual_sum]),
-        torch.tensor([weight_sum], dtype=torch.float64),
-    )[0].numpy()
 
 
 def warp_mask_forward(mask: np.ndarray, flow: np.ndarray, close_px: int = 5) -> np.ndarray:
@@ -282,7 +267,7 @@ class RgbdOdometry:
             H = Qw[0] @ Qt[0].T + Qw[1] @ Qt[1].T
             if float(w_all.sum()) < 6:
                 break
-            delta = _solve_equilibrated(H, Qw[0] @ ru + Qw[1] @ rv)
+            delta = solve_equilibrated(H, Qw[0] @ ru + Qw[1] @ rv)
             T = se3_exp(delta) @ T
             if float(np.sqrt(delta @ delta)) < cfg.tol:
                 converged = True
@@ -323,7 +308,7 @@ class RgbdOdometry:
                 q.iterations += n_it
                 return Odometry(se3_inv(T), self._covariance_from_information(H_ref), q)
             log.debug("photometric refinement skipped (too few points inside the image)")
-        cov = _twist_covariance(H, float(np.sum(w_all * err**2)), wsum)
+        cov = twist_covariance(H, float(np.sum(w_all * err**2)), wsum)
         cov = 0.5 * (cov + cov.T) * cfg.cov_inflation
         # The covariance is of the left perturbation of T_cur_ref; for T_ref_cur = inv(T_cur_ref) that is
         # the right perturbation with the opposite sign, so the same matrix.
@@ -446,8 +431,15 @@ class RgbdOdometry:
                     Jdw = Jd * wd
                     H += Jdw @ Jd.T
                     rhs -= Jdw @ rd
-            delta = _solve_equilibrated(H, rhs)
+            delta = solve_equilibrated(H, rhs)
             T = se3_exp(delta) @ T
             if float(np.sqrt(delta @ delta)) < cfg.tol:
                 break
+        if cfg.cov_correlation:
+            neighbours = grid_neighbours(us, vs, cfg.pixel_stride)
+            H = Jw @ Jt.T / correlation_inflation(r / sigma, inside, neighbours)
+            if use_depth and int(np.count_nonzero(ok)) >= cfg.min_points:
+                H += Jdw @ Jd.T / correlation_inflation(rd / sd, ok, neighbours)
+        if cfg.cov_split and use_depth and int(np.count_nonzero(ok)) >= cfg.min_points:
+            H = H / split_inflation(Jw @ Jt.T, -(Jw @ r), Jdw @ Jd.T, -(Jdw @ rd), cfg.depth_weight)
         return T, H, it, inside_ratio

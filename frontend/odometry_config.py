@@ -80,6 +80,14 @@ class OdometryConfig:
     ``3 robust_k_px`` and passing the depth check) instead of on every point: moving objects, which the flow
     stage flags as outliers, then take no part in the refinement either (measured in docs/cemnet2.md)."""
     cov_inflation: Annotated[float, Range(gt=0)] = 3000.0
+    cov_split: bool = False
+    """Scale the refinement's covariance by how much its photometric and depth halves disagree beyond what their
+    information allows (`frontend.odometry._split_inflation`); ``cov_inflation`` then multiplies the result."""
+    cov_correlation: bool = False
+    """Scale the refinement's information by the residuals' spatial correlation (neighbouring samples' residuals
+    are far from independent on real images): each term's ``J^T W J`` is divided by ``((1 + rho) / (1 - rho))^2``,
+    ``rho`` the correlation of neighbouring samples' whitened residuals (`frontend.odometry._correlation_inflation`);
+    ``cov_inflation`` then multiplies the result."""
     """Factor applied to the WLS covariance ``sigma^2 (Q^T W Q)^-1``. Pixel errors are spatially correlated
     and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic;
     the default brings real-data edges near calibration, which lets the pose graph's Huber kernel work as

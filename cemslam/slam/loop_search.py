@@ -11,6 +11,7 @@ from cemslam.backend.loop_closure import LoopClosure, LoopClosureDetector
 from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config
 from cemslam.frontend.odometry import PreparedFrame
+from cemslam.slam.consistency import ChainGate
 from cemslam.slam.frontends import FrontEnd
 from cemslam.slam.loop_verify import FrameLoader, LoopVerifier
 
@@ -21,8 +22,11 @@ class LoopSearch:
     Without a ``frame_loader`` the detector keeps every keyframe image (dense verification needs them).
     """
 
-    def __init__(self, config: Config, odometry: FrontEnd, frame_loader: FrameLoader | None = None) -> None:
+    def __init__(self, config: Config, odometry: FrontEnd, frame_loader: FrameLoader | None = None,
+                 gate: ChainGate | None = None) -> None:
         self.config = config
+        self.gate = gate
+        """Tests each verified closure against the front-end chain before it enters the graph (None: no test)."""
         loops_cfg = config.loops if frame_loader is not None else dataclasses.replace(config.loops, keep_images=0)
         self.detector = LoopClosureDetector(loops_cfg) if config.loops.enabled else None
         self.verifier = LoopVerifier(config.loop_refinement, odometry, frame_loader)
@@ -42,6 +46,8 @@ class LoopSearch:
         estimates instead under ``backend.incremental``). No search right after a closure
         (``loops.min_keyframes_between_closures``).
 
+        Closures that disagree with the front-end chain (``gate``) are dropped.
+
         Returns:
             Whether a loop factor was added.
         """
@@ -57,7 +63,7 @@ class LoopSearch:
         estimates = (graph.incremental_poses(stored) if self.config.backend.incremental
                      else {k: T_world_cam_est[k] for k in stored})
         closures = [c for c in (self.verifier.verify(c, kf, self.detector) for c in self.detector.detect(record, estimates))
-                    if c is not None]
+                    if c is not None and (self.gate is None or self.gate.admit("loop", c.i, c.j, c.T_i_j, c.cov_v_omega))]
         if closures:
             self._kf_since_closure = 0
         for c in closures:

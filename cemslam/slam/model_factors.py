@@ -18,6 +18,7 @@ import numpy as np
 from cemslam.backend.model_tracking import KeyframeModel, ModelAlignment, ModelTrackingConfig
 from cemslam.frontend.odometry import PreparedFrame
 from cemslam.geometry.lie import se3_inv
+from cemslam.slam.consistency import ChainGate
 from cemslam.slam.depth import static_depth
 
 log = logging.getLogger(__name__)
@@ -37,9 +38,12 @@ class ModelFactors:
     (saving Open3D's import); see `skipped`.
     """
 
-    def __init__(self, config: ModelTrackingConfig, graph: BetweenFactors, working_width: int | None = None) -> None:
+    def __init__(self, config: ModelTrackingConfig, graph: BetweenFactors, working_width: int | None = None,
+                 gate: ChainGate | None = None) -> None:
         self.config = config
         self.graph = graph
+        self.gate = gate
+        """Tests each alignment against the front-end chain before its factor enters the graph (None: no test)."""
         self.skipped: str | None = None
         """Why the model is not used (``model.min_width``), or None."""
         use_model = config.enabled and (working_width is None or self.fits(working_width))
@@ -64,8 +68,8 @@ class ModelFactors:
 
         The prediction is the last fused keyframe's model pose times the online motion since then
         (``T_world_cam_est``: (4, 4) per tracker frame). When the model sees too little of the frame, it is
-        fused at the prediction (new ground); when the model disagrees with the front end (``"correction"``)
-        the keyframe is neither trusted nor fused.
+        fused at the prediction (new ground); when the model disagrees with the front end (``"correction"``, or
+        ``"inconsistent"``: rejected by the ``gate``) the keyframe is neither trusted nor fused.
         """
         if self.model is None:
             return
@@ -81,8 +85,8 @@ class ModelFactors:
             if res is not None:
                 self.alignments += 1
                 T_world_cam_fuse = res.T_world_cam
-            elif self.model.last_reject == "correction":
-                self.rejects["correction"] += 1
+            elif self.model.last_reject in ("correction", "inconsistent"):
+                self.rejects[self.model.last_reject] += 1
                 return  # the model disagrees with the front end: neither trust it nor fuse this keyframe
             else:
                 self.rejects[self.model.last_reject or "?"] += 1
@@ -117,8 +121,11 @@ class ModelFactors:
         T_world_cam_pred = T_world_camj_model @ se3_inv(T_world_cam_est[j]) @ T_world_cam_est[frame.index]
         res = self.model.align(depth_m, frame.intrinsics, T_world_cam_pred)
         if res is not None:
-            self.graph.add_between(j, frame.index, se3_inv(T_world_camj_model) @ res.T_world_cam,
-                                   self.config.covariance_v_omega(), kind="model")
+            T_j_i, cov = se3_inv(T_world_camj_model) @ res.T_world_cam, self.config.covariance_v_omega()
+            if self.gate is not None and not self.gate.admit("model", j, frame.index, T_j_i, cov):
+                self.model.last_reject = "inconsistent"
+                return None, T_world_cam_pred
+            self.graph.add_between(j, frame.index, T_j_i, cov, kind="model")
         return res, T_world_cam_pred
 
     def report(self) -> dict[str, Any]:

@@ -251,7 +251,7 @@ def _report(seq: TumSequence, tracker: Tracker, frame_ids: Sequence[int], timing
             **quality,
             "keyframe_edges": tracker.edges.count("keyframe"),
         },
-        backend={k: v for k, v in stats.items()},
+        backend={**stats, "gating": tracker.gate.report()},
         model=tracker.model_report(),
         depth=depth_fn.report() if depth_fn else {"source": "sensor"},
         tracking_gaps=gaps_report(tracker.gaps, tracker.timestamps_s, frame_ids, config.tracking_loss.bridge),

@@ -64,7 +64,7 @@ class RunReport:
     frontend: dict[str, Any]
     """``name``, ``failures``, the mean quality of the frame-to-frame edges (`EdgeLog.summary`), ``keyframe_edges``."""
     backend: dict[str, Any]
-    """`PoseGraph.last_stats` of the final optimisation."""
+    """`PoseGraph.last_stats` of the final optimisation, and under ``gating`` `ChainGate.report`."""
     model: dict[str, Any]
     """`ModelFactors.report`."""
     depth: dict[str, Any]

@@ -18,6 +18,7 @@ from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config
 from cemslam.frontend.odometry import Odometry, PreparedFrame, working_factor
 from cemslam.geometry.trajectory import PoseBuffer
+from cemslam.slam.consistency import ChainGate
 from cemslam.slam.edges import Edge, EdgeLog, is_finite
 from cemslam.slam.frontends import make_odometry
 from cemslam.slam.keyframes import needs_new_keyframe, static_keyframe, track_from_keyframe
@@ -54,10 +55,12 @@ class Tracker:
         self.edges = EdgeLog(self.EDGE_WINDOW)
         self.keyframe_indices: list[int] = []
         self.tracking_loss = TrackingLoss(config.tracking_loss)
-        self.loop_search = LoopSearch(config, self.odometry, frame_loader)
+        self.gate = ChainGate(config.gating)
+        """The raw chain's covariance; keyframe, model and loop factors are tested against it."""
+        self.loop_search = LoopSearch(config, self.odometry, frame_loader, self.gate)
         working_width = (None if image_width is None
                          else image_width // working_factor(image_width, config.frontend.max_width))
-        self.model_factors = ModelFactors(config.model, self.graph, working_width)
+        self.model_factors = ModelFactors(config.model, self.graph, working_width, self.gate)
         self.dynamic_masks: dict[int, tuple[tuple[int, int], np.ndarray]] = {}
         """Per frame index, the front end's mask of moving pixels (``cemnet2``) as ``(shape, packed bits)``, kept for
         every ``map.frame_stride``-th frame (the ones the map fuses); see `dynamic_mask`. A keyframe's static depth
@@ -133,6 +136,7 @@ class Tracker:
         if self.tracking_loss.lost:
             self._reanchor(i)
         self.edges.append(Edge(i - 1, i, odo, "odometry"))
+        self.gate.advance(odo.T_ref_cur, odo.cov_v_omega)
         if odo.dynamic_mask is not None:
             cur.dynamic_mask = odo.dynamic_mask
             if i % self.config.map.frame_stride == 0:  # only the frames the map fuses need it later
@@ -196,6 +200,9 @@ class Tracker:
         if not kcfg.enabled or kf.index == cur.index - 1:
             return T_kf_cur, inlier_ratio
         kodo = track_from_keyframe(self.odometry, kcfg, kf, cur, T_kf_cur)
+        if (kodo.quality.ok and is_finite(kodo)
+                and not self.gate.admit("keyframe", kf.index, cur.index, kodo.T_ref_cur, kodo.cov_v_omega * kcfg.cov_scale)):
+            kodo.quality.ok, kodo.quality.reason = False, "disagrees with the front-end chain"
         if kodo.quality.ok and is_finite(kodo):
             self.edges.append(Edge(kf.index, cur.index, kodo, "keyframe"))
             T_kf_cur = kodo.T_ref_cur
@@ -214,6 +221,7 @@ class Tracker:
         self.T_world_cam_est.append(T_world_cam_cur)
         self.graph.add_pose(i, T_world_cam_cur)
         self.graph.add_between(i - 1, i, T_prev_cur, odo.cov_v_omega, kind="bridge")
+        self.gate.advance(T_prev_cur, odo.cov_v_omega)
         self._kf = None  # nothing is tracked from a keyframe before the gap
         self._prev = cur
 
@@ -229,6 +237,7 @@ class Tracker:
         Returns the keyframe as it will be tracked from (with static depth).
         """
         i = cur.index
+        self.gate.keep(i)
         cur = static_keyframe(cur, self.odometry)
         self._kf = cur
         self._T_kf_prev = np.eye(4)

@@ -116,3 +116,24 @@ def test_narrow_frames_drop_the_model(fake_model: None) -> None:
     mf = ModelFactors(ModelTrackingConfig(min_width=100), _Graph())  # width unknown up front
     mf.align_keyframe(_frame(0, width=40), [np.eye(4)])
     assert mf.model is None and "40 < model.min_width" in mf.report()["skipped"]
+
+
+def test_factors_inconsistent_with_the_chain_are_rejected(fake_model: None) -> None:
+    """With a gate, an alignment that the front-end chain rules out adds no factor and is not fused."""
+    from cemslam.config import GatingConfig
+    from cemslam.slam.consistency import ChainGate
+
+    graph = _Graph()
+    gate = ChainGate(GatingConfig())
+    cfg = ModelTrackingConfig(min_width=10)
+    mf = ModelFactors(cfg, graph, gate=gate)
+    est = [_T(0.0), _T(0.1), _T(0.2)]
+    for k in (1, 2):
+        gate.advance(se3_inv(est[k - 1]) @ est[k], np.diag([1e-6] * 6))  # the chain: 1 mm, 1 mrad per frame
+    gate.keep(2)
+    mf.align_keyframe(_frame(0), est)
+    mf.model.script = [_T(0.05)]  # 5 cm off the chain
+    mf.align_keyframe(_frame(2), est)
+    assert graph.between == [] and len(mf.model.fused) == 1
+    assert mf.report()["rejected"] == {"inconsistent": 1}
+    assert gate.report()["rejected"] == {"model": 1}

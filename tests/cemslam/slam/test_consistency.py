@@ -1,0 +1,127 @@
+"""The consistency gate: chi-square quantiles, the chain's propagated covariance, and what it rejects."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cemslam.config import GatingConfig
+from cemslam.geometry.lie import se3_exp, se3_inv, se3_log
+from cemslam.slam.consistency import ChainGate, adjoint, chi2_6_quantile
+
+
+def _cdf6(x: float) -> float:
+    h = 0.5 * x
+    return 1.0 - math.exp(-h) * (1.0 + h + 0.5 * h * h)
+
+
+def test_chi2_quantiles() -> None:
+    assert chi2_6_quantile(0.5) == pytest.approx(5.348, abs=1e-3)  # tabulated values
+    assert chi2_6_quantile(0.999) == pytest.approx(22.458, abs=1e-3)
+    for p in (0.01, 0.9, 0.99999):
+        assert _cdf6(chi2_6_quantile(p)) == pytest.approx(p, abs=1e-12)
+    with pytest.raises(ValueError, match="probability"):
+        chi2_6_quantile(1.0)
+
+
+def test_adjoint_moves_a_twist_across_a_transform() -> None:
+    rng = np.random.default_rng(0)
+    T = se3_exp(rng.normal(size=6))
+    x = 1e-1 * rng.normal(size=6)
+    np.testing.assert_allclose(T @ se3_exp(x) @ se3_inv(T), se3_exp(adjoint(T) @ x), atol=1e-12)
+
+
+def _motions(n: int, seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    Ts = [se3_exp(np.r_[0.05 * rng.normal(size=3), 0.05 * rng.normal(size=3)]) for _ in range(n)]
+    covs = []
+    for _ in range(n):
+        A = rng.normal(size=(6, 6)) * 1e-3
+        covs.append(A @ A.T + 1e-6 * np.eye(6))
+    return Ts, covs
+
+
+def test_chain_covariance_is_first_order_propagation() -> None:
+    """Between any two kept frames: the product of the motions, and the covariance propagated one motion at a time
+    (``S <- Ad(T_m^-1) S Ad(T_m^-1)^T + C_m`` for ``T_i_j = T_i_j @ T_m``)."""
+    Ts, covs = _motions(8, seed=1)
+    gate = ChainGate(GatingConfig())
+    for k, (T, C) in enumerate(zip(Ts, covs, strict=True), start=1):
+        gate.advance(T, C)
+        if k in (3, 5):
+            gate.keep(k)
+    for i, j in [(0, 3), (3, 5), (3, 8), (0, 8), (5, 8)]:
+        T_ref, S_ref = np.eye(4), np.zeros((6, 6))
+        for m in range(i, j):
+            A = adjoint(se3_inv(Ts[m]))
+            S_ref = A @ S_ref @ A.T + covs[m]
+            T_ref = T_ref @ Ts[m]
+        T_i_j, S = gate.chain(i, j)
+        np.testing.assert_allclose(T_i_j, T_ref, atol=1e-12)
+        np.testing.assert_allclose(S, S_ref, rtol=1e-9, atol=1e-15)
+    assert gate.chain(4, 8) is None  # frame 4 was not kept
+    assert gate.chain(5, 3) is None
+
+
+def test_chain_covariance_matches_sampling() -> None:
+    """The propagated covariance is what perturbing each motion gives (small noise: first order holds)."""
+    Ts, covs = _motions(5, seed=2)
+    gate = ChainGate(GatingConfig())
+    for T, C in zip(Ts, covs, strict=True):
+        gate.advance(T, C)
+    T_chain, S = gate.chain(0, 5)
+    rng = np.random.default_rng(3)
+    Ls = [np.linalg.cholesky(C) for C in covs]
+    samples = []
+    for _ in range(2000):
+        T = np.eye(4)
+        for Tm, L in zip(Ts, Ls, strict=True):
+            T = T @ Tm @ se3_exp(L @ rng.normal(size=6))
+        samples.append(se3_log(se3_inv(T_chain) @ T))
+    emp = np.cov(np.array(samples).T)
+    sd = np.sqrt(np.diag(S))
+    # Sampling error of a covariance entry from 2000 draws: ~ sqrt(2/2000) = 3 % of the scale; 10 % leaves margin.
+    np.testing.assert_allclose(emp / np.outer(sd, sd), S / np.outer(sd, sd), atol=0.1)
+
+
+def test_admit_rejects_what_the_chain_rules_out() -> None:
+    cov = np.diag([1e-6] * 3 + [1e-6] * 3)  # 1 mm, 1 mrad per motion
+    gate = ChainGate(GatingConfig())
+    for _ in range(4):
+        gate.advance(se3_exp(np.array([0.01, 0, 0, 0, 0, 0])), cov)
+    gate.keep(4)
+    T_chain, S = gate.chain(0, 4)
+    good = T_chain @ se3_exp(np.array([0.002, 0, 0, 0, 0, 0]))  # 2 mm off: within 4 motions of 1 mm
+    bad = T_chain @ se3_exp(np.array([0.02, 0, 0, 0, 0, 0]))  # 2 cm off
+    assert gate.nees(0, 4, T_chain, cov) == pytest.approx(0.0, abs=1e-12)
+    assert gate.nees(0, 4, good, cov) == pytest.approx(0.002**2 / (S[0, 0] + 1e-6), rel=1e-6)
+    assert gate.admit("model", 0, 4, good, cov)
+    assert not gate.admit("model", 0, 4, bad, cov)
+    assert gate.admit("odometry", 0, 4, bad, cov)  # not a gated kind
+    assert gate.admit("loop", 2, 4, bad, cov)  # frame 2 unknown: nothing to test against
+    r = gate.report()
+    assert r["checked"] == {"model": 2} and r["rejected"] == {"model": 1}
+    assert r["max_nees"] == pytest.approx(chi2_6_quantile(0.999))
+
+    off = ChainGate(GatingConfig(enabled=False))
+    off.advance(np.eye(4), cov)
+    assert off.admit("model", 0, 1, bad, cov) and off.report()["checked"] == {}
+    only_loops = ChainGate(GatingConfig(kinds=["loop"]))
+    only_loops.advance(np.eye(4), cov)
+    assert only_loops.admit("model", 0, 1, bad, cov) and not only_loops.admit("loop", 0, 1, bad, cov)
+
+
+def test_keep_only_the_latest_frame() -> None:
+    gate = ChainGate(GatingConfig())
+    gate.advance(np.eye(4), np.eye(6))
+    with pytest.raises(ValueError, match="latest frame 1"):
+        gate.keep(0)
+
+
+def test_config_rejects_unknown_kinds() -> None:
+    with pytest.raises(ValueError, match="gating.kinds"):
+        GatingConfig(kinds=["odometry"])
+    with pytest.raises(ValueError, match="gating.probability"):
+        GatingConfig(probability=1.5)
