@@ -216,7 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="track a TUM RGB-D folder; write raw/optimized trajectories and a report")
     p.add_argument("sequence", type=Path, help="TUM RGB-D folder (rgb.txt, depth.txt, rgb/, depth/, calibration.txt)")
     p.add_argument("--out", type=Path, required=True, help="output folder (created if needed)")
-    p.add_argument("--intrinsics", help="'fx fy cx cy' in pixels (instead of calibration.txt)")
+    p.add_argument("--intrinsics", help="'fx fy cx cy' in pixels, optionally followed by OpenCV distortion "
+                   "coefficients 'k1 k2 p1 p2 [k3 ...]' (4, 5, 8, 12 or 14; the images are then undistorted); "
+                   "instead of calibration.txt")
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
     p.add_argument("--frontend", choices=FLOW_SOURCES, default=None,
                    help="front end (default: classical, or the config's frontend.flow_source): "

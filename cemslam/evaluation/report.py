@@ -49,6 +49,7 @@ def markdown_report(report: dict[str, Any]) -> str:
         _skipped_lines(report.get("skipped_frames") or []),
         _repeated_line(report.get("repeated_frames") or {}),
         _model_line(report.get("model") or {}),
+        _distortion_line(report.get("lens_distortion") or {}),
         *_input_check_lines(report.get("input_checks") or []),
         f"- loop closures: {len(report.get('loop_closures', []))}"
         + "".join(f"\n  - keyframe {c['i']} <-> {c['j']}: {c['n_inliers']} inliers, "
@@ -117,6 +118,13 @@ def _model_line(model: dict[str, Any]) -> str:
     return (f"- keyframe model ({model['voxel_m'] * 100:.1f} cm TSDF): {model['alignments']} keyframes aligned, "
             f"rejected: {counts(model.get('rejected', {}))}; {model['blocks']} blocks "
             f"({model['block_bytes'] / 2**20:.0f} MiB), {model['restarts']} restarts{every}")
+
+
+def _distortion_line(distortion: dict[str, Any]) -> str:
+    if not distortion.get("undistorted"):
+        return "- lens distortion: none (images used as read)"
+    return "- lens distortion: images undistorted with " + ", ".join(
+        f"{k} = {v:g}" for k, v in distortion["coefficients"].items())
 
 
 def _marginals_line(marginals: list[dict[str, Any]]) -> str:

@@ -22,7 +22,7 @@ import numpy as np
 
 from cemslam.errors import CalibrationError, CemslamError, DatasetError, DepthUnitError
 from cemslam.geometry.trajectory import Trajectory
-from cemslam.io.tum import Intrinsics, TumSequence, read_calibration, read_list_file
+from cemslam.io.tum import Intrinsics, TumSequence, read_list_file
 
 log = logging.getLogger(__name__)
 
@@ -95,9 +95,12 @@ def check_depth_unit(seq: TumSequence) -> CheckResult:
     if seq.config.rgb_only:
         return CheckResult(name, True, "colour only: depth not read")
     values = []
+    undistorter = seq.undistorter
     for i in _sample_indices(len(seq)):
         raw = _read_raw(seq.depth_path(i))
         if _is_depth_like(raw):
+            if undistorter is not None and raw.shape == (undistorter.height, undistorter.width):
+                raw = undistorter.depth(raw)  # (the depth the run uses)
             values.append(raw[raw > 0])
     valid = np.concatenate(values) if values else np.zeros(0, np.uint16)
     if valid.size == 0:  # unreadable, not 16-bit (see check_swapped_lists) or empty: nothing to judge
@@ -209,10 +212,7 @@ def explain_calibration_error(seq: TumSequence, error: CalibrationError) -> Cali
     """``error`` (from `TumSequence.intrinsics`) with the scaled intrinsics appended when the calibration looks
     like that of a 2x larger or smaller image (its principal point then lies outside the image); else ``error``."""
     try:
-        if seq.config.intrinsics is not None:
-            fx, fy, cx, cy = (float(v) for v in seq.config.intrinsics)
-        else:
-            fx, fy, cx, cy = read_calibration(seq.root / "calibration.txt")
+        (fx, fy, cx, cy), _ = seq.calibration()
     except CalibrationError:
         return error
     image = _read_raw(seq.rgb_path(0))

@@ -2,7 +2,8 @@
 
 Layout (see README): ``rgb.txt`` and ``depth.txt`` (``timestamp filename`` lines, ``#`` comments),
 ``rgb/`` and ``depth/`` images (depth: 16-bit PNG, metres = value / depth_scale, 0 = no reading),
-optional ``groundtruth.txt`` (TUM trajectory, ``T_world_cam``) and ``calibration.txt`` (``fx fy cx cy``).
+optional ``groundtruth.txt`` (TUM trajectory, ``T_world_cam``) and ``calibration.txt`` (``fx fy cx cy``, optionally
+followed by OpenCV distortion coefficients: the frames are then undistorted, `cemslam.io.undistort`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,14 @@ import numpy as np
 
 from cemslam.errors import CalibrationError, DatasetError, FrameReadError
 from cemslam.io.association import associate
-from cemslam.validation import Choice, Length, Range, validate
+from cemslam.io.calibration import Calibration, Intrinsics, check_intrinsics, read_calibration, split_calibration
+from cemslam.io.text import read_text as _read_text
+from cemslam.io.text import shorten as _shorten
+from cemslam.io.undistort import CALIBRATION_VALUES, Undistorter, distortion_count_ok, distortion_text, make_undistorter
+from cemslam.validation import Choice, FieldError, Length, Range, validate
+
+__all__ = ["Calibration", "DatasetConfig", "Frame", "Intrinsics", "TumSequence", "check_intrinsics",
+           "read_calibration", "read_list_file", "split_calibration"]
 
 log = logging.getLogger(__name__)
 
@@ -35,8 +43,9 @@ class DatasetConfig:
     """Depth PNG units per metre (TUM: 5000)."""
     max_time_diff_s: Annotated[float, Range(gt=0)] = 0.02
     """Largest rgb/depth timestamp difference accepted by the association, seconds."""
-    intrinsics: Annotated[list[float] | None, Length(4, 4)] = None
-    """``[fx, fy, cx, cy]`` in pixels; overrides ``calibration.txt`` when set."""
+    intrinsics: Annotated[list[float] | None, Length(4, 18)] = None
+    """``[fx, fy, cx, cy]`` in pixels, optionally followed by 4, 5, 8, 12 or 14 OpenCV distortion coefficients
+    ``k1 k2 p1 p2 [k3 ...]`` (the frames are then undistorted); overrides ``calibration.txt`` when set."""
     start: Annotated[int, Range(ge=0)] = 0
     """First associated frame to use."""
     max_frames: Annotated[int, Range(ge=0)] = 0
@@ -63,34 +72,10 @@ class DatasetConfig:
 
     def __post_init__(self) -> None:
         validate(self, "dataset")
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics in pixels for an image of ``width`` x ``height`` pixels."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    def scaled(self, factor: float) -> Intrinsics:
-        """Intrinsics of the image resized by ``factor`` (pixel centres at integer coordinates)."""
-        w, h = round(self.width * factor), round(self.height * factor)
-        sx, sy = w / self.width, h / self.height
-        return Intrinsics(
-            self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, w, h
-        )
-
-    def as_array(self) -> np.ndarray:
-        """``[fx, fy, cx, cy]`` (4,) float64."""
-        return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float64)
-
-    def matrix(self) -> np.ndarray:
-        """3x3 camera matrix."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+        if self.intrinsics is not None:
+            if not distortion_count_ok(len(self.intrinsics) - 4):
+                raise FieldError(type(self), "dataset", "intrinsics", f"must have {CALIBRATION_VALUES}",
+                                 self.intrinsics)
 
 
 @dataclass
@@ -102,25 +87,12 @@ class Frame:
     timestamp_s: float
     """RGB timestamp, seconds."""
     rgb: np.ndarray
-    """(H, W, 3) uint8, RGB order."""
+    """(H, W, 3) uint8, RGB order (undistorted when the calibration has distortion, `TumSequence.undistorter`)."""
     depth_m: np.ndarray | None
-    """(H, W) float32 metres, 0 where there is no reading; None when reading colour only (``rgb_only``)."""
+    """(H, W) float32 metres, 0 where there is no reading (undistorted like ``rgb``); None when reading colour
+    only (``rgb_only``)."""
     intrinsics: Intrinsics
     rgb_path: Path = field(repr=False, default=Path())
-
-
-def _read_text(path: Path, error: type[DatasetError] = DatasetError) -> str:
-    """The text of ``path``; ``error`` (one line naming the file) when it cannot be read or decoded."""
-    try:
-        return path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as e:
-        raise error(f"{path}: not a text file (byte {e.start} is not UTF-8); is this the right file?") from None
-    except OSError as e:
-        raise error(f"{path}: cannot read ({e.strerror or e})") from None
-
-
-def _shorten(line: str, n: int = 60) -> str:
-    return repr(line if len(line) <= n else line[:n] + "...")
 
 
 def read_list_file(path: Path) -> tuple[np.ndarray, list[str]]:
@@ -171,83 +143,6 @@ def read_list_file(path: Path) -> tuple[np.ndarray, list[str]]:
     return np.asarray(stamps, dtype=np.float64), names
 
 
-_MAX_DISTORTION = 14  # OpenCV's longest distortion vector
-
-
-def _matrix_hint(values: list[float]) -> str:
-    """A hint when ``values`` (row-major) look like a 3x3 camera matrix, else ''."""
-    if len(values) == 9 and values[1] == values[3] == values[6] == values[7] == 0 and values[8] == 1:
-        return (f" (this looks like a 3x3 camera matrix: write one line 'fx fy cx cy', here "
-                f"'{values[0]:g} {values[4]:g} {values[2]:g} {values[5]:g}')")
-    return ""
-
-
-def read_calibration(path: Path) -> tuple[float, float, float, float]:
-    """Read ``fx fy cx cy`` (pixels) from the first non-comment line of a calibration file.
-
-    Up to 14 distortion coefficients may follow (as many as OpenCV's longest model); they are ignored
-    with a warning (the pinhole model has no distortion).
-
-    Raises:
-        CalibrationError: missing or unreadable file, non-numeric or wrong number of values.
-    """
-    if not path.is_file():
-        raise CalibrationError(
-            f"{path}: file not found (give intrinsics with --intrinsics 'fx fy cx cy' or dataset.intrinsics)"
-        )
-    lines = _read_text(path, CalibrationError).splitlines()
-    for lineno, line in enumerate(lines, start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.replace(",", " ").split()
-        try:
-            values = [float(p) for p in parts]
-        except ValueError:
-            raise CalibrationError(
-                f"{path}:{lineno}: expected numbers 'fx fy cx cy', got {_shorten(line)}") from None
-        if len(values) == 3:  # maybe a 3x3 matrix over three lines
-            rest = [ln.replace(",", " ").split() for ln in lines[lineno: lineno + 2]]
-            try:
-                values9 = values + [float(v) for r in rest for v in r]
-            except ValueError:
-                values9 = values
-            hint = _matrix_hint(values9)
-            if hint:
-                raise CalibrationError(f"{path}:{lineno}: expected 'fx fy cx cy' on one line{hint}")
-        hint = _matrix_hint(values)
-        if hint:
-            raise CalibrationError(f"{path}:{lineno}: expected 'fx fy cx cy'{hint}")
-        if not 4 <= len(values) <= 4 + _MAX_DISTORTION:
-            raise CalibrationError(
-                f"{path}:{lineno}: expected 4 values 'fx fy cx cy' (optionally followed by up to "
-                f"{_MAX_DISTORTION} distortion coefficients), got {len(values)} values"
-            )
-        if len(values) > 4:
-            log.warning("%s: ignoring %d distortion values after fx fy cx cy (distortion is not modelled)",
-                        path, len(values) - 4)
-        return values[0], values[1], values[2], values[3]
-    raise CalibrationError(f"{path}: no 'fx fy cx cy' line")
-
-
-def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width: int, height: int, source: str) -> Intrinsics:
-    """Validate intrinsics against the image size.
-
-    Raises:
-        CalibrationError: non-finite or non-positive focal length, or principal point outside the image.
-    """
-    vals = np.array([fx, fy, cx, cy], dtype=np.float64)
-    if not np.all(np.isfinite(vals)):
-        raise CalibrationError(f"{source}: intrinsics must be finite, got {vals.tolist()}")
-    if fx <= 0 or fy <= 0:
-        raise CalibrationError(f"{source}: focal lengths must be > 0, got fx={fx}, fy={fy}")
-    if not (0 <= cx < width and 0 <= cy < height):
-        raise CalibrationError(
-            f"{source}: principal point ({cx}, {cy}) lies outside the {width}x{height} image"
-        )
-    return Intrinsics(float(fx), float(fy), float(cx), float(cy), int(width), int(height))
-
-
 class _FileList:
     """File paths under one folder, kept as one fixed-width byte array (~50 B per file instead of a `Path` object
     and its strings, ~700 B): on 10,000-frame sequences the two per-frame lists were 7 MB of the peak memory.
@@ -275,7 +170,8 @@ class TumSequence:
 
     Problems with the folder, the list files or the calibration are fatal (`DatasetError`,
     `CalibrationError`, one line naming the file and line). Problems with one frame's images raise
-    `FrameReadError` (a `DatasetError`), which `frames` can skip.
+    `FrameReadError` (a `DatasetError`), which `frames` can skip. When the calibration has distortion
+    coefficients, every frame read (`frame`, `frames`) is undistorted (`undistorter`).
 
     Args:
         root: the sequence folder.
@@ -316,6 +212,7 @@ class TumSequence:
         if not self.groundtruth_path.is_file():
             self.groundtruth_path = None
         self._intrinsics: Intrinsics | None = None
+        self._undistorter: Undistorter | None = None
         self.skipped: list[dict[str, float | int | str]] = []
         """Frames `frames` skipped in its last pass: ``{"frame", "timestamp_s", "reason"}`` each."""
         self.repeated: list[dict[str, float | int | str]] = []
@@ -351,15 +248,35 @@ class TumSequence:
                     first_error = first_error or e
             else:  # the loop ran at least once (a sequence has >= 1 frame), so first_error is set
                 raise DatasetError(f"{first_error} (no readable colour image among the first frames)")
-            if self.config.intrinsics is not None:
-                fx, fy, cx, cy = (float(v) for v in self.config.intrinsics)
-                source = "dataset.intrinsics"
-            else:
-                calib = self.root / "calibration.txt"
-                fx, fy, cx, cy = read_calibration(calib)
-                source = str(calib)
-            self._intrinsics = check_intrinsics(fx, fy, cx, cy, w, h, source)
+            (fx, fy, cx, cy), distortion = self.calibration()
+            source = "dataset.intrinsics" if self.config.intrinsics is not None else str(self.root / "calibration.txt")
+            K = check_intrinsics(fx, fy, cx, cy, w, h, source)
+            if not all(np.isfinite(distortion)):
+                raise CalibrationError(f"{source}: distortion coefficients must be finite, got {list(distortion)}")
+            self._undistorter = make_undistorter(K.matrix(), distortion, w, h)
+            if self._undistorter is not None:
+                log.info("%s: undistorting every frame (%s)", source, distortion_text(distortion))
+            self._intrinsics = K
         return self._intrinsics
+
+    def calibration(self) -> Calibration:
+        """``((fx, fy, cx, cy), distortion coefficients)`` from ``dataset.intrinsics`` or ``calibration.txt``
+        (not checked against the images: see `intrinsics`)."""
+        if self.config.intrinsics is not None:
+            return split_calibration(list(self.config.intrinsics), "dataset.intrinsics")
+        return read_calibration(self.root / "calibration.txt")
+
+    @property
+    def undistorter(self) -> Undistorter | None:
+        """The remap applied to every frame read (`cemslam.io.undistort`), or None when the calibration has no
+        distortion (the images are used as read)."""
+        _ = self.intrinsics  # (made with the intrinsics)
+        return self._undistorter
+
+    @property
+    def distortion(self) -> tuple[float, ...]:
+        """The distortion coefficients the frames are undistorted with (empty when they are used as read)."""
+        return self.undistorter.coefficients if self.undistorter is not None else ()
 
     @staticmethod
     def _read_bytes(path: Path, what: str, i: int) -> np.ndarray:
@@ -439,6 +356,9 @@ class TumSequence:
                 f"image {self._rgb_paths[i].name} is {rgb.shape[1]}x{rgb.shape[0]} (depth must be registered "
                 "to the colour image)", i
             )
+        if self._undistorter is not None:  # (set with the intrinsics above)
+            rgb = self._undistorter.rgb(rgb)
+            depth = None if depth is None else self._undistorter.depth(depth)
         return Frame(i, float(self.timestamps_s[i]), rgb, depth, K, self._rgb_paths[i])
 
     def frames(self, skip_bad: bool | None = None) -> Iterator[Frame]:

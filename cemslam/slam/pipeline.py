@@ -25,6 +25,7 @@ from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
 from cemslam.io.input_checks import explain_sequence_error, note_likely_cause, run_input_checks
 from cemslam.io.run_lock import output_lock
 from cemslam.io.tum import TumSequence
+from cemslam.io.undistort import distortion_report
 from cemslam.slam.depth import TimedDepthPredictor, frame_depth
 from cemslam.slam.frontends import FrontEnd, apply_runtime, frontend_name, make_odometry
 from cemslam.slam.map_output import write_fused_map
@@ -129,6 +130,7 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
         optimized = with_repeated_frames(optimized_tracked, seq.repeated)
         report = _report(seq, tracker, frame_ids, timing, depth_fn, len(optimized))  # (frees the pose graph)
         report.input_checks = [c.to_dict() for c in input_checks]
+        report.lens_distortion = distortion_report(seq.distortion)
 
         T_gt_est = _evaluate(raw, optimized, gt, config, report)
         report_dict = report.to_dict()

@@ -77,6 +77,8 @@ class RunReport:
     input_checks: list[dict[str, Any]] = field(default_factory=list)
     """`CheckResult.to_dict` of each check on the input (`cemslam.io.input_checks`): ``check``, ``ok``,
     ``message``, ``details``."""
+    lens_distortion: dict[str, Any] = field(default_factory=lambda: {"undistorted": False, "coefficients": {}})
+    """`cemslam.io.undistort.distortion_report`: the coefficients the images were undistorted with, if any."""
     metrics: dict[str, Any] | None = None
     """``{"raw": ..., "optimized": ...}`` (`cemslam.evaluation.metrics.evaluate`), None without ground truth."""
     metrics_error: str | None = None
@@ -99,6 +101,7 @@ class RunReport:
             "backend": self.backend,
             "model": self.model,
             "depth": self.depth,
+            "lens_distortion": self.lens_distortion,
             "tracking_gaps": self.tracking_gaps,
             "skipped_frames": self.skipped_frames,
             "repeated_frames": self.repeated_frames,
