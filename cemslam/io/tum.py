@@ -23,7 +23,7 @@ from cemslam.io.calibration import Calibration, Intrinsics, check_intrinsics, re
 from cemslam.io.text import read_text as _read_text
 from cemslam.io.text import shorten as _shorten
 from cemslam.io.undistort import CALIBRATION_VALUES, Undistorter, distortion_count_ok, distortion_text, make_undistorter
-from cemslam.validation import Choice, FieldError, Length, Range, validate
+from cemslam.validation import Choice, FieldError, Range, validate
 
 __all__ = ["Calibration", "DatasetConfig", "Frame", "Intrinsics", "TumSequence", "check_intrinsics",
            "read_calibration", "read_list_file", "split_calibration"]
@@ -43,9 +43,10 @@ class DatasetConfig:
     """Depth PNG units per metre (TUM: 5000)."""
     max_time_diff_s: Annotated[float, Range(gt=0)] = 0.02
     """Largest rgb/depth timestamp difference accepted by the association, seconds."""
-    intrinsics: Annotated[list[float] | None, Length(4, 18)] = None
+    intrinsics: list[float] | None = None
     """``[fx, fy, cx, cy]`` in pixels, optionally followed by 4, 5, 8, 12 or 14 OpenCV distortion coefficients
-    ``k1 k2 p1 p2 [k3 ...]`` (the frames are then undistorted); overrides ``calibration.txt`` when set."""
+    ``k1 k2 p1 p2 [k3 ...]`` (the frames are then undistorted); overrides ``calibration.txt`` when set.
+    (``__post_init__`` checks the count: `Length` cannot say which counts.)"""
     start: Annotated[int, Range(ge=0)] = 0
     """First associated frame to use."""
     max_frames: Annotated[int, Range(ge=0)] = 0

@@ -124,11 +124,11 @@ def test_intrinsics_override(seq_dir: Path) -> None:
     assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (5.0, 6.0, 1.0, 2.0, W, H)
 
 
-def test_calibration_extra_values_and_commas(tmp_path: Path) -> None:
-    """Comments are skipped, commas accepted, distortion values after fx fy cx cy ignored."""
+def test_calibration_comments_and_commas(tmp_path: Path) -> None:
+    """Comments are skipped, commas accepted; distortion coefficients after fx fy cx cy are returned."""
     p = tmp_path / "calibration.txt"
-    p.write_text("# fx fy cx cy\n\n517.3, 516.5, 318.6, 255.3, 0.26, -0.95\n")
-    assert read_calibration(p) == (517.3, 516.5, 318.6, 255.3)
+    p.write_text("# fx fy cx cy k1 k2 p1 p2\n\n517.3, 516.5, 318.6, 255.3, 0.26, -0.95, 0.0, 0.0\n")
+    assert read_calibration(p) == ((517.3, 516.5, 318.6, 255.3), (0.26, -0.95, 0.0, 0.0))
 
 
 @pytest.mark.parametrize(

@@ -265,6 +265,7 @@ def test_nan_or_negative_intrinsics(seq_dir: Path, intrinsics: list[float], patt
     [
         ("4.0 4.5\n", r"calibration\.txt:1: expected 4 values 'fx fy cx cy'.*got 2 values"),
         (" ".join(["1.0"] * 19) + "\n", r"calibration\.txt:1: expected 4 values.*got 19 values"),
+        (" ".join(["1.0"] * 6) + "\n", r"calibration\.txt:1: expected 4 values.*8, 9, 12, 16 or 18.*got 6 values"),
         ("585 0 320\n0 585 240\n0 0 1\n", r"calibration\.txt:1: .*3x3 camera matrix.*'585 585 320 240'"),
         ("585 0 320 0 585 240 0 0 1\n", r"calibration\.txt:1: .*3x3 camera matrix.*'585 585 320 240'"),
         ("nan 4.5 3.5 2.5\n", r"calibration\.txt: intrinsics must be finite"),
@@ -276,14 +277,6 @@ def test_calibration_wrong_values(seq_dir: Path, text: str, pattern: str) -> Non
     with pytest.raises(CalibrationError, match=pattern) as e:
         _ = TumSequence(seq_dir).intrinsics
     _one_line(e)
-
-
-def test_calibration_with_distortion_is_accepted(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    p = tmp_path / "calibration.txt"
-    p.write_text("517.3 516.5 318.6 255.3 0.2624 -0.9531 -0.0054 0.0026 1.1633\n")  # TUM fr1 with 5 coefficients
-    with caplog.at_level(logging.WARNING):
-        assert read_calibration(p) == (517.3, 516.5, 318.6, 255.3)
-    assert "ignoring 5 distortion values" in caplog.text
 
 
 def test_binary_calibration_file(tmp_path: Path) -> None:
@@ -339,11 +332,11 @@ def test_list_file_parses_or_raises_dataset_error(tmp_path: Path, content: str |
 def test_calibration_parses_or_raises_calibration_error(tmp_path: Path, content: str | bytes) -> None:
     p = _write(tmp_path, "calibration.txt", content)
     try:
-        values = read_calibration(p)
+        pinhole, distortion = read_calibration(p)
     except CalibrationError as e:
         assert str(e).startswith(str(p)) and "\n" not in str(e)
         return
-    assert len(values) == 4
+    assert len(pinhole) == 4 and len(distortion) in (0, 4, 5, 8, 12, 14)
 
 
 @_SETTINGS
