@@ -10,7 +10,7 @@ from cemslam.slam.outputs import OUTPUT_FILES
 from cemslam.slam.run_report import TIMING_NOTE, RunReport, RunTiming, loop_closures_report
 
 KEYS = ["cemslam_version", "sequence", "n_frames", "n_frames_in_sequence", "n_poses_written", "keyframes", "timing",
-        "frontend", "backend", "model", "depth", "tracking_gaps", "skipped_frames", "repeated_frames",
+        "frontend", "backend", "model", "depth", "lens_distortion", "tracking_gaps", "skipped_frames", "repeated_frames",
         "keyframe_marginals", "loop_closures", "input_checks", "metrics", "files"]
 
 
