@@ -5,8 +5,10 @@ coefficients, in OpenCV's order (the one of DROID-SLAM calibration files): ``k1 
 [s1 s2 s3 s4 [tx ty]]]]``. An `Undistorter` holds the pixel maps of ``cv2.initUndistortRectifyMap``,
 computed once per sequence with the new camera matrix equal to the given one, so the pinhole intrinsics the
 rest of the pipeline uses stay exactly as given. Colour is resampled bilinearly; depth by nearest neighbour,
-so every output depth is one of the input depths (no blending across depth edges, 0 = no reading stays 0);
-pixels that map outside the image become 0 in both.
+so every output depth is one of the input depths (no blending across depth edges, 0 = no reading stays 0).
+Pixels that map outside the image get depth 0 (no reading); their colour repeats the nearest edge pixel, since
+black corners would be strong edges that stay put in the image while the scene moves, for the flow and the
+loop-closure features to lock on to (measured on TUM fr1/rpy and Bonn: benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -81,7 +83,7 @@ class Undistorter:
                              f"maps are for {self.width}x{self.height}")
 
     def rgb(self, image: np.ndarray) -> np.ndarray:
-        """Undistorted colour (bilinear; 0 outside the image).
+        """Undistorted colour (bilinear; pixels from outside the image repeat its nearest edge pixel).
 
         Args:
             image: (H, W, C) or (H, W) image, any OpenCV dtype (uint8 RGB in the pipeline).
@@ -90,8 +92,7 @@ class Undistorter:
             The same shape and dtype.
         """
         self._check(image)
-        return cv2.remap(image, self._map_xy, self._map_frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=0)
+        return cv2.remap(image, self._map_xy, self._map_frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def depth(self, depth: np.ndarray) -> np.ndarray:
         """Undistorted depth (nearest neighbour: every value is one of the input's; 0 outside the image).

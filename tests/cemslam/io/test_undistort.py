@@ -75,6 +75,12 @@ def test_colour_round_trip(coefficients: tuple[float, ...]) -> None:
     assert np.abs(distorted[inner].astype(int) - image[inner].astype(int)).max() > 20
 
 
+def test_colour_outside_the_image_repeats_the_edge() -> None:
+    """No black corners: a uniform image stays uniform (its corners map outside the image)."""
+    out = Undistorter(K, DIST, W, H).rgb(np.full((H, W, 3), 200, np.uint8))
+    assert np.all(out == 200)
+
+
 def test_pinhole_intrinsics_are_kept() -> None:
     """A point projected by the distorted camera lands, after undistortion, where the pinhole K puts it."""
     und = Undistorter(K, DIST, W, H)
