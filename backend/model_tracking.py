@@ -73,15 +73,20 @@ class ModelTrackingConfig:
         min_fitness: Fraction of the keyframe's valid pixels that must find a model point.
         max_correction_m: Reject an alignment that moves the prediction more than this, metres.
         max_correction_deg: Reject an alignment that rotates the prediction more than this, degrees.
-        sigma_trans_m: Standard deviation of each translation component of a model factor, metres.
-        sigma_rot_deg: Standard deviation of each rotation component of a model factor, degrees.
+        sigma_trans_m: Standard deviation of each translation component of a model factor, metres (the factor's
+            covariance is then calibrated online against the front-end chain, ``gating.calibrate``).
+        sigma_rot_deg: Standard deviation of each rotation component of a model factor, degrees. The depth-only
+            alignment pins rotation far less well than translation (median errors against ground truth
+            0.4-0.85 degrees per keyframe on real sequences), and tighter values raise the per-frame rotation
+            error. Measured effect: docs/tuning/gating.md.
         integration_pixel_offset: Pixels added to ``cx`` and ``cy`` when integrating (not when ray-casting or
             aligning), and
         integration_voxel_offset: voxels added to the integration pose's translation along each world axis:
             together they undo two convention mismatches between Open3D 0.20's TSDF integration and its ray cast
-            (which the alignment uses), half a pixel and half a voxel. Both are 0 by default (the best 7-Scenes
-            ATE); ``--set model.integration_pixel_offset=0.5 --set model.integration_voxel_offset=-0.5`` for the
-            geometrically consistent model. Measured effect: docs/tuning/backend.md.
+            (which the alignment uses), half a pixel and half a voxel. The defaults (0.5, -0.5) make the model
+            geometrically consistent: without them it drifts on exact synthetic data (noisy synthetic sequence:
+            optimized ATE 0.0106 m against 0.0036 m). 0 and 0 gives a lower ATE on 7-Scenes, whose ground truth
+            comes from a TSDF tracker of its own. Measured effect: docs/tuning/model.md, docs/tuning/gating.md.
         min_width: The pipeline skips the model when the working image is narrower than this, pixels: at
             160x120 that inconsistency (~1.5 cm) exceeds the front end's own error. Measured effect:
             docs/tuning/backend.md.
@@ -104,10 +109,10 @@ class ModelTrackingConfig:
     min_fitness: Annotated[float, Range(ge=0, le=1)] = 0.3
     max_correction_m: _Positive = 0.1
     max_correction_deg: _Positive = 5.0
-    sigma_trans_m: _Positive = 0.002
-    sigma_rot_deg: _Positive = 0.1
-    integration_pixel_offset: Annotated[float, Range(finite=True)] = 0.0
-    integration_voxel_offset: Annotated[float, Range(finite=True)] = 0.0
+    sigma_trans_m: _Positive = 0.005
+    sigma_rot_deg: _Positive = 1.5
+    integration_pixel_offset: Annotated[float, Range(finite=True)] = 0.5
+    integration_voxel_offset: Annotated[float, Range(finite=True)] = -0.5
     min_width: Annotated[int, Range(ge=0)] = 320
     every_frame: bool = False
 

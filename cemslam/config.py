@@ -55,6 +55,7 @@ class KeyframeConfig(Validated):
 
 
 GATED_KINDS = ("keyframe", "model", "loop")
+CALIBRATED_KINDS = ("model", "loop")
 
 
 @dataclass
@@ -65,18 +66,32 @@ class GatingConfig(Validated):
     SECTION: ClassVar[str] = "gating"
 
     enabled: bool = True
-    """Test keyframe, model and loop factors against the front-end chain before they enter the graph."""
+    """Test keyframe and model factors (``kinds``) against the front-end chain before they enter the graph."""
     probability: Annotated[float, Range(gt=0, lt=1)] = 0.999
     """Reject a factor whose normalised squared disagreement with the chain exceeds this quantile of
     chi-square(6) (0.999: 22.46)."""
-    kinds: list[str] = field(default_factory=lambda: list(GATED_KINDS))
-    """The factor kinds tested, of ``keyframe``, ``model``, ``loop``."""
+    kinds: list[str] = field(default_factory=lambda: ["keyframe", "model"])
+    """The factor kinds tested, of ``keyframe``, ``model``, ``loop``. Loops are not tested by default: over the long
+    stretch a loop bridges, the chain's covariance (its edges' errors taken as independent) understates its drift,
+    and the loops have a verification of their own (`LoopRefinementConfig`). Measured: docs/tuning/gating.md."""
+    calibrate: list[str] = field(default_factory=lambda: ["model"])
+    """The kinds whose covariances are scaled online until their disagreement with the chain is chi-square(6)
+    (`ChainGate.scale`): ``model``, ``loop`` (also in ``kinds``)."""
+    calibration_window: Annotated[int, Range(ge=1)] = 50
+    """The last this many factors of a kind calibrate it."""
+    calibration_min_factors: Annotated[int, Range(ge=1)] = 5
+    """A kind is calibrated once this many of its factors were tested (scale 1 before)."""
+    max_scale: Annotated[float, Range(ge=1)] = 100.0
+    """The calibrated scale of a covariance stays at or below this (standard deviations 10x)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         bad = [k for k in self.kinds if k not in GATED_KINDS]
         if bad:
             raise ValueError(f"gating.kinds: unknown kind(s) {bad}; choose from {list(GATED_KINDS)}")
+        bad = [k for k in self.calibrate if k not in self.kinds or k not in CALIBRATED_KINDS]
+        if bad:
+            raise ValueError(f"gating.calibrate: {bad} must be among gating.kinds and of {list(CALIBRATED_KINDS)}")
 
 
 @dataclass

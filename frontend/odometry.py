@@ -327,10 +327,12 @@ class RgbdOdometry:
         return us[keep], vs[keep], Z[keep]
 
     def _covariance_from_information(self, H: np.ndarray) -> np.ndarray:
-        """``H^-1`` (whitened normal matrix -> covariance), symmetrised and inflated by ``cov_inflation``."""
+        """``H^-1`` (whitened normal matrix -> covariance), symmetrised, times ``measured_cov_scale`` or ``cov_inflation``
+        (``covariance``)."""
         d = 1.0 / np.sqrt(np.maximum(np.diag(H), 1e-300))
         cov = d[:, None] * np.linalg.inv(H * d[:, None] * d[None, :]) * d[None, :]
-        return 0.5 * (cov + cov.T) * self.config.cov_inflation
+        cfg = self.config
+        return 0.5 * (cov + cov.T) * (cfg.measured_cov_scale if cfg.covariance == "measured" else cfg.cov_inflation)
 
     def refine(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray) -> Odometry:
         """Only the final (photometric + depth) refinement, from a good initial guess (no flow).
@@ -435,11 +437,12 @@ class RgbdOdometry:
             T = se3_exp(delta) @ T
             if float(np.sqrt(delta @ delta)) < cfg.tol:
                 break
-        if cfg.cov_correlation:
+        if cfg.covariance == "measured":  # see `cemslam.frontend.edge_covariance`
             neighbours = grid_neighbours(us, vs, cfg.pixel_stride)
-            H = Jw @ Jt.T / correlation_inflation(r / sigma, inside, neighbours)
+            H_p = Jw @ Jt.T
+            H = H_p / correlation_inflation(r / sigma, inside, neighbours)
             if use_depth and int(np.count_nonzero(ok)) >= cfg.min_points:
-                H += Jdw @ Jd.T / correlation_inflation(rd / sd, ok, neighbours)
-        if cfg.cov_split and use_depth and int(np.count_nonzero(ok)) >= cfg.min_points:
-            H = H / split_inflation(Jw @ Jt.T, -(Jw @ r), Jdw @ Jd.T, -(Jdw @ rd), cfg.depth_weight)
+                H_d = Jdw @ Jd.T
+                H = H + H_d / correlation_inflation(rd / sd, ok, neighbours)
+                H = H / split_inflation(H_p, -(Jw @ r), H_d, -(Jdw @ rd), cfg.depth_weight)
         return T, H, it, inside_ratio

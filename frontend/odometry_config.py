@@ -79,19 +79,21 @@ class OdometryConfig:
     """Run the photometric/depth refinement on the flow stage's IRLS inliers only (flow residual below
     ``3 robust_k_px`` and passing the depth check) instead of on every point: moving objects, which the flow
     stage flags as outliers, then take no part in the refinement either (measured in docs/cemnet2.md)."""
+    covariance: Annotated[str, Choice("measured", "inflated")] = "measured"
+    """How the refined estimate's covariance is made. ``"measured"``: the refinement's information ``J^T W J``
+    divided by two factors measured on each pair (the correlation of neighbouring samples' residuals, and how much
+    the photometric and the depth halves of the data disagree beyond their information; see
+    `cemslam.frontend.edge_covariance`), inverted, times ``measured_cov_scale``. ``"inflated"``: inverted and times
+    ``cov_inflation``, one constant for every sequence. Measured effect: docs/tuning/covariance.md."""
+    measured_cov_scale: Annotated[float, Range(gt=0)] = 24.0
+    """Factor on the ``"measured"`` covariance: what the two measured factors leave unexplained, the same on
+    every real sequence of the tuning set (normalised squared error of frame-to-frame edges against ground truth:
+    median 4.9-5.7 where a calibrated covariance gives 5.35)."""
     cov_inflation: Annotated[float, Range(gt=0)] = 3000.0
-    cov_split: bool = False
-    """Scale the refinement's covariance by how much its photometric and depth halves disagree beyond what their
-    information allows (`frontend.odometry._split_inflation`); ``cov_inflation`` then multiplies the result."""
-    cov_correlation: bool = False
-    """Scale the refinement's information by the residuals' spatial correlation (neighbouring samples' residuals
-    are far from independent on real images): each term's ``J^T W J`` is divided by ``((1 + rho) / (1 - rho))^2``,
-    ``rho`` the correlation of neighbouring samples' whitened residuals (`frontend.odometry._correlation_inflation`);
-    ``cov_inflation`` then multiplies the result."""
-    """Factor applied to the WLS covariance ``sigma^2 (Q^T W Q)^-1``. Pixel errors are spatially correlated
-    and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic;
-    the default brings real-data edges near calibration, which lets the pose graph's Huber kernel work as
-    intended. Measured effect: docs/tuning/frontend.md."""
+    """Factor on the covariance of the flow fit ``sigma^2 (Q^T W Q)^-1`` (used when the photometric refinement does
+    not run) and, with ``covariance = "inflated"``, on the refinement's. Pixel errors are spatially correlated
+    and partly systematic (flow bias, RGB/depth misregistration), so the raw value is far too optimistic.
+    Measured effect: docs/tuning/frontend.md."""
 
     def __post_init__(self) -> None:
         validate(self, "frontend")

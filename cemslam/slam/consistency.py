@@ -25,6 +25,9 @@ from cemslam.geometry.lie import hat, se3_inv, se3_log
 
 log = logging.getLogger(__name__)
 
+CHI2_6_MEDIAN = 5.348
+"""The median of chi-square(6): what a calibrated factor's normalised squared error has half the time."""
+
 __all__ = ["GATED_KINDS", "ChainGate", "GatingConfig", "adjoint", "chi2_6_quantile"]
 
 def chi2_6_quantile(probability: float) -> float:
@@ -75,6 +78,9 @@ class ChainGate:
         self.checked: collections.Counter[str] = collections.Counter()
         self.rejected: collections.Counter[str] = collections.Counter()
         self._nees: dict[str, list[float]] = collections.defaultdict(list)
+        self._history: dict[str, collections.deque[tuple[np.ndarray, np.ndarray, np.ndarray]]] = (
+            collections.defaultdict(lambda: collections.deque(maxlen=config.calibration_window)))
+        self._scale: dict[str, float] = {}
 
     @property
     def frame(self) -> int:
@@ -127,25 +133,70 @@ class ChainGate:
         except np.linalg.LinAlgError:
             return None
 
-    def admit(self, kind: str, i: int, j: int, T_i_j: np.ndarray, cov_v_omega: np.ndarray) -> bool:
-        """Whether the factor of ``kind`` between ``i`` and ``j`` may enter the graph (counted either way)."""
+    def scale(self, kind: str) -> float:
+        """The calibrated factor on the covariances of ``kind`` (1 until enough factors were tested).
+
+        The smallest ``s >= 1`` for which the median normalised disagreement of the last
+        ``gating.calibration_window`` factors of ``kind`` with the chain, ``d^T (S + s C)^-1 d``, is the median
+        of chi-square(6): the factors are made as uncertain as their disagreement with the chain shows
+        (never more certain than they say), capped at ``gating.max_scale``.
+        """
+        return self._scale.get(kind, 1.0)
+
+    def _calibrate(self, kind: str) -> None:
+        hist = self._history[kind]
+        if len(hist) < self.config.calibration_min_factors:
+            return
+        target = CHI2_6_MEDIAN
+
+        def median_nees(s: float) -> float:
+            return float(np.median([d @ np.linalg.solve(S + s * C, d) for d, S, C in hist]))
+
+        if median_nees(1.0) <= target:
+            self._scale[kind] = 1.0
+            return
+        hi = self.config.max_scale
+        if median_nees(hi) > target:
+            self._scale[kind] = hi
+            return
+        lo = 1.0
+        for _ in range(30):  # bisection in log s
+            mid = math.sqrt(lo * hi)
+            lo, hi = (mid, hi) if median_nees(mid) > target else (lo, mid)
+        self._scale[kind] = hi
+
+    def admit(self, kind: str, i: int, j: int, T_i_j: np.ndarray, cov_v_omega: np.ndarray) -> np.ndarray | None:
+        """The covariance the factor of ``kind`` between ``i`` and ``j`` enters the graph with (its own, times the
+        calibrated `scale` for the kinds in ``gating.calibrate``), or None when the chain rules it out."""
         if not self.config.enabled or kind not in self.config.kinds:
-            return True
-        value = self.nees(i, j, T_i_j, cov_v_omega)
-        if value is None:
-            return True
+            return cov_v_omega
+        ch = self.chain(i, j)
+        if ch is None:
+            return cov_v_omega
+        T_chain, S = ch
+        d = se3_log(se3_inv(T_i_j) @ T_chain)
+        calibrate = kind in self.config.calibrate
+        cov = cov_v_omega * self.scale(kind) if calibrate else cov_v_omega
+        try:
+            value = float(d @ np.linalg.solve(S + cov, d))
+        except np.linalg.LinAlgError:
+            return cov
         self.checked[kind] += 1
         self._nees[kind].append(value)
+        if calibrate:
+            self._history[kind].append((d, S, np.asarray(cov_v_omega, dtype=np.float64)))
+            self._calibrate(kind)
         if value > self.max_nees:
             self.rejected[kind] += 1
             log.info("%s factor %d -> %d rejected: disagrees with the front-end chain (NEES %.1f > %.1f)",
                      kind, i, j, value, self.max_nees)
-            return False
-        return True
+            return None
+        return cov
 
     def report(self) -> dict[str, Any]:
         """What the gate did (for ``report.json``): the threshold, factors tested and rejected per kind, the median
         normalised disagreement per kind."""
         return {"enabled": self.config.enabled, "max_nees": self.max_nees, "checked": dict(self.checked),
                 "rejected": dict(self.rejected),
-                "median_nees": {k: float(np.median(v)) for k, v in self._nees.items() if v}}
+                "median_nees": {k: float(np.median(v)) for k, v in self._nees.items() if v},
+                "scale": {k: self.scale(k) for k in self.config.calibrate if k in self.checked}}

@@ -62,14 +62,21 @@ class LoopSearch:
         stored = self.detector.keyframes
         estimates = (graph.incremental_poses(stored) if self.config.backend.incremental
                      else {k: T_world_cam_est[k] for k in stored})
-        closures = [c for c in (self.verifier.verify(c, kf, self.detector) for c in self.detector.detect(record, estimates))
-                    if c is not None and (self.gate is None or self.gate.admit("loop", c.i, c.j, c.T_i_j, c.cov_v_omega))]
+        closures = [c for c in (self._admitted(self.verifier.verify(c, kf, self.detector))
+                                for c in self.detector.detect(record, estimates)) if c is not None]
         if closures:
             self._kf_since_closure = 0
         for c in closures:
             graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop", robust=self.config.loop_refinement.robust)
             self.loops.append(c)
         return bool(closures)
+
+    def _admitted(self, closure: LoopClosure | None) -> LoopClosure | None:
+        """``closure`` with the covariance the ``gate`` gives it, or None (none, or the gate rejects it)."""
+        if closure is None or self.gate is None:
+            return closure
+        cov = self.gate.admit("loop", closure.i, closure.j, closure.T_i_j, closure.cov_v_omega)
+        return None if cov is None else dataclasses.replace(closure, cov_v_omega=cov)
 
     def release(self) -> None:
         """Free the keyframe database and the verification flow; `loops` stay. No keyframe may be added after."""

@@ -122,9 +122,11 @@ class ModelFactors:
         res = self.model.align(depth_m, frame.intrinsics, T_world_cam_pred)
         if res is not None:
             T_j_i, cov = se3_inv(T_world_camj_model) @ res.T_world_cam, self.config.covariance_v_omega()
-            if self.gate is not None and not self.gate.admit("model", j, frame.index, T_j_i, cov):
-                self.model.last_reject = "inconsistent"
-                return None, T_world_cam_pred
+            if self.gate is not None:
+                cov = self.gate.admit("model", j, frame.index, T_j_i, cov)
+                if cov is None:
+                    self.model.last_reject = "inconsistent"
+                    return None, T_world_cam_pred
             self.graph.add_between(j, frame.index, T_j_i, cov, kind="model")
         return res, T_world_cam_pred
 

@@ -201,7 +201,8 @@ class Tracker:
             return T_kf_cur, inlier_ratio
         kodo = track_from_keyframe(self.odometry, kcfg, kf, cur, T_kf_cur)
         if (kodo.quality.ok and is_finite(kodo)
-                and not self.gate.admit("keyframe", kf.index, cur.index, kodo.T_ref_cur, kodo.cov_v_omega * kcfg.cov_scale)):
+                and self.gate.admit("keyframe", kf.index, cur.index, kodo.T_ref_cur, kodo.cov_v_omega * kcfg.cov_scale)
+                is None):
             kodo.quality.ok, kodo.quality.reason = False, "disagrees with the front-end chain"
         if kodo.quality.ok and is_finite(kodo):
             self.edges.append(Edge(kf.index, cur.index, kodo, "keyframe"))

@@ -88,7 +88,7 @@ def test_chain_covariance_matches_sampling() -> None:
 
 def test_admit_rejects_what_the_chain_rules_out() -> None:
     cov = np.diag([1e-6] * 3 + [1e-6] * 3)  # 1 mm, 1 mrad per motion
-    gate = ChainGate(GatingConfig())
+    gate = ChainGate(GatingConfig(kinds=["keyframe", "model", "loop"]))
     for _ in range(4):
         gate.advance(se3_exp(np.array([0.01, 0, 0, 0, 0, 0])), cov)
     gate.keep(4)
@@ -97,20 +97,61 @@ def test_admit_rejects_what_the_chain_rules_out() -> None:
     bad = T_chain @ se3_exp(np.array([0.02, 0, 0, 0, 0, 0]))  # 2 cm off
     assert gate.nees(0, 4, T_chain, cov) == pytest.approx(0.0, abs=1e-12)
     assert gate.nees(0, 4, good, cov) == pytest.approx(0.002**2 / (S[0, 0] + 1e-6), rel=1e-6)
-    assert gate.admit("model", 0, 4, good, cov)
-    assert not gate.admit("model", 0, 4, bad, cov)
-    assert gate.admit("odometry", 0, 4, bad, cov)  # not a gated kind
-    assert gate.admit("loop", 2, 4, bad, cov)  # frame 2 unknown: nothing to test against
+    assert np.array_equal(gate.admit("model", 0, 4, good, cov), cov)
+    assert gate.admit("model", 0, 4, bad, cov) is None
+    assert np.array_equal(gate.admit("odometry", 0, 4, bad, cov), cov)  # not a gated kind
+    assert np.array_equal(gate.admit("loop", 2, 4, bad, cov), cov)  # frame 2 unknown: nothing to test against
     r = gate.report()
     assert r["checked"] == {"model": 2} and r["rejected"] == {"model": 1}
     assert r["max_nees"] == pytest.approx(chi2_6_quantile(0.999))
 
     off = ChainGate(GatingConfig(enabled=False))
     off.advance(np.eye(4), cov)
-    assert off.admit("model", 0, 1, bad, cov) and off.report()["checked"] == {}
-    only_loops = ChainGate(GatingConfig(kinds=["loop"]))
+    assert np.array_equal(off.admit("model", 0, 1, bad, cov), cov) and off.report()["checked"] == {}
+    only_loops = ChainGate(GatingConfig(kinds=["loop"], calibrate=["loop"]))
     only_loops.advance(np.eye(4), cov)
-    assert only_loops.admit("model", 0, 1, bad, cov) and not only_loops.admit("loop", 0, 1, bad, cov)
+    assert np.array_equal(only_loops.admit("model", 0, 1, bad, cov), cov)
+    assert only_loops.admit("loop", 0, 1, bad, cov) is None
+
+
+def _gate_with_chain(n: int, sigma: float, config: GatingConfig) -> ChainGate:
+    gate = ChainGate(config)
+    for k in range(1, n + 1):
+        gate.advance(se3_exp(np.array([0.01, 0, 0, 0, 0, 0])), np.eye(6) * sigma**2)
+        gate.keep(k)
+    return gate
+
+
+def test_calibration_scales_factors_to_their_disagreement() -> None:
+    """Factors that scatter about the chain 4x more than they claim get covariances ~16x theirs (once calibrated);
+    factors that agree keep their own (never smaller); the scale is capped."""
+    rng = np.random.default_rng(7)
+    chain_sigma, claimed, true = 1e-4, 1e-3, 4e-3  # the chain is far more certain than the factors
+    cov = np.eye(6) * claimed**2
+    gate = _gate_with_chain(240, chain_sigma, GatingConfig(probability=0.999999))
+    scales = []
+    for k in range(120):
+        T_chain, _ = gate.chain(2 * k, 2 * k + 1)
+        T = T_chain @ se3_exp(true * rng.normal(size=6))
+        out = gate.admit("model", 2 * k, 2 * k + 1, T, cov)
+        scales.append(gate.scale("model"))
+        assert out is None or np.allclose(out, cov * scales[-2 if k else -1]) or k < 5
+    assert scales[0] == 1.0  # not calibrated before calibration_min_factors
+    # s ~ (4e-3 / 1e-3)^2 = 16 (the chain adds 1 %); the median of 50 draws scatters ~ +-25 %.
+    assert 10 < np.median(scales[60:]) < 24
+    assert gate.report()["scale"]["model"] == scales[-1]
+
+    agree = _gate_with_chain(40, chain_sigma, GatingConfig())
+    for k in range(20):
+        T_chain, _ = agree.chain(k, k + 1)
+        agree.admit("model", k, k + 1, T_chain @ se3_exp(0.3 * claimed * rng.normal(size=6)), cov)
+    assert agree.scale("model") == 1.0
+
+    capped = _gate_with_chain(40, chain_sigma, GatingConfig(max_scale=4.0, probability=0.999999))
+    for k in range(20):
+        T_chain, _ = capped.chain(k, k + 1)
+        capped.admit("model", k, k + 1, T_chain @ se3_exp(true * rng.normal(size=6)), cov)
+    assert capped.scale("model") == 4.0
 
 
 def test_keep_only_the_latest_frame() -> None:
@@ -123,5 +164,9 @@ def test_keep_only_the_latest_frame() -> None:
 def test_config_rejects_unknown_kinds() -> None:
     with pytest.raises(ValueError, match="gating.kinds"):
         GatingConfig(kinds=["odometry"])
+    with pytest.raises(ValueError, match="gating.calibrate"):
+        GatingConfig(calibrate=["keyframe"])
+    with pytest.raises(ValueError, match="gating.calibrate"):
+        GatingConfig(kinds=["keyframe"])  # model and loop calibrated by default, but not tested
     with pytest.raises(ValueError, match="gating.probability"):
         GatingConfig(probability=1.5)
