@@ -105,12 +105,16 @@ def _run_child(seq: Path, out: Path, overrides: list[str], timeout_s: float | No
     result.unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "cemslam.bench", "--child", str(seq), str(out), str(result), *overrides]
     log.info("bench child: %s", " ".join(cmd))
+    t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    wall_s = time.perf_counter() - t0
     (out / "child.log").write_text(proc.stdout + proc.stderr)
     if proc.returncode != 0 or not result.is_file():
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
         raise BenchError(f"{seq}: bench run {' '.join(overrides)} failed ({tail[0]}); log in {out / 'child.log'}")
-    return json.loads(result.read_text())
+    child = json.loads(result.read_text())
+    child["process_wall_s"] = wall_s  # the whole child process: interpreter start, imports, the run, its outputs
+    return child
 
 
 # --------------------------------------------------------------------------------------------------
@@ -187,6 +191,8 @@ def _row(fe: str, child: dict[str, Any], metrics: dict[str, Any]) -> dict[str, A
         "frame_ms": t.get("frame_ms"),
         "run_s": child["run_s"],
         "process_s": child["process_s"],
+        "process_wall_s": child.get("process_wall_s"),
+        "startup_s": (child["process_wall_s"] - child["run_s"]) if child.get("process_wall_s") else None,
         "peak_rss_mb": child["peak_rss_mb"],
         "rss_after_imports_mb": child["rss_after_imports_mb"],
         "metrics": metrics,
@@ -217,14 +223,11 @@ def _ratios(rows: list[dict[str, Any]]) -> None:
 
 def _plot_sequence(path_traj: Path, path_err: Path, runs: dict[str, Path], gt_path: Path | None, align: str,
                    max_diff_s: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from cemslam.evaluation.metrics import ate, rpe
+    from cemslam.evaluation.plots import pyplot
     from cemslam.geometry.trajectory import read_tum
 
+    plt = pyplot()
     gt = read_tum(gt_path) if gt_path is not None else None
     fig, ax = plt.subplots(figsize=(7, 6))
     if gt is not None:
@@ -280,14 +283,15 @@ def markdown_table(result: dict[str, Any]) -> str:
     for seq in result["sequences"]:
         lines += [f"## {seq['sequence']} ({seq['rows'][0]['n_frames'] if seq['rows'] else 0} frames)", ""]
         lines += ["| front end | traj | RPE m/frame | RPE deg/frame | RPE m/s | RPE deg/s | ATE m | fps | "
-                  "ms/frame p50/p90/p99 | peak RSS MB | loops |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "ms/frame p50/p90/p99 | start-up s | process s | peak RSS MB | loops |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in seq["rows"]:
             fm = r.get("frame_ms") or {}
             for kind in ("raw", "optimized"):
                 mm = r["metrics"].get(kind, {})
                 speed = (f"{r['fps']:.1f}", f"{_f(fm.get('p50'), 0)}/{_f(fm.get('p90'), 0)}/{_f(fm.get('p99'), 0)}",
-                         f"{r['peak_rss_mb']:.0f}", str(r["loop_closures"])) if kind == "raw" else ("", "", "", "")
+                         _f(r.get("startup_s"), 1), _f(r.get("process_wall_s"), 1), f"{r['peak_rss_mb']:.0f}",
+                         str(r["loop_closures"])) if kind == "raw" else ("",) * 6
                 lines.append(
                     f"| {r['frontend'] if kind == 'raw' else ''} | {kind} | {_f(mm.get('rpe_frame_trans_m'), 4)} | "
                     f"{_f(mm.get('rpe_frame_rot_deg'), 3)} | {_f(mm.get('rpe_second_trans_m'), 3)} | "
@@ -314,18 +318,18 @@ def markdown_table(result: dict[str, Any]) -> str:
         lines += ["", f"Peak RSS change from {s['rows'][-2]['n_frames'] if len(s['rows']) > 1 else '-'} to "
                   f"{s['rows'][-1]['n_frames']} frames: {_f(s.get('peak_rss_change'), 3)} "
                   f"(bar: <= 0.10); time per frame, last / second to last: {_f(s.get('time_per_frame_ratio'), 2)}", ""]
-    lines += ["Notes: whole-process timing is the pipeline's wall clock from the first read to the final "
-              "optimisation (`report.json` `timing`); each front end ran alone in a fresh process, one after "
-              "another. Open3D peers run inside the same keyframe logic, pose graph and loop closure.", ""]
+    lines += ["Notes: fps and ms/frame are the pipeline's wall clock from the first read to the final "
+              "optimisation (`report.json` `timing`); process s is the whole child process (interpreter start, "
+              "imports, the run, evaluation and outputs) and start-up s that minus the run itself. Each front end "
+              "ran alone in a fresh process, one after another. Open3D peers run inside the same keyframe logic, "
+              "pose graph and loop closure.", ""]
     return "\n".join(lines)
 
 
 def _plot_scaling(path: Path, rows: list[dict[str, Any]]) -> None:
-    import matplotlib
+    from cemslam.evaluation.plots import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     n = np.array([r["n_frames"] for r in rows], dtype=float)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     a1.plot(n, [r["run_s"] for r in rows], "o-", label="measured")

@@ -24,6 +24,8 @@ def test_bench_smoke(sample_dir: Path, tmp_path: Path) -> None:
         assert r["fps"] > 0 and r["peak_rss_mb"] > 50
         assert set(r["frame_ms"]) >= {"p50", "p90", "p99"}
         assert r["frame_ms"]["p50"] <= r["frame_ms"]["p90"] <= r["frame_ms"]["p99"]
+        # the whole process (interpreter start, imports, run, outputs) is longer than the run it holds
+        assert r["process_wall_s"] > r["run_s"] > 0 and r["startup_s"] == r["process_wall_s"] - r["run_s"]
         for kind in ("raw", "optimized"):
             m = r["metrics"][kind]
             assert {"rpe_frame_trans_m", "rpe_frame_rot_deg", "rpe_second_trans_m", "ate_m"} <= set(m)
