@@ -90,20 +90,71 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     import json
 
     from cemslam.evaluation.metrics import evaluate, format_metrics_table
-    from cemslam.geometry.trajectory import read_tum
+    from cemslam.geometry.trajectory import detect_format, read_tum
 
-    est = read_tum(args.estimate)
-    gt = read_tum(args.groundtruth)
+    if args.ref is None and len(args.trajectories) != 2:
+        args.eval_parser.error("give ESTIMATE GROUNDTRUTH, or --ref GROUNDTRUTH ESTIMATE [ESTIMATE ...]")
+    if args.ref is not None:
+        return _cmd_eval_compare(args, args.ref, args.trajectories)
+    estimate, groundtruth = args.trajectories
+    if (args.plot is not None or args.snippets is not None or args.format == "kitti"
+            or (args.format == "auto" and "kitti" in {detect_format(estimate), detect_format(groundtruth)})):
+        return _cmd_eval_compare(args, groundtruth, [estimate])
+    est = read_tum(estimate)
+    gt = read_tum(groundtruth)
     res = evaluate(est, gt, align=args.align, delta=args.delta, delta_unit=args.delta_unit, max_diff_s=args.max_diff)
     print(f"{res['n_matched']} of {res['n_est']} poses matched ground truth (max difference {args.max_diff} s); "
           f"ATE alignment: {args.align}")
-    print(format_metrics_table({args.estimate.name: res}))
+    print(format_metrics_table({estimate.name: res}))
     if "rpe" in res:
         r = res["rpe"]
         print(f"RPE (delta {r['delta']} {r['delta_unit']}): trans RMSE {r['trans_m']['rmse']:.6f} m, "
               f"rot RMSE {r['rot_deg']['rmse']:.4f} deg over {r['n_pairs']} pairs")
     if args.json:
         args.json.write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+def _cmd_eval_compare(args: argparse.Namespace, groundtruth: Path, estimates: list[Path]) -> int:
+    """``cemslam eval --ref GT EST ...``: one table of every estimate, JSON and plots."""
+    import json
+
+    from cemslam.errors import TrajectoryError
+    from cemslam.evaluation.compare import compare, format_comparison, read_inputs
+    from cemslam.io.atomic import write_atomic
+
+    if args.snippets is not None and args.snippets < 2:
+        args.eval_parser.error(f"--snippets must be at least 2, got {args.snippets}")
+    if args.fps is not None and not args.fps > 0:
+        args.eval_parser.error(f"--fps must be positive, got {args.fps}")
+    inputs = read_inputs(groundtruth, estimates, args.format, args.fps)
+    if not inputs.seconds and args.delta_unit == "s":
+        raise TrajectoryError("--delta-unit s needs timestamps in seconds: KITTI poses have none, give --fps")
+    result, ates = compare(inputs.gt, inputs.estimates, gt_path=groundtruth, gt_fmt=inputs.gt_fmt, align=args.align,
+                           delta=args.delta, delta_unit=args.delta_unit, max_diff_s=args.max_diff,
+                           per_second=inputs.seconds, fps=args.fps, snippets=args.snippets, notes=inputs.notes)
+    pairing = f"timestamps within {args.max_diff} s" if inputs.seconds else "poses paired by index"
+    print(f"reference {groundtruth} ({inputs.gt_fmt}, {len(inputs.gt)} poses), {len(estimates)} estimates, "
+          f"{pairing}; ATE alignment: {args.align}; ratios to {inputs.estimates[0].name}")
+    print(format_comparison(result))
+    if args.snippets is not None:
+        print(f"snippet ATE: all {args.snippets}-pose windows, each in its first camera's frame, scale-only alignment "
+              f"(Zhou et al. 2017); SfMLearner value = window RMSE / sqrt({args.snippets})")
+    for entry in result["estimates"]:
+        if "rpe" in entry["metrics"]:
+            r = entry["metrics"]["rpe"]
+            print(f"{entry['name']}: RPE (delta {r['delta']} {r['delta_unit']}): trans RMSE {r['trans_m']['rmse']:.6f} m, "
+                  f"rot RMSE {r['rot_deg']['rmse']:.4f} deg over {r['n_pairs']} pairs")
+    for note in inputs.notes:
+        print(f"note: {note}")
+    if args.json:
+        write_atomic(args.json, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
+    if args.plot is not None:
+        from cemslam.evaluation.compare_plots import write_comparison_plots
+
+        paths = write_comparison_plots(args.plot, inputs.gt, {e.name: e.trajectory for e in inputs.estimates}, ates,
+                                       seconds=inputs.seconds)
+        print("plots: " + ", ".join(str(p) for p in paths))
     return 0
 
 
@@ -232,15 +283,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.set_defaults(func=_cmd_run)
 
-    p = sub.add_parser("eval", help="ATE and RPE of a TUM trajectory against ground truth")
-    p.add_argument("estimate", type=Path)
-    p.add_argument("groundtruth", type=Path)
+    p = sub.add_parser("eval", help="ATE and RPE of TUM or KITTI trajectories against ground truth, one or several "
+                       "estimates in one table")
+    p.add_argument("trajectories", type=Path, nargs="+", metavar="FILE",
+                   help="ESTIMATE GROUNDTRUTH, or with --ref: the estimates (any number)")
+    p.add_argument("--ref", type=Path, metavar="GROUNDTRUTH",
+                   help="ground truth: compare every FILE against it (one table, ratios to the first estimate)")
+    p.add_argument("--format", choices=["tum", "kitti", "auto"], default="auto",
+                   help="trajectory format (default auto: 8 numbers per line = TUM 'timestamp tx ty tz qx qy qz qw', "
+                        "12 = KITTI row-major 3x4 T_world_cam, poses paired by index)")
+    p.add_argument("--fps", type=float, help="frame rate of KITTI files: pose k at k / FPS s (RPE per second, "
+                   "mixing with TUM files); without it KITTI gets RPE per frame only")
     p.add_argument("--align", choices=["se3", "sim3", "none"], default="se3", help="ATE alignment (default se3)")
     p.add_argument("--delta", type=float, default=1, help="RPE pair distance (default 1)")
     p.add_argument("--delta-unit", choices=["f", "s"], default="f", help="frames or seconds (default f)")
     p.add_argument("--max-diff", type=float, default=0.02, help="timestamp association tolerance, s")
+    p.add_argument("--snippets", type=int, metavar="N", help="also the snippet ATE of Zhou et al. 2017 (SfMLearner, "
+                   "KITTI: N=5): every N-pose window, scale-only alignment; mean and std")
+    p.add_argument("--plot", type=Path, metavar="DIR", help="write DIR/ate_over_time.png (ATE error per pose over "
+                   "time) and DIR/trajectories_top.png (top view, estimates aligned to ground truth)")
     p.add_argument("--json", type=Path, help="also write the metrics as JSON")
-    p.set_defaults(func=_cmd_eval)
+    p.set_defaults(func=_cmd_eval, eval_parser=p)
 
     p = sub.add_parser("synth", help="render a synthetic RGB-D sequence with exact ground truth (TUM layout)")
     p.add_argument("out", type=Path)

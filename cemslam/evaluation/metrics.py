@@ -400,11 +400,12 @@ def evaluate(
     delta: float = 1,
     delta_unit: DeltaUnit = "f",
     max_diff_s: float = 0.02,
+    per_second: bool = True,
 ) -> dict[str, Any]:
     """ATE and RPE of ``est`` against ``gt`` as a JSON-serialisable dict.
 
-    Always reports RPE per frame (delta 1 f) and per second (delta 1 s); when ``(delta, delta_unit)``
-    is another setting, that RPE is reported too under ``"rpe"``.
+    Always reports RPE per frame (delta 1 f) and, when ``per_second``, per second (delta 1 s); when
+    ``(delta, delta_unit)`` is another setting, that RPE is reported too under ``"rpe"``.
 
     Args:
         est: estimated trajectory.
@@ -413,6 +414,8 @@ def evaluate(
         delta: extra RPE pair distance (frames or seconds).
         delta_unit: ``"f"`` or ``"s"``.
         max_diff_s: association tolerance, seconds.
+        per_second: also report RPE per second (False for timestamps that are not seconds, e.g. frame
+            numbers of a KITTI file); ``rpe_per_second`` is then None.
 
     Returns:
         ``{"n_est", "n_gt", "n_matched", "max_diff_s", "ate": {"align", "scale", "unit": "m", "rmse",
@@ -433,11 +436,12 @@ def evaluate(
         "ate": {"align": a.align, "scale": a.scale, "unit": "m", **a.stats.to_dict()},
         "rpe_per_frame": _rpe_dict(rpe(est, gt, 1, "f", max_diff_s)),
     }
-    try:
-        out["rpe_per_second"] = _rpe_dict(rpe(est, gt, 1.0, "s", max_diff_s))
-    except TrajectoryError as e:
-        logger.warning("RPE per second not reported: %s", e)
-        out["rpe_per_second"] = None
+    out["rpe_per_second"] = None
+    if per_second:
+        try:
+            out["rpe_per_second"] = _rpe_dict(rpe(est, gt, 1.0, "s", max_diff_s))
+        except TrajectoryError as e:
+            logger.warning("RPE per second not reported: %s", e)
     if (float(delta), delta_unit) not in ((1.0, "f"), (1.0, "s")):
         out["rpe"] = _rpe_dict(rpe(est, gt, delta, delta_unit, max_diff_s))
     return out

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from cemslam.evaluation.metrics import format_metrics_table
-from cemslam.evaluation.plots import pyplot
+from cemslam.evaluation.plots import save_top_view, top_view_axes
 from cemslam.geometry.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -143,34 +143,21 @@ def plot_top_view(
     Args:
         T_gt_est: (4, 4) alignment (from ATE) applied to both estimates so they overlay the ground truth.
     """
-    plt = pyplot()
-
     def xyz(tr: Trajectory) -> np.ndarray:
         p = tr.positions_xyz
         if T_gt_est is not None:
             p = p @ T_gt_est[:3, :3].T + T_gt_est[:3, 3]
         return p
 
-    series = [("raw (front end)", xyz(raw), "tab:orange"), ("optimized", xyz(optimized), "tab:blue")]
-    ref = series[1][1]
+    estimates: list[tuple[str, np.ndarray, str | None, float]] = [
+        ("raw (front end)", xyz(raw), "tab:orange", 1.1), ("optimized", xyz(optimized), "tab:blue", 1.1)]
     # Top view: drop the axis along which the reference moves least (usually the vertical one).
-    spread = np.ptp(ref, axis=0)
-    axes = [int(a) for a in np.argsort(spread)[::-1][:2]]
-    names = "xyz"
-    fig, ax = plt.subplots(figsize=(6.5, 6.0), dpi=110)
+    axes = top_view_axes(estimates[1][1])
+    series = []
     if gt is not None:
         # Only the part of the ground truth that the run covers.
         span = (gt.timestamps_s >= raw.timestamps_s[0] - 0.05) & (gt.timestamps_s <= raw.timestamps_s[-1] + 0.05)
         g = gt.positions_xyz[span] if span.sum() >= 2 else gt.positions_xyz
-        ax.plot(g[:, axes[0]], g[:, axes[1]], color="black", lw=1.4, label="ground truth")
-    for label, p, color in series:
-        ax.plot(p[:, axes[0]], p[:, axes[1]], color=color, lw=1.1, label=label)
-    ax.set_xlabel(f"{names[axes[0]]} [m]")
-    ax.set_ylabel(f"{names[axes[1]]} [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="best")
-    ax.set_title("Top view" + (" (estimates aligned to ground truth)" if T_gt_est is not None else ""))
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+        series.append(("ground truth", g, "black", 1.4))
+    save_top_view(path, [*series, *estimates], axes,
+                  "Top view" + (" (estimates aligned to ground truth)" if T_gt_est is not None else ""))

@@ -1,8 +1,12 @@
-"""Timestamped camera trajectories and TUM-format trajectory files.
+"""Timestamped camera trajectories and TUM- and KITTI-format trajectory files.
 
 A TUM trajectory file has one pose per line, ``timestamp tx ty tz qx qy qz qw`` (seconds, metres,
 unit quaternion ``quat_xyzw``), describing ``T_world_cam`` (camera-to-world). Lines starting with ``#``
 and blank lines are ignored; fields may be separated by spaces, tabs or commas.
+
+A KITTI odometry pose file has one pose per line, the 12 values of the row-major (3, 4) block
+``[R | t]`` of ``T_world_cam`` (metres), and no timestamps: pose ``k`` is frame ``k``. The same comment,
+blank-line and separator rules apply.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -22,6 +27,12 @@ from cemslam.geometry.lie import R_to_quat_xyzw, quat_xyzw_to_R, so3_exp, so3_lo
 logger = logging.getLogger(__name__)
 
 _SEPARATORS = re.compile(r"[,\s]+")
+
+TrajectoryFormat = Literal["tum", "kitti"]
+_FIELDS = {8: "tum", 12: "kitti"}
+_ROTATION_TOL = 1e-4
+"""Largest accepted ``|R^T R - I|`` (element-wise) of a KITTI rotation block: files written with 6 significant
+digits are orthonormal to ~1e-6."""
 
 
 @dataclass
@@ -178,20 +189,9 @@ def read_tum(path: str | os.PathLike[str]) -> Trajectory:
             file and the 1-based line number), or the file holds no pose.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError as e:
-        raise TrajectoryError(f"trajectory file not found: {p}") from e
-    except (OSError, UnicodeDecodeError) as e:
-        raise TrajectoryError(f"cannot read trajectory file {p}: {e}") from e
-
     stamps: list[float] = []
     poses: list[np.ndarray] = []
-    for line_no, raw in enumerate(text.splitlines(), start=1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        fields = [f for f in _SEPARATORS.split(line) if f]
+    for line_no, fields in _data_lines(p):
         if len(fields) != 8:
             raise TrajectoryError(f"{p}:{line_no}: expected 8 fields 'timestamp tx ty tz qx qy qz qw', got {len(fields)}")
         try:
@@ -239,3 +239,122 @@ def write_tum(path: str | os.PathLike[str], traj: Trajectory, header: str | None
         lines.append(f"{t:.6f} {x:.9f} {y:.9f} {z:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
     p.write_text("\n".join(lines) + "\n", encoding="utf-8")
     logger.debug("wrote %d poses to %s", len(traj), p)
+
+
+def _data_lines(p: Path) -> Iterator[tuple[int, list[str]]]:
+    """``(1-based line number, fields)`` of each non-blank, non-comment line of the text file ``p``.
+
+    Raises:
+        TrajectoryError: the file is missing or unreadable.
+    """
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError as e:
+        raise TrajectoryError(f"trajectory file not found: {p}") from e
+    except (OSError, UnicodeDecodeError) as e:
+        raise TrajectoryError(f"cannot read trajectory file {p}: {e}") from e
+    for line_no, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if line and not line.startswith("#"):
+            yield line_no, [f for f in _SEPARATORS.split(line) if f]
+
+
+def detect_format(path: str | os.PathLike[str]) -> TrajectoryFormat:
+    """The format of a trajectory file from its first data line: 8 numbers = TUM, 12 numbers = KITTI.
+
+    Raises:
+        TrajectoryError: the file is missing, unreadable or empty, or its first data line is neither (the
+            message names the file and the line).
+    """
+    p = Path(path)
+    for line_no, fields in _data_lines(p):
+        fmt = _FIELDS.get(len(fields))
+        if fmt is None:
+            raise TrajectoryError(f"{p}:{line_no}: {len(fields)} fields: neither a TUM (8: 'timestamp tx ty tz qx qy "
+                                  "qz qw') nor a KITTI (12: row-major 3x4 [R|t]) trajectory; use --format")
+        return fmt  # type: ignore[return-value]
+    raise TrajectoryError(f"trajectory file {p} holds no pose")
+
+
+def read_kitti(path: str | os.PathLike[str], fps: float | None = None) -> Trajectory:
+    """Read a KITTI odometry pose file (12 values per line: row-major (3, 4) ``[R | t]`` of ``T_world_cam``).
+
+    Each rotation block is projected onto the nearest rotation (SVD) after the check below, so the metrics
+    work on exact rotations.
+
+    Args:
+        path: file to read.
+        fps: frame rate, Hz: timestamps are ``k / fps`` seconds; None: timestamps are the frame numbers
+            ``k`` (0, 1, 2, ...), which pair poses by index but are not seconds.
+
+    Returns:
+        The trajectory in file order; ``T_world_cam`` (N, 4, 4), metres.
+
+    Raises:
+        ValueError: ``fps`` is not positive.
+        TrajectoryError: the file is missing or unreadable, a line does not hold 12 finite numbers or its
+            rotation block is not a proper rotation (orthonormal within 1e-4, determinant +1); the message
+            names the file and the 1-based line number; or the file holds no pose.
+    """
+    if fps is not None and not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    p = Path(path)
+    poses: list[np.ndarray] = []
+    for line_no, fields in _data_lines(p):
+        if len(fields) != 12:
+            raise TrajectoryError(f"{p}:{line_no}: expected 12 fields (row-major 3x4 [R|t]), got {len(fields)}")
+        try:
+            values = np.array([float(f) for f in fields])
+        except ValueError as e:
+            raise TrajectoryError(f"{p}:{line_no}: non-numeric field ({e})") from e
+        if not np.all(np.isfinite(values)):
+            raise TrajectoryError(f"{p}:{line_no}: non-finite value")
+        T = np.eye(4)
+        T[:3, :] = values.reshape(3, 4)
+        R = T[:3, :3]
+        if np.max(np.abs(R.T @ R - np.eye(3))) > _ROTATION_TOL or np.linalg.det(R) <= 0:
+            raise TrajectoryError(f"{p}:{line_no}: the 3x3 block is not a rotation (orthonormal, determinant +1)")
+        u, _, vt = np.linalg.svd(R)
+        T[:3, :3] = u @ vt
+        poses.append(T)
+    if not poses:
+        raise TrajectoryError(f"trajectory file {p} holds no pose")
+    k = np.arange(len(poses), dtype=np.float64)
+    logger.debug("read %d KITTI poses from %s", len(poses), p)
+    return Trajectory(k / fps if fps is not None else k, np.stack(poses))
+
+
+def write_kitti(path: str | os.PathLike[str], traj: Trajectory) -> None:
+    """Write a trajectory as a KITTI pose file (timestamps are dropped; values with ``%.9e``).
+
+    Args:
+        path: file to write (parent folders are created).
+        traj: the trajectory; ``T_world_cam`` (N, 4, 4), metres.
+    """
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    lines = [" ".join(f"{v:.9e}" for v in T[:3, :].reshape(-1)) for T in traj.T_world_cam]
+    p.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    logger.debug("wrote %d KITTI poses to %s", len(traj), p)
+
+
+def read_trajectory(path: str | os.PathLike[str], fmt: TrajectoryFormat | Literal["auto"] = "auto",
+                    fps: float | None = None) -> tuple[Trajectory, TrajectoryFormat]:
+    """Read a TUM or KITTI trajectory file (`read_tum`, `read_kitti`).
+
+    Args:
+        path: file to read.
+        fmt: ``"tum"``, ``"kitti"`` or ``"auto"`` (`detect_format`).
+        fps: frame rate of a KITTI file, Hz (see `read_kitti`); ignored for TUM.
+
+    Returns:
+        ``(trajectory, format)``.
+
+    Raises:
+        ValueError: unknown ``fmt``.
+        TrajectoryError: see `detect_format`, `read_tum`, `read_kitti`.
+    """
+    if fmt not in ("tum", "kitti", "auto"):
+        raise ValueError(f"fmt must be 'tum', 'kitti' or 'auto', got {fmt!r}")
+    found: TrajectoryFormat = detect_format(path) if fmt == "auto" else fmt
+    return (read_tum(path) if found == "tum" else read_kitti(path, fps)), found
