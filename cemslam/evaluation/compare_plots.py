@@ -46,8 +46,8 @@ def plot_ate_over_time(path: Path, gt: Trajectory, estimates: Mapping[str, Traje
 
 def plot_top_view_aligned(path: Path, gt: Trajectory, estimates: Mapping[str, Trajectory],
                           ates: Mapping[str, AteResult]) -> None:
-    """Top view: the ground truth and every estimate aligned onto it with its ATE alignment, on the two axes
-    along which the ground truth spreads most.
+    """Top view: the ground truth (the time span the estimates cover) and every estimate aligned onto it with its
+    ATE alignment, on the two axes along which that ground truth spreads most.
 
     Args:
         path: PNG to write.
@@ -55,11 +55,17 @@ def plot_top_view_aligned(path: Path, gt: Trajectory, estimates: Mapping[str, Tr
         estimates: the estimates by name.
         ates: each estimate's `AteResult` (its ``T_gt_est_alignment`` is applied).
     """
-    series: list[tuple[str, np.ndarray, str | None, float]] = [("ground truth", gt.positions_xyz, "black", 1.4)]
+    # Only the part of the ground truth that the estimates cover (half a pose spacing of margin).
+    lo = min(float(t.timestamps_s[0]) for t in estimates.values()) if estimates else -np.inf
+    hi = max(float(t.timestamps_s[-1]) for t in estimates.values()) if estimates else np.inf
+    margin = 0.5 * float(np.median(np.diff(gt.timestamps_s))) if len(gt) > 1 else 0.0
+    span = (gt.timestamps_s >= lo - margin) & (gt.timestamps_s <= hi + margin)
+    g = gt.positions_xyz[span] if span.sum() >= 2 else gt.positions_xyz
+    series: list[tuple[str, np.ndarray, str | None, float]] = [("ground truth", g, "black", 1.4)]
     for name, traj in estimates.items():
         T = ates[name].T_gt_est_alignment
         series.append((name, traj.positions_xyz @ T[:3, :3].T + T[:3, 3], None, 1.1))
-    save_top_view(path, series, top_view_axes(gt.positions_xyz), "Top view (estimates aligned to ground truth)")
+    save_top_view(path, series, top_view_axes(g), "Top view (estimates aligned to ground truth)")
 
 
 def write_comparison_plots(out_dir: Path, gt: Trajectory, estimates: Mapping[str, Trajectory],

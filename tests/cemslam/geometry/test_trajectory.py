@@ -1,4 +1,4 @@
-"""Tests for cemslam.geometry.trajectory: TUM file reading and writing."""
+"""Tests for cemslam.geometry.trajectory: TUM and KITTI file reading and writing."""
 
 from __future__ import annotations
 
@@ -9,7 +9,15 @@ import pytest
 
 from cemslam.errors import TrajectoryError
 from cemslam.geometry.lie import se3_exp
-from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
+from cemslam.geometry.trajectory import (
+    Trajectory,
+    detect_format,
+    read_kitti,
+    read_trajectory,
+    read_tum,
+    write_kitti,
+    write_tum,
+)
 
 
 def _random_trajectory(n: int, seed: int = 0) -> Trajectory:
@@ -136,3 +144,87 @@ def test_interpolate_clamps_and_checks() -> None:
         Trajectory(np.array([2.0, 1.0]), traj.T_world_cam).interpolate(np.array([1.5]))
     with pytest.raises(ValueError, match="finite"):
         traj.interpolate(np.array([np.nan]))
+
+
+# --------------------------------------------------------------------------------------------------
+# KITTI pose files
+# --------------------------------------------------------------------------------------------------
+
+_KITTI_IDENTITY = "1 0 0 0 0 1 0 0 0 0 1 0"
+
+
+def test_kitti_round_trip_and_timestamps(tmp_path: Path) -> None:
+    traj = _random_trajectory(40, seed=4)
+    path = tmp_path / "sub" / "poses.txt"
+    write_kitti(path, traj)
+    lines = path.read_text().splitlines()
+    assert len(lines) == 40 and all(len(line.split()) == 12 for line in lines)
+    back = read_kitti(path)
+    np.testing.assert_allclose(back.T_world_cam, traj.T_world_cam, atol=1e-8, rtol=0)
+    np.testing.assert_array_equal(back.timestamps_s, np.arange(40.0))  # frame numbers without fps
+    np.testing.assert_allclose(read_kitti(path, fps=10.0).timestamps_s, np.arange(40) / 10.0)
+    assert detect_format(path) == "kitti"
+    t, fmt = read_trajectory(path, fps=10.0)
+    assert fmt == "kitti" and t.timestamps_s[1] == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="fps"):
+        read_kitti(path, fps=0.0)
+
+
+def test_kitti_six_digit_file_is_accepted_and_made_exactly_rigid(tmp_path: Path) -> None:
+    # KITTI's own files print 6 significant digits: rotations orthonormal to ~1e-6 only.
+    traj = _random_trajectory(5, seed=2)
+    path = tmp_path / "poses.txt"
+    path.write_text("# comment\n\n" + "\n".join(",".join(f"{v:.6e}" for v in T[:3].ravel()) for T in traj.T_world_cam))
+    back = read_kitti(path)
+    R = back.T_world_cam[:, :3, :3]
+    np.testing.assert_allclose(np.einsum("nki,nkj->nij", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(back.T_world_cam, traj.T_world_cam, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("bad_line", "match"),
+    [
+        ("1 0 0 0 0 1 0 0 0 0 1", "expected 12 fields"),
+        ("1 0 0 0 0 1 0 0 0 0 1 x", "non-numeric"),
+        ("1 0 0 nan 0 1 0 0 0 0 1 0", "non-finite"),
+        ("1 0 0 inf 0 1 0 0 0 0 1 0", "non-finite"),
+        ("2 0 0 0 0 1 0 0 0 0 1 0", "not a rotation"),  # scaled
+        ("1 0 0 0 0 1 0 0 0 0 -1 0", "not a rotation"),  # reflection
+        ("1 0.01 0 0 0 1 0 0 0 0 1 0", "not a rotation"),  # sheared
+    ],
+)
+def test_kitti_bad_line_names_file_and_line(tmp_path: Path, bad_line: str, match: str) -> None:
+    path = tmp_path / "bad.txt"
+    path.write_text(f"{_KITTI_IDENTITY}\n# comment\n{bad_line}\n")
+    with pytest.raises(TrajectoryError, match=match) as exc:
+        read_kitti(path)
+    assert f"{path}:3:" in str(exc.value)
+
+
+def test_kitti_missing_and_empty(tmp_path: Path) -> None:
+    with pytest.raises(TrajectoryError, match="not found"):
+        read_kitti(tmp_path / "nope.txt")
+    empty = tmp_path / "empty.txt"
+    empty.write_text("# nothing\n")
+    with pytest.raises(TrajectoryError, match="no pose"):
+        read_kitti(empty)
+    with pytest.raises(TrajectoryError, match="no pose"):
+        detect_format(empty)
+
+
+def test_detect_format(tmp_path: Path) -> None:
+    tum = tmp_path / "tum.txt"
+    write_tum(tum, _random_trajectory(3), header="header line")
+    assert detect_format(tum) == "tum"
+    t, fmt = read_trajectory(tum)
+    assert fmt == "tum" and len(t) == 3
+    odd = tmp_path / "odd.txt"
+    odd.write_text("# x\n1 2 3 4 5 6 7\n")
+    with pytest.raises(TrajectoryError, match=r"odd\.txt:2: 7 fields: neither a TUM \(8") as exc:
+        detect_format(odd)
+    assert "\n" not in str(exc.value)
+    # An explicit format reads the file as told (and reports that format's error).
+    with pytest.raises(TrajectoryError, match="expected 12 fields"):
+        read_trajectory(tum, "kitti")
+    with pytest.raises(ValueError, match="fmt"):
+        read_trajectory(tum, "euroc")  # type: ignore[arg-type]
