@@ -270,7 +270,6 @@ def _compare_with_evo(gt_path: Path, est: Trajectory, tmp_path: Path) -> int:
     # Same association as evo's.
     np.testing.assert_array_equal(gt.timestamps_s[a_se3.gt_indices], ref_e.timestamps)
     np.testing.assert_array_equal(est.timestamps_s[a_se3.est_indices], est_e.timestamps)
-    return a_se3.stats.n
 
     def check(ours: Stats, metric: object) -> None:
         for name in ("rmse", "mean", "median", "std", "min", "max"):
@@ -314,6 +313,7 @@ def _compare_with_evo(gt_path: Path, est: Trajectory, tmp_path: Path) -> int:
         theirs = Stats.from_errors(errs)
         for name in ("rmse", "mean", "median"):
             assert abs(getattr(ours_stats, name) - getattr(theirs, name)) <= TOL
+    return a_se3.stats.n
 
 
 @pytest.mark.needs_data("7scenes_seq_a/groundtruth.txt")
