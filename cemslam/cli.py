@@ -134,7 +134,8 @@ def _cmd_eval_compare(args: argparse.Namespace, groundtruth: Path, estimates: li
                            delta=args.delta, delta_unit=args.delta_unit, max_diff_s=args.max_diff,
                            per_second=inputs.seconds, fps=args.fps, snippets=args.snippets, notes=inputs.notes)
     pairing = f"timestamps within {args.max_diff} s" if inputs.seconds else "poses paired by index"
-    print(f"reference {groundtruth} ({inputs.gt_fmt}, {len(inputs.gt)} poses), {len(estimates)} estimates, "
+    print(f"reference {groundtruth} ({inputs.gt_fmt}, {len(inputs.gt)} poses), {len(estimates)} "
+          f"estimate{'s' if len(estimates) > 1 else ''}, "
           f"{pairing}; ATE alignment: {args.align}; ratios to {inputs.estimates[0].name}")
     print(format_comparison(result))
     if args.snippets is not None:

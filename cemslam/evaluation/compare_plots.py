@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cemslam.errors import OutputError
 from cemslam.evaluation.metrics import AteResult
 from cemslam.evaluation.plots import pyplot, save_top_view, top_view_axes
 from cemslam.geometry.trajectory import Trajectory
@@ -70,8 +71,15 @@ def plot_top_view_aligned(path: Path, gt: Trajectory, estimates: Mapping[str, Tr
 
 def write_comparison_plots(out_dir: Path, gt: Trajectory, estimates: Mapping[str, Trajectory],
                            ates: Mapping[str, AteResult], seconds: bool = True) -> Sequence[Path]:
-    """Write `ERROR_PLOT` and `TOP_VIEW_PLOT` into ``out_dir`` (created if needed); returns their paths."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    """Write `ERROR_PLOT` and `TOP_VIEW_PLOT` into ``out_dir`` (created if needed); returns their paths.
+
+    Raises:
+        OutputError: ``out_dir`` cannot be created.
+    """
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"cannot create the plot folder {out_dir}: {e}") from e
     paths = [out_dir / ERROR_PLOT, out_dir / TOP_VIEW_PLOT]
     plot_ate_over_time(paths[0], gt, estimates, ates, seconds)
     plot_top_view_aligned(paths[1], gt, estimates, ates)

@@ -112,6 +112,9 @@ def test_eval_bad_files_and_usage(tmp_path: Path, capsys: pytest.CaptureFixture[
     odd.write_text("1 2 3 4 5\n")
     err = _run_err(["eval", "--ref", str(gt), str(odd)], capsys)
     assert f"{odd}:1:" in err and "neither a TUM" in err
+    (tmp_path / "file").write_text("")
+    err = _run_err(["eval", "--ref", str(gt), str(ests[0]), "--plot", str(tmp_path / "file" / "plots")], capsys)
+    assert "plot folder" in err
     with pytest.raises(SystemExit) as exc:
         main(["eval", str(ests[0]), str(ests[1]), str(gt)])  # three files need --ref
     assert exc.value.code == 2
