@@ -70,7 +70,9 @@ class ModelTrackingConfig:
             ``rgbd_odometry_multi_scale`` as its ``criteria_list`` (its default is 10, 5, 3).
         max_correspondence_m: Projective associations farther apart than this are outliers, metres.
         huber_m: Huber threshold of the point-to-plane residual, metres.
-        min_fitness: Fraction of the keyframe's valid pixels that must find a model point.
+        min_fitness: Fraction of the keyframe's valid pixels that must find a model point. 0.6 keeps the model
+            out of scenes where much of the view moves (people walking through it: there the model and the chain
+            it is tested against both follow the people). Measured effect: docs/tuning/gating.md.
         max_correction_m: Reject an alignment that moves the prediction more than this, metres.
         max_correction_deg: Reject an alignment that rotates the prediction more than this, degrees.
         sigma_trans_m: Standard deviation of each translation component of a model factor, metres (the factor's
@@ -106,7 +108,7 @@ class ModelTrackingConfig:
     iterations: Annotated[list[int], Length(1), Range(ge=1)] = field(default_factory=lambda: [10, 5, 3])
     max_correspondence_m: _Positive = 0.03
     huber_m: _Positive = 0.025
-    min_fitness: Annotated[float, Range(ge=0, le=1)] = 0.3
+    min_fitness: Annotated[float, Range(ge=0, le=1)] = 0.6
     max_correction_m: _Positive = 0.1
     max_correction_deg: _Positive = 5.0
     sigma_trans_m: _Positive = 0.005
