@@ -199,6 +199,26 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_viz(args: argparse.Namespace) -> int:
+    from cemslam.config import Config
+    from cemslam.evaluation.viz import WARPS, compute_pair
+    from cemslam.evaluation.viz_panels import PANEL_NAMES, write_pair
+    from cemslam.frontend.flow_learned import BUNDLED_CEMNET2
+
+    frontend = args.frontend or ("cemnet2" if BUNDLED_CEMNET2.is_file() else "classical")
+    after = [f"frontend.checkpoint={str(args.checkpoint)!r}"] if args.checkpoint is not None else []
+    config = _config_from_args(Config, args, [f"frontend.flow_source={frontend}"], after)
+    view = compute_pair(args.sequence, args.frames[0], args.frames[1], config)
+    write_pair(view, args.out)
+    means = view.mean_errors
+    print(f"frames {view.frames[0]} -> {view.frames[1]} ({view.frontend}; layers: {view.layers}): "
+          f"{len(PANEL_NAMES)} panels, overview.png and viz.json in {args.out}")
+    for region in ("all", "static", "dynamic"):
+        print(f"  mean photometric error, {region:7s} pixels: "
+              + "  ".join(f"{k} {means[region][k]:.4f}" for k in WARPS))
+    return 0
+
+
 def _add_training_args(p: argparse.ArgumentParser, out_help: str) -> None:
     """The arguments every training command takes: data folders, run folder, steps, resume, quiet."""
     p.add_argument("data", type=Path, nargs="+", help="TUM RGB-D folders (split by train_range / val_range)")
@@ -291,6 +311,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     _add_config_args(p, config_file=False)  # the same overrides for every run
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("viz", help="what the network sees for two frames: flow, motion fields, layers, warp errors (PNGs)")
+    p.add_argument("sequence", type=Path, help="TUM RGB-D folder")
+    p.add_argument("--frames", type=int, nargs=2, required=True, metavar=("I", "J"),
+                   help="the two frames (positions in the sequence, from 0); the flow goes from I to J")
+    p.add_argument("--out", type=Path, required=True, help="output folder: one PNG per panel, overview.png, viz.json")
+    p.add_argument("--frontend", choices=["classical", "cemnet", "cemnet2"], default=None,
+                   help="flow source (default: cemnet2 when its bundled checkpoint exists, else classical); "
+                        "classical and cemnet have no learned split: the layers are then the robust single fit's "
+                        "inliers and outliers")
+    p.add_argument("--checkpoint", type=Path, help="checkpoint of cemnet / cemnet2 (default: the bundled one)")
+    _add_config_args(p)
+    p.set_defaults(func=_cmd_viz)
     return parser
 
 

@@ -1,0 +1,225 @@
+"""What the network sees for one frame pair: flow, the motion fields of the fitted twists, layers, warp errors.
+
+`compute_pair` reproduces the panels of the CeMNet paper's Fig. 3/4 for frames ``I`` and ``J`` of a TUM folder,
+at the front end's working resolution, with the front end's own pieces: frames prepared by the front end of the
+config (`cemslam.slam.frontends.make_odometry`), the flow of its flow source (`cemslam.frontend.odometry.make_flow`),
+the ``MF†`` fits and ``MF(rho, T)`` of `cemslam.frontend.segmentation.LayerFitter` / `two_layer_fit` /
+`robust_single_fit`, and the bilinear warp `cemslam.frontend.warp.backward_warp`.
+
+* global: one rigid fit (plain least squares) to every pixel with depth;
+* static / dynamic: the two layers. With ``cemnet2`` they are Net_SEG's split (the dynamic mask of the flow
+  source); without a learned split (``classical``, ``cemnet``) they are the inliers / outliers of the robust single
+  fit (flow residual below ``3 frontend.robust_k_px``, the front end's inlier rule). Each layer gets its own
+  ``MF†`` fit (`two_layer_fit`).
+* photometric error of a warp ``U``: ``|I_J(x + U(x)) - I_I(x)|``, RGB in [0, 1], averaged over the channels.
+
+The panels and the overview figure are drawn by `cemslam.evaluation.viz_panels`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cemslam.config import Config
+from cemslam.errors import ConfigError, DatasetError
+
+__all__ = ["FIELDS", "VIZ_FRONTENDS", "WARPS", "PairView", "compute_pair", "photometric_error"]
+
+log = logging.getLogger(__name__)
+
+FIELDS = ("global", "static", "dynamic")
+"""The motion fields, in panel order."""
+WARPS = ("flow", *FIELDS)
+"""The warps whose photometric error is shown: the optical flow, then each motion field."""
+VIZ_FRONTENDS = ("classical", "cemnet", "cemnet2")
+"""Flow sources `compute_pair` can show (the Open3D peers compute no flow)."""
+
+
+@dataclass
+class PairView:
+    """Everything the panels of one frame pair show, at working resolution (h, w)."""
+
+    frames: tuple[int, int]
+    """``(I, J)``, positions in the (strided) sequence."""
+    frontend: str
+    """``frontend.flow_source``."""
+    layers: str
+    """Where the static/dynamic split comes from, in words (for the caption)."""
+    rgb_i: np.ndarray
+    """(h, w, 3) uint8 RGB of frame I."""
+    rgb_j: np.ndarray
+    """(h, w, 3) uint8 RGB of frame J."""
+    valid: np.ndarray
+    """(h, w) bool: frame I has a usable depth there (the pixels every fit uses)."""
+    flow: np.ndarray
+    """(h, w, 2) float32 optical flow from I to J, pixels."""
+    fields: dict[str, np.ndarray]
+    """`FIELDS` -> (h, w, 2) float32 motion field ``MF(rho, T)`` of that fit, pixels."""
+    twists: dict[str, np.ndarray]
+    """`FIELDS` -> (6,) twist ``[tau (m), omega (rad)]``, ``exp(twist) = T_J_I`` (scene motion in camera I)."""
+    static: np.ndarray
+    """(h, w) bool static layer of frame I."""
+    dynamic: np.ndarray
+    """(h, w) bool dynamic layer of frame I (the complement of ``static``)."""
+    difference: np.ndarray
+    """(h, w) float32 ``|I_J(x) - I_I(x)|`` without a warp, [0, 1]."""
+    errors: dict[str, np.ndarray]
+    """`WARPS` -> (h, w) float32 photometric error of that warp, [0, 1]; NaN where not evaluated (the sample point
+    leaves the image, or, for the motion fields, frame I has no depth)."""
+    mean_errors: dict[str, dict[str, float]]
+    """Region (``all``, ``static``, ``dynamic``) -> `WARPS` -> mean photometric error over the pixels of that
+    region where every warp is evaluated (NaN for an empty region)."""
+    max_flow_px: float
+    """Largest optical-flow magnitude, pixels: the saturation of the flow colour code."""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """The numbers of this pair (JSON-ready)."""
+        def clean(x: float) -> float | None:
+            return None if not np.isfinite(x) else float(x)
+
+        return {
+            "frames": list(self.frames), "frontend": self.frontend, "layers": self.layers,
+            "size": [int(self.flow.shape[1]), int(self.flow.shape[0])], "max_flow_px": float(self.max_flow_px),
+            "valid_depth_fraction": float(self.valid.mean()), "dynamic_fraction": float(self.dynamic[self.valid].mean())
+            if self.valid.any() else 0.0,
+            "twists": {k: [float(x) for x in v] for k, v in self.twists.items()},
+            "mean_photometric_error": {r: {k: clean(v) for k, v in d.items()} for r, d in self.mean_errors.items()},
+            **self.extra,
+        }
+
+
+def photometric_error(rgb_i: np.ndarray, rgb_j: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """``|I_J(x + flow(x)) - I_I(x)|`` with the front end's bilinear warp (`backward_warp`).
+
+    Args:
+        rgb_i, rgb_j: (h, w, 3) uint8 RGB of frames I and J.
+        flow: (h, w, 2) pixels, I to J.
+
+    Returns:
+        (h, w) float32: the absolute difference of RGB in [0, 1], averaged over the three channels; NaN where the
+        sample point leaves image J.
+    """
+    import torch
+
+    from cemslam.frontend.warp import backward_warp
+
+    h, w = rgb_i.shape[:2]
+    if rgb_i.shape != (h, w, 3) or rgb_j.shape != (h, w, 3) or flow.shape != (h, w, 2):
+        raise ValueError(f"need (h, w, 3) images and an (h, w, 2) flow, got {rgb_i.shape}, {rgb_j.shape}, {flow.shape}")
+    img_j = torch.from_numpy(np.ascontiguousarray(rgb_j)).permute(2, 0, 1)[None].float() / 255.0
+    u = torch.from_numpy(np.ascontiguousarray(flow, dtype=np.float32)).permute(2, 0, 1)[None]
+    with torch.no_grad():
+        warped, in_view = backward_warp(img_j, u)
+    err = np.abs(warped[0].permute(1, 2, 0).numpy() - rgb_i.astype(np.float32) / 255.0).mean(axis=2)
+    return np.where(in_view[0, 0].numpy() > 0, err, np.nan).astype(np.float32)
+
+
+def _fits(flow: np.ndarray, depth_m: np.ndarray, valid: np.ndarray, intrinsics: np.ndarray,
+          dynamic: np.ndarray | None, inlier_px: float) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:
+    """The global, static and dynamic fits of ``flow`` (h, w, 2) px with depth ``depth_m`` (h, w) m, ``valid`` (h, w)
+    bool and ``intrinsics`` (4,) px; the layers are ``dynamic`` (h, w) bool or, when None, the outliers of the robust
+    single fit (residual >= ``inlier_px``).
+
+    Returns:
+        ``(fields: name -> (h, w, 2) px, twists: name -> (6,), dynamic (h, w) bool)``.
+    """
+    import torch
+
+    from cemslam.frontend.segmentation import LayerFitter, robust_single_fit, two_layer_fit
+
+    def t(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))
+
+    inv = t(np.where(valid, 1.0 / np.maximum(depth_m, 1e-6), 0.0))[None, None]
+    v = t(valid)[None, None]
+    K = t(intrinsics)[None]
+    U = t(flow).permute(2, 0, 1)[None]
+    with torch.no_grad():
+        fitter = LayerFitter(inv, K, v)
+        twist_g = fitter.fit(U, v)
+        if dynamic is None:
+            _, residual = robust_single_fit(inv, U, v, K, fitter=fitter)
+            dynamic = (residual[0].norm(dim=0).numpy() >= inlier_px) & valid
+        d = t(dynamic)[None, None]
+        twist_s, twist_d, _ = two_layer_fit(inv, U, torch.cat([1.0 - d, d], dim=1), v, K, fitter=fitter)
+    twists = {"global": twist_g, "static": twist_s, "dynamic": twist_d}
+    fields = {k: fitter.field(tw)[0].permute(1, 2, 0).numpy().astype(np.float32) for k, tw in twists.items()}
+    return fields, {k: tw[0].numpy().copy() for k, tw in twists.items()}, dynamic
+
+
+def _region_means(errors: dict[str, np.ndarray], valid: np.ndarray, static: np.ndarray) -> dict[str, dict[str, float]]:
+    """Mean of each error map over the pixels (of ``valid``, split by ``static``) where every map is evaluated."""
+    common = valid & np.all([np.isfinite(e) for e in errors.values()], axis=0)
+    regions = {"all": common, "static": common & static, "dynamic": common & ~static}
+    return {r: {k: float(e[m].mean()) if m.any() else float("nan") for k, e in errors.items()} for r, m in regions.items()}
+
+
+def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> PairView:
+    """The flow, motion fields, layers and warp errors of frames ``i`` and ``j`` of a TUM folder.
+
+    Args:
+        sequence_dir: a TUM RGB-D folder.
+        i, j: frame positions in the (strided) sequence of ``config.dataset``.
+        config: the run config; ``frontend.flow_source`` must be one of `VIZ_FRONTENDS`.
+
+    Raises:
+        ConfigError: a front end without flow, or a checkpoint that cannot be used.
+        DatasetError: a frame out of range, unreadable, or without any usable depth (FrameReadError for a missing
+            depth image).
+    """
+    from cemslam.frontend.odometry import make_flow
+    from cemslam.io.tum import TumSequence
+    from cemslam.slam.depth import frame_depth
+    from cemslam.slam.frontends import apply_runtime, make_odometry
+
+    fcfg = config.frontend
+    if fcfg.flow_source not in VIZ_FRONTENDS:
+        raise ConfigError(f"cemslam viz shows flow front ends ({', '.join(VIZ_FRONTENDS)}); "
+                          f"frontend.flow_source={fcfg.flow_source} computes no flow")
+    seq = TumSequence(sequence_dir, config.dataset)
+    for name, k in (("I", i), ("J", j)):
+        if not 0 <= k < len(seq):
+            raise DatasetError(f"{seq.root}: frame {name}={k} out of range: the sequence has {len(seq)} frames "
+                               f"(0-{len(seq) - 1})")
+    apply_runtime(config)
+    depth_fn = None
+    if config.dataset.rgb_only:
+        from cemslam.frontend.depth_predictor import DepthPredictor
+
+        depth_fn = DepthPredictor(config.mono_depth.checkpoint or None)
+    odometry = make_odometry(config)
+    K = seq.intrinsics.as_array()
+    prepared = []
+    for k in (i, j):
+        frame = seq.frame(k)
+        prepared.append(odometry.prepare(frame.rgb, frame_depth(frame, depth_fn), K, k, frame.timestamp_s))
+    ref, cur = prepared
+    valid = (ref.depth_m > fcfg.min_depth_m) & (ref.depth_m < fcfg.max_depth_m)
+    if int(valid.sum()) < 6:
+        raise DatasetError(f"{seq.rgb_path(i)}: frame I={i} has no usable depth ({int(valid.sum())} pixels between "
+                           f"{fcfg.min_depth_m} and {fcfg.max_depth_m} m at working resolution): the motion fields need it")
+    out = make_flow(fcfg)(ref, cur)
+    flow, learned = out if isinstance(out, tuple) else (out, None)
+    inlier_px = 3.0 * fcfg.robust_k_px
+    fields, twists, dynamic = _fits(flow, ref.depth_m, valid, ref.intrinsics, learned, inlier_px)
+    layers = ("CeMNet^2 Net_SEG split" if learned is not None else
+              f"no learned split with {fcfg.flow_source}: robust single fit, inliers (static) / outliers (dynamic, "
+              f"flow residual >= {inlier_px:g} px)")
+    if ref.rgb is None or cur.rgb is None:
+        raise ValueError("the front end's prepared frames carry no RGB")
+    errors = {"flow": photometric_error(ref.rgb, cur.rgb, flow)}
+    for name, f in fields.items():
+        errors[name] = np.where(valid, photometric_error(ref.rgb, cur.rgb, f), np.nan).astype(np.float32)
+    difference = np.abs(cur.rgb.astype(np.float32) - ref.rgb.astype(np.float32)).mean(axis=2) / 255.0
+    static = ~dynamic
+    view = PairView((i, j), fcfg.flow_source, layers, ref.rgb, cur.rgb, valid, flow.astype(np.float32), fields, twists,
+                    static, dynamic, difference.astype(np.float32), errors, _region_means(errors, valid, static),
+                    float(np.linalg.norm(flow, axis=2).max()))
+    log.info("viz %s frames %d, %d: mean photometric error %s", seq.root, i, j, view.mean_errors["all"])
+    return view
