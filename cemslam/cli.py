@@ -317,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, nargs=2, required=True, metavar=("I", "J"),
                    help="the two frames (positions in the sequence, from 0); the flow goes from I to J")
     p.add_argument("--out", type=Path, required=True, help="output folder: one PNG per panel, overview.png, viz.json")
-    p.add_argument("--frontend", choices=["classical", "cemnet", "cemnet2"], default=None,
+    p.add_argument("--frontend", choices=[k.name for k in FRONT_ENDS if k.uses_flow], default=None,
                    help="flow source (default: cemnet2 when its bundled checkpoint exists, else classical); "
                         "classical and cemnet have no learned split: the layers are then the robust single fit's "
                         "inliers and outliers")

@@ -27,6 +27,7 @@ import numpy as np
 
 from cemslam.config import Config
 from cemslam.errors import ConfigError, DatasetError
+from cemslam.frontend.registry import FRONT_ENDS
 
 __all__ = ["FIELDS", "VIZ_FRONTENDS", "WARPS", "PairView", "compute_pair", "photometric_error"]
 
@@ -36,7 +37,7 @@ FIELDS = ("global", "static", "dynamic")
 """The motion fields, in panel order."""
 WARPS = ("flow", *FIELDS)
 """The warps whose photometric error is shown: the optical flow, then each motion field."""
-VIZ_FRONTENDS = ("classical", "cemnet", "cemnet2")
+VIZ_FRONTENDS = tuple(k.name for k in FRONT_ENDS if k.uses_flow)
 """Flow sources `compute_pair` can show (the Open3D peers compute no flow)."""
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from cemslam.errors import OutputError
 from cemslam.evaluation.plots import pyplot
 from cemslam.evaluation.viz import FIELDS, WARPS, PairView
 from cemslam.io.atomic import write_atomic, write_text_atomic
@@ -159,19 +160,22 @@ def write_pair(view: PairView, out_dir: Path | str) -> list[Path]:
         The files written, panels first.
 
     Raises:
-        OSError: ``out_dir`` cannot be created or written.
+        OutputError: ``out_dir`` cannot be created or written.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     panels = make_panels(view)
     files = []
-    for name, img in panels.items():
-        ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise OSError(f"cannot encode panel {name}")
-        files.append(write_atomic(out / f"{name}.png", lambda tmp, data=png: tmp.write_bytes(data.tobytes())))
-    _write_overview(view, panels, out / OVERVIEW)
-    files.append(out / OVERVIEW)
-    files.append(write_text_atomic(out / SUMMARY, json.dumps(view.summary(), indent=2) + "\n"))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for name, img in panels.items():
+            ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            if not ok:
+                raise OSError(f"cannot encode panel {name}")
+            files.append(write_atomic(out / f"{name}.png", lambda tmp, data=png: tmp.write_bytes(data.tobytes())))
+        _write_overview(view, panels, out / OVERVIEW)
+        files.append(out / OVERVIEW)
+        files.append(write_text_atomic(out / SUMMARY, json.dumps(view.summary(), indent=2) + "\n"))
+    except OSError as e:
+        raise OutputError(f"{out}: cannot write the viz files ({e.strerror or e})") from None
     log.info("wrote %d viz files to %s", len(files), out)
     return files

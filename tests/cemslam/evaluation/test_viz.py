@@ -14,7 +14,7 @@ import pytest
 from cemslam.cli import main
 from cemslam.config import Config, load_dataclass
 from cemslam.errors import ConfigError, DatasetError, FrameReadError
-from cemslam.evaluation.viz import compute_pair, photometric_error
+from cemslam.evaluation.viz import VIZ_FRONTENDS, compute_pair, photometric_error
 from cemslam.evaluation.viz_panels import OVERVIEW, PANEL_NAMES, SUMMARY
 from cemslam.geometry.lie import se3_inv, se3_log
 from cemslam.geometry.trajectory import read_tum
@@ -118,3 +118,17 @@ def test_bad_input_gives_one_line_errors(sample_dir: Path, tmp_path: Path, copy_
     assert err.startswith("cemslam: error:") and "depth file not found" in err and "\n" not in err
     assert not (tmp_path / "o").exists()
 
+
+
+def test_viz_options() -> None:
+    """--frontend offers the flow front ends of the registry; --config and --set as in every config command."""
+    import argparse
+
+    from cemslam.cli import build_parser
+    from cemslam.frontend.registry import FRONT_ENDS
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices["viz"]
+    opts = {flag: a for a in sub._actions for flag in a.option_strings}
+    assert tuple(opts["--frontend"].choices) == VIZ_FRONTENDS == tuple(k.name for k in FRONT_ENDS if k.uses_flow)
+    assert "open3d_legacy" not in VIZ_FRONTENDS
+    assert (opts["--set"].dest, opts["--set"].metavar) == ("overrides", "KEY=VALUE") and "--config" in opts

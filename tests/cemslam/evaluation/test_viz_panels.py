@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from cemslam.errors import OutputError
 from cemslam.evaluation.viz import FIELDS, WARPS, PairView
 from cemslam.evaluation.viz_panels import OVERVIEW, PANEL_NAMES, SUMMARY, color_wheel, flow_to_rgb, make_panels, write_pair
 
@@ -63,3 +64,9 @@ def test_panels_have_the_working_size(tmp_path: Path) -> None:
     assert summary["frames"] == [2, 5] and summary["max_flow_px"] == 3.0
     assert summary["dynamic_fraction"] == pytest.approx(35 / (24 * 32))
     assert not [p for p in (tmp_path / "out").iterdir() if p.name.startswith(".")]  # no temporary files left
+
+
+def test_unwritable_output_is_an_output_error(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OutputError, match="cannot write the viz files"):
+        write_pair(_view(), tmp_path / "file" / "out")
