@@ -19,7 +19,7 @@ The panels and the overview figure are drawn by `cemslam.evaluation.viz_panels`.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,7 @@ import numpy as np
 from cemslam.config import Config
 from cemslam.errors import ConfigError, DatasetError
 from cemslam.frontend.registry import FRONT_ENDS
+from cemslam.geometry.lie import se3_inv, se3_log
 
 __all__ = ["FIELDS", "VIZ_FRONTENDS", "WARPS", "PairView", "compute_pair", "photometric_error"]
 
@@ -77,21 +78,26 @@ class PairView:
     region where every warp is evaluated (NaN for an empty region)."""
     max_flow_px: float
     """Largest optical-flow magnitude, pixels: the saturation of the flow colour code."""
-    extra: dict[str, Any] = field(default_factory=dict)
+    frontend_twist: np.ndarray | None = None
+    """(6,) the front end's own estimate of the pair (`FrontEnd.track_with_flow` with this flow and, for ``cemnet2``,
+    the dynamic layer left out: IRLS plus refinement), as a twist like ``twists``; None when it failed."""
+    frontend_reason: str = ""
+    """Why the front end's estimate failed (empty when it did not)."""
 
     def summary(self) -> dict[str, Any]:
-        """The numbers of this pair (JSON-ready)."""
-        def clean(x: float) -> float | None:
-            return None if not np.isfinite(x) else float(x)
+        """The numbers of this pair (JSON-ready; a NaN mean is null)."""
+        def number(x: float) -> float | None:
+            return float(x) if np.isfinite(x) else None
 
+        dynamic_fraction = float(self.dynamic[self.valid].mean()) if self.valid.any() else 0.0
         return {
             "frames": list(self.frames), "frontend": self.frontend, "layers": self.layers,
             "size": [int(self.flow.shape[1]), int(self.flow.shape[0])], "max_flow_px": float(self.max_flow_px),
-            "valid_depth_fraction": float(self.valid.mean()), "dynamic_fraction": float(self.dynamic[self.valid].mean())
-            if self.valid.any() else 0.0,
+            "valid_depth_fraction": float(self.valid.mean()), "dynamic_fraction": dynamic_fraction,
             "twists": {k: [float(x) for x in v] for k, v in self.twists.items()},
-            "mean_photometric_error": {r: {k: clean(v) for k, v in d.items()} for r, d in self.mean_errors.items()},
-            **self.extra,
+            "frontend_twist": None if self.frontend_twist is None else [float(x) for x in self.frontend_twist],
+            "frontend_failure": self.frontend_reason,
+            "mean_photometric_error": {r: {k: number(v) for k, v in d.items()} for r, d in self.mean_errors.items()},
         }
 
 
@@ -219,8 +225,10 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
         errors[name] = np.where(valid, photometric_error(ref.rgb, cur.rgb, f), np.nan).astype(np.float32)
     difference = np.abs(cur.rgb.astype(np.float32) - ref.rgb.astype(np.float32)).mean(axis=2) / 255.0
     static = ~dynamic
+    odo = odometry.track_with_flow(ref, cur, flow, dynamic_mask=learned)
     view = PairView((i, j), fcfg.flow_source, layers, ref.rgb, cur.rgb, valid, flow.astype(np.float32), fields, twists,
                     static, dynamic, difference.astype(np.float32), errors, _region_means(errors, valid, static),
-                    float(np.linalg.norm(flow, axis=2).max()))
+                    float(np.linalg.norm(flow, axis=2).max()),
+                    se3_log(se3_inv(odo.T_ref_cur)) if odo.quality.ok else None, odo.quality.reason)
     log.info("viz %s frames %d, %d: mean photometric error %s", seq.root, i, j, view.mean_errors["all"])
     return view

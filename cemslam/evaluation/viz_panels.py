@@ -127,8 +127,13 @@ def _caption(view: PairView, vmax: float) -> str:
     means = view.mean_errors
     rows = [f"mean photometric error over {region} pixels: " + ", ".join(
         f"{k} {means[region][k]:.4f}" for k in WARPS) for region in ("all", "static", "dynamic")]
+    twists = {**view.twists, "front end": view.frontend_twist}
+    motion = "Motions |tau| mm / |omega| deg: " + ", ".join(
+        f"{k} {1000 * np.linalg.norm(t[:3]):.1f} / {np.degrees(np.linalg.norm(t[3:])):.2f}" if t is not None
+        else f"{k} failed ({view.frontend_reason})" for k, t in twists.items())
     return "\n".join([
-        f"Layers: {view.layers}. Global: one rigid fit to every pixel with depth.",
+        f"Layers: {view.layers}. Global: one rigid fit to every pixel with depth.", motion + " (front end: its own "
+        "estimate, IRLS and refinement).",
         f"Flow and motion fields: hue = direction, saturation up to {view.max_flow_px:.2f} px (the largest optical "
         f"flow), grey = no depth. Errors: |RGB| in [0, 1], mean of the channels, colour scale 0-{vmax:.2f}.",
         *rows])
@@ -146,7 +151,7 @@ def _write_overview(view: PairView, panels: dict[str, np.ndarray], path: Path) -
     vmax = error_scale(view)
     fig.suptitle(f"frames {view.frames[0]} -> {view.frames[1]}, front end {view.frontend}", fontsize=11)
     fig.text(0.01, 0.01, _caption(view, vmax), fontsize=7.5, va="bottom", ha="left", family="monospace")
-    fig.subplots_adjust(left=0.01, right=0.99, top=0.93, bottom=0.16, wspace=0.04, hspace=0.18)
+    fig.subplots_adjust(left=0.01, right=0.99, top=0.93, bottom=0.18, wspace=0.04, hspace=0.18)
     try:
         write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
     finally:

@@ -65,6 +65,9 @@ def test_global_twist_is_the_camera_motion(sample_dir: Path) -> None:
     assert np.linalg.norm(tw[:3] - xi[:3]) < 0.005
     assert np.degrees(np.linalg.norm(tw[3:] - xi[3:])) < 0.1
     assert view.fields["global"].shape == view.flow.shape == (240, 320, 2)
+    assert view.frontend_twist is not None  # the front end's refined estimate: far closer than the first-order fit
+    assert np.linalg.norm(view.frontend_twist[:3] - xi[:3]) < 0.0005
+    assert np.degrees(np.linalg.norm(view.frontend_twist[3:] - xi[3:])) < 0.01
 
 
 def test_static_layer_beats_the_global_fit_with_a_mover(mover_dir: Path) -> None:

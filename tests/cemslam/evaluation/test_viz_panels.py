@@ -45,7 +45,7 @@ def _view(h: int = 24, w: int = 32) -> PairView:
     return PairView((2, 5), "classical", "test layers", rgb, rgb[::-1].copy(), np.ones((h, w), bool), flow,
                     {k: flow * 0.5 for k in FIELDS}, {k: np.zeros(6) for k in FIELDS}, ~dyn, dyn,
                     err, {k: err for k in WARPS}, {r: {k: 0.05 for k in WARPS} for r in ("all", "static", "dynamic")},
-                    3.0)
+                    3.0, frontend_reason="only 3 points")
 
 
 def test_panels_have_the_working_size(tmp_path: Path) -> None:
