@@ -209,7 +209,7 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
     ref, cur = prepared
     valid = (ref.depth_m > fcfg.min_depth_m) & (ref.depth_m < fcfg.max_depth_m)
     if int(valid.sum()) < 6:
-        raise DatasetError(f"{seq.rgb_path(i)}: frame I={i} has no usable depth ({int(valid.sum())} pixels between "
+        raise DatasetError(f"{seq.root}: frame I={i} has no usable depth ({int(valid.sum())} pixels between "
                            f"{fcfg.min_depth_m} and {fcfg.max_depth_m} m at working resolution): the motion fields need it")
     out = make_flow(fcfg)(ref, cur)
     flow, learned = out if isinstance(out, tuple) else (out, None)
