@@ -6,7 +6,8 @@ or the run: the run report lists their results under ``input_checks``. The one f
 depth scale makes plausible (`DepthUnitError`).
 
 Checks: depth unit (``dataset.depth_scale``), timestamp unit, intrinsics against the image size, colour and
-depth lists swapped, ground truth covering the images' time range.
+depth lists swapped, ground truth covering the images' time range, depth registered to the colour images and
+of the same time (`check_registration`, which reads `REGISTRATION_FRAMES` frames).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 
 from cemslam.errors import CalibrationError, CemslamError, DatasetError, DepthUnitError
 from cemslam.geometry.trajectory import Trajectory
+from cemslam.io.registration import WORK_WIDTH, frame_offset
 from cemslam.io.tum import Intrinsics, TumSequence, read_list_file
 
 log = logging.getLogger(__name__)
@@ -42,6 +44,14 @@ MAX_CENTRE_OFFSET = 0.2
 """Largest distance of the principal point from the image centre, as a fraction of the width (height)."""
 SCALED_CENTRE_OFFSET = 0.1
 """Intrinsics scaled by 2 or 0.5 are suggested when their principal point is this close to the centre."""
+REGISTRATION_FRAMES = 9
+"""Frames (evenly spread over the sequence) whose colour/depth offset the registration check measures."""
+MAX_REGISTRATION_OFFSET_PX = 6.0
+"""Largest median colour/depth offset (`cemslam.io.registration`, pixels at a width of about 320) that passes the
+registration check. Measured: at most 3.6 on good data (7-Scenes' unregistered cameras), at least 7.2 on
+misregistered or desynchronised twins (docs/input.md)."""
+MIN_REGISTRATION_FRAMES = 3
+"""Fewer frames with enough depth contours than this: the registration check does not judge."""
 
 
 @dataclass(frozen=True)
@@ -286,6 +296,47 @@ def check_groundtruth_overlap(seq: TumSequence, gt: Trajectory | None, max_diff_
         details)
 
 
+def check_registration(seq: TumSequence) -> CheckResult:
+    """Whether depth lines up with colour: the median over `REGISTRATION_FRAMES` frames of the shift that puts
+    the depth's occluding contours on the colour edges (`cemslam.io.registration.frame_offset`) against
+    `MAX_REGISTRATION_OFFSET_PX`. Depth shifted against the colour, of another camera or of other times (a
+    moving camera) is off by more. Frames that cannot be read are left out (other checks and the run say why).
+    """
+    name = "colour_depth_registration"
+    if seq.config.rgb_only:
+        return CheckResult(name, True, "colour only: depth not read")
+    n = len(seq)
+    indices = sorted({int(round(x)) for x in np.linspace(0, n - 1, min(n, REGISTRATION_FRAMES))})
+    offsets = []
+    for i in indices:
+        try:
+            frame = seq.frame(i)
+        except CemslamError:
+            continue
+        if frame.depth_m is not None:
+            K = frame.intrinsics
+            offsets.append(frame_offset(frame.rgb, frame.depth_m, np.array([K.fx, K.fy, K.cx, K.cy])))
+    used = [o for o in offsets if o is not None]
+    details: dict[str, Any] = {"frames_read": len(offsets), "frames_used": len(used),
+                               "max_offset_px": MAX_REGISTRATION_OFFSET_PX, "work_width": WORK_WIDTH}
+    if len(used) < MIN_REGISTRATION_FRAMES:
+        return CheckResult(name, True, f"too few depth contours to judge ({len(used)} of {len(indices)} frames)",
+                           details)
+    shifts = np.array([o.shift_px for o in used])
+    median = float(np.median(shifts))
+    off = int(np.count_nonzero(shifts > MAX_REGISTRATION_OFFSET_PX))
+    details.update(median_offset_px=median, frames_off=off, offsets_px=[[o.dx, o.dy] for o in used],
+                   median_zoom=float(np.median([o.zoom for o in used])))
+    if median <= MAX_REGISTRATION_OFFSET_PX:
+        return CheckResult(name, True, f"depth lines up with colour (median offset {median:.1f} px)", details)
+    return CheckResult(
+        name, False,
+        f"depth and colour do not line up: the depth's object outlines fit the colour edges best {median:.0f} px "
+        f"away (median of {len(used)} frames, {off} over {MAX_REGISTRATION_OFFSET_PX:g} px, at a {WORK_WIDTH} px "
+        "wide copy): register the depth to the colour camera, or check that depth.txt pairs each colour image "
+        "with the depth of the same time and camera", details)
+
+
 def note_likely_cause(error: BaseException, results: list[CheckResult]) -> None:
     """Append the failed swapped-lists check (`check_swapped_lists`) of ``results`` to ``error``'s message: the
     likely cause of a run stopped by unreadable depth frames. The error keeps its type and attributes."""
@@ -311,7 +362,7 @@ def run_input_checks(seq: TumSequence, gt: Trajectory | None, max_diff_s: float)
     except CalibrationError as e:
         raise explain_calibration_error(seq, e) from None
     results = [check_swapped_lists(seq), check_depth_unit(seq), check_timestamp_unit(seq), intrinsics,
-               check_groundtruth_overlap(seq, gt, max_diff_s)]
+               check_groundtruth_overlap(seq, gt, max_diff_s), check_registration(seq)]
     for r in results:
         if not r.ok:
             log.warning("%s: %s", seq.root, r.message)
