@@ -7,6 +7,7 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -32,7 +33,7 @@ def test_checks_are_listed_and_silent_on_good_input(tmp_path: Path, copy_sample:
     result = run_sequence(_copy(copy_sample, tmp_path / "seq"), tmp_path / "out", load_config(None, ["output.plot=false"]))
     checks = json.loads((tmp_path / "out" / "report.json").read_text())["input_checks"]
     assert [c["check"] for c in checks] == ["colour_depth_lists", "depth_unit", "timestamp_unit", "intrinsics",
-                                            "groundtruth_overlap"]
+                                            "groundtruth_overlap", "colour_depth_registration"]
     assert all(c["ok"] for c in checks) and checks == result.report["input_checks"]
     assert "input checks" not in (tmp_path / "out" / "report.md").read_text()
     assert not (tmp_path / "out" / ".cemslam.lock").exists()
@@ -74,3 +75,22 @@ def test_swapped_lists_are_named_as_the_likely_cause_of_the_error(tmp_path: Path
     assert err[0].startswith(f"cemslam: error: {seq}: need at least 2 readable frames, found 0; likely cause: "
                              "frame 0: rgb.txt and depth.txt look swapped")
     assert not (tmp_path / "out" / ".cemslam.lock").exists()
+
+
+def test_depth_not_registered_to_colour_is_warned_and_the_run_goes_on(tmp_path: Path, copy_sample: CopySample,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    seq = _copy(copy_sample, tmp_path / "seq")
+    for p in (seq / "depth").iterdir():  # depth 16 px to the right of its colour image
+        d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        moved = np.zeros_like(d)
+        moved[:, 16:] = d[:, :-16]
+        assert cv2.imwrite(str(p), moved)
+    rc = main(["run", str(seq), "--out", str(tmp_path / "out"), "-q", "--set", "output.plot=false"])
+    assert rc == 0
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    failed = [c for c in report["input_checks"] if not c["ok"]]
+    assert [c["check"] for c in failed] == ["colour_depth_registration"]
+    assert failed[0]["details"]["median_offset_px"] == pytest.approx(16, abs=1.5)
+    assert f"  - colour_depth_registration: {failed[0]['message']}" in (tmp_path / "out" / "report.md").read_text()
+    assert "input warnings: colour_depth_registration (see report.md)" in capsys.readouterr().out
+    assert len(np.loadtxt(tmp_path / "out" / "trajectory_raw.tum")) == N

@@ -29,7 +29,8 @@ from cemslam.io.tum import DatasetConfig, TumSequence
 
 CopySample = Callable[[Path, int], Path]  # the conftest fixture `copy_sample`
 
-CHECKS = ["colour_depth_lists", "depth_unit", "timestamp_unit", "intrinsics", "groundtruth_overlap"]
+CHECKS = ["colour_depth_lists", "depth_unit", "timestamp_unit", "intrinsics", "groundtruth_overlap",
+          "colour_depth_registration"]
 
 
 def _edit_depth(root: Path, fn) -> None:  # noqa: ANN001
