@@ -23,7 +23,7 @@ import numpy as np
 
 from cemslam.errors import CalibrationError, CemslamError, DatasetError, DepthUnitError
 from cemslam.geometry.trajectory import Trajectory
-from cemslam.io.registration import WORK_WIDTH, frame_offset
+from cemslam.io.registration import WORK_WIDTH, RegistrationOffset, frame_offset
 from cemslam.io.tum import Intrinsics, TumSequence, read_list_file
 
 log = logging.getLogger(__name__)
@@ -44,12 +44,15 @@ MAX_CENTRE_OFFSET = 0.2
 """Largest distance of the principal point from the image centre, as a fraction of the width (height)."""
 SCALED_CENTRE_OFFSET = 0.1
 """Intrinsics scaled by 2 or 0.5 are suggested when their principal point is this close to the centre."""
-REGISTRATION_FRAMES = 9
+REGISTRATION_FRAMES = 15
 """Frames (evenly spread over the sequence) whose colour/depth offset the registration check measures."""
 MAX_REGISTRATION_OFFSET_PX = 6.0
-"""Largest median colour/depth offset (`cemslam.io.registration`, pixels at a width of about 320) that passes the
-registration check. Measured: at most 3.6 on good data (7-Scenes' unregistered cameras), at least 7.2 on
-misregistered or desynchronised twins (docs/input.md)."""
+"""A frame whose colour/depth offset (`cemslam.io.registration`, pixels at a width of about 320) is larger is
+off."""
+MAX_FRAMES_OFF = 2 / 3
+"""The registration check warns when at least this fraction of its frames is off. Measured (docs/input.md): at
+most 25 % of the frames of good data are off (7-Scenes' unregistered cameras, TUM's depth ~15 ms out of phase
+with a fast camera), at least 80 % of misregistered, mirrored or desynchronised twins'."""
 MIN_REGISTRATION_FRAMES = 3
 """Fewer frames with enough depth contours than this: the registration check does not judge."""
 
@@ -296,19 +299,20 @@ def check_groundtruth_overlap(seq: TumSequence, gt: Trajectory | None, max_diff_
         details)
 
 
+def registration_frames(n: int) -> list[int]:
+    """The `REGISTRATION_FRAMES` frames (evenly spread, first and last included) of an ``n``-frame sequence that
+    `check_registration` reads."""
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, min(n, REGISTRATION_FRAMES))})
+
+
 def check_registration(seq: TumSequence) -> CheckResult:
-    """Whether depth lines up with colour: the median over `REGISTRATION_FRAMES` frames of the shift that puts
-    the depth's occluding contours on the colour edges (`cemslam.io.registration.frame_offset`) against
-    `MAX_REGISTRATION_OFFSET_PX`. Depth shifted against the colour, of another camera or of other times (a
-    moving camera) is off by more. Frames that cannot be read are left out (other checks and the run say why).
-    """
-    name = "colour_depth_registration"
+    """Whether depth lines up with colour: `judge_registration` of the `registration_frames`' offsets
+    (`cemslam.io.registration.frame_offset`). Frames that cannot be read are left out (other checks and the run
+    say why)."""
     if seq.config.rgb_only:
-        return CheckResult(name, True, "colour only: depth not read")
-    n = len(seq)
-    indices = sorted({int(round(x)) for x in np.linspace(0, n - 1, min(n, REGISTRATION_FRAMES))})
+        return CheckResult("colour_depth_registration", True, "colour only: depth not read")
     offsets = []
-    for i in indices:
+    for i in registration_frames(len(seq)):
         try:
             frame = seq.frame(i)
         except CemslamError:
@@ -316,25 +320,34 @@ def check_registration(seq: TumSequence) -> CheckResult:
         if frame.depth_m is not None:
             K = frame.intrinsics
             offsets.append(frame_offset(frame.rgb, frame.depth_m, np.array([K.fx, K.fy, K.cx, K.cy])))
+    return judge_registration(offsets)
+
+
+def judge_registration(offsets: list[RegistrationOffset | None]) -> CheckResult:
+    """Whether at least `MAX_FRAMES_OFF` of ``offsets`` (one per frame read; None: too few depth contours, left
+    out) are off by more than `MAX_REGISTRATION_OFFSET_PX`: depth shifted against the colour, of another camera
+    or of other times (with a moving camera); 7-Scenes' unregistered cameras (~12 % apart in scale) are not."""
+    name = "colour_depth_registration"
     used = [o for o in offsets if o is not None]
     details: dict[str, Any] = {"frames_read": len(offsets), "frames_used": len(used),
                                "max_offset_px": MAX_REGISTRATION_OFFSET_PX, "work_width": WORK_WIDTH}
     if len(used) < MIN_REGISTRATION_FRAMES:
-        return CheckResult(name, True, f"too few depth contours to judge ({len(used)} of {len(indices)} frames)",
+        return CheckResult(name, True, f"too few depth contours to judge ({len(used)} of {len(offsets)} frames)",
                            details)
     shifts = np.array([o.shift_px for o in used])
     median = float(np.median(shifts))
     off = int(np.count_nonzero(shifts > MAX_REGISTRATION_OFFSET_PX))
     details.update(median_offset_px=median, frames_off=off, offsets_px=[[o.dx, o.dy] for o in used],
                    median_zoom=float(np.median([o.zoom for o in used])))
-    if median <= MAX_REGISTRATION_OFFSET_PX:
-        return CheckResult(name, True, f"depth lines up with colour (median offset {median:.1f} px)", details)
+    if off < MAX_FRAMES_OFF * len(used):
+        return CheckResult(name, True, f"depth lines up with colour (median offset {median:.1f} px, {off} of "
+                           f"{len(used)} frames off)", details)
     return CheckResult(
         name, False,
-        f"depth and colour do not line up: the depth's object outlines fit the colour edges best {median:.0f} px "
-        f"away (median of {len(used)} frames, {off} over {MAX_REGISTRATION_OFFSET_PX:g} px, at a {WORK_WIDTH} px "
-        "wide copy): register the depth to the colour camera, or check that depth.txt pairs each colour image "
-        "with the depth of the same time and camera", details)
+        f"depth and colour do not line up: in {off} of {len(used)} frames the depth's object outlines fit the "
+        f"colour edges best more than {MAX_REGISTRATION_OFFSET_PX:g} px away (median {median:.0f} px, at a "
+        f"{WORK_WIDTH} px wide copy): register the depth to the colour camera, or check that depth.txt pairs each "
+        "colour image with the depth of the same time and camera", details)
 
 
 def note_likely_cause(error: BaseException, results: list[CheckResult]) -> None:

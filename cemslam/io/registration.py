@@ -23,8 +23,9 @@ WORK_WIDTH = 320
 """Images wider than this are shrunk by the integer factor ``round(W / WORK_WIDTH)`` first."""
 MAX_SHIFT_PX = 24
 """Largest shift searched, in x and in y, pixels at working resolution."""
-ZOOMS = tuple(float(z) for z in np.exp(np.linspace(np.log(0.85), np.log(1.15), 7)))
-"""Scale factors of the depth edges about the principal point searched with every shift (0.85-1.15)."""
+ZOOMS = tuple(float(z) for z in np.exp(np.linspace(-np.log(1.15), np.log(1.15), 7)))
+"""Scale factors of the depth contours about the principal point searched with every shift (1 / 1.15 to 1.15,
+evenly in log scale, 1 included)."""
 EDGE_JUMP = 0.1
 """A depth pixel is on an occluding contour when a 3x3 neighbour is this much farther (relative)."""
 MIN_EDGE_PIXELS = 50

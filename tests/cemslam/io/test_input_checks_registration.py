@@ -11,8 +11,14 @@ import cv2
 import numpy as np
 import pytest
 
-from cemslam.io.input_checks import MAX_REGISTRATION_OFFSET_PX, check_registration, run_input_checks
-from cemslam.io.registration import MIN_EDGE_PIXELS, depth_contours, frame_offset, match_offset
+from cemslam.io.input_checks import (
+    MAX_REGISTRATION_OFFSET_PX,
+    check_registration,
+    judge_registration,
+    registration_frames,
+    run_input_checks,
+)
+from cemslam.io.registration import MIN_EDGE_PIXELS, RegistrationOffset, depth_contours, frame_offset, match_offset
 from cemslam.io.tum import DatasetConfig, TumSequence
 
 CopySample = Callable[[Path, int], Path]  # the conftest fixture `copy_sample`
@@ -71,6 +77,19 @@ def test_full_resolution_frames_are_measured_at_working_resolution() -> None:
     assert o is not None and (o.dx, o.dy) == (-8, 0)  # 16 px at 640 wide
 
 
+def test_the_check_warns_when_two_thirds_of_the_frames_are_off() -> None:
+    def offsets(n_off: int, n: int = 15) -> list[RegistrationOffset | None]:
+        return [RegistrationOffset(7 if k < n_off else 6, 0, 1.0, 500) for k in range(n)] + [None]
+
+    silent, warns = judge_registration(offsets(9)), judge_registration(offsets(10))
+    assert silent.ok and silent.details["frames_off"] == 9 and silent.details["frames_read"] == 16
+    assert not warns.ok and "in 10 of 15 frames" in warns.message and warns.details["median_offset_px"] == 7.0
+    few = judge_registration(offsets(2, 2))
+    assert few.ok and "too few depth contours" in few.message
+    assert registration_frames(60) == [0, 4, 8, 13, 17, 21, 25, 30, 34, 38, 42, 46, 51, 55, 59]
+    assert registration_frames(5) == [0, 1, 2, 3, 4]
+
+
 def _failed(root: Path, caplog: pytest.LogCaptureFixture) -> dict:
     seq = TumSequence(root)
     with caplog.at_level(logging.WARNING, logger="cemslam.io.input_checks"):
@@ -85,7 +104,7 @@ def _failed(root: Path, caplog: pytest.LogCaptureFixture) -> dict:
 
 def test_the_sample_lines_up(sample_dir: Path) -> None:
     r = check_registration(TumSequence(sample_dir))
-    assert r.ok and r.details["frames_used"] == 9 and r.details["median_offset_px"] <= 1.0
+    assert r.ok and r.details["frames_used"] == 15 and r.details["frames_off"] <= 2
 
 
 @pytest.mark.parametrize("shift", [8, 16])
@@ -134,4 +153,4 @@ def test_too_few_contours_or_colour_only_is_not_judged(tmp_path: Path, copy_samp
 def test_real_sequences_line_up(shared_data: Path, name: str) -> None:
     """Silent on real data, 7-Scenes' unregistered colour and depth cameras (~12 % scale apart) included."""
     r = check_registration(TumSequence(shared_data / name))
-    assert r.ok and r.details["frames_used"] == 9, r.message
+    assert r.ok and r.details["frames_used"] == 15 and r.details["frames_off"] <= 5, r.message
