@@ -326,7 +326,7 @@ def check_registration(seq: TumSequence) -> CheckResult:
 def judge_registration(offsets: list[RegistrationOffset | None]) -> CheckResult:
     """Whether at least `MAX_FRAMES_OFF` of ``offsets`` (one per frame read; None: too few depth contours, left
     out) are off by more than `MAX_REGISTRATION_OFFSET_PX`: depth shifted against the colour, of another camera
-    or of other times (with a moving camera); 7-Scenes' unregistered cameras (~12 % apart in scale) are not."""
+    or of other times (with a moving camera); 7-Scenes' unregistered cameras (~10 % apart in scale) are not."""
     name = "colour_depth_registration"
     used = [o for o in offsets if o is not None]
     details: dict[str, Any] = {"frames_read": len(offsets), "frames_used": len(used),

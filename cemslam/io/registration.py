@@ -3,7 +3,7 @@
 The occluding contours of the depth image (the near side of a depth discontinuity) are object outlines, which
 show in the colour image as intensity edges. For a registered frame the colour edges lie on them; for depth
 shifted against the colour, taken at another time, or of another camera, they lie off by the offset that a
-search over image shifts finds. A mild scale difference between the two cameras (7-Scenes' depth is ~12 %
+search over image shifts finds. A mild scale difference between the two cameras (7-Scenes' depth is ~10 %
 larger than its colour image) is searched over too, so it does not show up as a shift.
 
 All of it runs at a working width of about `WORK_WIDTH` pixels (the image is shrunk by an integer factor).

@@ -151,6 +151,6 @@ def test_too_few_contours_or_colour_only_is_not_judged(tmp_path: Path, copy_samp
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.needs_data(n))
                                   for n in ("7scenes_seq_a", "tum_fr1_rpy_dev", "bonn_crowd_dev")])
 def test_real_sequences_line_up(shared_data: Path, name: str) -> None:
-    """Silent on real data, 7-Scenes' unregistered colour and depth cameras (~12 % scale apart) included."""
+    """Silent on real data, 7-Scenes' unregistered colour and depth cameras (~10 % scale apart) included."""
     r = check_registration(TumSequence(shared_data / name))
     assert r.ok and r.details["frames_used"] == 15 and r.details["frames_off"] <= 5, r.message
