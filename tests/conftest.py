@@ -83,3 +83,23 @@ def shared_data(request: pytest.FixtureRequest) -> Path:
     if request.node.get_closest_marker("needs_data") is None:
         raise pytest.UsageError(f"{request.node.nodeid}: shared_data needs @pytest.mark.needs_data(<names>)")
     return DATA_DIR
+
+
+CliError = Callable[[list[str]], str]
+"""`cli_error`: runs ``cemslam ARGS`` in-process, checks it failed with one clear line, returns that line."""
+
+
+@pytest.fixture
+def cli_error(capsys: pytest.CaptureFixture[str]) -> CliError:
+    """``cli_error(args)``: ``cemslam.cli.main(args)`` must exit 1 with one ``cemslam: error:`` line on stderr (no
+    traceback); returns the line."""
+    from cemslam.cli import main
+
+    def run(args: list[str]) -> str:
+        rc = main(args)
+        err = capsys.readouterr().err.strip()
+        assert rc == 1
+        assert err.startswith("cemslam: error:") and "\n" not in err and "Traceback" not in err
+        return err
+
+    return run

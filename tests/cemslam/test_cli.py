@@ -15,6 +15,7 @@ from cemslam.cli import main
 from cemslam.geometry.trajectory import read_tum
 
 CopySample = Callable[[Path, int], Path]  # the conftest fixture `copy_sample`
+CliError = Callable[[list[str]], str]  # the conftest fixture `cli_error`
 
 
 def test_run_writes_every_output(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -61,33 +62,25 @@ def test_eval_matches_the_run_report(sample_dir: Path, tmp_path: Path, capsys: p
     assert "delta 3" in capsys.readouterr().out
 
 
-def _run_err(args: list[str], capsys: pytest.CaptureFixture[str]) -> str:
-    rc = main(args)
-    err = capsys.readouterr().err.strip()
-    assert rc == 1
-    assert err.startswith("cemslam: error:") and "\n" not in err and "Traceback" not in err
-    return err
-
-
-def test_missing_folder_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    err = _run_err(["run", str(tmp_path / "nope"), "--out", str(tmp_path / "o")], capsys)
+def test_missing_folder_is_one_line(tmp_path: Path, cli_error: CliError) -> None:
+    err = cli_error(["run", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
     assert "nope" in err and "not found" in err
 
 
-def test_bad_calibration_is_one_line(copy_sample: CopySample, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_calibration_is_one_line(copy_sample: CopySample, tmp_path: Path, cli_error: CliError) -> None:
     seq = copy_sample(tmp_path / "seq", 4)
     (seq / "calibration.txt").write_text("300 300 160\n")
-    err = _run_err(["run", str(seq), "--out", str(tmp_path / "o")], capsys)
+    err = cli_error(["run", str(seq), "--out", str(tmp_path / "o")])
     assert "calibration.txt" in err
     (seq / "calibration.txt").unlink()
-    err = _run_err(["run", str(seq), "--out", str(tmp_path / "o")], capsys)
+    err = cli_error(["run", str(seq), "--out", str(tmp_path / "o")])
     assert "calibration.txt" in err and "--intrinsics" in err
     # ...and --intrinsics fixes it.
     assert main(["run", str(seq), "--out", str(tmp_path / "o"), "-q", "--intrinsics", "292.5 292.5 160 120"]) == 0
 
 
 def test_unreadable_image_mid_run_is_skipped(copy_sample: CopySample,
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        tmp_path: Path, cli_error: CliError) -> None:
     seq = copy_sample(tmp_path / "seq", 6)
     bad = sorted((seq / "rgb").iterdir())[4]
     bad.write_bytes(b"not an image")
@@ -99,22 +92,21 @@ def test_unreadable_image_mid_run_is_skipped(copy_sample: CopySample,
     assert skipped["frame"] == 4 and bad.name in skipped["reason"]
     assert "skipped frames: 1" in (out / "report.md").read_text()
     # With skipping off the bad frame stops the run: one line naming the file, exit 1.
-    err = _run_err(["run", str(seq), "--out", str(tmp_path / "o2"), "-q", "--set", "dataset.skip_bad_frames=false"],
-                   capsys)
+    err = cli_error(["run", str(seq), "--out", str(tmp_path / "o2"), "-q", "--set", "dataset.skip_bad_frames=false"])
     assert bad.name in err and "partial trajectory" in err
 
 
-def test_no_timestamp_matches(copy_sample: CopySample, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_no_timestamp_matches(copy_sample: CopySample, tmp_path: Path, cli_error: CliError) -> None:
     seq = copy_sample(tmp_path / "seq", 4)
     lines = (seq / "depth.txt").read_text().splitlines()
     shifted = [f"{float(ln.split()[0]) + 100:.6f} {ln.split()[1]}" for ln in lines]
     (seq / "depth.txt").write_text("\n".join(shifted) + "\n")
-    err = _run_err(["run", str(seq), "--out", str(tmp_path / "o")], capsys)
+    err = cli_error(["run", str(seq), "--out", str(tmp_path / "o")])
     assert "no rgb.txt/depth.txt timestamps match" in err
 
 
-def test_bad_override_is_one_line(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    err = _run_err(["run", str(sample_dir), "--out", str(tmp_path / "o"), "--set", "frontend.nonsense=1"], capsys)
+def test_bad_override_is_one_line(sample_dir: Path, tmp_path: Path, cli_error: CliError) -> None:
+    err = cli_error(["run", str(sample_dir), "--out", str(tmp_path / "o"), "--set", "frontend.nonsense=1"])
     assert "frontend.nonsense" in err
 
 
@@ -132,9 +124,9 @@ def test_run_with_the_bundled_cemnet_checkpoint(sample_dir: Path, tmp_path: Path
     assert report["metrics"]["raw"]["rpe_per_frame"]["trans_m"]["rmse"] < 0.005
 
 
-def test_missing_checkpoint_is_one_line(sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    err = _run_err(["run", str(sample_dir), "--out", str(tmp_path / "o"), "--frontend", "cemnet", "--set",
-                    f"frontend.checkpoint={tmp_path / 'none.pt'}"], capsys)
+def test_missing_checkpoint_is_one_line(sample_dir: Path, tmp_path: Path, cli_error: CliError) -> None:
+    err = cli_error(["run", str(sample_dir), "--out", str(tmp_path / "o"), "--frontend", "cemnet", "--set",
+                    f"frontend.checkpoint={tmp_path / 'none.pt'}"])
     assert "none.pt" in err and "not found" in err
 
 

@@ -4,6 +4,7 @@ plots, JSON and snippet ATE, and one-line errors."""
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,8 @@ from cemslam.cli import main
 from cemslam.evaluation.metrics import evaluate
 from cemslam.geometry.lie import make_T, so3_exp
 from cemslam.geometry.trajectory import Trajectory, read_tum, write_kitti, write_tum
+
+CliError = Callable[[list[str]], str]  # the conftest fixture `cli_error`
 
 _PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -40,14 +43,6 @@ def _write_all(root: Path, fmt: str) -> tuple[Path, list[Path]]:
     for p, t in zip(paths, ests, strict=True):
         write(p, t)
     return root / "gt.txt", paths
-
-
-def _run_err(args: list[str], capsys: pytest.CaptureFixture[str]) -> str:
-    rc = main(args)
-    err = capsys.readouterr().err.strip()
-    assert rc == 1
-    assert err.startswith("cemslam: error:") and "\n" not in err and "Traceback" not in err
-    return err
 
 
 @pytest.mark.parametrize("fmt", ["tum", "kitti"])
@@ -89,31 +84,31 @@ def test_eval_two_file_form_is_unchanged(tmp_path: Path, capsys: pytest.CaptureF
     assert "| estimate | matched |" in capsys.readouterr().out and (tmp_path / "p" / "ate_over_time.png").is_file()
 
 
-def test_eval_mixed_formats_need_fps(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_eval_mixed_formats_need_fps(tmp_path: Path, capsys: pytest.CaptureFixture[str], cli_error: CliError) -> None:
     gt_traj, ests = _trajectories()
     write_kitti(tmp_path / "gt.kitti", gt_traj)
     est = Trajectory(ests[0].timestamps_s - 500.0, ests[0].T_world_cam)  # TUM clock starting at 0 s
     write_tum(tmp_path / "est.tum", est)
-    err = _run_err(["eval", "--ref", str(tmp_path / "gt.kitti"), str(tmp_path / "est.tum")], capsys)
+    err = cli_error(["eval", "--ref", str(tmp_path / "gt.kitti"), str(tmp_path / "est.tum")])
     assert "gt.kitti" in err and "--fps" in err
     assert main(["eval", "--ref", str(tmp_path / "gt.kitti"), str(tmp_path / "est.tum"), "--fps", "10"]) == 0
     assert "RPE/s trans RMSE" in capsys.readouterr().out
-    err = _run_err(["eval", "--ref", str(tmp_path / "gt.kitti"), str(tmp_path / "gt.kitti"), "--delta-unit", "s"], capsys)
+    err = cli_error(["eval", "--ref", str(tmp_path / "gt.kitti"), str(tmp_path / "gt.kitti"), "--delta-unit", "s"])
     assert "--fps" in err
 
 
-def test_eval_bad_files_and_usage(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_eval_bad_files_and_usage(tmp_path: Path, capsys: pytest.CaptureFixture[str], cli_error: CliError) -> None:
     gt, ests = _write_all(tmp_path, "kitti")
     bad = tmp_path / "bad.txt"
     bad.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 2 3 4 5\n")
-    err = _run_err(["eval", "--ref", str(gt), str(bad)], capsys)
+    err = cli_error(["eval", "--ref", str(gt), str(bad)])
     assert f"{bad}:2:" in err and "expected 12 fields" in err
     odd = tmp_path / "odd.txt"
     odd.write_text("1 2 3 4 5\n")
-    err = _run_err(["eval", "--ref", str(gt), str(odd)], capsys)
+    err = cli_error(["eval", "--ref", str(gt), str(odd)])
     assert f"{odd}:1:" in err and "neither a TUM" in err
     (tmp_path / "file").write_text("")
-    err = _run_err(["eval", "--ref", str(gt), str(ests[0]), "--plot", str(tmp_path / "file" / "plots")], capsys)
+    err = cli_error(["eval", "--ref", str(gt), str(ests[0]), "--plot", str(tmp_path / "file" / "plots")])
     assert "plot folder" in err
     with pytest.raises(SystemExit) as exc:
         main(["eval", str(ests[0]), str(ests[1]), str(gt)])  # three files need --ref
