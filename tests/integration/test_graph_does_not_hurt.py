@@ -17,7 +17,7 @@ from cemslam.slam.pipeline import run_sequence
 from cemslam.synth import SynthConfig, generate_sequence
 
 FORMER = ["frontend.covariance=inflated", "model.sigma_trans_m=0.002", "model.sigma_rot_deg=0.1",
-          "model.integration_pixel_offset=0", "model.integration_voxel_offset=0"]
+          "model.integration_pixel_offset=0", "model.integration_voxel_offset=0", "model.min_fitness=0.3"]
 """The settings before the measured covariances and the calibrated, consistent model (docs/tuning/gating.md)."""
 
 

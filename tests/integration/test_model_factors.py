@@ -34,7 +34,8 @@ def test_model_skipped_below_min_width(sample_dir: Path, tmp_path: Path) -> None
     assert result.report["backend"]["n_factors"].get("model", 0) == 0
     assert result.report["model"]["enabled"] is False and "min_width" in result.report["model"]["skipped"]
     assert "keyframe model: off (working width 160" in (tmp_path / "out" / "report.md").read_text()
-    cfg = load_config(None, [*BASE, "frontend.max_width=160", "model.min_width=0"])
+    # (at 160x120 the sample's alignments see less than the default model.min_fitness of each view)
+    cfg = load_config(None, [*BASE, "frontend.max_width=160", "model.min_width=0", "model.min_fitness=0.3"])
     assert run_sequence(sample_dir, tmp_path / "out2", cfg).report["backend"]["n_factors"].get("model", 0) > 0
 
 
