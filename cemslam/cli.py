@@ -65,10 +65,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
         after.append(f"mono_depth.checkpoint={str(args.depth_checkpoint)!r}")
     before = [f"frontend.flow_source={args.frontend}"] if args.frontend is not None else []
     config = _config_from_args(Config, args, before, after)
-    result = run_sequence(
-        args.sequence, args.out, config, map_path=args.map,
-        progress=None if args.quiet else (lambda total: tqdm(total=total, unit="frame", desc="tracking")),
-    )
+    observer = None
+    if args.rerun or args.rrd is not None:  # (the Rerun SDK is imported only here)
+        from cemslam.slam.viewer import open_viewer
+
+        observer = open_viewer(config.viewer, spawn=args.rerun, rrd=args.rrd)
+    try:
+        result = run_sequence(
+            args.sequence, args.out, config, map_path=args.map, observer=observer,
+            progress=None if args.quiet else (lambda total: tqdm(total=total, unit="frame", desc="tracking")),
+        )
+    finally:
+        if observer is not None:
+            observer.close()
     r = result.report
     gaps, skipped = r.get("tracking_gaps") or [], r.get("skipped_frames") or []
     trouble = (f"; {len(gaps)} tracking gaps ({sum(g['n_frames'] for g in gaps)} frames bridged)" if gaps else "") + (
@@ -228,6 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="colour only: ignore depth.txt/depth/ (may be absent) and predict depth with the depth network")
     p.add_argument("--depth-checkpoint", type=Path,
                    help="depth network for --rgb-only (default: the bundled one; see cemslam train-depth)")
+    p.add_argument("--rerun", action="store_true",
+                   help="show the run live in the Rerun viewer (spawned; needs pip install \"cemslam[viewer]\")")
+    p.add_argument("--rrd", type=Path, metavar="FILE",
+                   help="save the run as a Rerun recording (open it with 'rerun FILE'; settings: viewer.*)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _add_config_args(p)
     p.set_defaults(func=_cmd_run)

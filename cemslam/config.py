@@ -204,6 +204,37 @@ class MonoDepthConfig(Validated):
 
 
 @dataclass
+class ViewerConfig(Validated):
+    """What ``cemslam run --rerun`` (a live Rerun viewer) and ``--rrd FILE`` (a recording) log (`cemslam.slam.viewer`).
+
+    Poses, keyframes and loop closures are logged every frame; the images (colour, depth, flow, dynamic mask) every
+    ``every``-th frame, from a worker thread, so that logging never holds tracking up.
+    """
+
+    SECTION: ClassVar[str] = "viewer"
+
+    every: Annotated[int, Range(ge=1)] = 5
+    """Log the images of every n-th frame."""
+    depth: bool = True
+    """Log the depth image."""
+    flow: Annotated[str, Choice("hsv", "arrows", "off")] = "hsv"
+    """The flow from the previous frame: ``hsv`` (an image: hue = direction, brightness = length), ``arrows``
+    (subsampled arrows over the colour image) or ``off``."""
+    flow_max_px: Annotated[float, Range(gt=0)] = 10.0
+    """Flow length shown at full brightness (``hsv``), pixels at working resolution."""
+    arrow_stride_px: Annotated[int, Range(ge=2)] = 16
+    """Spacing of the flow arrows (``arrows``), pixels at working resolution."""
+    jpeg_quality: Annotated[int, Range(ge=0, le=100)] = 85
+    """JPEG quality of the colour and flow images (0: uncompressed)."""
+    max_pending_images: Annotated[int, Range(ge=1)] = 4
+    """Image frames waiting for the worker at most; later ones are dropped (and counted) until it catches up."""
+    map: bool = True
+    """Log the fused map at the end of the run (when one is written, ``--map``)."""
+    port: Annotated[int, Range(ge=1, le=65535)] = 9876
+    """Port of the viewer that ``--rerun`` spawns (or connects to, when one already listens there)."""
+
+
+@dataclass
 class Config:
     """Everything a run needs."""
 
@@ -225,6 +256,8 @@ class Config:
     map: MapConfig = field(default_factory=MapConfig)
     mono_depth: MonoDepthConfig = field(default_factory=MonoDepthConfig)
     """Depth prediction replacing sensor depth everywhere when ``dataset.rgb_only`` is on."""
+    viewer: ViewerConfig = field(default_factory=ViewerConfig)
+    """What ``--rerun`` / ``--rrd`` log (nothing is logged without them)."""
 
     def __post_init__(self) -> None:
         validate(self)

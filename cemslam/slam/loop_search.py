@@ -14,6 +14,7 @@ from cemslam.frontend.odometry import PreparedFrame
 from cemslam.slam.consistency import ChainGate
 from cemslam.slam.frontends import FrontEnd
 from cemslam.slam.loop_verify import FrameLoader, LoopVerifier
+from cemslam.slam.observer import RunObserver
 
 
 class LoopSearch:
@@ -23,8 +24,10 @@ class LoopSearch:
     """
 
     def __init__(self, config: Config, odometry: FrontEnd, frame_loader: FrameLoader | None = None,
-                 gate: ChainGate | None = None) -> None:
+                 gate: ChainGate | None = None, observer: RunObserver | None = None) -> None:
         self.config = config
+        self.observer = observer
+        """Told of each closure added (None: nobody)."""
         self.gate = gate
         """Tests each verified closure against the front-end chain before it enters the graph (None: no test)."""
         loops_cfg = config.loops if frame_loader is not None else dataclasses.replace(config.loops, keep_images=0)
@@ -69,6 +72,8 @@ class LoopSearch:
         for c in closures:
             graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop", robust=self.config.loop_refinement.robust)
             self.loops.append(c)
+            if self.observer is not None:
+                self.observer.on_loop(c, T_world_cam_est[c.i], T_world_cam_est[c.j])
         return bool(closures)
 
     def _admitted(self, closure: LoopClosure | None) -> LoopClosure | None:

@@ -29,6 +29,7 @@ from cemslam.io.undistort import distortion_report
 from cemslam.slam.depth import TimedDepthPredictor, frame_depth
 from cemslam.slam.frontends import FrontEnd, apply_runtime, frontend_name, make_odometry
 from cemslam.slam.map_output import write_fused_map
+from cemslam.slam.observer import RunObserver
 from cemslam.slam.outputs import (
     OUTPUT_FILES,
     PARTIAL_FILES,
@@ -66,6 +67,7 @@ def run_sequence(
     config: Config,
     progress: Callable[[int], Any] | None = None,
     map_path: Path | str | None = None,
+    observer: RunObserver | None = None,
 ) -> RunResult:
     """Run the whole pipeline on a TUM RGB-D folder and write every output to ``out_dir``.
 
@@ -85,6 +87,8 @@ def run_sequence(
 
     Args:
         map_path: also write a fused map (``.ply``, see `MapConfig`) with the optimized poses.
+        observer: told of the frames, keyframes, loop closures and results as they come (e.g. the Rerun viewer,
+            `cemslam.slam.viewer`); the run is the same without.
         progress: optional callable that receives the number of frames (``total``) and returns an object
             with ``update(n)`` and ``close()`` (e.g. ``lambda total: tqdm(total=total)``).
 
@@ -100,11 +104,12 @@ def run_sequence(
     seq, gt = _read(sequence_dir, config)
     check_outputs_writable(out_dir, map_file)
     with output_lock(out_dir):  # one run per output folder
-        return _run_locked(seq, gt, out_dir, config, progress, map_file)
+        return _run_locked(seq, gt, out_dir, config, progress, map_file, observer)
 
 
 def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: Config,
-                progress: Callable[[int], Any] | None, map_file: Path | None) -> RunResult:
+                progress: Callable[[int], Any] | None, map_file: Path | None, observer: RunObserver | None = None
+                ) -> RunResult:
     """`run_sequence` once the sequence is read and the output folder is checked and locked."""
     input_checks = run_input_checks(seq, gt, config.eval.max_diff_s)  # (warnings only; the data is unchanged)
     frame_ids = array.array("q")  # sequence position of each tracked frame (bad frames are skipped)
@@ -112,7 +117,10 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
     # fusion, loop closure, map), since all of them take the depth of the prepared frames.
     depth_fn = TimedDepthPredictor(config) if config.dataset.rgb_only else None
     # (sets up the keyframe model, importing Open3D: ~1 s)
-    tracker = Tracker(config, frame_loader=_frame_loader(seq, frame_ids, depth_fn), image_width=seq.intrinsics.width)
+    tracker = Tracker(config, frame_loader=_frame_loader(seq, frame_ids, depth_fn), image_width=seq.intrinsics.width,
+                      observer=observer)
+    if observer is not None:
+        observer.on_start(seq, gt, frame_ids)
     log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", seq.root, len(seq),
              *seq.intrinsics.as_array())
 
@@ -143,6 +151,8 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
             e.partial_message = f"stopped after the outputs were written to {out_dir}; no map written"  # type: ignore[attr-defined]
             raise
         log.info("map written to %s", map_file)
+    if observer is not None:
+        observer.on_finish(raw, optimized, map_file)
     return RunResult(out_dir, raw, optimized, report_dict, files)
 
 
@@ -191,6 +201,8 @@ def _track_and_optimize(seq: TumSequence, tracker: Tracker, frame_ids: MutableSe
             for cur, flow in prepared_stream(seq, tracker.odometry, seq.intrinsics.as_array(),
                                              config.runtime.prefetch_frames, depth_fn, frame_ids):
                 tracker.add_prepared(cur, flow)
+                if tracker.observer is not None:
+                    tracker.observer.on_frame(cur, flow, tracker.T_world_cam_est[-1])
                 t_now = time.perf_counter()
                 frame_s.append(t_now - t_prev)
                 t_prev = t_now

@@ -25,6 +25,7 @@ from cemslam.slam.keyframes import needs_new_keyframe, static_keyframe, track_fr
 from cemslam.slam.loop_search import LoopSearch
 from cemslam.slam.loop_verify import FrameLoader
 from cemslam.slam.model_factors import ModelFactors
+from cemslam.slam.observer import RunObserver
 from cemslam.slam.tracking_loss import TrackingLoss
 
 log = logging.getLogger(__name__)
@@ -41,12 +42,13 @@ class Tracker:
     EDGE_WINDOW = 1000
     """Front-end edges kept in full (`EdgeLog`); the report's statistics cover all of them."""
 
-    def __init__(self, config: Config, frame_loader: FrameLoader | None = None, image_width: int | None = None
-                 ) -> None:
+    def __init__(self, config: Config, frame_loader: FrameLoader | None = None, image_width: int | None = None,
+                 observer: RunObserver | None = None) -> None:
         """Args: config; frame_loader (re-reads frame k for loop verification); image_width: the sequence's
         image width in pixels, if known (the keyframe model is then not even set up when its working width is
-        below ``model.min_width``, saving Open3D's import)."""
+        below ``model.min_width``, saving Open3D's import); observer: told of keyframes and loop closures."""
         self.config = config
+        self.observer = observer
         self.odometry = make_odometry(config)
         self.graph = PoseGraph(config.backend)
         self.timestamps_s = array.array("d")  # per frame, seconds (8 bytes each, not a float object)
@@ -57,7 +59,7 @@ class Tracker:
         self.tracking_loss = TrackingLoss(config.tracking_loss)
         self.gate = ChainGate(config.gating)
         """The raw chain's covariance; keyframe, model and loop factors are tested against it."""
-        self.loop_search = LoopSearch(config, self.odometry, frame_loader, self.gate)
+        self.loop_search = LoopSearch(config, self.odometry, frame_loader, self.gate, observer)
         working_width = (None if image_width is None
                          else image_width // working_factor(image_width, config.frontend.max_width))
         self.model_factors = ModelFactors(config.model, self.graph, working_width, self.gate)
@@ -170,6 +172,8 @@ class Tracker:
         self._prev = self._kf = cur
         self.keyframe_indices.append(0)
         self.loop_search.store(cur, np.eye(4))
+        if self.observer is not None:
+            self.observer.on_keyframe(0, np.eye(4))
 
     def _track_pair(self, cur: PreparedFrame, flow_from_prev: Any) -> tuple[Odometry | None, str | None]:
         """The frame-to-frame estimate from the previous frame, and why the pair is lost (None when tracked)."""
@@ -250,6 +254,8 @@ class Tracker:
             self._update_incremental(i)
         if self.loop_search.add_keyframe(cur, self.T_world_cam_est, self.graph) and incremental:
             self._update_incremental(i)
+        if self.observer is not None:
+            self.observer.on_keyframe(i, self.T_world_cam_est[i])
         return cur
 
     def _update_incremental(self, i: int) -> None:
