@@ -40,7 +40,7 @@ if TYPE_CHECKING:
     from cemslam.geometry.trajectory import Trajectory
     from cemslam.io.tum import TumSequence
 
-__all__ = ["ENTITIES", "INSTALL_HINT", "RerunViewer", "ViewerError", "import_rerun", "open_viewer"]
+__all__ = ["ENTITIES", "INSTALL_HINT", "RerunViewer", "ViewerError", "import_rerun", "open_viewer", "recording_summary"]
 
 log = logging.getLogger(__name__)
 
@@ -328,3 +328,25 @@ class RerunViewer:
         colors = np.asarray(cloud.colors)
         self._log("map", rr.Points3D(np.asarray(cloud.points), radii=[0.004],
                                      colors=(colors * 255).astype(np.uint8) if len(colors) else None))
+
+
+def recording_summary(path: Path | str) -> dict[str, dict[str, Any]]:
+    """What a recording (.rrd) holds, per entity path (without the leading ``/``): ``{"frames": sorted frame
+    indices it was logged at, "static": whether it has static data, "components": sorted component names}``.
+
+    Raises:
+        ViewerError: no Rerun SDK.
+    """
+    import_rerun()
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict[str, Any]] = {}
+    for chunk in RrdReader(str(path)).stream():
+        entry = out.setdefault(chunk.entity_path.lstrip("/"), {"frames": set(), "static": False, "components": set()})
+        batch = chunk.to_record_batch()
+        entry["components"].update(n for n in batch.schema.names if ":" in n)
+        if chunk.is_static:
+            entry["static"] = True
+        elif TIMELINE in batch.schema.names:
+            entry["frames"].update(batch.column(TIMELINE).to_pylist())
+    return {k: {**v, "frames": sorted(v["frames"]), "components": sorted(v["components"])} for k, v in out.items()}

@@ -26,7 +26,7 @@ def flow_to_rgb(flow: np.ndarray, max_px: float) -> np.ndarray:
     _check_flow(flow)
     if not max_px > 0:
         raise ValueError(f"max_px must be > 0, got {max_px}")
-    f = np.nan_to_num(flow.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    f = np.where(np.isfinite(flow).all(axis=2, keepdims=True), flow, 0.0).astype(np.float32)
     length, angle = cv2.cartToPolar(f[..., 0], f[..., 1], angleInDegrees=True)
     hsv = np.empty(f.shape[:2] + (3,), np.uint8)
     hsv[..., 0] = (angle * 0.5).astype(np.uint8) % 180  # OpenCV's hue: 0-179 for 0-358 degrees
