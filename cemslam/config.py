@@ -207,14 +207,15 @@ class MonoDepthConfig(Validated):
 class ViewerConfig(Validated):
     """What ``cemslam run --rerun`` (a live Rerun viewer) and ``--rrd FILE`` (a recording) log (`cemslam.slam.viewer`).
 
-    Poses, keyframes and loop closures are logged every frame; the images (colour, depth, flow, dynamic mask) every
-    ``every``-th frame, from a worker thread, so that logging never holds tracking up.
+    The camera pose, keyframes and loop closures are logged as they come; the images (colour, depth, flow, dynamic
+    mask) and the online trajectory every ``every``-th frame; all from a worker thread, so that logging never holds
+    tracking up.
     """
 
     SECTION: ClassVar[str] = "viewer"
 
     every: Annotated[int, Range(ge=1)] = 5
-    """Log the images of every n-th frame."""
+    """Log the images (and the online trajectory so far) of every n-th frame."""
     depth: bool = True
     """Log the depth image."""
     flow: Annotated[str, Choice("hsv", "arrows", "off")] = "hsv"

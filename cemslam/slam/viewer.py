@@ -3,9 +3,9 @@
 Logged on the ``frame`` sequence timeline (the tracker's frame index), under `ENTITIES`:
 
 * every frame: the camera (``world/camera``: its pinhole at working resolution, once, and ``T_world_cam`` of the
-  online estimate) and the online trajectory as it grows;
-* every ``viewer.every``-th frame: the colour image, the depth, the flow from the previous frame (an HSV image or
-  arrows) and, from ``cemnet2``, the dynamic mask, all at working resolution;
+  online estimate);
+* every ``viewer.every``-th frame: the online trajectory so far, the colour image, the depth, the flow from the
+  previous frame (an HSV image or arrows) and, from ``cemnet2``, the dynamic mask, all at working resolution;
 * keyframes (points at their online estimates, as they are made) and loop closures (lines between the two
   keyframes' online estimates);
 * the ground truth (when there is one), anchored at the first frame's pose;
@@ -32,6 +32,7 @@ import numpy as np
 
 from cemslam.config import ViewerConfig
 from cemslam.errors import CemslamError
+from cemslam.geometry.lie import R_to_quat_xyzw
 from cemslam.slam.viewer_images import flow_arrows, flow_to_rgb, jpeg
 
 if TYPE_CHECKING:
@@ -96,6 +97,7 @@ def open_viewer(config: ViewerConfig, spawn: bool = False, rrd: Path | str | Non
         raise ValueError("open_viewer: nothing to log to (spawn=False, rrd=None)")
     rr = import_rerun()
     rec = rr.RecordingStream("cemslam")
+    rec.set_log_time_enabled(False)  # (the frame timeline only)
     sinks = []
     if spawn:
         try:
@@ -235,15 +237,21 @@ class RerunViewer:
             self._strip("ground_truth", (T_est_gt[None] @ gt.T_world_cam)[:, :3, 3], static=True)
 
     def _log_pose(self, T_world_cam: np.ndarray) -> None:
+        """The camera's pose; the online trajectory's current piece at image frames (and at a piece's end)."""
         rr = self.rr
-        self._log("camera", rr.Transform3D(translation=T_world_cam[:3, 3], mat3x3=T_world_cam[:3, :3]))
+        # (a quaternion: Rerun takes ~10x longer to log a 3x3 matrix)
+        self._log("camera", rr.Transform3D(translation=T_world_cam[:3, 3], quaternion=R_to_quat_xyzw(T_world_cam[:3, :3])))
         self._positions.append(T_world_cam[:3, 3])
         n = len(self._positions) - 1
-        start = (n // CHUNK) * CHUNK
-        piece = self._positions[max(start - 1, 0):]  # (joined to the previous piece's last point)
+        if n % self.config.every == 0 or (n + 1) % CHUNK == 0:
+            self._log_online(n)
+
+    def _log_online(self, n: int) -> None:
+        """The piece of the online trajectory that frame ``n`` is in, up to frame ``n``."""
+        piece = self._positions[max((n // CHUNK) * CHUNK - 1, 0): n + 1]  # (joined to the previous piece's end)
         if len(piece) >= 2:
             self.rec.log(f"{ENTITIES['online']}/{n // CHUNK}",
-                         rr.LineStrips3D([np.asarray(piece)], colors=[COLORS["online"]], radii=[0.003]))
+                         self.rr.LineStrips3D([np.asarray(piece)], colors=[COLORS["online"]], radii=[0.003]))
 
     def _log_images(self, i: int, rgb: np.ndarray | None, gray: np.ndarray, depth_m: np.ndarray | None,
                     flow: np.ndarray | None, mask: np.ndarray | None) -> None:
@@ -282,12 +290,13 @@ class RerunViewer:
         image when there is no sequence or it cannot be read)."""
         import cv2
 
-        if self._seq is None or i >= len(self._frame_ids):
+        seq = self._seq
+        bgr = None if seq is None or i >= len(self._frame_ids) else cv2.imread(str(seq.rgb_path(self._frame_ids[i])))
+        if bgr is None:
             return np.repeat(gray[..., None], 3, axis=2)
-        try:
-            rgb = self._seq.frame(self._frame_ids[i]).rgb
-        except CemslamError:
-            return np.repeat(gray[..., None], 3, axis=2)
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        if seq.undistorter is not None:  # (as the frame was tracked)
+            rgb = seq.undistorter.rgb(rgb)
         h, w = gray.shape
         f = max(1, rgb.shape[1] // w)
         return rgb if rgb.shape[:2] == (h, w) else cv2.resize(rgb[: h * f, : w * f], (w, h), interpolation=cv2.INTER_AREA)
@@ -301,6 +310,8 @@ class RerunViewer:
         self._log("loops", self.rr.LineStrips3D(self._loops, colors=[COLORS["loops"]], radii=[0.006]))
 
     def _log_results(self, raw: np.ndarray, optimized: np.ndarray, map_file: Path | None) -> None:
+        if self._positions:
+            self._log_online(len(self._positions) - 1)
         self._strip("raw", raw)
         self._strip("optimized", optimized)
         if map_file is not None and Path(map_file).is_file():

@@ -73,7 +73,7 @@ def test_a_stream_is_logged_at_its_frames(tmp_path: Path) -> None:
     assert rec[ENTITIES["flow"]]["frames"] == [2, 4, 6]  # (no flow into frame 0)
     assert rec[ENTITIES["keyframes"]]["frames"] == [0, 3, 6]
     assert rec[ENTITIES["loops"]]["frames"] == [6]
-    assert rec[ENTITIES["online"] + "/0"]["frames"] == list(range(1, 8))  # (a line from the second frame on)
+    assert rec[ENTITIES["online"] + "/0"]["frames"] == [2, 4, 6, 7]  # (with the images, and the rest at the end)
     assert rec[ENTITIES["raw"]]["frames"] == rec[ENTITIES["optimized"]]["frames"] == [7]  # at the end
     assert rec[ENTITIES["ground_truth"]]["static"]
     assert ENTITIES["map"] not in rec and ENTITIES["flow_arrows"] not in rec
