@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import queue
 import re
+import socket
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -47,6 +48,7 @@ log = logging.getLogger(__name__)
 
 MIN_RERUN = (0, 46)
 INSTALL_HINT = 'pip install "cemslam[viewer]" (or pip install "rerun-sdk>=0.46")'
+RRD_HINT = "--rrd FILE writes a recording instead, to open with 'rerun FILE'"
 TIMELINE = "frame"
 ENTITIES = {
     "camera": "world/camera",
@@ -103,8 +105,9 @@ def open_viewer(config: ViewerConfig, spawn: bool = False, rrd: Path | str | Non
         try:
             rec.spawn(port=config.port, connect=False)
         except RuntimeError as e:  # e.g. no viewer executable on PATH (the message has several lines)
-            raise ViewerError(f"cannot start the Rerun viewer: {str(e).strip().splitlines()[0]} "
-                              "(--rrd FILE writes a recording to open with 'rerun FILE')") from None
+            raise ViewerError(f"cannot start the Rerun viewer: {str(e).strip().splitlines()[0]} ({RRD_HINT})") from None
+        if not _listening(config.port):  # (e.g. no display: the viewer exits at once)
+            raise ViewerError(f"the Rerun viewer did not start on port {config.port} (no display?); {RRD_HINT}")
         sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{config.port}/proxy"))
     if rrd is not None:
         path = Path(rrd)
@@ -117,6 +120,15 @@ def open_viewer(config: ViewerConfig, spawn: bool = False, rrd: Path | str | Non
         sinks.append(rr.FileSink(str(path)))
     rec.set_sinks(*sinks)
     return RerunViewer(rr, rec, config)
+
+
+def _listening(port: int) -> bool:
+    """Whether something accepts connections on ``port`` of this machine."""
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=2.0):
+            return True
+    except OSError:
+        return False
 
 
 class RerunViewer:
@@ -342,7 +354,7 @@ class RerunViewer:
 
 
 def recording_summary(path: Path | str) -> dict[str, dict[str, Any]]:
-    """What a recording (.rrd) holds, per entity path (without the leading ``/``): ``{"frames": sorted frame
+    """What a recording (.rrd) holds, per entity path (no ``/`` in front): ``{"frames": sorted frame
     indices it was logged at, "static": whether it has static data, "components": sorted component names}``.
 
     Raises:

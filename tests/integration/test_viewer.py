@@ -44,6 +44,16 @@ def test_rrd_records_the_run_and_changes_none_of_its_outputs(copy_sample: CopySa
     assert ENTITIES["dynamic_mask"] not in rec or not rec[ENTITIES["dynamic_mask"]]["frames"]  # (classical)
 
 
+def test_the_cemnet2_dynamic_mask_is_recorded(copy_sample: CopySample, tmp_path: Path) -> None:
+    pytest.importorskip("rerun")
+    seq, rrd = copy_sample(tmp_path / "seq", 5), tmp_path / "run.rrd"
+    assert main(["run", str(seq), "--out", str(tmp_path / "out"), "-q", "--frontend", "cemnet2", "--rrd", str(rrd),
+                 "--set", "viewer.every=2"]) == 0
+    rec = recording_summary(rrd)
+    assert rec[ENTITIES["dynamic_mask"]]["frames"] == [2, 4]  # (frame 0 has no flow, so no mask)
+    assert "SegmentationImage:buffer" in rec[ENTITIES["dynamic_mask"]]["components"]
+
+
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_rerun_spawns_the_viewer_on_path_and_streams_to_it(copy_sample: CopySample, tmp_path: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:

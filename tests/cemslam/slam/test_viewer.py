@@ -3,6 +3,7 @@ and the one-line error without the Rerun SDK."""
 
 from __future__ import annotations
 
+import socket
 import sys
 import threading
 import types
@@ -117,6 +118,20 @@ def test_an_old_rerun_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "rerun", types.SimpleNamespace(__version__="0.22.1"))
     with pytest.raises(ViewerError, match=r"rerun-sdk >= 0.46, found 0.22.1"):
         import_rerun()
+
+
+def test_a_viewer_that_does_not_start_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """As without a display: the spawned ``rerun`` exits at once (here a stand-in on PATH; the SDK waits ~5 s)."""
+    pytest.importorskip("rerun")
+    (tmp_path / "rerun").write_text("#!/bin/sh\nexit 1\n")
+    (tmp_path / "rerun").chmod(0o755)
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(ViewerError, match=f"did not start on port {port}.*--rrd FILE") as e:
+        open_viewer(ViewerConfig(port=port), spawn=True)
+    assert "\n" not in str(e.value)
 
 
 def test_an_unwritable_recording_is_one_line(tmp_path: Path) -> None:
