@@ -304,7 +304,7 @@ class RerunViewer:
 
         seq = self._seq
         bgr = None if seq is None or i >= len(self._frame_ids) else cv2.imread(str(seq.rgb_path(self._frame_ids[i])))
-        if bgr is None:
+        if seq is None or bgr is None:
             return np.repeat(gray[..., None], 3, axis=2)
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         if seq.undistorter is not None:  # (as the frame was tracked)

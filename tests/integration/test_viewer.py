@@ -42,6 +42,10 @@ def test_rrd_records_the_run_and_changes_none_of_its_outputs(copy_sample: CopySa
         assert rec[ENTITIES[what]]["frames"] == [N - 1], what
     assert "Points3D:positions" in rec[ENTITIES["map"]]["components"]
     assert ENTITIES["dynamic_mask"] not in rec or not rec[ENTITIES["dynamic_mask"]]["frames"]  # (classical)
+    rerun_cli = pytest.importorskip("rerun_cli")  # the viewer's own check that it can load the recording
+    verify = subprocess.run([str(Path(rerun_cli.__file__).parent / "rerun"), "rrd", "verify", str(rrd)],
+                            capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0 and "verified without error" in verify.stdout + verify.stderr, verify.stderr
 
 
 def test_the_cemnet2_dynamic_mask_is_recorded(copy_sample: CopySample, tmp_path: Path) -> None:
