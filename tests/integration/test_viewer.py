@@ -59,7 +59,7 @@ def test_the_cemnet2_dynamic_mask_is_recorded(copy_sample: CopySample, tmp_path:
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
-def test_rerun_spawns_the_viewer_on_path_and_streams_to_it(copy_sample: CopySample, tmp_path: Path,
+def test_rerun_spawns_the_viewer_on_path_and_streams_to_it_and_to_rrd(copy_sample: CopySample, tmp_path: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """A stand-in ``rerun`` on PATH records how it was started and runs the real one as a headless gRPC server
     that saves what it receives (no display needed)."""
@@ -76,8 +76,10 @@ def test_rerun_spawns_the_viewer_on_path_and_streams_to_it(copy_sample: CopySamp
     monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
     seq = copy_sample(tmp_path / "seq", 4)
     try:
-        assert main(["run", str(seq), "--out", str(tmp_path / "out"), "-q", "--rerun", "--set", f"viewer.port={port}"]) == 0
+        assert main(["run", str(seq), "--out", str(tmp_path / "out"), "-q", "--rerun", "--set", f"viewer.port={port}",
+                     "--rrd", str(tmp_path / "saved.rrd")]) == 0  # (both: shown and saved)
         assert f"--port={port}" in (bin_dir / "args").read_text()
+        assert recording_summary(tmp_path / "saved.rrd")[ENTITIES["camera"]]["frames"] == list(range(4))
         deadline = time.monotonic() + 20.0
         frames: list[int] = []
         while time.monotonic() < deadline and frames != list(range(4)):  # (the server writes as it receives)
