@@ -46,8 +46,9 @@ class ModelFactors:
         """Tests each alignment against the front-end chain before its factor enters the graph (None: no test)."""
         self.skipped: str | None = None
         """Why the model is not used (``model.min_width``), or None."""
-        use_model = config.enabled and (working_width is None or self.fits(working_width))
-        self.model = KeyframeModel(config) if use_model else None
+        self.model: KeyframeModel | None = None
+        """The model, made at the first keyframe it aligns (so a run imports Open3D then, not at start-up)."""
+        self._to_make = config.enabled and (working_width is None or self.fits(working_width))
         self._last: tuple[int, np.ndarray] | None = None  # (keyframe, its T_world_cam when it was fused)
         self._report: dict[str, Any] | None = None  # kept when `release` frees the model
         self.alignments = 0
@@ -71,11 +72,13 @@ class ModelFactors:
         fused at the prediction (new ground); when the model disagrees with the front end (``"correction"``, or
         ``"inconsistent"``: rejected by the ``gate``) the keyframe is neither trusted nor fused.
         """
-        if self.model is None:
+        if self.model is None and not self._to_make:
             return
         if not self.fits(kf.depth_m.shape[1]):  # (when the working width was not known up front)
-            self.model = None
+            self.model, self._to_make = None, False
             return
+        if self.model is None:
+            self.model, self._to_make = KeyframeModel(self.config), False
         i = kf.index
         depth = static_depth(kf.depth_m, kf.dynamic_mask)
         if self._last is None:
@@ -134,17 +137,18 @@ class ModelFactors:
         """What the keyframe model did (for ``report.json``): alignments, rejections, size."""
         if self._report is not None:  # (the model was freed by `release`)
             return self._report
-        if self.model is None:
+        if self.model is None and not self._to_make:
             return {"enabled": False, **({"skipped": self.skipped} if self.skipped else {})}
+        m = self.model  # (None: enabled, but no keyframe aligned yet)
         return {"enabled": True, "voxel_m": self.config.voxel_m, "alignments": self.alignments,
-                "rejected": dict(self.rejects), "keyframes_fused": self.model.n_integrated,
+                "rejected": dict(self.rejects), "keyframes_fused": m.n_integrated if m else 0,
                 "every_frame": self.config.every_frame, "frames_aligned": self.frame_alignments,
                 "frames_rejected": dict(self.frame_rejects),
-                "blocks": self.model.n_blocks, "restarts": self.model.n_restarts,
-                "block_bytes": self.model.block_bytes}
+                "blocks": m.n_blocks if m else 0, "restarts": m.n_restarts if m else 0,
+                "block_bytes": m.block_bytes if m else 0}
 
     def release(self) -> None:
         """Free the model; `report` keeps what it said."""
-        if self.model is not None:
+        if self.model is not None or self._to_make:
             self._report = self.report()
-            self.model = None
+            self.model, self._to_make = None, False

@@ -116,7 +116,7 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
     # RGB-only: the depth network's prediction replaces sensor depth everywhere (tracking, keyframes, depth
     # fusion, loop closure, map), since all of them take the depth of the prepared frames.
     depth_fn = TimedDepthPredictor(config) if config.dataset.rgb_only else None
-    # (sets up the keyframe model, importing Open3D: ~1 s)
+    # (the keyframe model is made at the first keyframe it aligns: Open3D's import, ~1 s, comes then)
     tracker = Tracker(config, frame_loader=_frame_loader(seq, frame_ids, depth_fn), image_width=seq.intrinsics.width,
                       observer=observer)
     if observer is not None:

@@ -101,8 +101,18 @@ def test_classical_run_without_model_loads_neither_torch_nor_open3d(tmp_path: Pa
     assert "torch" not in seen["at_exit"] and "open3d" not in seen["at_exit"]  # (matplotlib draws the plot)
 
 
-def test_default_run_loads_open3d_for_the_keyframe_model_but_not_torch(tmp_path: Path) -> None:
+def test_default_run_loads_neither_before_the_model_aligns_a_keyframe(tmp_path: Path) -> None:
+    """Two frames make no keyframe past the first: the keyframe model is never made, Open3D never imported."""
     seen = _run_two_frames(tmp_path)
+    assert seen["before_outputs"] == []
+    assert "torch" not in seen["at_exit"] and "open3d" not in seen["at_exit"]
+
+
+def test_default_run_loads_open3d_for_the_keyframe_model_but_not_torch(tmp_path: Path) -> None:
+    """Three frames with a keyframe every two: the model aligns frame 2, which needs Open3D; torch is never needed."""
+    seen = _probe(_RUN, SAMPLE=str(SAMPLE), OUT=str(tmp_path / "out"),
+                  EXTRA=["--set", "dataset.max_frames=3", "--set", "keyframes.max_frames=2"])
+    assert seen["rc"] == 0
     assert seen["before_outputs"] == ["open3d"]
     assert "torch" not in seen["at_exit"]
 
