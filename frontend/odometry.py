@@ -24,6 +24,7 @@ import numpy as np
 from cemslam.frontend.edge_covariance import (
     correlation_inflation,
     grid_neighbours,
+    inverse_equilibrated,
     solve_equilibrated,
     split_inflation,
     twist_covariance,
@@ -329,8 +330,7 @@ class RgbdOdometry:
     def _covariance_from_information(self, H: np.ndarray) -> np.ndarray:
         """``H^-1`` (whitened normal matrix -> covariance), symmetrised, times ``measured_cov_scale`` or ``cov_inflation``
         (``covariance``)."""
-        d = 1.0 / np.sqrt(np.maximum(np.diag(H), 1e-300))
-        cov = d[:, None] * np.linalg.inv(H * d[:, None] * d[None, :]) * d[None, :]
+        cov = inverse_equilibrated(H)
         cfg = self.config
         return 0.5 * (cov + cov.T) * (cfg.measured_cov_scale if cfg.covariance == "measured" else cfg.cov_inflation)
 

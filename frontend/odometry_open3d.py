@@ -32,6 +32,7 @@ from typing import Annotated, Any
 import cv2
 import numpy as np
 
+from cemslam.frontend.edge_covariance import inverse_equilibrated
 from cemslam.frontend.odometry import (
     _FAIL_COV,
     Odometry,
@@ -42,7 +43,7 @@ from cemslam.frontend.odometry import (
     working_resolution,
 )
 from cemslam.frontend.registry import OPEN3D_SOURCES
-from cemslam.geometry.lie import hat, se3_inv
+from cemslam.geometry.lie import adjoint, se3_inv
 from cemslam.validation import Length, Range, validate
 
 log = logging.getLogger(__name__)
@@ -95,17 +96,6 @@ class Open3dFrame(PreparedFrame):
     """Pixels with a usable depth."""
 
 
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """(6, 6) adjoint of a rigid transform (4, 4) for twists ordered ``[v, omega]``:
-    ``T exp(xi) T^-1 = exp(Ad(T) xi)``."""
-    R, t = T[:3, :3], T[:3, 3]
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[:3, 3:] = hat(t) @ R
-    A[3:, 3:] = R
-    return A
-
-
 def covariance_from_open3d_information(info_omega_v: np.ndarray, T_ref_cur: np.ndarray, scale: float) -> np.ndarray:
     """Our covariance from Open3D's odometry information matrix.
 
@@ -126,9 +116,8 @@ def covariance_from_open3d_information(info_omega_v: np.ndarray, T_ref_cur: np.n
         raise ValueError(f"information matrix must be a finite (6, 6) array, got {info.shape}")
     perm = np.array([3, 4, 5, 0, 1, 2])
     info_v_omega = info[np.ix_(perm, perm)]
-    d = 1.0 / np.sqrt(np.maximum(np.diag(info_v_omega), 1e-300))
     try:
-        cov_left = d[:, None] * np.linalg.inv(info_v_omega * d[:, None] * d[None, :]) * d[None, :]
+        cov_left = inverse_equilibrated(info_v_omega)
     except np.linalg.LinAlgError:
         raise ValueError("information matrix is singular") from None
     A = adjoint(se3_inv(T_ref_cur))  # delta = Ad(T^-1) xi

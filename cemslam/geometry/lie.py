@@ -96,6 +96,18 @@ def se3_inv(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """(6, 6) adjoint of a rigid (4, 4) transform for twists ordered ``[v, omega]``:
+    ``T exp(xi) T^-1 = exp(Ad(T) xi)``."""
+    T = np.asarray(T, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[:3, 3:] = hat(t) @ R
+    A[3:, 3:] = R
+    return A
+
+
 def check_pose(name: str, T: object, tol: float = 1e-5) -> np.ndarray:
     """Validate a rigid (4, 4) transform (translation in metres) at a public boundary.
 

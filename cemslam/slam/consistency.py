@@ -21,14 +21,14 @@ from typing import Any
 import numpy as np
 
 from cemslam.config import GATED_KINDS, GatingConfig
-from cemslam.geometry.lie import hat, se3_inv, se3_log
+from cemslam.geometry.lie import adjoint, se3_inv, se3_log
 
 log = logging.getLogger(__name__)
 
 CHI2_6_MEDIAN = 5.348
 """The median of chi-square(6): what a calibrated factor's normalised squared error has half the time."""
 
-__all__ = ["GATED_KINDS", "ChainGate", "GatingConfig", "adjoint", "chi2_6_quantile"]
+__all__ = ["GATED_KINDS", "ChainGate", "GatingConfig", "chi2_6_quantile"]
 
 def chi2_6_quantile(probability: float) -> float:
     """The ``probability`` quantile of chi-square with 6 degrees of freedom (exact CDF, bisection).
@@ -49,16 +49,6 @@ def chi2_6_quantile(probability: float) -> float:
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if cdf(mid) < probability else (lo, mid)
     return 0.5 * (lo + hi)
-
-
-def adjoint(T_a_b: np.ndarray) -> np.ndarray:
-    """(6, 6) adjoint of the (4, 4) rigid ``T_a_b`` for twists in ``[v, omega]`` order: ``T exp(x) T^-1 = exp(Ad x)``."""
-    R, t = T_a_b[:3, :3], T_a_b[:3, 3]
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[3:, 3:] = R
-    A[:3, 3:] = hat(t) @ R
-    return A
 
 
 class ChainGate:
@@ -120,14 +110,22 @@ class ChainGate:
         A = adjoint(se3_inv(T_world_j))
         return se3_inv(T_world_i) @ T_world_j, A @ (sum_j - sum_i) @ A.T
 
-    def nees(self, i: int, j: int, T_i_j: np.ndarray, cov_v_omega: np.ndarray) -> float | None:
-        """Normalised squared disagreement of the factor ``T_i_j`` (covariance (6, 6), ``[v, omega]``) with the
-        chain, or None when the chain between ``i`` and ``j`` is not known."""
+    def _disagreement(self, i: int, j: int, T_i_j: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(d, S)``: the twist (6,) ``log(T_i_j^-1 T_chain)`` by which the factor misses the chain, and the chain's
+        covariance (6, 6); None when the chain between ``i`` and ``j`` is not known."""
         ch = self.chain(i, j)
         if ch is None:
             return None
         T_chain, S = ch
-        d = se3_log(se3_inv(T_i_j) @ T_chain)
+        return se3_log(se3_inv(T_i_j) @ T_chain), S
+
+    def nees(self, i: int, j: int, T_i_j: np.ndarray, cov_v_omega: np.ndarray) -> float | None:
+        """Normalised squared disagreement of the factor ``T_i_j`` (covariance (6, 6), ``[v, omega]``) with the
+        chain, or None when the chain between ``i`` and ``j`` is not known (or the sum is singular)."""
+        dis = self._disagreement(i, j, T_i_j)
+        if dis is None:
+            return None
+        d, S = dis
         try:
             return float(d @ np.linalg.solve(S + cov_v_omega, d))
         except np.linalg.LinAlgError:
@@ -170,11 +168,10 @@ class ChainGate:
         calibrated `scale` for the kinds in ``gating.calibrate``), or None when the chain rules it out."""
         if not self.config.enabled or kind not in self.config.kinds:
             return cov_v_omega
-        ch = self.chain(i, j)
-        if ch is None:
+        dis = self._disagreement(i, j, T_i_j)
+        if dis is None:
             return cov_v_omega
-        T_chain, S = ch
-        d = se3_log(se3_inv(T_i_j) @ T_chain)
+        d, S = dis
         calibrate = kind in self.config.calibrate
         cov = cov_v_omega * self.scale(kind) if calibrate else cov_v_omega
         try:

@@ -12,10 +12,9 @@ from cemslam.frontend.odometry_open3d import (
     Open3dFrame,
     Open3dOdometry,
     Open3dOdometryConfig,
-    adjoint,
     covariance_from_open3d_information,
 )
-from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
+from cemslam.geometry.lie import adjoint, rotation_angle_deg, se3_exp, se3_inv
 from cemslam.geometry.trajectory import read_tum
 from cemslam.io.tum import TumSequence
 

@@ -7,6 +7,7 @@ import pytest
 
 from cemslam.geometry.lie import (
     R_to_quat_xyzw,
+    adjoint,
     check_pose,
     cov_to_gtsam_order,
     hat,
@@ -315,3 +316,10 @@ def test_check_pose_tolerance() -> None:
     T[3, 3] = 1.0 + 2e-5
     with pytest.raises(ValueError, match="bottom row"):
         check_pose("T", T)
+
+
+def test_adjoint_moves_a_twist_across_a_transform() -> None:
+    rng = np.random.default_rng(0)
+    T = se3_exp(rng.normal(size=6))
+    x = 1e-1 * rng.normal(size=6)
+    np.testing.assert_allclose(T @ se3_exp(x) @ se3_inv(T), se3_exp(adjoint(T) @ x), atol=1e-12)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from cemslam.config import GatingConfig
-from cemslam.geometry.lie import se3_exp, se3_inv, se3_log
-from cemslam.slam.consistency import ChainGate, adjoint, chi2_6_quantile
+from cemslam.geometry.lie import adjoint, se3_exp, se3_inv, se3_log
+from cemslam.slam.consistency import ChainGate, chi2_6_quantile
 
 
 def _cdf6(x: float) -> float:
@@ -24,13 +24,6 @@ def test_chi2_quantiles() -> None:
         assert _cdf6(chi2_6_quantile(p)) == pytest.approx(p, abs=1e-12)
     with pytest.raises(ValueError, match="probability"):
         chi2_6_quantile(1.0)
-
-
-def test_adjoint_moves_a_twist_across_a_transform() -> None:
-    rng = np.random.default_rng(0)
-    T = se3_exp(rng.normal(size=6))
-    x = 1e-1 * rng.normal(size=6)
-    np.testing.assert_allclose(T @ se3_exp(x) @ se3_inv(T), se3_exp(adjoint(T) @ x), atol=1e-12)
 
 
 def _motions(n: int, seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
