@@ -33,6 +33,7 @@ rotation ``angle(E)`` (deg). IoU is pooled (total intersection / total union ove
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -169,14 +170,20 @@ def _outlier_mask(ref: Any, flow: np.ndarray, T_ref_cur: np.ndarray, outlier_px:
     return (Z > 0) & (np.hypot(du, dv) > outlier_px)
 
 
+_FRONTEND_SET: list[str] = []
+"""``--set`` overrides of the front-end rows (`OdometryConfig` keys)."""
+
+
 def frontend_row(seqs: list[Path], overrides: dict[str, Any], outlier_px: float) -> dict[str, Any]:
     """The product front end, frame to frame (initial guess: the previous motion), on every pair of ``seqs``."""
+    from cemslam.config import load_dataclass
     from cemslam.frontend.odometry import OdometryConfig, RgbdOdometry
     from cemslam.geometry.lie import se3_inv
     from cemslam.geometry.trajectory import read_tum
     from cemslam.io.tum import TumSequence
 
-    odo = RgbdOdometry(OdometryConfig(**overrides))
+    base = load_dataclass(OdometryConfig, None, _FRONTEND_SET)
+    odo = RgbdOdometry(dataclasses.replace(base, **overrides))
     st = _Stats()
     for seq_dir in seqs:
         seq = TumSequence(seq_dir)
@@ -193,6 +200,9 @@ def frontend_row(seqs: list[Path], overrides: dict[str, Any], outlier_px: float)
                 res = odo.track_with_flow(prev, cur, flow, motion, dynamic_mask=dyn)
                 st.fps.append(1.0 / (time.perf_counter() - t0))
                 motion = res.T_ref_cur
+                cur.dynamic_mask = res.dynamic_mask  # carried to the next pair, as in the pipeline
+                if res.reference_dynamic_mask is not None:
+                    dyn = res.reference_dynamic_mask  # what the estimate left out (after the evidence gate)
                 T_gt = se3_inv(gt.T_world_cam[i - 1]) @ gt.T_world_cam[i]
                 st.add_pose(*_pose_errors(res.T_ref_cur, T_gt))
                 pred = dyn if dyn is not None else _outlier_mask(prev, flow, res.T_ref_cur, outlier_px)
@@ -219,7 +229,10 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=0, help="use the first N frames of each sequence (0: all)")
     ap.add_argument("--merge", type=Path, action="append", default=[],
                     help="results.json of an earlier run (same sequences and --frames) whose rows come first")
+    ap.add_argument("--set", dest="frontend_set", action="append", default=[], metavar="KEY=VALUE",
+                    help="front-end setting of every front-end row (OdometryConfig, e.g. dynamic.gate=false)")
     args = ap.parse_args()
+    _FRONTEND_SET.extend(args.frontend_set)
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -50,6 +50,10 @@ class TrackingQuality:
     converged: bool = False
     ok: bool = False
     reason: str = ""
+    dynamic_proposed: float = 0.0
+    """Fraction of the samples the flow source proposed as moving (``cemnet2``; 0 otherwise)."""
+    dynamic_kept: float = 0.0
+    """Fraction of the samples left out as moving after the evidence gate (`cemslam.frontend.dynamic_gate`)."""
 
 
 @dataclass
@@ -65,3 +69,6 @@ class Odometry:
     """(h, w) bool at working resolution, True on the *current* frame's pixels of independently moving
     objects (``cemnet2``: the dynamic layer of the reference frame carried along the flow); None when the
     flow source does not segment."""
+    reference_dynamic_mask: np.ndarray | None = None
+    """(h, w) bool at working resolution, True on the *reference* frame's pixels left out of the estimate as moving
+    (after the evidence gate, `cemslam.frontend.dynamic_gate`); None when the flow source does not segment."""

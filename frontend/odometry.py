@@ -21,6 +21,7 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
+from cemslam.frontend.dynamic_gate import GateResult, depth_disagrees, gate_dynamic_mask
 from cemslam.frontend.edge_covariance import (
     correlation_inflation,
     grid_neighbours,
@@ -106,16 +107,17 @@ def make_flow(config: OdometryConfig) -> FlowFn:
         from cemslam.frontend.flow_learned import LearnedFlowSeg
 
         seg_net = LearnedFlowSeg(config.checkpoint or None)
+        dis_seg = ClassicalFlow(config.flow) if config.cemnet2_flow == "classical" else None
 
         def learned_seg(ref: PreparedFrame, cur: PreparedFrame) -> tuple[np.ndarray, np.ndarray]:
             if ref.rgb is None or cur.rgb is None:
                 raise ValueError("learned flow needs PreparedFrame.rgb (made by RgbdOdometry.prepare)")
             flow, dyn = seg_net(ref.rgb, cur.rgb, ref.depth_m, ref.intrinsics)
-            if ref.dynamic_mask is not None and ref.dynamic_mask.shape == dyn.shape:
-                dyn = dyn | ref.dynamic_mask  # e.g. a keyframe whose moving pixels have no depth left
+            if dis_seg is not None:  # Net_SEG's layers on Net_OF's flow; the estimate (and the gate) on DIS flow
+                flow = dis_seg(ref.gray, cur.gray)
             return flow, dyn
 
-        return learned_seg  # type: ignore[return-value]  (flow plus the reference frame's dynamic mask)
+        return learned_seg  # type: ignore[return-value]  (flow plus Net_SEG's dynamic mask of the reference frame)
     if config.flow_source == "cemnet":
         from cemslam.frontend.flow_learned import LearnedFlow
 
@@ -205,74 +207,100 @@ class RgbdOdometry:
 
         Args:
             flow: (h, w, 2) float32 pixels at working resolution, from ``ref`` to ``cur``.
-            dynamic_mask: optional (h, w) bool, True on ``ref`` pixels of moving objects: they take no part in
-                the estimate (flow stage and refinement); the result's ``dynamic_mask`` is this mask carried
-                to ``cur`` along the flow (`warp_mask_forward`).
+            dynamic_mask: optional (h, w) bool, True on ``ref`` pixels of moving objects (a proposal, e.g. CeMNet^2's
+                dynamic layer): with ``config.dynamic.evidence`` only its parts that the geometry says move are kept,
+                and the area prior applies either way (`cemslam.frontend.dynamic_gate`). Those take no part in the estimate (flow stage and refinement);
+                the result's ``dynamic_mask`` is the kept mask carried to ``cur`` along the flow
+                (`warp_mask_forward`).
         """
-        h, w = ref.gray.shape
-        if dynamic_mask is not None and dynamic_mask.shape != (h, w):
-            raise ValueError(f"dynamic_mask must be ({h}, {w}), got {dynamic_mask.shape}")
-        odo = self._track_with_flow(ref, cur, flow, T_ref_cur_init, dynamic_mask)
-        if dynamic_mask is not None:
-            odo.dynamic_mask = warp_mask_forward(dynamic_mask.astype(bool), flow)
-        return odo
-
-    def _track_with_flow(self, ref: PreparedFrame, cur: PreparedFrame, flow: np.ndarray,
-                         T_ref_cur_init: np.ndarray | None, dynamic_mask: np.ndarray | None) -> Odometry:
-        cfg = self.config
         h, w = ref.gray.shape
         if flow.shape != (h, w, 2):
             raise ValueError(f"flow must be ({h}, {w}, 2), got {flow.shape}")
+        if dynamic_mask is not None and dynamic_mask.shape != (h, w):
+            raise ValueError(f"dynamic_mask must be ({h}, {w}), got {dynamic_mask.shape}")
         T_init = np.eye(4) if T_ref_cur_init is None else np.asarray(T_ref_cur_init, dtype=np.float64)
         if T_init.shape != (4, 4):
             raise ValueError(f"T_ref_cur_init must be (4, 4), got {T_init.shape}")
-        fx, fy, cx, cy = ref.intrinsics
-        b = cfg.border_px
-        us, vs, Z = self._sample_points(ref)
+        samples = self._flow_samples(ref, cur, flow)
+        T_start = se3_inv(T_init)  # T_cur_ref: the scene motion in the camera frame
+        gate = None
         if dynamic_mask is not None:
-            static = ~dynamic_mask[vs, us].astype(bool)
-            us, vs, Z = us[static], vs[static], Z[static]
+            proposals = [dynamic_mask.astype(bool)]
+            carried = ref.dynamic_mask
+            if self.config.dynamic.carry and carried is not None and carried.shape == (h, w):
+                proposals.append(carried)  # the previous pair's mask carried along its flow (or a keyframe's)
+            gate, T_start = self._gate_dynamic(proposals, samples, T_start, ref.intrinsics)
+            dynamic_mask = gate.mask
+            us, vs = samples[0], samples[1]
+            static = ~dynamic_mask[vs, us]
+            samples = tuple(a[static] for a in samples)  # type: ignore[assignment]
+        odo = self._track_with_flow(ref, cur, samples, T_init, T_start)
+        if gate is not None:
+            odo.quality.dynamic_proposed = gate.proposed_fraction
+            odo.quality.dynamic_kept = gate.kept_fraction
+        if dynamic_mask is not None:
+            odo.reference_dynamic_mask = dynamic_mask
+            odo.dynamic_mask = warp_mask_forward(dynamic_mask, flow)
+        return odo
+
+    def _flow_samples(self, ref: PreparedFrame, cur: PreparedFrame, flow: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The flow stage's samples: pixels with a usable depth whose flow stays inside the image.
+
+        Returns:
+            ``(us, vs)`` (N,) int reference pixels, ``P`` (N, 3) their points (metres), ``(u_obs, v_obs)`` (N,) their
+            flow targets (pixels) and ``Zcur`` (N,) the current depth there (metres, 0: none).
+        """
+        h, w = ref.gray.shape
+        fx, fy, cx, cy = ref.intrinsics
+        b = self.config.border_px
+        us, vs, Z = self._sample_points(ref)
         fl = flow[vs, us].astype(np.float64)
         u_obs, v_obs = us + fl[:, 0], vs + fl[:, 1]
         keep = (u_obs >= b) & (u_obs <= w - 1 - b) & (v_obs >= b) & (v_obs <= h - 1 - b)
         us, vs, Z, u_obs, v_obs = us[keep], vs[keep], Z[keep], u_obs[keep], v_obs[keep]
+        P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
+        Zcur = cur.depth_m[np.rint(v_obs).astype(np.int64), np.rint(u_obs).astype(np.int64)].astype(np.float64)
+        return us, vs, P, u_obs, v_obs, Zcur
+
+    def _gate_dynamic(self, proposals: list[np.ndarray], samples: tuple[np.ndarray, ...], T: np.ndarray,
+                      intrinsics: np.ndarray) -> tuple[GateResult, np.ndarray]:
+        """Fit the camera motion to the samples no proposal takes, then keep each proposal's regions that move
+        against it (`gate_dynamic_mask`). When the proposals leave fewer than ``min_points`` static samples, they stand
+        as they are (the area prior still applies). Returns the gate's result and the static fit ``T_cur_ref`` (the
+        initial guess of the final fit; ``T`` when there is none)."""
+        cfg = self.config
+        us, vs, P, u_obs, v_obs, Zcur = samples
+        static = ~np.logical_or.reduce(proposals)[vs, us]
+        if cfg.dynamic.evidence and int(static.sum()) >= cfg.min_points:
+            T, *_ = self._flow_irls(P[static], u_obs[static], v_obs[static], Zcur[static], T, intrinsics)
+            res, z1 = self._flow_residual(P, u_obs, v_obs, T, intrinsics)
+            return gate_dynamic_mask(proposals, us, vs, res, depth_disagrees(z1, Zcur, cfg.dynamic), cfg.dynamic), T
+        # No test (or nothing to test against): the proposals stand as they are, the area prior still applies.
+        return gate_dynamic_mask(proposals, us, vs, None, None, cfg.dynamic), T
+
+    @staticmethod
+    def _flow_residual(P: np.ndarray, u_obs: np.ndarray, v_obs: np.ndarray, T: np.ndarray, intrinsics: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """``(flow target - projection of T @ P`` (N, 2) pixels, depth of ``T @ P`` (N,) metres)``."""
+        fx, fy, cx, cy = intrinsics
+        P1 = P @ T[:3, :3].T + T[:3, 3]
+        z1 = np.where(P1[:, 2] > 1e-3, P1[:, 2], 1e-3)
+        return np.stack([u_obs - (fx * P1[:, 0] / z1 + cx), v_obs - (fy * P1[:, 1] / z1 + cy)], axis=1), z1
+
+    def _track_with_flow(self, ref: PreparedFrame, cur: PreparedFrame, samples: tuple[np.ndarray, ...],
+                         T_init: np.ndarray, T_start: np.ndarray) -> Odometry:
+        """The flow stage from ``T_start`` (``T_cur_ref``) on ``samples`` (`_flow_samples`), then the refinement.
+        A failed estimate returns ``T_init`` (``T_ref_cur``)."""
+        cfg = self.config
+        us, vs, P, u_obs, v_obs, Zcur = samples
+        fx, fy, cx, cy = ref.intrinsics
         n = us.size
         if n < cfg.min_points:
             q = TrackingQuality(n_points=n, reason=f"only {n} points with valid depth and flow")
             return Odometry(T_init, _FAIL_COV.copy(), q)
-        P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
         obs = np.stack([u_obs, v_obs], axis=1)
-        Zcur = cur.depth_m[np.rint(v_obs).astype(np.int64), np.rint(u_obs).astype(np.int64)].astype(np.float64)
-        T = se3_inv(T_init)  # T_cur_ref: the scene motion in the camera frame
-        converged = False
-        it = 0
-        H = np.eye(6)
-        w_all = np.zeros(n)
-        r = np.zeros((n, 2))
-        Pt = np.ascontiguousarray(P.T)  # (3, N): small matrix products are much faster this way round
-        obs_u, obs_v = u_obs - cx, v_obs - cy
-        for it in range(1, cfg.max_iterations + 1):  # noqa: B007 (used after the loop)
-            P1 = T[:3, :3] @ Pt + T[:3, 3:4]
-            z1 = P1[2]
-            front = z1 > 1e-3
-            rho = 1.0 / np.where(front, z1, 1.0)
-            x1, y1 = fx * P1[0] * rho, fy * P1[1] * rho
-            ru, rv = obs_u - x1, obs_v - y1
-            err = np.sqrt(ru * ru + rv * rv)
-            w_all = _robust_weights(err, cfg.robust, cfg.robust_k_px) * front
-            if cfg.depth_check:
-                bad = (Zcur > 0) & (np.abs(Zcur - z1) > cfg.depth_check_abs_m + cfg.depth_check_rel * z1)
-                w_all = np.where(bad, 0.0, w_all)
-            Qt = motion_field_rows_np(x1, y1, rho, fx, fy)
-            Qw = Qt * w_all
-            H = Qw[0] @ Qt[0].T + Qw[1] @ Qt[1].T
-            if float(w_all.sum()) < 6:
-                break
-            delta = solve_equilibrated(H, Qw[0] @ ru + Qw[1] @ rv)
-            T = se3_exp(delta) @ T
-            if float(np.sqrt(delta @ delta)) < cfg.tol:
-                converged = True
-                break
+        T, w_all, H, it, converged = self._flow_irls(P, u_obs, v_obs, Zcur, T_start, ref.intrinsics)
         # Statistics at the final estimate (one more residual evaluation).
         P1 = P @ T[:3, :3].T + T[:3, 3]
         z1 = np.where(P1[:, 2] > 1e-3, P1[:, 2], 1.0)
@@ -314,6 +342,50 @@ class RgbdOdometry:
         # The covariance is of the left perturbation of T_cur_ref; for T_ref_cur = inv(T_cur_ref) that is
         # the right perturbation with the opposite sign, so the same matrix.
         return Odometry(se3_inv(T), cov, q)
+
+    def _flow_irls(self, P: np.ndarray, u_obs: np.ndarray, v_obs: np.ndarray, Zcur: np.ndarray, T: np.ndarray,
+                   intrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]:
+        """Robust Gauss-Newton of the exact rigid reprojection on the flow targets (the flow stage).
+
+        Args:
+            P: (N, 3) reference points, metres; u_obs, v_obs: (N,) their flow targets in the current frame, pixels;
+            Zcur: (N,) the current depth at the targets, metres (0: none); T: (4, 4) initial ``T_cur_ref``;
+            intrinsics: (4,) ``fx, fy, cx, cy``, pixels.
+
+        Returns:
+            ``(T_cur_ref, IRLS weights (N,), normal matrix (6, 6), iterations, converged)``.
+        """
+        cfg = self.config
+        fx, fy, cx, cy = intrinsics
+        converged = False
+        it = 0
+        H = np.eye(6)
+        w_all = np.zeros(P.shape[0])
+        Pt = np.ascontiguousarray(P.T)  # (3, N): small matrix products are much faster this way round
+        obs_u, obs_v = u_obs - cx, v_obs - cy
+        for it in range(1, cfg.max_iterations + 1):  # noqa: B007 (used after the loop)
+            P1 = T[:3, :3] @ Pt + T[:3, 3:4]
+            z1 = P1[2]
+            front = z1 > 1e-3
+            rho = 1.0 / np.where(front, z1, 1.0)
+            x1, y1 = fx * P1[0] * rho, fy * P1[1] * rho
+            ru, rv = obs_u - x1, obs_v - y1
+            err = np.sqrt(ru * ru + rv * rv)
+            w_all = _robust_weights(err, cfg.robust, cfg.robust_k_px) * front
+            if cfg.depth_check:
+                bad = (Zcur > 0) & (np.abs(Zcur - z1) > cfg.depth_check_abs_m + cfg.depth_check_rel * z1)
+                w_all = np.where(bad, 0.0, w_all)
+            Qt = motion_field_rows_np(x1, y1, rho, fx, fy)
+            Qw = Qt * w_all
+            H = Qw[0] @ Qt[0].T + Qw[1] @ Qt[1].T
+            if float(w_all.sum()) < 6:
+                break
+            delta = solve_equilibrated(H, Qw[0] @ ru + Qw[1] @ rv)
+            T = se3_exp(delta) @ T
+            if float(np.sqrt(delta @ delta)) < cfg.tol:
+                converged = True
+                break
+        return T, w_all, H, it, converged
 
     def _sample_points(self, ref: PreparedFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pixels ``(us, vs)`` (N,) int on the ``pixel_stride`` grid inside the border with a usable depth

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Annotated
 
+from cemslam.frontend.dynamic_gate import DynamicGateConfig
 from cemslam.frontend.flow_classical import ClassicalFlowConfig
 from cemslam.frontend.registry import FLOW_SOURCES
 from cemslam.validation import Choice, Range, validate
@@ -28,10 +29,15 @@ class OdometryConfig:
     estimate and reported as `Odometry.dynamic_mask`). ``open3d_legacy`` / ``open3d_tensor`` replace this
     whole front end by Open3D's hybrid RGB-D odometry (the peers of `cemslam bench`, no flow; see
     `cemslam.frontend.odometry_open3d`)."""
+    cemnet2_flow: Annotated[str, Choice("classical", "network")] = "classical"
+    """The flow the ``cemnet2`` estimate uses: ``classical`` (DIS, the ``flow`` settings) or ``network`` (Net_OF's,
+    the paper's). Net_SEG segments on Net_OF's flow either way. Measured effect: docs/cemnet2.md."""
     checkpoint: str = ""
     """Checkpoint for ``flow_source = "cemnet"`` / ``"cemnet2"`` (empty: the one bundled with the package)."""
     flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
     """Classical flow settings."""
+    dynamic: DynamicGateConfig = field(default_factory=DynamicGateConfig)
+    """How a proposed moving-object mask (``cemnet2``) is checked against the geometry before it is used."""
     pixel_stride: Annotated[int, Range(ge=1)] = 4
     """Use every n-th pixel (in x and y) of the working image in the WLS; the fit's cost is proportional to the
     number of points (stride 4: ~4,000 at 320x240). Measured effect: docs/tuning/frontend.md."""

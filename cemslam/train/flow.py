@@ -153,7 +153,8 @@ class TrainConfig:
     the rigid warp by the ground-truth pose, `cemslam.frontend.segmentation.pose_consistency_labels`); 0: off."""
     init_checkpoint: str = ""
     """Initialise Net_OF (``cemnet``, ``cemnet2``) from this checkpoint's flow network before training
-    (``bundled``: the checkpoint shipped with the package); ignored when resuming."""
+    (``bundled``: the CeMNet checkpoint shipped with the package); ignored when resuming. For ``cemnet2``, a CeMNet^2
+    checkpoint (``bundled_cemnet2``: the shipped one) initialises both Net_OF and Net_SEG: fine-tuning on new data."""
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     """How each sequence is read (depth scale, intrinsics override, start/max_frames/stride)."""
     gt_max_diff_s: float = 0.02
@@ -210,14 +211,15 @@ def build_model(config: TrainConfig) -> nn.Module:
 
 
 def init_flow_from_checkpoint(model: nn.Module, path: str) -> None:
-    """Load the Net_OF weights of checkpoint ``path`` (``bundled``: the shipped one) into ``model``.
+    """Load the Net_OF weights of checkpoint ``path`` (``bundled``: the shipped one) into ``model``; a CeMNet^2
+    checkpoint (``bundled_cemnet2``: the shipped one) into a CeMNet^2 ``model`` loads Net_SEG too.
 
     Raises:
         ConfigError: missing file, not a flow checkpoint, or a Net_OF of another shape.
     """
-    from cemslam.frontend.flow_learned import BUNDLED_CHECKPOINT
+    from cemslam.frontend.flow_learned import BUNDLED_CEMNET2, BUNDLED_CHECKPOINT
 
-    p = BUNDLED_CHECKPOINT if path == "bundled" else Path(path)
+    p = {"bundled": BUNDLED_CHECKPOINT, "bundled_cemnet2": BUNDLED_CEMNET2}.get(path, Path(path))
     if not p.is_file():
         raise ConfigError(f"{p}: init_checkpoint not found")
     state = torch.load(p, map_location="cpu", weights_only=False)
@@ -225,14 +227,17 @@ def init_flow_from_checkpoint(model: nn.Module, path: str) -> None:
     if kind not in ("cemnet", "cemnet2"):
         raise ConfigError(f"{p}: not a CeMNet checkpoint (model {kind!r})")
     weights = state["model"]
-    if kind == "cemnet2":
+    whole = kind == "cemnet2" and isinstance(model, CeMNet2)
+    if kind == "cemnet2" and not whole:
         weights = {k[len("flownet."):]: v for k, v in weights.items() if k.startswith("flownet.")}
-    target = model.flownet if isinstance(model, CeMNet2) else model
+    target = model.flownet if isinstance(model, CeMNet2) and not whole else model
     try:
         target.load_state_dict(weights)
     except RuntimeError as e:
-        raise ConfigError(f"{p}: Net_OF shapes differ from flownet config ({str(e).splitlines()[0]})") from None
-    log.info("initialised Net_OF from %s (step %s)", p, state.get("step"))
+        what = "Net_OF / Net_SEG shapes differ from the flownet / segnet config" if whole else \
+            "Net_OF shapes differ from flownet config"
+        raise ConfigError(f"{p}: {what} ({str(e).splitlines()[0]})") from None
+    log.info("initialised %s from %s (step %s)", "Net_OF and Net_SEG" if whole else "Net_OF", p, state.get("step"))
 
 
 def _augment(batch: dict[str, Any], config: TrainConfig, gen: torch.Generator) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -114,3 +115,58 @@ def test_bad_inputs_raise_value_error(sample: tuple[TumSequence, np.ndarray]) ->
         odo.track_with_flow(ref, ref, np.zeros((3, 3, 2), np.float32))
     with pytest.raises(ValueError):
         OdometryConfig(robust="l3")
+
+
+def _mover_pair(sample: tuple[TumSequence, np.ndarray], odo: RgbdOdometry
+                ) -> tuple[PreparedFrame, PreparedFrame, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Frames 5 -> 9 with their exact flow, except in a box that moves on its own (3 px right, 1 px down), and two
+    proposed masks: the mover and a static patch that a segmentation network might call dynamic."""
+    seq, T_world_cam = sample
+    ref, cur = _prepared(odo, seq, 5), _prepared(odo, seq, 9)
+    T_true = se3_inv(T_world_cam[5]) @ T_world_cam[9]
+    flow = _exact_flow(ref, T_true)
+    h, w = flow.shape[:2]
+    mover = np.zeros((h, w), bool)
+    mover[h // 4: h // 2, w // 4: w // 2] = True
+    flow[mover] += (3.0, 1.0)
+    false_static = np.zeros((h, w), bool)
+    false_static[h // 2: 3 * h // 4, 5 * w // 8: 7 * w // 8] = True
+    return ref, cur, flow, T_true, mover, false_static
+
+
+def test_a_gated_proposal_keeps_the_mover_out_and_gives_static_structure_back(
+        sample: tuple[TumSequence, np.ndarray]) -> None:
+    odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
+    ref, cur, flow, T_true, mover, false_static = _mover_pair(sample, odo)
+    biased = odo.track_with_flow(ref, cur, flow)
+    assert _errors(biased.T_ref_cur, T_true)[0] > 1e-3  # the mover matters when nothing masks it
+    res = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover | false_static)
+    dt, dr = _errors(res.T_ref_cur, T_true)
+    assert dt < 1e-6 and dr < 1e-5, (dt, dr)
+    kept = res.reference_dynamic_mask
+    assert kept is not None
+    assert kept[mover & (ref.depth_m > 0)].mean() > 0.9  # (cells at the box's border may hold too few samples)
+    assert not kept[false_static].any()
+    assert 0 < res.quality.dynamic_kept < res.quality.dynamic_proposed
+    assert res.dynamic_mask is not None and res.dynamic_mask.shape == kept.shape  # carried to the current frame
+
+
+def test_without_evidence_the_proposal_stands(sample: tuple[TumSequence, np.ndarray]) -> None:
+    cfg = OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30)
+    odo = RgbdOdometry(dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, evidence=False)))
+    ref, cur, flow, T_true, mover, false_static = _mover_pair(sample, odo)
+    res = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover | false_static)
+    assert np.array_equal(res.reference_dynamic_mask, mover | false_static)
+    assert _errors(res.T_ref_cur, T_true)[0] < 1e-6
+
+
+def test_the_carried_mask_is_a_second_proposal(sample: tuple[TumSequence, np.ndarray]) -> None:
+    """The reference frame's mask (carried from the previous pair) is tested too: the network may miss the mover."""
+    odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
+    ref, cur, flow, T_true, mover, false_static = _mover_pair(sample, odo)
+    ref.dynamic_mask = mover
+    res = odo.track_with_flow(ref, cur, flow, dynamic_mask=false_static)
+    assert _errors(res.T_ref_cur, T_true)[0] < 1e-6
+    assert res.reference_dynamic_mask is not None and not res.reference_dynamic_mask[false_static].any()
+    no_carry = RgbdOdometry(dataclasses.replace(odo.config, dynamic=dataclasses.replace(odo.config.dynamic, carry=False)))
+    assert _errors(no_carry.track_with_flow(ref, cur, flow, dynamic_mask=false_static).T_ref_cur, T_true)[0] > 1e-3

@@ -232,3 +232,24 @@ def test_set_errors_are_one_line_config_errors() -> None:
     assert "\n" not in str(e.value)
     assert load_train_config(None, ['range_unit="frame"', "train_range=[0, 100]", "val_range=[100, 150]"]).val_range == [
         100, 150]
+
+
+def test_init_from_a_cemnet2_checkpoint_loads_both_networks() -> None:
+    """``init_checkpoint=bundled_cemnet2`` fine-tunes the shipped CeMNet^2: Net_OF and Net_SEG start from it; a CeMNet
+    checkpoint gives Net_OF only."""
+    from cemslam.frontend.flow_learned import BUNDLED_CEMNET2
+    from cemslam.train.flow import build_model, init_flow_from_checkpoint
+
+    cfg = _cfg('model="cemnet2"')
+    shipped = torch.load(BUNDLED_CEMNET2, map_location="cpu", weights_only=False)["model"]
+    model = build_model(cfg)
+    seg_key = next(k for k in shipped if k.startswith("segnet."))
+    assert not torch.equal(model.state_dict()[seg_key], shipped[seg_key])  # (random initialisation)
+    init_flow_from_checkpoint(model, "bundled_cemnet2")
+    assert all(torch.equal(v, shipped[k]) for k, v in model.state_dict().items())
+    fresh = build_model(cfg)
+    before = fresh.state_dict()[seg_key].clone()
+    init_flow_from_checkpoint(fresh, "bundled")
+    assert torch.equal(fresh.state_dict()[seg_key], before)  # Net_SEG untouched by a flow-only checkpoint
+    with pytest.raises(ConfigError, match="init_checkpoint not found"):
+        init_flow_from_checkpoint(fresh, "no/such/file.pt")
