@@ -209,9 +209,10 @@ class RgbdOdometry:
             flow: (h, w, 2) float32 pixels at working resolution, from ``ref`` to ``cur``.
             dynamic_mask: optional (h, w) bool, True on ``ref`` pixels of moving objects (a proposal, e.g. CeMNet^2's
                 dynamic layer): with ``config.dynamic.evidence`` only its parts that the geometry says move are kept,
-                and the area prior applies either way (`cemslam.frontend.dynamic_gate`). Those take no part in the estimate (flow stage and refinement);
-                the result's ``dynamic_mask`` is the kept mask carried to ``cur`` along the flow
-                (`warp_mask_forward`).
+                and the area prior applies either way (`cemslam.frontend.dynamic_gate`); ``ref.dynamic_mask`` (the
+                previous pair's, carried) is a second proposal (``config.dynamic.carry``). The kept pixels take no part
+                in the estimate (flow stage and refinement); they are the result's ``reference_dynamic_mask``, and its
+                ``dynamic_mask`` is that mask carried to ``cur`` along the flow (`warp_mask_forward`).
         """
         h, w = ref.gray.shape
         if flow.shape != (h, w, 2):
