@@ -83,6 +83,9 @@ class PairView:
     the dynamic layer left out: IRLS plus refinement), as a twist like ``twists``; None when it failed."""
     frontend_reason: str = ""
     """Why the front end's estimate failed (empty when it did not)."""
+    left_out: np.ndarray | None = None
+    """(h, w) bool pixels of frame I the front end's estimate left out as moving (``cemnet2``: Net_SEG's split after
+    the evidence gate, `cemslam.frontend.dynamic_gate`); None: nothing segmented (all False in the panel)."""
 
     def summary(self) -> dict[str, Any]:
         """The numbers of this pair (JSON-ready; a NaN mean is null)."""
@@ -90,10 +93,12 @@ class PairView:
             return float(x) if np.isfinite(x) else None
 
         dynamic_fraction = float(self.dynamic[self.valid].mean()) if self.valid.any() else 0.0
+        left_out = 0.0 if self.left_out is None or not self.valid.any() else float(self.left_out[self.valid].mean())
         return {
             "frames": list(self.frames), "frontend": self.frontend, "layers": self.layers,
             "size": [int(self.flow.shape[1]), int(self.flow.shape[0])], "max_flow_px": float(self.max_flow_px),
             "valid_depth_fraction": float(self.valid.mean()), "dynamic_fraction": dynamic_fraction,
+            "left_out_fraction": left_out,
             "twists": {k: [float(x) for x in v] for k, v in self.twists.items()},
             "frontend_twist": None if self.frontend_twist is None else [float(x) for x in self.frontend_twist],
             "frontend_failure": self.frontend_reason,
@@ -229,6 +234,7 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
     view = PairView((i, j), fcfg.flow_source, layers, ref.rgb, cur.rgb, valid, flow.astype(np.float32), fields, twists,
                     static, dynamic, difference.astype(np.float32), errors, _region_means(errors, valid, static),
                     float(np.linalg.norm(flow, axis=2).max()),
-                    se3_log(se3_inv(odo.T_ref_cur)) if odo.quality.ok else None, odo.quality.reason)
+                    se3_log(se3_inv(odo.T_ref_cur)) if odo.quality.ok else None, odo.quality.reason,
+                    odo.reference_dynamic_mask)
     log.info("viz %s frames %d, %d: mean photometric error %s", seq.root, i, j, view.mean_errors["all"])
     return view

@@ -25,7 +25,7 @@ __all__ = ["OVERVIEW", "PANEL_NAMES", "SUMMARY", "color_wheel", "flow_to_rgb", "
 
 log = logging.getLogger(__name__)
 
-PANEL_NAMES = ("rgb_i", "rgb_j", "difference", "flow", "depth_valid", "seg_static", "seg_dynamic",
+PANEL_NAMES = ("rgb_i", "rgb_j", "difference", "flow", "depth_valid", "seg_static", "seg_dynamic", "seg_left_out",
                *(f"mf_{k}" for k in FIELDS), *(f"error_{k}" for k in WARPS))
 """Every panel file, ``NAME.png``."""
 OVERVIEW = "overview.png"
@@ -106,7 +106,9 @@ def make_panels(view: PairView) -> dict[str, np.ndarray]:
     panels = {"rgb_i": view.rgb_i.copy(), "rgb_j": view.rgb_j.copy(),
               "difference": _error_panel(view.difference, vmax), "flow": _flow_panel(view.flow, m),
               "depth_valid": _mask_panel(view.rgb_i, view.valid), "seg_static": _mask_panel(view.rgb_i, view.static),
-              "seg_dynamic": _mask_panel(view.rgb_i, view.dynamic)}
+              "seg_dynamic": _mask_panel(view.rgb_i, view.dynamic),
+              "seg_left_out": _mask_panel(view.rgb_i, view.left_out if view.left_out is not None
+                                          else np.zeros_like(view.dynamic))}
     panels.update({f"mf_{k}": _flow_panel(view.fields[k], m, view.valid) for k in FIELDS})
     panels.update({f"error_{k}": _error_panel(view.errors[k], vmax) for k in WARPS})
     return {k: panels[k] for k in PANEL_NAMES}
