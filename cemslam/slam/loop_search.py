@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
@@ -36,6 +37,9 @@ class LoopSearch:
         self.loops: list[LoopClosure] = []
         """Every closure added to the graph, in order."""
         self._kf_since_closure = 1 << 30  # keyframes since the last one that closed a loop
+        self._pending: Future[list[LoopClosure]] | list[LoopClosure] | None = None  # the submitted search
+        self._executor = (ThreadPoolExecutor(1, thread_name_prefix="loop-search")
+                          if self.detector is not None and config.runtime.loop_search_thread else None)
 
     def store(self, kf: PreparedFrame, T_world_cam: np.ndarray) -> None:
         """Store keyframe ``kf`` (pose ``T_world_cam`` (4, 4)) without searching (the first keyframe)."""
@@ -54,19 +58,49 @@ class LoopSearch:
         Returns:
             Whether a loop factor was added.
         """
+        self.submit(kf, T_world_cam_est, graph)
+        return self.join(T_world_cam_est, graph)
+
+    def submit(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph) -> None:
+        """Start `add_keyframe`'s work for ``kf``: in the background thread (``runtime.loop_search_thread``) or now.
+        Its closures enter ``graph`` at the next `join`, which must come before the next `submit`."""
         if self.detector is None:
-            return False
+            return
+        if self._pending is not None:
+            raise RuntimeError("LoopSearch.submit: the previous search was not joined")
         i = kf.index
-        record = self.detector.add_keyframe(i, kf.gray, kf.depth_m, kf.intrinsics, T_world_cam_est[i])
         self._kf_since_closure += 1
-        if self._kf_since_closure <= self.config.loops.min_keyframes_between_closures:
+        search = self._kf_since_closure > self.config.loops.min_keyframes_between_closures
+        estimates: dict[int, np.ndarray] = {}
+        if search:  # the gate's estimates: one ISAM2 calculateEstimate for the stored keyframes (not one query each)
+            stored = [*self.detector.keyframes, i]
+            estimates = (graph.incremental_poses(stored) if self.config.backend.incremental
+                         else {k: T_world_cam_est[k] for k in stored})
+        T_world_cam = np.array(T_world_cam_est[i])
+        work = (kf, T_world_cam, search, estimates)
+        self._pending = self._executor.submit(self._search, *work) if self._executor is not None else self._search(*work)
+
+    def _search(self, kf: PreparedFrame, T_world_cam: np.ndarray, search: bool, estimates: dict[int, np.ndarray]
+                ) -> list[LoopClosure]:
+        """Store ``kf`` in the detector; when ``search``, detect and verify its closures (not yet gated)."""
+        assert self.detector is not None
+        record = self.detector.add_keyframe(kf.index, kf.gray, kf.depth_m, kf.intrinsics, T_world_cam)
+        if not search:
+            return []
+        found = [self.verifier.verify(c, kf, self.detector) for c in self.detector.detect(record, estimates)]
+        return [c for c in found if c is not None]
+
+    def join(self, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph) -> bool:
+        """Wait for the submitted search (if any); add its closures that the gate admits to ``graph``.
+
+        Returns:
+            Whether a loop factor was added.
+        """
+        pending, self._pending = self._pending, None
+        if pending is None:
             return False
-        # The gate's estimates: one ISAM2 calculateEstimate for the stored keyframes (not one query each).
-        stored = self.detector.keyframes
-        estimates = (graph.incremental_poses(stored) if self.config.backend.incremental
-                     else {k: T_world_cam_est[k] for k in stored})
-        closures = [c for c in (self._admitted(self.verifier.verify(c, kf, self.detector))
-                                for c in self.detector.detect(record, estimates)) if c is not None]
+        found = pending.result() if isinstance(pending, Future) else pending
+        closures = [c for c in (self._admitted(c) for c in found) if c is not None]
         if closures:
             self._kf_since_closure = 0
         for c in closures:
@@ -84,6 +118,13 @@ class LoopSearch:
         return None if cov is None else dataclasses.replace(closure, cov_v_omega=cov)
 
     def release(self) -> None:
-        """Free the keyframe database and the verification flow; `loops` stay. No keyframe may be added after."""
+        """Free the keyframe database and the verification flow; `loops` stay. No keyframe may be added after.
+        A search still pending is waited for and dropped (`join` it first to keep its closures)."""
+        if isinstance(self._pending, Future):
+            self._pending.result()
+        self._pending = None
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
         self.detector = None
         self.verifier.release()

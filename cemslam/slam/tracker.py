@@ -248,12 +248,20 @@ class Tracker:
         self._T_kf_prev = np.eye(4)
         self.keyframe_indices.append(i)
         self.graph.add_keyframe(i)  # the frames since the previous keyframe become one factor (bounded memory)
-        self.model_factors.align_keyframe(cur, self.T_world_cam_est)
         incremental = self.config.backend.incremental
-        if incremental:
-            self._update_incremental(i)
-        if self.loop_search.add_keyframe(cur, self.T_world_cam_est, self.graph) and incremental:
-            self._update_incremental(i)
+        if self.config.runtime.loop_search_thread:
+            # The previous keyframe's search ran while this keyframe's frames were tracked: its closures first.
+            self.loop_search.join(self.T_world_cam_est, self.graph)
+            self.model_factors.align_keyframe(cur, self.T_world_cam_est)
+            if incremental:
+                self._update_incremental(i)
+            self.loop_search.submit(cur, self.T_world_cam_est, self.graph)
+        else:
+            self.model_factors.align_keyframe(cur, self.T_world_cam_est)
+            if incremental:
+                self._update_incremental(i)
+            if self.loop_search.add_keyframe(cur, self.T_world_cam_est, self.graph) and incremental:
+                self._update_incremental(i)
         if self.observer is not None:
             self.observer.on_keyframe(i, self.T_world_cam_est[i])
         return cur
@@ -274,6 +282,7 @@ class Tracker:
         Returns:
             (4, 4) ``T_world_cam`` per tracker frame index.
         """
+        self.loop_search.join(self.T_world_cam_est, self.graph)  # (the last keyframe's search, if in the background)
         self.release_tracking_state()
         if self.config.backend.final_batch or not self.config.backend.incremental:
             self.graph.release_incremental()

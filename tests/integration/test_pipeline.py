@@ -68,6 +68,22 @@ def test_revisit_gets_loop_closures(sample_dir: Path, tmp_path: Path, flow_sourc
     assert saved["loop_closures"] == loops
 
 
+def test_loop_search_in_the_background_finds_the_same_closures(sample_dir: Path, tmp_path: Path) -> None:
+    """``runtime.loop_search_thread``: the closures of keyframe k enter the graph at keyframe k+1 instead of k. The
+    same closures are found, the trajectory agrees to the last printed digit, and two runs are identical."""
+    seq = _there_and_back(sample_dir, tmp_path / "seq")
+    runs = {}
+    for name, threaded in (("sync", False), ("thread", True), ("thread_again", True)):
+        cfg = load_config(None, ["output.plot=false", f"runtime.loop_search_thread={str(threaded).lower()}"])
+        runs[name] = run_sequence(seq, tmp_path / name, cfg)
+    ij = {k: [(c["i"], c["j"]) for c in r.report["loop_closures"]] for k, r in runs.items()}
+    assert ij["sync"] and ij["thread"] == ij["sync"] == ij["thread_again"]
+    sync, thread = runs["sync"].optimized.T_world_cam, runs["thread"].optimized.T_world_cam
+    assert np.abs(thread[:, :3, 3] - sync[:, :3, 3]).max() < 1e-6
+    assert (tmp_path / "thread" / "trajectory_optimized.tum").read_bytes() == \
+        (tmp_path / "thread_again" / "trajectory_optimized.tum").read_bytes()
+
+
 def test_no_revisit_no_loop_closure_and_map(sample_dir: Path, tmp_path: Path) -> None:
     cfg = load_config(None, ["output.plot=false", "dataset.max_frames=25", "map.kind=points"])
     result = run_sequence(sample_dir, tmp_path / "out", cfg, map_path=tmp_path / "map.ply")
