@@ -20,6 +20,7 @@ from cemslam.frontend.odometry import PreparedFrame
 from cemslam.geometry.lie import se3_inv
 from cemslam.slam.consistency import ChainGate
 from cemslam.slam.depth import static_depth
+from cemslam.slam.model_worker import ModelProcess
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +40,13 @@ class ModelFactors:
     """
 
     def __init__(self, config: ModelTrackingConfig, graph: BetweenFactors, working_width: int | None = None,
-                 gate: ChainGate | None = None) -> None:
+                 gate: ChainGate | None = None, in_process: bool = False) -> None:
         self.config = config
+        self.in_process = in_process and not config.every_frame
+        """Run the model in a worker process (`cemslam.slam.model_worker`): keyframe k's alignment is sent at k and
+        its factor added (and the keyframe fused) at the next keyframe (`join`). Not with ``every_frame``."""
+        self.process: ModelProcess | None = None
+        self._pending: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None  # (i, depth, K, T_pred) sent
         self.graph = graph
         self.gate = gate
         """Tests each alignment against the front-end chain before its factor enters the graph (None: no test)."""
@@ -55,6 +61,7 @@ class ModelFactors:
         self.rejects: collections.Counter[str] = collections.Counter()
         self.frame_alignments = 0  # non-keyframes aligned (model.every_frame)
         self.frame_rejects: collections.Counter[str] = collections.Counter()
+        self._fused = 0  # keyframes sent to be fused (model in a worker process)
 
     def fits(self, working_width: int) -> bool:
         """Whether the keyframe model is used at this working width (``model.min_width``); records why not."""
@@ -72,10 +79,13 @@ class ModelFactors:
         fused at the prediction (new ground); when the model disagrees with the front end (``"correction"``, or
         ``"inconsistent"``: rejected by the ``gate``) the keyframe is neither trusted nor fused.
         """
-        if self.model is None and not self._to_make:
+        if self.model is None and self.process is None and not self._to_make:
             return
         if not self.fits(kf.depth_m.shape[1]):  # (when the working width was not known up front)
             self.model, self._to_make = None, False
+            return
+        if self.in_process:
+            self._align_keyframe_in_process(kf, T_world_cam_est)
             return
         if self.model is None:
             self.model, self._to_make = KeyframeModel(self.config), False
@@ -96,6 +106,59 @@ class ModelFactors:
                 T_world_cam_fuse = T_world_cam_pred  # the model sees too little of this frame (new ground): extend it
         self.model.integrate(depth, kf.intrinsics, T_world_cam_fuse)
         self._last = (i, T_world_cam_fuse)
+
+    def start(self) -> None:
+        """Start the worker process now (``in_process``), so that its imports overlap the first frames' tracking."""
+        if self.in_process and self.process is None and self._to_make:
+            self.process, self._to_make = ModelProcess(self.config), False
+
+    def _align_keyframe_in_process(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray]) -> None:
+        """`align_keyframe` with the model in the worker: the previous keyframe's alignment is joined first
+        (its factor, then its fusion), then this keyframe's alignment is sent."""
+        if self.process is None:
+            self.process, self._to_make = ModelProcess(self.config), False
+        self.join()
+        i = kf.index
+        depth = static_depth(kf.depth_m, kf.dynamic_mask)
+        if self._last is None:
+            self._integrate(depth, kf.intrinsics, i, T_world_cam_est[i])
+            return
+        j, T_world_camj_model = self._last
+        T_world_cam_pred = T_world_camj_model @ se3_inv(T_world_cam_est[j]) @ T_world_cam_est[i]
+        self.process.send_align(depth, kf.intrinsics, T_world_cam_pred)
+        self._pending = (i, depth, kf.intrinsics, T_world_cam_pred)
+
+    def _integrate(self, depth: np.ndarray, intrinsics: np.ndarray, i: int, T_world_cam: np.ndarray) -> None:
+        assert self.process is not None
+        self.process.send_integrate(depth, intrinsics, T_world_cam)
+        self._last = (i, np.array(T_world_cam))
+        self._fused += 1
+
+    def join(self) -> None:
+        """The sent alignment (model in a worker process): add its factor, fuse its keyframe (as `align_keyframe`
+        does at once with the model in this process). Nothing to do otherwise."""
+        if self._pending is None or self.process is None or self._last is None:
+            return
+        i, depth, intrinsics, T_world_cam_pred = self._pending
+        self._pending = None
+        res, reject = self.process.receive("align")
+        j, T_world_camj_model = self._last
+        if res is not None:
+            T_j_i, cov = se3_inv(T_world_camj_model) @ res.T_world_cam, self.config.covariance_v_omega()
+            if self.gate is not None:
+                cov = self.gate.admit("model", j, i, T_j_i, cov)
+            if cov is None:
+                res, reject = None, "inconsistent"
+            else:
+                self.graph.add_between(j, i, T_j_i, cov, kind="model")
+        if res is not None:
+            self.alignments += 1
+            self._integrate(depth, intrinsics, i, res.T_world_cam)
+        elif reject in ("correction", "inconsistent"):
+            self.rejects[reject] += 1  # the model disagrees with the front end: neither trust it nor fuse this keyframe
+        else:
+            self.rejects[reject or "?"] += 1
+            self._integrate(depth, intrinsics, i, T_world_cam_pred)  # new ground: extend the model
 
     def align_frame(self, cur: PreparedFrame, kf_idx: int, T_world_cam_est: Sequence[np.ndarray]) -> None:
         """Register a non-keyframe frame to the model (``model.every_frame``): a model factor from its keyframe.
@@ -137,6 +200,14 @@ class ModelFactors:
         """What the keyframe model did (for ``report.json``): alignments, rejections, size."""
         if self._report is not None:  # (the model was freed by `release`)
             return self._report
+        if self.process is not None:
+            self.process.send_report()
+            size = self.process.receive("report")
+            return {"enabled": True, "voxel_m": self.config.voxel_m, "alignments": self.alignments,
+                    "rejected": dict(self.rejects), "keyframes_fused": size["n_integrated"],
+                    "every_frame": False, "frames_aligned": 0, "frames_rejected": {},
+                    "blocks": size["n_blocks"], "restarts": size["n_restarts"], "block_bytes": size["block_bytes"],
+                    "worker_process": True}
         if self.model is None and not self._to_make:
             return {"enabled": False, **({"skipped": self.skipped} if self.skipped else {})}
         m = self.model  # (None: enabled, but no keyframe aligned yet)
@@ -149,6 +220,10 @@ class ModelFactors:
 
     def release(self) -> None:
         """Free the model; `report` keeps what it said."""
-        if self.model is not None or self._to_make:
+        if self.model is not None or self.process is not None or self._to_make:
             self._report = self.report()
             self.model, self._to_make = None, False
+        if self.process is not None:
+            self._pending = None
+            self.process.close()
+            self.process = None

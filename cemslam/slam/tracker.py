@@ -62,7 +62,8 @@ class Tracker:
         self.loop_search = LoopSearch(config, self.odometry, frame_loader, self.gate, observer)
         working_width = (None if image_width is None
                          else image_width // working_factor(image_width, config.frontend.max_width))
-        self.model_factors = ModelFactors(config.model, self.graph, working_width, self.gate)
+        self.model_factors = ModelFactors(config.model, self.graph, working_width, self.gate,
+                                          in_process=config.runtime.model_process)
         self.dynamic_masks: dict[int, tuple[tuple[int, int], np.ndarray]] = {}
         """Per frame index, the front end's mask of moving pixels (``cemnet2``) as ``(shape, packed bits)``, kept for
         every ``map.frame_stride``-th frame (the ones the map fuses); see `dynamic_mask`. A keyframe's static depth
@@ -172,6 +173,7 @@ class Tracker:
         self._prev = self._kf = cur
         self.keyframe_indices.append(0)
         self.loop_search.store(cur, np.eye(4))
+        self.model_factors.start()  # (a worker process, if any, starts importing while the first frames are tracked)
         if self.observer is not None:
             self.observer.on_keyframe(0, np.eye(4))
 
@@ -283,6 +285,7 @@ class Tracker:
             (4, 4) ``T_world_cam`` per tracker frame index.
         """
         self.loop_search.join(self.T_world_cam_est, self.graph)  # (the last keyframe's search, if in the background)
+        self.model_factors.join()  # (the last keyframe's model alignment, if in the worker process)
         self.release_tracking_state()
         if self.config.backend.final_batch or not self.config.backend.incremental:
             self.graph.release_incremental()

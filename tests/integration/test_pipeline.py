@@ -84,6 +84,22 @@ def test_loop_search_in_the_background_finds_the_same_closures(sample_dir: Path,
         (tmp_path / "thread_again" / "trajectory_optimized.tum").read_bytes()
 
 
+def test_the_keyframe_model_in_a_worker_process(sample_dir: Path, tmp_path: Path) -> None:
+    """``runtime.model_process``: the same alignments and fusions as in the tracking process; the factors enter the
+    graph a keyframe later, so the trajectory moves by a hair."""
+    runs = {}
+    for on in (False, True):
+        cfg = load_config(None, ["output.plot=false", f"runtime.model_process={str(on).lower()}"])
+        runs[on] = run_sequence(sample_dir, tmp_path / str(on), cfg)
+    m0, m1 = runs[False].report["model"], runs[True].report["model"]
+    keys = ("alignments", "rejected", "keyframes_fused")
+    assert m0["alignments"] > 0 and {k: m1[k] for k in keys} == {k: m0[k] for k in keys}
+    assert m1["worker_process"] is True and "worker_process" not in m0
+    assert runs[True].report["backend"]["n_factors"] == runs[False].report["backend"]["n_factors"]
+    d = runs[True].optimized.T_world_cam[:, :3, 3] - runs[False].optimized.T_world_cam[:, :3, 3]
+    assert np.abs(d).max() < 1e-3
+
+
 def test_no_revisit_no_loop_closure_and_map(sample_dir: Path, tmp_path: Path) -> None:
     cfg = load_config(None, ["output.plot=false", "dataset.max_frames=25", "map.kind=points"])
     result = run_sequence(sample_dir, tmp_path / "out", cfg, map_path=tmp_path / "map.ply")

@@ -137,3 +137,67 @@ def test_factors_inconsistent_with_the_chain_are_rejected(fake_model: None) -> N
     assert graph.between == [] and len(mf.model.fused) == 1
     assert mf.report()["rejected"] == {"inconsistent": 1}
     assert gate.report()["rejected"] == {"model": 1}
+
+
+class _Process:
+    """Stands in for `ModelProcess`: the fake model behind the worker's request/reply protocol, served at once."""
+
+    def __init__(self, config: ModelTrackingConfig) -> None:
+        self.model = _Model(config)
+        self.replies: list[tuple[str, object]] = []
+
+    def send_align(self, depth_m, intrinsics, T_world_cam_pred):  # noqa: ANN001, ANN201
+        res = self.model.align(depth_m, intrinsics, T_world_cam_pred)
+        self.replies.append(("align", (res, self.model.last_reject)))
+
+    def send_integrate(self, depth_m, intrinsics, T_world_cam):  # noqa: ANN001, ANN201
+        self.model.integrate(depth_m, intrinsics, T_world_cam)
+        self.replies.append(("integrate", None))
+
+    def send_report(self) -> None:
+        m = self.model
+        self.replies.append(("report", {"n_integrated": m.n_integrated, "n_blocks": m.n_blocks,
+                                        "n_restarts": m.n_restarts, "block_bytes": m.block_bytes}))
+
+    def receive(self, name: str):  # noqa: ANN201
+        while self.replies:
+            kind, value = self.replies.pop(0)
+            if kind == name:
+                return value
+        raise ValueError(name)
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_model_in_a_worker_adds_the_same_factors_one_keyframe_later(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``in_process``: the same alignments, factors and fusions as the model in this process, in the same order;
+    each keyframe's factor arrives at the next keyframe (or at `join`)."""
+    monkeypatch.setattr(model_factors, "KeyframeModel", _Model)
+    monkeypatch.setattr(model_factors, "ModelProcess", _Process)
+    est = [_T(0.0), _T(0.1), _T(0.2), _T(0.3), _T(0.4)]
+    script = [_T(0.01), "fitness", "correction", _T(-0.02)]
+    runs = {}
+    for in_process in (False, True):
+        graph = _Graph()
+        mf = ModelFactors(ModelTrackingConfig(min_width=10), graph, in_process=in_process)
+        for k in range(5):
+            mf.align_keyframe(_frame(k), est)
+            model = mf.process.model if in_process else mf.model
+            if k == 0:
+                model.script = list(script)
+            if in_process and k == 1:
+                assert graph.between == []  # keyframe 1's alignment is joined at keyframe 2
+        mf.join()
+        runs[in_process] = (graph.between, model.fused, mf.report())
+        mf.release()
+    (b0, f0, r0), (b1, f1, r1) = runs[False], runs[True]
+    assert [(i, j, kind) for i, j, _, kind in b1] == [(i, j, kind) for i, j, _, kind in b0] == [(0, 1, "model"),
+                                                                                               (2, 4, "model")]
+    for (_, _, T0, _), (_, _, T1, _) in zip(b0, b1, strict=True):
+        np.testing.assert_allclose(T1, T0, atol=1e-12)
+    assert len(f1) == len(f0) == 4  # keyframes 0, 1 (aligned), 2 (new ground), 4 (aligned); 3 disagreed
+    for (_, T0), (_, T1) in zip(f0, f1, strict=True):
+        np.testing.assert_allclose(T1, T0, atol=1e-12)
+    keys = ("alignments", "rejected", "keyframes_fused", "blocks")
+    assert {k: r1[k] for k in keys} == {k: r0[k] for k in keys} and r1["worker_process"] is True

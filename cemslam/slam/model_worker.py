@@ -1,0 +1,117 @@
+"""The keyframe model in a worker process, so that its alignment and fusion overlap the tracking of the next frames.
+
+Open3D's voxel-block grid holds Python's interpreter lock while it integrates and ray-casts, so a thread cannot
+overlap it with tracking; a process can. `ModelProcess` runs a `cemslam.backend.model_tracking.KeyframeModel` in a
+spawned process (Open3D is imported there, not in the tracking process) and forwards ``align``, ``integrate`` and
+a size report to it. Requests are served in the order they are sent and every request gets one reply, read in the
+same order, so the model sees exactly the sequence of operations the caller issued.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import signal
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from cemslam.backend.model_tracking import ModelAlignment, ModelTrackingConfig
+from cemslam.errors import CemslamError
+
+__all__ = ["ModelProcess"]
+
+
+class ModelProcess:
+    """A `KeyframeModel` in a worker process. ``send_*`` queue a request; `receive` reads the oldest reply."""
+
+    def __init__(self, config: ModelTrackingConfig) -> None:
+        ctx = multiprocessing.get_context("spawn")  # (a fork would copy the tracker's threads and locks)
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, config), name="keyframe-model", daemon=True)
+        self._proc.start()
+        child.close()
+        self._due: list[str] = []  # the requests whose replies have not been read, oldest first
+        self._used = False  # whether any request was sent
+
+    def send_align(self, depth_m: np.ndarray, intrinsics: np.ndarray, T_world_cam_pred: np.ndarray) -> None:
+        """Queue `KeyframeModel.align` (arguments as there); its reply is ``(ModelAlignment or None, last_reject)``."""
+        self._send("align", depth_m, intrinsics, T_world_cam_pred)
+
+    def send_integrate(self, depth_m: np.ndarray, intrinsics: np.ndarray, T_world_cam: np.ndarray) -> None:
+        """Queue `KeyframeModel.integrate` (arguments as there); its reply is None."""
+        self._send("integrate", depth_m, intrinsics, T_world_cam)
+
+    def send_report(self) -> None:
+        """Queue a size report; its reply is ``{"n_integrated", "n_blocks", "n_restarts", "block_bytes"}``."""
+        self._send("report")
+
+    def _send(self, name: str, *args: Any) -> None:
+        self._conn.send((name, args))
+        self._due.append(name)
+        self._used = True
+
+    def receive(self, name: str) -> Any:
+        """The reply to the oldest unread request, which must be a ``name`` request (earlier replies of other kinds
+        are read and dropped first).
+
+        Raises:
+            CemslamError: the worker failed (its error message) or is gone.
+        """
+        while self._due:
+            kind = self._due.pop(0)
+            try:
+                ok, value = self._conn.recv()
+            except EOFError:
+                raise CemslamError("the keyframe model's worker process stopped unexpectedly") from None
+            if not ok:
+                raise CemslamError(f"keyframe model: {value}")
+            if kind == name:
+                return value
+        raise ValueError(f"no {name} request is waiting for its reply")
+
+    def close(self) -> None:
+        """Stop the worker (its model is lost)."""
+        if self._proc.is_alive():
+            if not self._used:  # (a run too short to need it: no wait for its imports)
+                self._proc.terminate()
+            else:
+                try:
+                    self._conn.send(("stop", ()))
+                except (BrokenPipeError, OSError):
+                    pass
+                self._proc.join(timeout=10)
+                if self._proc.is_alive():
+                    self._proc.terminate()
+            self._proc.join(timeout=10)
+        self._conn.close()
+
+
+def _serve(conn: Connection, config: ModelTrackingConfig) -> None:
+    """The worker: one `KeyframeModel`, requests served in order until ``stop``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the tracking process's to handle
+    from cemslam.backend.model_tracking import KeyframeModel
+
+    model = KeyframeModel(config)
+    while True:
+        try:
+            name, args = conn.recv()
+        except EOFError:
+            return
+        if name == "stop":
+            return
+        try:
+            value: Any = None
+            if name == "align":
+                res: ModelAlignment | None = model.align(*args)
+                value = (res, model.last_reject)
+            elif name == "integrate":
+                model.integrate(*args)
+            elif name == "report":
+                value = {"n_integrated": model.n_integrated, "n_blocks": model.n_blocks,
+                         "n_restarts": model.n_restarts, "block_bytes": model.block_bytes}
+            else:
+                raise ValueError(f"unknown request {name!r}")
+            conn.send((True, value))
+        except Exception as e:  # noqa: BLE001 (sent back: the tracking process raises it)
+            conn.send((False, f"{type(e).__name__}: {e}"))
