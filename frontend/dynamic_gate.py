@@ -52,7 +52,7 @@ class DynamicGateConfig:
     mean motion (and above ``min_residual_px``)."""
     min_residual_px: Annotated[float, Range(ge=0)] = 0.3
     """Floor on a moving cell's mean flow residual under the static fit, pixels at working resolution."""
-    min_noise_ratio: Annotated[float, Range(ge=0)] = 2.0
+    min_noise_ratio: Annotated[float, Range(ge=0)] = 1.5
     """A moving cell's mean flow residual under the static fit is also at least this many times the median residual
     of the static samples (the flow noise of this pair)."""
     max_residual_px: Annotated[float, Range(gt=0)] = 20.0
