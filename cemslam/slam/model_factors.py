@@ -40,9 +40,9 @@ class ModelFactors:
     """
 
     def __init__(self, config: ModelTrackingConfig, graph: BetweenFactors, working_width: int | None = None,
-                 gate: ChainGate | None = None, in_process: bool = False) -> None:
+                 gate: ChainGate | None = None, worker_process: bool = False) -> None:
         self.config = config
-        self.in_process = in_process and not config.every_frame
+        self.worker_process = worker_process and not config.every_frame
         """Run the model in a worker process (`cemslam.slam.model_worker`): keyframe k's alignment is sent at k and
         its factor added (and the keyframe fused) at the next keyframe (`join`). Not with ``every_frame``."""
         self.process: ModelProcess | None = None
@@ -84,7 +84,7 @@ class ModelFactors:
         if not self.fits(kf.depth_m.shape[1]):  # (when the working width was not known up front)
             self.model, self._to_make = None, False
             return
-        if self.in_process:
+        if self.worker_process:
             self._align_keyframe_in_process(kf, T_world_cam_est)
             return
         if self.model is None:
@@ -108,8 +108,8 @@ class ModelFactors:
         self._last = (i, T_world_cam_fuse)
 
     def start(self) -> None:
-        """Start the worker process now (``in_process``), so that its imports overlap the first frames' tracking."""
-        if self.in_process and self.process is None and self._to_make:
+        """Start the worker process now (``worker_process``), so that its imports overlap the first frames' tracking."""
+        if self.worker_process and self.process is None and self._to_make:
             self.process, self._to_make = ModelProcess(self.config), False
 
     def _align_keyframe_in_process(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray]) -> None:

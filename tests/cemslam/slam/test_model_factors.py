@@ -171,25 +171,25 @@ class _Process:
 
 
 def test_the_model_in_a_worker_adds_the_same_factors_one_keyframe_later(monkeypatch: pytest.MonkeyPatch) -> None:
-    """``in_process``: the same alignments, factors and fusions as the model in this process, in the same order;
+    """``worker_process``: the same alignments, factors and fusions as the model in this process, in the same order;
     each keyframe's factor arrives at the next keyframe (or at `join`)."""
     monkeypatch.setattr(model_factors, "KeyframeModel", _Model)
     monkeypatch.setattr(model_factors, "ModelProcess", _Process)
     est = [_T(0.0), _T(0.1), _T(0.2), _T(0.3), _T(0.4)]
     script = [_T(0.01), "fitness", "correction", _T(-0.02)]
     runs = {}
-    for in_process in (False, True):
+    for worker_process in (False, True):
         graph = _Graph()
-        mf = ModelFactors(ModelTrackingConfig(min_width=10), graph, in_process=in_process)
+        mf = ModelFactors(ModelTrackingConfig(min_width=10), graph, worker_process=worker_process)
         for k in range(5):
             mf.align_keyframe(_frame(k), est)
-            model = mf.process.model if in_process else mf.model
+            model = mf.process.model if worker_process else mf.model
             if k == 0:
                 model.script = list(script)
-            if in_process and k == 1:
+            if worker_process and k == 1:
                 assert graph.between == []  # keyframe 1's alignment is joined at keyframe 2
         mf.join()
-        runs[in_process] = (graph.between, model.fused, mf.report())
+        runs[worker_process] = (graph.between, model.fused, mf.report())
         mf.release()
     (b0, f0, r0), (b1, f1, r1) = runs[False], runs[True]
     assert [(i, j, kind) for i, j, _, kind in b1] == [(i, j, kind) for i, j, _, kind in b0] == [(0, 1, "model"),
