@@ -61,7 +61,6 @@ class ModelFactors:
         self.rejects: collections.Counter[str] = collections.Counter()
         self.frame_alignments = 0  # non-keyframes aligned (model.every_frame)
         self.frame_rejects: collections.Counter[str] = collections.Counter()
-        self._fused = 0  # keyframes sent to be fused (model in a worker process)
 
     def fits(self, working_width: int) -> bool:
         """Whether the keyframe model is used at this working width (``model.min_width``); records why not."""
@@ -92,20 +91,44 @@ class ModelFactors:
         i = kf.index
         depth = static_depth(kf.depth_m, kf.dynamic_mask)
         if self._last is None:
-            T_world_cam_fuse = T_world_cam_est[i]
+            T_world_cam_fuse: np.ndarray | None = T_world_cam_est[i]
         else:
             res, T_world_cam_pred = self._factor(kf, depth, T_world_cam_est)
-            if res is not None:
-                self.alignments += 1
-                T_world_cam_fuse = res.T_world_cam
-            elif self.model.last_reject in ("correction", "inconsistent"):
-                self.rejects[self.model.last_reject] += 1
-                return  # the model disagrees with the front end: neither trust it nor fuse this keyframe
-            else:
-                self.rejects[self.model.last_reject or "?"] += 1
-                T_world_cam_fuse = T_world_cam_pred  # the model sees too little of this frame (new ground): extend it
-        self.model.integrate(depth, kf.intrinsics, T_world_cam_fuse)
-        self._last = (i, T_world_cam_fuse)
+            T_world_cam_fuse = self._fusion_pose(res, self.model.last_reject, T_world_cam_pred)
+        if T_world_cam_fuse is not None:
+            self.model.integrate(depth, kf.intrinsics, T_world_cam_fuse)
+            self._last = (i, T_world_cam_fuse)
+
+    def _fusion_pose(self, res: ModelAlignment | None, reject: str | None, T_world_cam_pred: np.ndarray
+                     ) -> np.ndarray | None:
+        """Where a keyframe is fused after its alignment ``res`` (or rejection ``reject``), counting the outcome:
+        at the aligned pose; at the prediction when the model sees too little of it (new ground: extend the model);
+        None, not fused, when the model disagrees with the front end (``"correction"``, ``"inconsistent"``)."""
+        if res is not None:
+            self.alignments += 1
+            return res.T_world_cam
+        self.rejects[reject or "?"] += 1
+        return None if reject in ("correction", "inconsistent") else T_world_cam_pred
+
+    def _prediction(self, i: int, T_world_cam_est: Sequence[np.ndarray]) -> np.ndarray:
+        """Frame ``i``'s predicted (4, 4) ``T_world_cam``: the last fused keyframe's model pose times the online motion
+        since then. Callers check that a keyframe was fused."""
+        assert self._last is not None
+        j, T_world_camj_model = self._last
+        return T_world_camj_model @ se3_inv(T_world_cam_est[j]) @ T_world_cam_est[i]
+
+    def _add_factor(self, i: int, res: ModelAlignment) -> bool:
+        """Add the model factor of frame ``i``'s alignment ``res`` from the last fused keyframe, unless the ``gate``
+        rules it out; whether it was added."""
+        assert self._last is not None
+        j, T_world_camj_model = self._last
+        T_j_i, cov = se3_inv(T_world_camj_model) @ res.T_world_cam, self.config.covariance_v_omega()
+        if self.gate is not None:
+            cov = self.gate.admit("model", j, i, T_j_i, cov)
+            if cov is None:
+                return False
+        self.graph.add_between(j, i, T_j_i, cov, kind="model")
+        return True
 
     def start(self) -> None:
         """Start the worker process now (``worker_process``), so that its imports overlap the first frames' tracking."""
@@ -123,8 +146,7 @@ class ModelFactors:
         if self._last is None:
             self._integrate(depth, kf.intrinsics, i, T_world_cam_est[i])
             return
-        j, T_world_camj_model = self._last
-        T_world_cam_pred = T_world_camj_model @ se3_inv(T_world_cam_est[j]) @ T_world_cam_est[i]
+        T_world_cam_pred = self._prediction(i, T_world_cam_est)
         self.process.send_align(depth, kf.intrinsics, T_world_cam_pred)
         self._pending = (i, depth, kf.intrinsics, T_world_cam_pred)
 
@@ -132,7 +154,6 @@ class ModelFactors:
         assert self.process is not None
         self.process.send_integrate(depth, intrinsics, T_world_cam)
         self._last = (i, np.array(T_world_cam))
-        self._fused += 1
 
     def join(self) -> None:
         """The sent alignment (model in a worker process): add its factor, fuse its keyframe (as `align_keyframe`
@@ -142,23 +163,11 @@ class ModelFactors:
         i, depth, intrinsics, T_world_cam_pred = self._pending
         self._pending = None
         res, reject = self.process.receive("align")
-        j, T_world_camj_model = self._last
-        if res is not None:
-            T_j_i, cov = se3_inv(T_world_camj_model) @ res.T_world_cam, self.config.covariance_v_omega()
-            if self.gate is not None:
-                cov = self.gate.admit("model", j, i, T_j_i, cov)
-            if cov is None:
-                res, reject = None, "inconsistent"
-            else:
-                self.graph.add_between(j, i, T_j_i, cov, kind="model")
-        if res is not None:
-            self.alignments += 1
-            self._integrate(depth, intrinsics, i, res.T_world_cam)
-        elif reject in ("correction", "inconsistent"):
-            self.rejects[reject] += 1  # the model disagrees with the front end: neither trust it nor fuse this keyframe
-        else:
-            self.rejects[reject or "?"] += 1
-            self._integrate(depth, intrinsics, i, T_world_cam_pred)  # new ground: extend the model
+        if res is not None and not self._add_factor(i, res):
+            res, reject = None, "inconsistent"
+        T_world_cam_fuse = self._fusion_pose(res, reject, T_world_cam_pred)
+        if T_world_cam_fuse is not None:
+            self._integrate(depth, intrinsics, i, T_world_cam_fuse)
 
     def align_frame(self, cur: PreparedFrame, kf_idx: int, T_world_cam_est: Sequence[np.ndarray]) -> None:
         """Register a non-keyframe frame to the model (``model.every_frame``): a model factor from its keyframe.
@@ -183,40 +192,32 @@ class ModelFactors:
         Returns:
             ``(alignment or None when rejected (see `KeyframeModel.last_reject`), predicted (4, 4) T_world_cam)``.
         """
-        j, T_world_camj_model = self._last
-        T_world_cam_pred = T_world_camj_model @ se3_inv(T_world_cam_est[j]) @ T_world_cam_est[frame.index]
+        T_world_cam_pred = self._prediction(frame.index, T_world_cam_est)
         res = self.model.align(depth_m, frame.intrinsics, T_world_cam_pred)
-        if res is not None:
-            T_j_i, cov = se3_inv(T_world_camj_model) @ res.T_world_cam, self.config.covariance_v_omega()
-            if self.gate is not None:
-                cov = self.gate.admit("model", j, frame.index, T_j_i, cov)
-                if cov is None:
-                    self.model.last_reject = "inconsistent"
-                    return None, T_world_cam_pred
-            self.graph.add_between(j, frame.index, T_j_i, cov, kind="model")
+        if res is not None and not self._add_factor(frame.index, res):
+            self.model.last_reject = "inconsistent"
+            return None, T_world_cam_pred
         return res, T_world_cam_pred
 
     def report(self) -> dict[str, Any]:
         """What the keyframe model did (for ``report.json``): alignments, rejections, size."""
         if self._report is not None:  # (the model was freed by `release`)
             return self._report
+        if self.model is None and self.process is None and not self._to_make:
+            return {"enabled": False, **({"skipped": self.skipped} if self.skipped else {})}
         if self.process is not None:
             self.process.send_report()
             size = self.process.receive("report")
-            return {"enabled": True, "voxel_m": self.config.voxel_m, "alignments": self.alignments,
-                    "rejected": dict(self.rejects), "keyframes_fused": size["n_integrated"],
-                    "every_frame": False, "frames_aligned": 0, "frames_rejected": {},
-                    "blocks": size["n_blocks"], "restarts": size["n_restarts"], "block_bytes": size["block_bytes"],
-                    "worker_process": True}
-        if self.model is None and not self._to_make:
-            return {"enabled": False, **({"skipped": self.skipped} if self.skipped else {})}
-        m = self.model  # (None: enabled, but no keyframe aligned yet)
+        else:
+            m = self.model  # (None: enabled, but no keyframe aligned yet)
+            size = {"n_integrated": m.n_integrated if m else 0, "n_blocks": m.n_blocks if m else 0,
+                    "n_restarts": m.n_restarts if m else 0, "block_bytes": m.block_bytes if m else 0}
         return {"enabled": True, "voxel_m": self.config.voxel_m, "alignments": self.alignments,
-                "rejected": dict(self.rejects), "keyframes_fused": m.n_integrated if m else 0,
+                "rejected": dict(self.rejects), "keyframes_fused": size["n_integrated"],
                 "every_frame": self.config.every_frame, "frames_aligned": self.frame_alignments,
                 "frames_rejected": dict(self.frame_rejects),
-                "blocks": m.n_blocks if m else 0, "restarts": m.n_restarts if m else 0,
-                "block_bytes": m.block_bytes if m else 0}
+                "blocks": size["n_blocks"], "restarts": size["n_restarts"], "block_bytes": size["block_bytes"],
+                **({"worker_process": True} if self.process is not None else {})}
 
     def release(self) -> None:
         """Free the model; `report` keeps what it said."""
