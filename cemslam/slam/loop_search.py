@@ -37,7 +37,7 @@ class LoopSearch:
         self.loops: list[LoopClosure] = []
         """Every closure added to the graph, in order."""
         self._kf_since_closure = 1 << 30  # keyframes since the last one that closed a loop
-        self._pending: Future[list[LoopClosure]] | list[LoopClosure] | None = None  # the submitted search
+        self._pending: Future[list[LoopClosure]] | None = None  # the submitted search (done at once without a thread)
         self._executor = (ThreadPoolExecutor(1, thread_name_prefix="loop-search")
                           if self.detector is not None and config.runtime.loop_search_thread else None)
 
@@ -78,7 +78,12 @@ class LoopSearch:
                          else {k: T_world_cam_est[k] for k in stored})
         T_world_cam = np.array(T_world_cam_est[i])
         work = (kf, T_world_cam, search, estimates)
-        self._pending = self._executor.submit(self._search, *work) if self._executor is not None else self._search(*work)
+        if self._executor is not None:
+            self._pending = self._executor.submit(self._search, *work)
+        else:
+            found = self._search(*work)  # (an error leaves nothing pending)
+            self._pending = Future()
+            self._pending.set_result(found)
 
     def _search(self, kf: PreparedFrame, T_world_cam: np.ndarray, search: bool, estimates: dict[int, np.ndarray]
                 ) -> list[LoopClosure]:
@@ -99,7 +104,7 @@ class LoopSearch:
         pending, self._pending = self._pending, None
         if pending is None:
             return False
-        found = pending.result() if isinstance(pending, Future) else pending
+        found = pending.result()
         closures = [c for c in (self._admitted(c) for c in found) if c is not None]
         if closures:
             self._kf_since_closure = 0
@@ -120,7 +125,7 @@ class LoopSearch:
     def release(self) -> None:
         """Free the keyframe database and the verification flow; `loops` stay. No keyframe may be added after.
         A search still pending is waited for and dropped (`join` it first to keep its closures)."""
-        if isinstance(self._pending, Future):
+        if self._pending is not None:
             self._pending.result()
         self._pending = None
         if self._executor is not None:
