@@ -385,8 +385,10 @@ class KeyframeModel:
         target = self.render_depth(intrinsics, T_pred, w, h, depth_hint_m=depth_m)
         valid = (depth_m > 0) & (depth_m < c.depth_max_m)
         n_valid = int(np.count_nonzero(valid))
-        if np.count_nonzero(valid & (target > 0)) < c.min_fitness * max(n_valid, 1):
+        overlap = np.count_nonzero(valid & (target > 0)) / max(n_valid, 1)
+        if overlap < c.min_fitness:
             self.last_reject = "fitness"  # the model sees too little of this view (new ground)
+            log.debug("keyframe model: the model sees %.2f of the frame's valid pixels (< min_fitness)", overlap)
             return None
         o3d, o3c = self._o3d, self._o3d.core
         td = o3d.t.pipelines.odometry

@@ -11,7 +11,7 @@ import logging
 import numpy as np
 
 from cemslam.backend.loop_closure.config import LoopClosureConfig
-from cemslam.backend.loop_closure.matching import KeyframeRecord, appearance_score, make_keyframe
+from cemslam.backend.loop_closure.matching import KeyframeRecord, appearance_score, forward_matches, make_keyframe
 from cemslam.backend.loop_closure.pnp import LoopClosure, verify_pair
 from cemslam.geometry.lie import check_pose, rotation_angle_deg, se3_inv
 
@@ -146,6 +146,11 @@ class LoopClosureDetector:
         Raises:
             ValueError: If a needed estimate is missing or not a finite (4, 4) matrix.
         """
+        return [(idx, score) for idx, score, _ in self._scored_candidates(current, T_world_kf_estimates)]
+
+    def _scored_candidates(self, current: KeyframeRecord, T_world_kf_estimates: dict[int, np.ndarray]
+                           ) -> list[tuple[int, float, dict[int, int]]]:
+        """`candidates` with each candidate's `forward_matches` (verification reuses them)."""
         cfg = self.config
         gated = cfg.max_distance_m > 0 or cfg.max_angle_deg > 0
         T_w_cur = None
@@ -188,17 +193,18 @@ class LoopClosureDetector:
             logger.debug("loop candidates of %d: %d pass the pose gate, the nearest %d are scored", current.index,
                          len(near), cfg.max_appearance_checks)  # fmt: skip
             near = near[: cfg.max_appearance_checks]
-        scored: list[tuple[int, float]] = []
+        scored: list[tuple[int, float, dict[int, int]]] = []
         for _, idx in near:
             old = self._keyframes[idx]
-            score = appearance_score(old, current, cfg.ratio_test)
+            forward = forward_matches(old, current, cfg.ratio_test)
+            score = appearance_score(old, current, cfg.ratio_test, forward)
             if score < cfg.min_appearance_score:
                 logger.debug("loop %d-%d rejected: appearance score %.3f < %.3f", idx, current.index, score,
                              cfg.min_appearance_score)  # fmt: skip
                 continue
-            scored.append((idx, score))
+            scored.append((idx, score, forward))
         scored.sort(key=lambda s: (-s[1], s[0]))
-        for idx, score in scored[cfg.max_candidates :]:
+        for idx, score, _ in scored[cfg.max_candidates :]:
             logger.debug("loop %d-%d rejected: beyond max_candidates (score %.3f)", idx, current.index, score)
         return scored[: cfg.max_candidates]
 
@@ -228,8 +234,8 @@ class LoopClosureDetector:
         if jump_check and current.index not in T_world_kf_estimates:
             raise ValueError(f"T_world_kf_estimates has no estimate for the current keyframe {current.index}")
         accepted: list[LoopClosure] = []
-        for idx, _score in self.candidates(current, T_world_kf_estimates):
-            lc, reason = verify_pair(self._keyframes[idx], current, cfg)
+        for idx, _score, forward in self._scored_candidates(current, T_world_kf_estimates):
+            lc, reason = verify_pair(self._keyframes[idx], current, cfg, forward)
             if lc is None:
                 logger.debug("loop %d-%d rejected: %s", idx, current.index, reason)
                 continue

@@ -112,24 +112,33 @@ def keypoint_points(rec: KeyframeRecord, config: LoopClosureConfig) -> np.ndarra
 
 
 def ratio_matches(desc_q: np.ndarray, desc_t: np.ndarray, ratio: float) -> dict[int, int]:
-    """Query->train matches passing Lowe's ratio test, as ``{query_idx: train_idx}``."""
+    """Query->train matches passing Lowe's ratio test, as ``{query_idx: train_idx}``.
+
+    ``cv2.batchDistance`` is the brute-force search ``cv2.BFMatcher.knnMatch`` runs, without a ``DMatch`` object
+    per descriptor (same matches, ties included).
+    """
     if len(desc_q) < 2 or len(desc_t) < 2:
         return {}
-    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-    out: dict[int, int] = {}
-    for pair in matcher.knnMatch(desc_q, desc_t, k=2):
-        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
-            out[pair[0].queryIdx] = pair[0].trainIdx
-    return out
+    dist, nidx = cv2.batchDistance(desc_q, desc_t, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    keep = dist[:, 0] < ratio * dist[:, 1].astype(np.float64)
+    return dict(zip(np.flatnonzero(keep).tolist(), nidx[keep, 0].tolist(), strict=True))
 
 
-def appearance_score(old: KeyframeRecord, cur: KeyframeRecord, ratio_test: float = 0.8) -> float:
+def forward_matches(old: KeyframeRecord, cur: KeyframeRecord, ratio_test: float) -> dict[int, int]:
+    """``cur`` -> ``old`` descriptor matches passing the ratio test, ``{cur_idx: old_idx}``: what both
+    `appearance_score` and `mutual_matches` start from (compute once, pass to both)."""
+    return ratio_matches(cur.descriptors, old.descriptors, ratio_test)
+
+
+def appearance_score(old: KeyframeRecord, cur: KeyframeRecord, ratio_test: float = 0.8,
+                     forward: dict[int, int] | None = None) -> float:
     """Fraction of ORB descriptors of ``cur`` whose best match in ``old`` passes Lowe's ratio test.
 
     Args:
         old: Older keyframe.
         cur: Current keyframe.
         ratio_test: Lowe's ratio, in (0, 1].
+        forward: `forward_matches` of the pair with ``ratio_test``, if already computed.
 
     Returns:
         Score in [0, 1] (matches over ``max(n_cur, n_old)``); 0 when either has fewer than 2 features.
@@ -137,16 +146,22 @@ def appearance_score(old: KeyframeRecord, cur: KeyframeRecord, ratio_test: float
     if min(len(old.descriptors), len(cur.descriptors)) < 2:
         return 0.0
     n = max(len(old.descriptors), len(cur.descriptors))
-    return min(1.0, len(ratio_matches(cur.descriptors, old.descriptors, ratio_test)) / n)
+    fwd = forward_matches(old, cur, ratio_test) if forward is None else forward
+    return min(1.0, len(fwd) / n)
 
 
-def mutual_matches(old: KeyframeRecord, cur: KeyframeRecord, ratio: float) -> np.ndarray:
-    """(M, 2) int index pairs ``(old_idx, cur_idx)``: ratio test cur->old, and mutual best match old->cur."""
-    fwd = ratio_matches(cur.descriptors, old.descriptors, ratio)
+def mutual_matches(old: KeyframeRecord, cur: KeyframeRecord, ratio: float,
+                   forward: dict[int, int] | None = None) -> np.ndarray:
+    """(M, 2) int index pairs ``(old_idx, cur_idx)``: ratio test cur->old, and mutual best match old->cur.
+
+    ``forward``: `forward_matches` of the pair with ``ratio``, if already computed.
+    """
+    fwd = forward_matches(old, cur, ratio) if forward is None else forward
     if not fwd:
         return np.zeros((0, 2), dtype=np.int64)
-    bwd = {m.queryIdx: m.trainIdx for m in cv2.BFMatcher(cv2.NORM_HAMMING).match(old.descriptors, cur.descriptors)}
-    pairs = [(o, c) for c, o in fwd.items() if bwd.get(o) == c]
+    _, best = cv2.batchDistance(old.descriptors, cur.descriptors, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1)
+    best = best[:, 0]
+    pairs = [(o, c) for c, o in fwd.items() if best[o] == c]
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
 

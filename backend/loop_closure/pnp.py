@@ -17,6 +17,7 @@ from cemslam.backend.loop_closure.matching import (
     appearance_score,
     backproject,
     check_images,
+    forward_matches,
     mutual_matches,
 )
 from cemslam.geometry.lie import hat, se3_inv
@@ -82,7 +83,8 @@ def pnp_covariance(q_cur: np.ndarray, K: np.ndarray, residuals: np.ndarray, min_
 
 
 def verify_pair(
-    old: KeyframeRecord, cur: KeyframeRecord, config: LoopClosureConfig | None = None
+    old: KeyframeRecord, cur: KeyframeRecord, config: LoopClosureConfig | None = None,
+    forward: dict[int, int] | None = None,
 ) -> tuple[LoopClosure | None, str]:
     """Geometrically verify a keyframe pair with PnP-RANSAC (no pose prior, no jump check).
 
@@ -95,6 +97,8 @@ def verify_pair(
         old: Older keyframe ``i`` (its depth is used).
         cur: Current keyframe ``j`` (its 2D keypoints are used).
         config: Settings (defaults if None); uses the matching, depth, RANSAC, inlier and covariance fields.
+        forward: The pair's `forward_matches` with ``config.ratio_test``, if already computed (the appearance
+            gate's); computed here otherwise.
 
     Returns:
         ``(closure, reason)``: on success the `LoopClosure` and ``"ok"``; otherwise ``None`` and a short
@@ -120,8 +124,9 @@ def verify_pair(
     if old.index == cur.index:
         raise ValueError(f"old and cur have the same index {old.index}")
 
-    score = appearance_score(old, cur, cfg.ratio_test)
-    pairs = mutual_matches(old, cur, cfg.ratio_test)
+    fwd = forward_matches(old, cur, cfg.ratio_test) if forward is None else forward
+    score = appearance_score(old, cur, cfg.ratio_test, fwd)
+    pairs = mutual_matches(old, cur, cfg.ratio_test, fwd)
     if len(pairs) < cfg.min_inliers:
         return None, f"too few mutual matches: {len(pairs)} < {cfg.min_inliers}"
     if old.points_cam is not None:
