@@ -57,11 +57,12 @@ class ModelTrackingConfig:
 
     Attributes:
         enabled: Align every keyframe to the model and add a model factor.
-        voxel_m: TSDF voxel size, metres.
+        voxel_m: TSDF voxel size, metres. 2 cm: as accurate as 1 cm on every sequence measured, and the keyframe
+            model costs ~30 % less (measured: docs/tuning/model.md#voxel-size).
         block_resolution: Voxels per block side (Open3D's voxel block grid).
         initial_blocks: Hash map capacity allocated up front (it grows on demand).
         max_blocks: Memory bound: above this many blocks the model is cleared and restarted (each block costs
-            ``block_resolution**3 * 8`` bytes, 4 KiB at 8: 80 MiB at 20000; the 7-Scenes room needs ~11600).
+            ``block_resolution**3 * 8`` bytes, 4 KiB at 8: 80 MiB at 20000; the 7-Scenes room needs ~11600 with 1 cm voxels, ~2,900 with 2 cm).
         depth_max_m: Depth beyond this is not integrated nor tracked, metres.
         trunc_voxels: TSDF truncation distance in voxels.
         weight_threshold: Voxels fused fewer times than this are not ray-cast (capped by the number of keyframes
@@ -98,7 +99,7 @@ class ModelTrackingConfig:
     """
 
     enabled: bool = True
-    voxel_m: _Positive = 0.01
+    voxel_m: _Positive = 0.02
     block_resolution: _Count = 8
     initial_blocks: _Count = 4000
     max_blocks: _Count = 20000
