@@ -58,11 +58,12 @@ class ModelTrackingConfig:
     Attributes:
         enabled: Align every keyframe to the model and add a model factor.
         voxel_m: TSDF voxel size, metres. 2 cm: as accurate as 1 cm on every sequence measured, and the keyframe
-            model costs ~30 % less (measured: docs/tuning/model.md#voxel-size).
+            model costs ~30 % less (measured: docs/tuning/backend.md#voxel_m).
         block_resolution: Voxels per block side (Open3D's voxel block grid).
         initial_blocks: Hash map capacity allocated up front (it grows on demand).
         max_blocks: Memory bound: above this many blocks the model is cleared and restarted (each block costs
-            ``block_resolution**3 * 8`` bytes, 4 KiB at 8: 80 MiB at 20000; the 7-Scenes room needs ~11600 with 1 cm voxels, ~2,900 with 2 cm).
+            ``block_resolution**3 * 8`` bytes, 4 KiB at 8: 80 MiB at 20000; the 7-Scenes room needs ~11,100 with 1 cm
+            voxels, ~2,900 with 2 cm).
         depth_max_m: Depth beyond this is not integrated nor tracked, metres.
         trunc_voxels: TSDF truncation distance in voxels.
         weight_threshold: Voxels fused fewer times than this are not ray-cast (capped by the number of keyframes

@@ -53,8 +53,8 @@ class OdometryConfig:
     """Kernel width, pixels at working resolution."""
     max_iterations: Annotated[int, Range(ge=1)] = 15
     """Gauss-Newton iterations at most."""
-    tol: float = 1e-4
-    """Stop when the update's norm (metres + radians) is below this."""
+    tol: float = 3e-4
+    """Stop when the update's norm (metres + radians) is below this (0.3 mm, 0.02 degrees)."""
     depth_check: bool = True
     """Drop points whose warped depth disagrees with the current frame's depth (occlusion, motion)."""
     depth_check_abs_m: Annotated[float, Range(ge=0)] = 0.05
