@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 
 from cemslam.evaluation.metrics import format_metrics_table
-from cemslam.evaluation.plots import save_top_view, top_view_axes
+from cemslam.evaluation.plots import top_view_axes
+from cemslam.evaluation.raster_plot import draw_top_view
 from cemslam.geometry.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -138,7 +139,7 @@ def _marginals_line(marginals: list[dict[str, Any]]) -> str:
 def plot_top_view(
     path: Path, raw: Trajectory, optimized: Trajectory, gt: Trajectory | None, T_gt_est: np.ndarray | None
 ) -> None:
-    """Top view of raw, optimized and (if given) ground-truth positions.
+    """Top view of raw, optimized and (if given) ground-truth positions (drawn with OpenCV: no matplotlib import).
 
     Args:
         T_gt_est: (4, 4) alignment (from ATE) applied to both estimates so they overlay the ground truth.
@@ -159,5 +160,5 @@ def plot_top_view(
         span = (gt.timestamps_s >= raw.timestamps_s[0] - 0.05) & (gt.timestamps_s <= raw.timestamps_s[-1] + 0.05)
         g = gt.positions_xyz[span] if span.sum() >= 2 else gt.positions_xyz
         series.append(("ground truth", g, "black", 1.4))
-    save_top_view(path, [*series, *estimates], axes,
+    draw_top_view(path, [*series, *estimates], axes,
                   "Top view" + (" (estimates aligned to ground truth)" if T_gt_est is not None else ""))

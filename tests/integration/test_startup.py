@@ -98,14 +98,14 @@ def test_classical_run_without_model_loads_neither_torch_nor_open3d(tmp_path: Pa
     seen = _run_two_frames(tmp_path, "--set", "model.enabled=false")
     assert seen["after_import"] == []
     assert seen["before_outputs"] == []  # tracking, optimisation and evaluation: none of the three
-    assert "torch" not in seen["at_exit"] and "open3d" not in seen["at_exit"]  # (matplotlib draws the plot)
+    assert seen["at_exit"] == []  # (the plot is drawn with OpenCV)
 
 
 def test_default_run_loads_neither_before_the_model_aligns_a_keyframe(tmp_path: Path) -> None:
     """Two frames make no keyframe past the first: the keyframe model is never made, Open3D never imported."""
     seen = _run_two_frames(tmp_path)
     assert seen["before_outputs"] == []
-    assert "torch" not in seen["at_exit"] and "open3d" not in seen["at_exit"]
+    assert seen["at_exit"] == []
 
 
 def test_default_run_loads_open3d_for_the_keyframe_model_but_not_torch(tmp_path: Path) -> None:
