@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from cemslam.backend.loop_closure import KeyframeRecord, LoopClosureConfig, verify_pair
+from cemslam.backend.loop_closure.matching import forward_matches
 from cemslam.backend.loop_closure.pnp import pnp_covariance, reproj_residuals
 from cemslam.geometry.lie import se3_exp, se3_inv
 
@@ -111,3 +112,18 @@ def test_verify_pair_reasons_and_errors() -> None:
         verify_pair(old, KeyframeRecord(3, None, None, K, cur.keypoints_uv, cur.descriptors))
     with pytest.raises(ValueError, match="descriptors"):
         verify_pair(old, KeyframeRecord(50, None, None, K, cur.keypoints_uv, cur.descriptors[:, :16]))
+
+
+def test_verify_pair_uses_the_given_forward_matches() -> None:
+    """The appearance gate's matches, passed on, give the same closure; other matches give another outcome."""
+    old, cur = _pair()
+    cfg = LoopClosureConfig()
+    fresh, _ = verify_pair(old, cur, cfg)
+    reused, _ = verify_pair(old, cur, cfg, forward_matches(old, cur, cfg.ratio_test))
+    assert fresh is not None and reused is not None
+    np.testing.assert_array_equal(reused.T_i_j, fresh.T_i_j)
+    np.testing.assert_array_equal(reused.cov_v_omega, fresh.cov_v_omega)
+    assert reused.n_inliers == fresh.n_inliers and reused.appearance_score == fresh.appearance_score
+    # The matches given are the ones used: too few of them and the pair is rejected.
+    lc, reason = verify_pair(old, cur, cfg, {k: k for k in range(10)})
+    assert lc is None and "too few mutual matches: 10" in reason
