@@ -205,9 +205,11 @@ class ModelFactors:
             return self._report
         if self.model is None and self.process is None and not self._to_make:
             return {"enabled": False, **({"skipped": self.skipped} if self.skipped else {})}
-        if self.process is not None:
+        if self.process is not None and self.process.used:
             self.process.send_report()
             size = self.process.receive("report")
+        elif self.process is not None:  # started, but no keyframe reached it: nothing to ask (nor to wait for)
+            size = {"n_integrated": 0, "n_blocks": 0, "n_restarts": 0, "block_bytes": 0}
         else:
             m = self.model  # (None: enabled, but no keyframe aligned yet)
             size = {"n_integrated": m.n_integrated if m else 0, "n_blocks": m.n_blocks if m else 0,

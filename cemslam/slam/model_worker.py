@@ -4,13 +4,17 @@ Open3D's voxel-block grid holds Python's interpreter lock while it integrates an
 overlap it with tracking; a process can. `ModelProcess` runs a `cemslam.backend.model_tracking.KeyframeModel` in a
 spawned process (Open3D is imported there, not in the tracking process) and forwards ``align``, ``integrate`` and
 a size report to it. Requests are served in the order they are sent and every request gets one reply, read in the
-same order, so the model sees exactly the sequence of operations the caller issued.
+same order, so the model sees exactly the sequence of operations the caller issued. Requests are written to the pipe
+by a sender thread: a keyframe's depth is larger than the pipe's buffer, and writing it from the tracking thread would
+block it until the worker has finished its previous request and reads again.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import queue
 import signal
+import threading
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -33,6 +37,24 @@ class ModelProcess:
         child.close()
         self._due: list[str] = []  # the requests whose replies have not been read, oldest first
         self._used = False  # whether any request was sent
+        self._outbox: queue.SimpleQueue[tuple[str, tuple[Any, ...]] | None] = queue.SimpleQueue()
+        self._send_error: BaseException | None = None
+        self._sender = threading.Thread(target=self._pump, name="keyframe-model-sender", daemon=True)
+        self._sender.start()
+
+    @property
+    def used(self) -> bool:
+        """Whether any request was sent (a run too short to need the model sends none)."""
+        return self._used
+
+    def _pump(self) -> None:
+        """The sender thread: write the queued requests to the pipe, in order, until None."""
+        while (item := self._outbox.get()) is not None:
+            try:
+                self._conn.send(item)
+            except (BrokenPipeError, OSError) as e:  # the worker is gone: `receive` says so
+                self._send_error = e
+                return
 
     def send_align(self, depth_m: np.ndarray, intrinsics: np.ndarray, T_world_cam_pred: np.ndarray) -> None:
         """Queue `KeyframeModel.align` (arguments as there); its reply is ``(ModelAlignment or None, last_reject)``."""
@@ -47,7 +69,7 @@ class ModelProcess:
         self._send("report")
 
     def _send(self, name: str, *args: Any) -> None:
-        self._conn.send((name, args))
+        self._outbox.put((name, args))
         self._due.append(name)
         self._used = True
 
@@ -63,7 +85,8 @@ class ModelProcess:
             try:
                 ok, value = self._conn.recv()
             except EOFError:
-                raise CemslamError("the keyframe model's worker process stopped unexpectedly") from None
+                detail = f" ({self._send_error})" if self._send_error is not None else ""
+                raise CemslamError(f"the keyframe model's worker process stopped unexpectedly{detail}") from None
             if not ok:
                 raise CemslamError(f"keyframe model: {value}")
             if kind == name:
@@ -76,14 +99,14 @@ class ModelProcess:
             if not self._used:  # (a run too short to need it: no wait for its imports)
                 self._proc.terminate()
             else:
-                try:
-                    self._conn.send(("stop", ()))
-                except (BrokenPipeError, OSError):
-                    pass
-                self._proc.join(timeout=10)
-                if self._proc.is_alive():
-                    self._proc.terminate()
+                self._outbox.put(("stop", ()))
+        self._outbox.put(None)
+        self._sender.join(timeout=10)
+        if self._proc.is_alive() and self._used:
             self._proc.join(timeout=10)
+            if self._proc.is_alive():
+                self._proc.terminate()
+        self._proc.join(timeout=10)
         self._conn.close()
 
 

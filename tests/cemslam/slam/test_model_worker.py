@@ -8,6 +8,7 @@ import pytest
 from cemslam.backend.model_tracking import ModelTrackingConfig
 from cemslam.errors import CemslamError
 from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
+from cemslam.slam.model_factors import ModelFactors
 from cemslam.slam.model_worker import ModelProcess
 
 # The analytic room-corner scene of tests/backend/test_model_tracking.py (there in detail).
@@ -64,3 +65,34 @@ def test_the_worker_fuses_aligns_and_reports_in_order() -> None:
     finally:
         proc.close()
     assert not proc._proc.is_alive()
+
+
+def test_a_worker_that_is_gone_is_an_error_not_a_hang() -> None:
+    proc = ModelProcess(ModelTrackingConfig())
+    try:
+        proc._proc.terminate()
+        proc._proc.join(timeout=10)
+        proc.send_integrate(_depth(T_TRUE), K, T_TRUE)  # (queued for the sender thread, which finds the pipe broken)
+        with pytest.raises(CemslamError, match="stopped unexpectedly"):
+            proc.receive("integrate")
+    finally:
+        proc.close()
+
+
+def test_an_unused_worker_is_not_waited_for() -> None:
+    """A run too short to reach a second keyframe sends the worker nothing: its report asks nothing of it."""
+    factors = ModelFactors(ModelTrackingConfig(), _NoGraph(), worker_process=True)
+    factors.start()
+    try:
+        assert factors.process is not None and not factors.process.used
+        report = factors.report()
+        assert report["keyframes_fused"] == 0 and report["blocks"] == 0 and report["worker_process"] is True
+        assert not factors.process.used
+    finally:
+        factors.release()
+    assert factors.process is None
+
+
+class _NoGraph:
+    def add_between(self, *args: object, **kwargs: object) -> None:
+        raise AssertionError("no factor expected")
