@@ -175,9 +175,10 @@ class RuntimeConfig(Validated):
     """Threads for OpenCV (0: OpenCV's default)."""
     prefetch_frames: Annotated[int, Range(ge=0)] = 3
     """Frames read, prepared and given flow ahead of tracking by a worker thread (0: no worker)."""
-    model_process: bool = False
-    """Run the keyframe model (`model.enabled`) in a worker process: each keyframe's model factor enters the pose
-    graph at the next keyframe instead of at its own (see docs/tuning/backend.md). Not with ``model.every_frame``."""
+    model_process: bool = True
+    """Run the keyframe model (`model.enabled`) in a worker process, off the tracking thread (p90 and p99 latency
+    halve on two cores): each keyframe's model factor enters the pose graph at the next keyframe instead of at its
+    own (see docs/tuning/backend.md). Not with ``model.every_frame``."""
     loop_search_thread: bool = True
     """Search and verify each keyframe's loop closures in a background thread while the next frames are tracked.
     Its closures enter the pose graph at the next keyframe instead of at their own (see docs/tuning/startup.md)."""

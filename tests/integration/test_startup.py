@@ -108,13 +108,20 @@ def test_default_run_loads_neither_before_the_model_aligns_a_keyframe(tmp_path: 
     assert seen["at_exit"] == []
 
 
-def test_default_run_loads_open3d_for_the_keyframe_model_but_not_torch(tmp_path: Path) -> None:
-    """Three frames with a keyframe every two: the model aligns frame 2, which needs Open3D; torch is never needed."""
-    seen = _probe(_RUN, SAMPLE=str(SAMPLE), OUT=str(tmp_path / "out"),
-                  EXTRA=["--set", "dataset.max_frames=3", "--set", "keyframes.max_frames=2"])
+@pytest.mark.parametrize("in_process", [False, True])
+def test_a_run_with_the_keyframe_model_loads_open3d_where_the_model_is_but_not_torch(tmp_path: Path,
+                                                                                      in_process: bool) -> None:
+    """Three frames with a keyframe every two: the model aligns frame 2, which needs Open3D; torch is never needed.
+    By default the model is in its worker process (`runtime.model_process`), so the tracking process loads neither."""
+    extra = ["--set", "dataset.max_frames=3", "--set", "keyframes.max_frames=2"]
+    if in_process:
+        extra += ["--set", "runtime.model_process=false"]
+    seen = _probe(_RUN, SAMPLE=str(SAMPLE), OUT=str(tmp_path / "out"), EXTRA=extra)
     assert seen["rc"] == 0
-    assert seen["before_outputs"] == ["open3d"]
+    assert seen["before_outputs"] == (["open3d"] if in_process else [])
     assert "torch" not in seen["at_exit"]
+    report = json.loads((tmp_path / "out" / "report.json").read_text())["model"]
+    assert report["keyframes_fused"] >= 1 and report.get("worker_process", False) is not in_process
 
 
 @pytest.mark.parametrize(("overrides", "expected"), [

@@ -145,12 +145,15 @@ class _Process:
     def __init__(self, config: ModelTrackingConfig) -> None:
         self.model = _Model(config)
         self.replies: list[tuple[str, object]] = []
+        self.used = False
 
     def send_align(self, depth_m, intrinsics, T_world_cam_pred):  # noqa: ANN001, ANN201
+        self.used = True
         res = self.model.align(depth_m, intrinsics, T_world_cam_pred)
         self.replies.append(("align", (res, self.model.last_reject)))
 
     def send_integrate(self, depth_m, intrinsics, T_world_cam):  # noqa: ANN001, ANN201
+        self.used = True
         self.model.integrate(depth_m, intrinsics, T_world_cam)
         self.replies.append(("integrate", None))
 
