@@ -8,49 +8,20 @@ fx = fy = 140, cx = 80, cy = 60; pixel (u, v) looks along [(u - cx) / fx, (v - c
 
 from __future__ import annotations
 
+import analytic_room as room
 import numpy as np
 import pytest
+from analytic_room import PERTURB, T_TRUE, H, K, W
 
 from cemslam.backend.model_tracking import KeyframeModel, ModelAlignment, ModelTrackingConfig
-from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
-
-W, H = 160, 120
-K = np.array([140.0, 140.0, 80.0, 60.0])
-ROOM = (np.array([-1.2, -0.9, -0.3]), np.array([1.0, 0.8, 2.2]))
-CUBE = (np.array([0.05, 0.0, 1.05]), np.array([0.45, 0.4, 1.45]))
-T_TRUE = se3_exp(np.array([0.1, 0.05, 0.2, 0.15, -0.3, 0.1]))  # not identity: ~19 deg, 23 cm
-# 1.5 cm and 1 degree off, in the camera frame.
-PERTURB = se3_exp(np.array([0.009, -0.012, 0.0, 0.0, 0.0, np.radians(1.0)]))
-
-
-def _depth(T_world_cam: np.ndarray, cube: bool = True) -> np.ndarray:
-    """Exact z-depth of the room (and cube) seen from ``T_world_cam``."""
-    u, v = np.meshgrid(np.arange(W), np.arange(H))
-    rays = np.stack([(u - K[2]) / K[0], (v - K[3]) / K[1], np.ones((H, W))], -1)  # z = 1: ray length = z-depth
-    d = rays @ T_world_cam[:3, :3].T
-    o = T_world_cam[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lo, hi = ROOM
-        t = np.min(np.where(d > 0, (hi - o) / d, (lo - o) / d), -1)  # exit of the room from inside
-        if cube:
-            t1, t2 = (CUBE[0] - o) / d, (CUBE[1] - o) / d
-            t_in, t_out = np.max(np.minimum(t1, t2), -1), np.min(np.maximum(t1, t2), -1)
-            t = np.where((t_in <= t_out) & (t_in > 0), np.minimum(t, t_in), t)
-    return t.astype(np.float32)
-
-
-def _errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    """Translation (m) and rotation (deg) of ``inv(T_a) @ T_b``."""
-    D = se3_inv(T_a) @ T_b
-    return float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D[:3, :3])
-
+from cemslam.geometry.lie import se3_exp
 
 CONSISTENT = {"integration_pixel_offset": 0.5, "integration_voxel_offset": -0.5}  # see test_integration_offsets_...
 
 
 def _model(voxel_m: float = 0.01, **kwargs: object) -> KeyframeModel:
     model = KeyframeModel(ModelTrackingConfig(voxel_m=voxel_m, **{**CONSISTENT, **kwargs}))
-    model.integrate(_depth(T_TRUE), K, T_TRUE)
+    model.integrate(room.depth(T_TRUE), K, T_TRUE)
     return model
 
 
@@ -72,13 +43,13 @@ def _align(model: KeyframeModel, depth_m: np.ndarray, T_world_cam_pred: np.ndarr
 
 
 def test_scene_is_in_range() -> None:
-    d = _depth(T_TRUE)
+    d = room.depth(T_TRUE)
     assert np.all(np.isfinite(d)) and 0.7 < d.min() and d.max() < 2.5
 
 
 def test_empty_model_returns_none() -> None:
     model = KeyframeModel(ModelTrackingConfig())
-    assert model.align(_depth(T_TRUE), K, T_TRUE) is None
+    assert model.align(room.depth(T_TRUE), K, T_TRUE) is None
     assert model.last_reject == "empty"
     assert model.n_integrated == 0 and model.n_blocks == 0
     assert np.all(model.render_depth(K, T_TRUE, W, H) == 0)
@@ -91,9 +62,9 @@ def test_align_recovers_true_pose_from_perturbed_prediction(voxel: float, block_
     5 mm needs 16-voxel blocks here: with 8-voxel blocks Open3D's ray cast leaves ~40 % holes at that size."""
     model = _model(voxel, block_resolution=block_resolution)
     pred = T_TRUE @ PERTURB
-    res = _align(model, _depth(T_TRUE), pred)
+    res = _align(model, room.depth(T_TRUE), pred)
     assert res is not None, model.last_reject
-    dt, dr = _errors(T_TRUE, res.T_world_cam)
+    dt, dr = room.pose_errors(T_TRUE, res.T_world_cam)
     tol = 0.002 + 0.2 * voxel
     assert dt < tol and dr < 0.15, (dt, dr)
     assert 0.0 < res.fitness <= 1.0
@@ -104,10 +75,10 @@ def test_align_recovers_true_pose_from_perturbed_prediction(voxel: float, block_
 def test_integration_offsets_undo_open3d_convention_mismatch(voxel: float) -> None:
     """Open3D 0.20's integration and ray cast disagree by half a pixel and half a voxel: without the offsets a frame
     aligned to a model of itself at the true pose moves by about a voxel; with them, by under 2.5 mm."""
-    frame = _depth(T_TRUE)
+    frame = room.depth(T_TRUE)
     plain = _model(voxel, integration_pixel_offset=0.0, integration_voxel_offset=0.0)
     fixed = _model(voxel)
-    moved = [_errors(T_TRUE, _align(m, frame, T_TRUE).T_world_cam)[0] for m in (plain, fixed)]
+    moved = [room.pose_errors(T_TRUE, _align(m, frame, T_TRUE).T_world_cam)[0] for m in (plain, fixed)]
     assert moved[0] > 0.7 * voxel and moved[1] < 0.0025, moved
 
 
@@ -116,14 +87,14 @@ def test_align_corrects_rotation_and_reports_consistent_fields() -> None:
     motion between the prediction and the result."""
     model = _model(0.01)
     pred = T_TRUE @ PERTURB
-    res = _align(model, _depth(T_TRUE), pred)
+    res = _align(model, room.depth(T_TRUE), pred)
     assert res is not None, model.last_reject
     assert model.last_reject is None
     assert res.T_world_cam.shape == (4, 4) and res.T_world_cam.dtype == np.float64
-    _, dr = _errors(T_TRUE, res.T_world_cam)
+    _, dr = room.pose_errors(T_TRUE, res.T_world_cam)
     assert dr < 0.3, dr
     assert 0.3 <= res.fitness <= 1.0
-    moved_t, moved_r = _errors(pred, res.T_world_cam)
+    moved_t, moved_r = room.pose_errors(pred, res.T_world_cam)
     assert res.correction_m == pytest.approx(moved_t, abs=1e-6)
     assert res.correction_deg == pytest.approx(moved_r, abs=1e-3)
     assert res.inlier_rmse_m >= 0.0
@@ -141,8 +112,8 @@ def test_looking_away_from_model_rejected_for_fitness() -> None:
     the hint, as `align` does: the ray cast of every block, without a hint, has hung in Open3D in this file.)"""
     model = _model(0.01)
     away = T_TRUE @ se3_exp(np.array([0.0, 0.0, 0.0, 0.0, np.pi, 0.0]))
-    assert np.all(model.render_depth(K, away, W, H, depth_hint_m=_depth(away)) == 0)
-    assert _align(model, _depth(away), away) is None
+    assert np.all(model.render_depth(K, away, W, H, depth_hint_m=room.depth(away)) == 0)
+    assert _align(model, room.depth(away), away) is None
     assert model.last_reject == "fitness"
 
 
@@ -151,18 +122,18 @@ def test_correction_above_limit_rejected() -> None:
     fitness test passes first, so the reason is "correction"."""
     model = _model(0.01, max_correction_m=0.005)
     pred = T_TRUE @ se3_exp(np.array([0.0, 0.0, 0.02, 0.0, 0.0, 0.0]))
-    assert _align(model, _depth(T_TRUE), pred) is None
+    assert _align(model, room.depth(T_TRUE), pred) is None
     assert model.last_reject == "correction"
     model = _model(0.01, max_correction_deg=0.2)  # same for the angle: 1 degree off
     pred = T_TRUE @ se3_exp(np.array([0.0, 0.0, 0.0, 0.0, 0.0, np.radians(1.0)]))
-    assert _align(model, _depth(T_TRUE), pred) is None
+    assert _align(model, room.depth(T_TRUE), pred) is None
     assert model.last_reject == "correction"
 
 
 def test_render_depth_reproduces_input() -> None:
     voxel = 0.01
     model = _model(voxel)
-    d = _depth(T_TRUE)
+    d = room.depth(T_TRUE)
     # Only the depth-hint path (the one align uses): without a hint Open3D's ray_cast has hung in this file
     # after earlier tests (see the report of this test). Warm-up: the first ray cast of a model fills only part
     # of Open3D's range map (see `_align`).
@@ -187,10 +158,10 @@ def test_render_depth_reproduces_input() -> None:
 def test_max_blocks_restarts_model() -> None:
     model = _model(0.01, max_blocks=10)
     assert model.n_integrated == 1 and model.n_restarts == 0 and model.n_blocks > 10
-    model.integrate(_depth(T_TRUE), K, T_TRUE)
+    model.integrate(room.depth(T_TRUE), K, T_TRUE)
     assert model.n_restarts == 1 and model.n_integrated == 1
     big = _model(0.01)
-    big.integrate(_depth(T_TRUE), K, T_TRUE)
+    big.integrate(room.depth(T_TRUE), K, T_TRUE)
     assert big.n_restarts == 0 and big.n_integrated == 2
 
 
@@ -215,7 +186,7 @@ def test_covariance_order() -> None:
 
 def test_bad_inputs_raise() -> None:
     model = _model(0.01)
-    d = _depth(T_TRUE)
+    d = room.depth(T_TRUE)
     with pytest.raises(ValueError):
         model.align(d[..., None].repeat(3, -1), K, T_TRUE)
     with pytest.raises(ValueError):

@@ -11,33 +11,16 @@ model.
 
 from __future__ import annotations
 
+import analytic_room as room
 import numpy as np
 import pytest
+from analytic_room import T_TRUE, H, K, W
 
 from cemslam.backend.model_tracking import KeyframeModel, ModelTrackingConfig
 from cemslam.geometry.lie import se3_exp
 
-W, H = 160, 120
-K = np.array([140.0, 140.0, 80.0, 60.0])
-ROOM = (np.array([-1.2, -0.9, -0.3]), np.array([1.0, 0.8, 2.2]))
-CUBE = (np.array([0.05, 0.0, 1.05]), np.array([0.45, 0.4, 1.45]))
-T_FIRST = se3_exp(np.array([0.1, 0.05, 0.2, 0.15, -0.3, 0.1]))
+T_FIRST = T_TRUE
 T_SECOND = T_FIRST @ se3_exp(np.array([0.05, 0.0, 0.0, 0.0, 0.3, 0.0]))  # 17 deg to the side
-
-
-def _depth(T_world_cam: np.ndarray) -> np.ndarray:
-    """(H, W) exact z-depth of the room and the cube seen from ``T_world_cam``, metres."""
-    u, v = np.meshgrid(np.arange(W), np.arange(H))
-    rays = np.stack([(u - K[2]) / K[0], (v - K[3]) / K[1], np.ones((H, W))], -1)  # z = 1: ray length = z-depth
-    d = rays @ T_world_cam[:3, :3].T
-    o = T_world_cam[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.min(np.where(d > 0, (ROOM[1] - o) / d, (ROOM[0] - o) / d), -1)  # exit of the room from inside
-        t1, t2 = (CUBE[0] - o) / d, (CUBE[1] - o) / d
-        t_in, t_out = np.max(np.minimum(t1, t2), -1), np.min(np.maximum(t1, t2), -1)
-        t = np.where((t_in <= t_out) & (t_in > 0), np.minimum(t, t_in), t)
-    return t.astype(np.float32)
-
 
 def _model() -> KeyframeModel:
     """A 1 cm model of the view from ``T_FIRST`` that renders every voxel fused at least once, with the integration
@@ -45,12 +28,12 @@ def _model() -> KeyframeModel:
     config = ModelTrackingConfig(voxel_m=0.01, weight_threshold=1.0, integration_pixel_offset=0.5,
                                  integration_voxel_offset=-0.5)
     model = KeyframeModel(config)
-    model.integrate(_depth(T_FIRST), K, T_FIRST)
+    model.integrate(room.depth(T_FIRST), K, T_FIRST)
     return model
 
 
 def _render(model: KeyframeModel, T_world_cam: np.ndarray, hint: bool) -> np.ndarray:
-    return model.render_depth(K, T_world_cam, W, H, depth_hint_m=_depth(T_world_cam) if hint else None)
+    return model.render_depth(K, T_world_cam, W, H, depth_hint_m=room.depth(T_world_cam) if hint else None)
 
 
 @pytest.mark.parametrize("hint", [False, True])
@@ -68,16 +51,16 @@ def test_render_of_a_larger_view_equals_later_renders() -> None:
     """A render that needs more of Open3D's range map than every render before it (a hint that covers more blocks
     than the hints before it; here after a second keyframe) is complete too: it equals a fresh model's render."""
     model = _model()
-    half = _depth(T_FIRST)
+    half = room.depth(T_FIRST)
     half[:, W // 2:] = 0.0
     model.render_depth(K, T_FIRST, W, H, depth_hint_m=half)
-    model.integrate(_depth(T_SECOND), K, T_SECOND)
+    model.integrate(room.depth(T_SECOND), K, T_SECOND)
     model.render_depth(K, T_SECOND, W, H, depth_hint_m=half)
     first = _render(model, T_FIRST, hint=True)
     for _ in range(2):
         np.testing.assert_array_equal(_render(model, T_FIRST, hint=True), first)
     fresh = _model()
-    fresh.integrate(_depth(T_SECOND), K, T_SECOND)
+    fresh.integrate(room.depth(T_SECOND), K, T_SECOND)
     np.testing.assert_array_equal(_render(fresh, T_FIRST, hint=True), first)
     assert np.count_nonzero(first > 0) > 0.9 * W * H
 
@@ -86,7 +69,7 @@ def test_render_matches_the_scene() -> None:
     """The first render is the scene's depth (within half a voxel) wherever the model was seen."""
     model = _model()
     rendered = _render(model, T_FIRST, hint=True)
-    truth = _depth(T_FIRST)
+    truth = room.depth(T_FIRST)
     hit = rendered > 0
     assert np.count_nonzero(hit) > 0.9 * W * H
     assert np.median(np.abs(rendered[hit] - truth[hit])) < 0.005
@@ -95,11 +78,11 @@ def test_render_matches_the_scene() -> None:
 def test_align_is_repeatable() -> None:
     """Aligning the same frame to the same model from the same prediction gives the same pose, bit for bit."""
     model = _model()
-    model.integrate(_depth(T_SECOND), K, T_SECOND)
+    model.integrate(room.depth(T_SECOND), K, T_SECOND)
     T_pred = T_FIRST @ se3_exp(np.array([0.009, -0.012, 0.0, 0.0, 0.0, np.radians(1.0)]))
-    first = model.align(_depth(T_FIRST), K, T_pred)
+    first = model.align(room.depth(T_FIRST), K, T_pred)
     assert first is not None, model.last_reject
     for _ in range(4):
-        again = model.align(_depth(T_FIRST), K, T_pred)
+        again = model.align(room.depth(T_FIRST), K, T_pred)
         assert again is not None
         np.testing.assert_array_equal(again.T_world_cam, first.T_world_cam)
