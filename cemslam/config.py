@@ -181,7 +181,12 @@ class RuntimeConfig(Validated):
     own (see docs/tuning/backend.md). Not with ``model.every_frame``."""
     loop_search_thread: bool = True
     """Search and verify each keyframe's loop closures in a background thread while the next frames are tracked.
-    Its closures enter the pose graph at the next keyframe instead of at their own (see docs/tuning/startup.md)."""
+    Its closures enter the pose graph ``loop_search_lag`` keyframes later instead of at their own (see
+    docs/tuning/backend.md)."""
+    loop_search_lag: Annotated[int, Range(ge=1)] = 2
+    """With ``loop_search_thread``: keyframe k's search is joined, and its closures enter the pose graph, at keyframe
+    k + lag. 1: at the next keyframe, where a search slower than the keyframe interval stalls tracking; 2 lets one
+    slow search overlap the next keyframe's."""
 
 
 @dataclass

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
+from collections import deque
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 
@@ -17,11 +19,17 @@ from cemslam.slam.frontends import FrontEnd
 from cemslam.slam.loop_verify import FrameLoader, LoopVerifier
 from cemslam.slam.observer import RunObserver
 
+log = logging.getLogger(__name__)
+
 
 class LoopSearch:
     """The loop detector's keyframe database and the closures found (`LoopClosureConfig`, `LoopRefinementConfig`).
 
     Without a ``frame_loader`` the detector keeps every keyframe image (dense verification needs them).
+
+    With ``runtime.loop_search_thread`` the searches run one after another in a background thread, in the order
+    submitted; the tracker joins each ``runtime.loop_search_lag`` keyframes after its own. The detector is only
+    touched by that thread once a search is pending, so what `submit` needs of it comes from the joined searches.
     """
 
     def __init__(self, config: Config, odometry: FrontEnd, frame_loader: FrameLoader | None = None,
@@ -36,15 +44,22 @@ class LoopSearch:
         self.verifier = LoopVerifier(config.loop_refinement, odometry, frame_loader)
         self.loops: list[LoopClosure] = []
         """Every closure added to the graph, in order."""
-        self._kf_since_closure = 1 << 30  # keyframes since the last one that closed a loop
-        self._pending: Future[list[LoopClosure]] | None = None  # the submitted search (done at once without a thread)
+        self._n_submitted = 0  # keyframes submitted (a search's ordinal)
+        self._last_closure = -(1 << 30)  # ordinal of the last search whose closures entered the graph
+        # Submitted searches not joined yet, oldest first: (ordinal, keyframe index, result). The result
+        # is the verified closures and the detector's stored keyframe indices after the search.
+        self._pending: deque[tuple[int, int, Future[tuple[list[LoopClosure], tuple[int, ...]]]]] = deque()
+        self._stored: tuple[int, ...] = ()  # the detector's keyframes after the last joined search
         self._executor = (ThreadPoolExecutor(1, thread_name_prefix="loop-search")
                           if self.detector is not None and config.runtime.loop_search_thread else None)
 
     def store(self, kf: PreparedFrame, T_world_cam: np.ndarray) -> None:
         """Store keyframe ``kf`` (pose ``T_world_cam`` (4, 4)) without searching (the first keyframe)."""
         if self.detector is not None:
+            if self._pending:
+                raise RuntimeError("LoopSearch.store: a search is pending")
             self.detector.add_keyframe(kf.index, kf.gray, kf.depth_m, kf.intrinsics, T_world_cam)
+            self._stored = tuple(self.detector.keyframes)
 
     def add_keyframe(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph) -> bool:
         """Store keyframe ``kf``, search the earlier keyframes for closures, add the verified ones to ``graph``.
@@ -61,59 +76,86 @@ class LoopSearch:
         self.submit(kf, T_world_cam_est, graph)
         return self.join(T_world_cam_est, graph)
 
+    @property
+    def pending(self) -> int:
+        """Searches submitted and not joined yet."""
+        return len(self._pending)
+
     def submit(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph) -> None:
         """Start `add_keyframe`'s work for ``kf``: in the background thread (``runtime.loop_search_thread``) or now.
-        Its closures enter ``graph`` at the next `join`, which must come before the next `submit`."""
+
+        Its closures enter ``graph`` at the `join` that takes it (searches are joined in the order submitted).
+        No search for a keyframe within ``loops.min_keyframes_between_closures`` of one whose closures entered the
+        graph: decided here from the searches joined so far, and again at its join.
+        """
         if self.detector is None:
             return
-        if self._pending is not None:
-            raise RuntimeError("LoopSearch.submit: the previous search was not joined")
+        lag = self.config.runtime.loop_search_lag if self._executor is not None else 1
+        if len(self._pending) >= lag:
+            raise RuntimeError(f"LoopSearch.submit: {len(self._pending)} searches pending, at most {lag - 1} may be")
         i = kf.index
-        self._kf_since_closure += 1
-        search = self._kf_since_closure > self.config.loops.min_keyframes_between_closures
+        n = self._n_submitted
+        self._n_submitted += 1
+        search = self._may_close(n)
         estimates: dict[int, np.ndarray] = {}
         if search:  # the gate's estimates: one ISAM2 calculateEstimate for the stored keyframes (not one query each)
-            stored = [*self.detector.keyframes, i]
+            # The detector's keyframes after the last joined search, the pending ones and this one: a superset of
+            # what it will hold when this search runs (it forgets keyframes, never gains others).
+            stored = sorted({*self._stored, *(p[1] for p in self._pending), i})
             estimates = (graph.incremental_poses(stored) if self.config.backend.incremental
                          else {k: T_world_cam_est[k] for k in stored})
         T_world_cam = np.array(T_world_cam_est[i])
         work = (kf, T_world_cam, search, estimates)
         if self._executor is not None:
-            self._pending = self._executor.submit(self._search, *work)
+            future = self._executor.submit(self._search, *work)
         else:
-            found = self._search(*work)  # (an error leaves nothing pending)
-            self._pending = Future()
-            self._pending.set_result(found)
+            future = Future()
+            future.set_result(self._search(*work))  # (an error leaves nothing pending)
+        self._pending.append((n, i, future))
+
+    def _may_close(self, n: int) -> bool:
+        """Whether search ``n`` may add closures, given the closures added so far."""
+        return n - self._last_closure > self.config.loops.min_keyframes_between_closures
 
     def _search(self, kf: PreparedFrame, T_world_cam: np.ndarray, search: bool, estimates: dict[int, np.ndarray]
-                ) -> list[LoopClosure]:
-        """Store ``kf`` in the detector; when ``search``, detect and verify its closures (not yet gated)."""
+                ) -> tuple[list[LoopClosure], tuple[int, ...]]:
+        """Store ``kf`` in the detector; when ``search``, detect and verify its closures (not yet gated).
+
+        Returns the closures and the detector's stored keyframe indices afterwards.
+        """
         assert self.detector is not None
         record = self.detector.add_keyframe(kf.index, kf.gray, kf.depth_m, kf.intrinsics, T_world_cam)
-        if not search:
-            return []
-        found = [self.verifier.verify(c, kf, self.detector) for c in self.detector.detect(record, estimates)]
-        return [c for c in found if c is not None]
+        found = []
+        if search:
+            found = [self.verifier.verify(c, kf, self.detector) for c in self.detector.detect(record, estimates)]
+        return [c for c in found if c is not None], tuple(self.detector.keyframes)
 
-    def join(self, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph) -> bool:
-        """Wait for the submitted search (if any); add its closures that the gate admits to ``graph``.
+    def join(self, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph, keep: int = 0) -> bool:
+        """Wait for the oldest submitted searches until at most ``keep`` are pending; add their closures that the
+        gate admits to ``graph``.
 
         Returns:
             Whether a loop factor was added.
         """
-        pending, self._pending = self._pending, None
-        if pending is None:
-            return False
-        found = pending.result()
-        closures = [c for c in (self._admitted(c) for c in found) if c is not None]
-        if closures:
-            self._kf_since_closure = 0
-        for c in closures:
-            graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop", robust=self.config.loop_refinement.robust)
-            self.loops.append(c)
-            if self.observer is not None:
-                self.observer.on_loop(c, T_world_cam_est[c.i], T_world_cam_est[c.j])
-        return bool(closures)
+        added = False
+        while len(self._pending) > keep:
+            n, i, future = self._pending.popleft()
+            found, self._stored = future.result()
+            if found and not self._may_close(n):  # a search submitted before an earlier one's closures were known
+                log.debug("closures of keyframe %d dropped: within %d keyframes of the last closure", i,
+                          self.config.loops.min_keyframes_between_closures)
+                found = []
+            closures = [c for c in (self._admitted(c) for c in found) if c is not None]
+            if closures:
+                self._last_closure = n
+            for c in closures:
+                graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop",
+                                  robust=self.config.loop_refinement.robust)
+                self.loops.append(c)
+                if self.observer is not None:
+                    self.observer.on_loop(c, T_world_cam_est[c.i], T_world_cam_est[c.j])
+            added = added or bool(closures)
+        return added
 
     def _admitted(self, closure: LoopClosure | None) -> LoopClosure | None:
         """``closure`` with the covariance the ``gate`` gives it, or None (none, or the gate rejects it)."""
@@ -125,9 +167,9 @@ class LoopSearch:
     def release(self) -> None:
         """Free the keyframe database and the verification flow; `loops` stay. No keyframe may be added after.
         A search still pending is waited for and dropped (`join` it first to keep its closures)."""
-        if self._pending is not None:
-            self._pending.result()
-        self._pending = None
+        for *_, future in self._pending:
+            future.result()
+        self._pending.clear()
         if self._executor is not None:
             self._executor.shutdown(wait=True)
             self._executor = None

@@ -252,8 +252,9 @@ class Tracker:
         self.graph.add_keyframe(i)  # the frames since the previous keyframe become one factor (bounded memory)
         incremental = self.config.backend.incremental
         if self.config.runtime.loop_search_thread:
-            # The previous keyframe's search ran while this keyframe's frames were tracked: its closures first.
-            self.loop_search.join(self.T_world_cam_est, self.graph)
+            # Earlier keyframes' searches ran while this keyframe's frames were tracked: the one due here first
+            # (``runtime.loop_search_lag`` keyframes back; the later ones go on in the background).
+            self.loop_search.join(self.T_world_cam_est, self.graph, keep=self.config.runtime.loop_search_lag - 1)
             self.model_factors.align_keyframe(cur, self.T_world_cam_est)
             if incremental:
                 self._update_incremental(i)
@@ -284,7 +285,7 @@ class Tracker:
         Returns:
             (4, 4) ``T_world_cam`` per tracker frame index.
         """
-        self.loop_search.join(self.T_world_cam_est, self.graph)  # (the last keyframe's search, if in the background)
+        self.loop_search.join(self.T_world_cam_est, self.graph)  # (the last keyframes' searches, if in the background)
         self.model_factors.join()  # (the last keyframe's model alignment, if in the worker process)
         self.release_tracking_state()
         if self.config.backend.final_batch or not self.config.backend.incremental:

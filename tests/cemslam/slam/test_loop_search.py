@@ -1,0 +1,137 @@
+"""Loop search in the background: searches joined in order, ``runtime.loop_search_lag`` keyframes after their own.
+
+A fake detector answers each keyframe with the closures given for it (and can hold a search until released), so the
+tests see exactly when a search runs, what it was given and when its closures reach the graph.
+"""
+
+from __future__ import annotations
+
+import threading
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from cemslam.backend.loop_closure import LoopClosure
+from cemslam.config import load_config
+from cemslam.slam.loop_search import LoopSearch
+
+
+class _Detector:
+    """Stores keyframe indices; ``detect`` returns ``closures[j]`` (older keyframe indices) for keyframe ``j``."""
+
+    def __init__(self, closures: dict[int, list[int]], hold: dict[int, threading.Event] | None = None) -> None:
+        self.closures, self.hold = closures, hold or {}
+        self.keyframes: dict[int, int] = {}
+        self.estimates_seen: dict[int, list[int]] = {}  # keyframe -> the estimate keys its search was given
+        self.searched: list[int] = []
+
+    def add_keyframe(self, index, gray, depth_m, intrinsics, T_world_kf):  # noqa: ANN001, ANN201
+        if index in self.hold:
+            assert self.hold[index].wait(10.0)
+        self.keyframes[index] = index
+        return index
+
+    def detect(self, record, estimates):  # noqa: ANN001, ANN201
+        self.searched.append(record)
+        self.estimates_seen[record] = sorted(estimates)
+        return [LoopClosure(i, record, np.eye(4), np.eye(6), 50, 0.8, 1.0, 0.3) for i in self.closures.get(record, [])]
+
+
+class _Graph:
+    """Records loop factors; every pose's online estimate is the identity."""
+
+    def __init__(self) -> None:
+        self.loops: list[tuple[int, int]] = []
+
+    def add_between(self, i, j, T_i_j, cov, kind, robust=None):  # noqa: ANN001, ANN201
+        self.loops.append((i, j))
+
+    def incremental_poses(self, idx):  # noqa: ANN001, ANN201
+        return {k: np.eye(4) for k in idx}
+
+
+def _search(threaded: bool, lag: int, detector: _Detector, min_between: int = 3) -> LoopSearch:
+    cfg = load_config(None, [f"runtime.loop_search_thread={str(threaded).lower()}", f"runtime.loop_search_lag={lag}",
+                             f"loops.min_keyframes_between_closures={min_between}"])
+    search = LoopSearch(cfg, odometry=None)  # type: ignore[arg-type]
+    search.detector = detector  # type: ignore[assignment]
+    search.verifier = SimpleNamespace(verify=lambda c, kf, det: c, release=lambda: None)  # type: ignore[assignment]
+    return search
+
+
+def _kf(i: int) -> SimpleNamespace:
+    return SimpleNamespace(index=i, gray=None, depth_m=None, intrinsics=None)
+
+
+def _run(search: LoopSearch, keyframes: list[int], lag: int, graph: _Graph) -> None:
+    """What the tracker does: store the first keyframe; at each later one join down to ``lag - 1`` pending, then
+    submit; at the end join the rest."""
+    T = [np.eye(4)] * (max(keyframes) + 1)
+    search.store(_kf(keyframes[0]), np.eye(4))
+    for k in keyframes[1:]:
+        search.join(T, graph, keep=lag - 1)
+        search.submit(_kf(k), T, graph)
+    search.join(T, graph)
+
+
+def test_a_slow_search_does_not_hold_up_the_next_keyframe() -> None:
+    """With lag 2 the join at keyframe 20 takes keyframe 10's search and leaves keyframe 20's running."""
+    release = threading.Event()
+    det = _Detector({10: [0], 20: [0]}, hold={20: release})
+    search, graph, T = _search(True, 2, det, min_between=0), _Graph(), [np.eye(4)] * 30
+    try:
+        search.store(_kf(0), np.eye(4))
+        search.submit(_kf(10), T, graph)
+        search.submit(_kf(20), T, graph)  # (held in the detector until released)
+        assert search.join(T, graph, keep=1) is True
+        assert graph.loops == [(0, 10)] and search.pending == 1
+        release.set()
+        assert search.join(T, graph) is True
+        assert graph.loops == [(0, 10), (0, 20)] and search.pending == 0
+    finally:
+        release.set()
+        search.release()
+
+
+def test_submit_refuses_more_searches_than_the_lag() -> None:
+    release = threading.Event()
+    search, graph, T = _search(True, 2, _Detector({}, hold={10: release})), _Graph(), [np.eye(4)] * 30
+    try:
+        search.store(_kf(0), np.eye(4))
+        search.submit(_kf(10), T, graph)
+        search.submit(_kf(20), T, graph)
+        with pytest.raises(RuntimeError, match="2 searches pending"):
+            search.submit(_kf(30), T, graph)
+    finally:
+        release.set()
+        search.release()
+
+
+@pytest.mark.parametrize("lag", [2, 3])
+def test_closures_after_a_closure_are_the_synchronous_ones(lag: int) -> None:
+    """``loops.min_keyframes_between_closures``: a search submitted before an earlier keyframe's closures were
+    joined may find closures the synchronous order would not have searched for; they are dropped at its join."""
+    keyframes = list(range(0, 100, 10))
+    closures = {30: [0], 40: [0], 50: [10], 70: [0], 80: [10], 90: [20]}
+    graphs = {}
+    for name, threaded, n in (("sync", False, 1), ("lagged", True, lag)):
+        det, graph = _Detector(closures), _Graph()
+        search = _search(threaded, n, det, min_between=3)
+        _run(search, keyframes, n, graph)
+        search.release()
+        graphs[name] = (graph.loops, det.searched)
+    # Synchronous: 30 closes; 40, 50, 60 are not searched; 70 closes; 80, 90 are not searched.
+    assert graphs["sync"][0] == [(0, 30), (0, 70)]
+    assert 40 not in graphs["sync"][1] and 40 in graphs["lagged"][1]  # (searched before 30's closure was joined)
+    assert graphs["lagged"][0] == graphs["sync"][0]
+
+
+def test_a_search_gets_the_estimates_of_keyframes_not_joined_yet() -> None:
+    """The detector's keyframes after the last joined search, plus the pending ones: keyframe 30's search is
+    given keyframe 20's estimate although 20's search (which stores it) was not joined when 30 was submitted."""
+    det = _Detector({})
+    search = _search(True, 2, det, min_between=0)
+    _run(search, [0, 10, 20, 30], 2, _Graph())
+    search.release()
+    assert det.estimates_seen[30] == [0, 10, 20, 30]
