@@ -193,6 +193,8 @@ class Tracker:
             return None, f"front end: {e}"
         if odo.quality.ok and not is_finite(odo):
             odo.quality.ok, odo.quality.reason = False, "non-finite estimate"
+        if odo.quality.ok and (why := self.tracking_loss.implausible(prev, cur, odo.T_ref_cur)) is not None:
+            odo.quality.ok, odo.quality.reason = False, why
         return odo, None if odo.quality.ok else odo.quality.reason
 
     def _keyframe_edge(self, kf: PreparedFrame, cur: PreparedFrame, T_kf_cur: np.ndarray, inlier_ratio: float

@@ -41,6 +41,18 @@ class TrackingLoss:
                 return f"{name} image {f.index} is uniform (grey std {std:.2f} < {min_std})"
         return None
 
+    def implausible(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur: np.ndarray) -> str | None:
+        """Why the estimate ``T_ref_cur`` (4, 4) of the pair is not believable (faster than
+        ``tracking_loss.max_speed_mps``), else None."""
+        v_max = self.config.max_speed_mps
+        dt = cur.timestamp_s - ref.timestamp_s
+        if v_max <= 0 or not dt > 0:
+            return None
+        speed = float(np.linalg.norm(T_ref_cur[:3, 3])) / dt
+        if speed > v_max:
+            return f"the estimate moves {speed:.1f} m/s (tracking_loss.max_speed_mps {v_max:g})"
+        return None
+
     def bridge(self, cur: PreparedFrame, reason: str, T_ref_cur_last: np.ndarray) -> Odometry:
         """Record that frame ``cur`` is lost (open or extend a gap); return the weak measurement bridging it.
 

@@ -60,3 +60,23 @@ def test_frames_in_order_and_no_frame_after_release(sample_dir: Path) -> None:
     assert tracker.loop_detector is None and len(tracker.edges) == 0
     with pytest.raises(RuntimeError, match="released"):
         tracker.add_frame(f.rgb, f.depth_m, seq.intrinsics.as_array(), f.timestamp_s + 0.1)
+
+
+def test_an_estimate_faster_than_max_speed_is_bridged(sample_dir: Path) -> None:
+    """``tracking_loss.max_speed_mps``: frame 4 stamped 0.1 ms after frame 3, so the pair's (correct) estimate
+    reads as tens of metres per second: the pair is lost and bridged with the last good motion, and tracking
+    goes on from frame 5."""
+    cfg = load_config(None, FAST)
+    seq = TumSequence(sample_dir, cfg.dataset)
+    K = seq.intrinsics.as_array()
+    tracker = Tracker(cfg)
+    for k in range(7):
+        f = seq.frame(k)
+        t = seq.frame(3).timestamp_s + 1e-4 if k == 4 else f.timestamp_s
+        tracker.add_frame(f.rgb, f.depth_m, K, t)
+    (gap,) = tracker.gaps
+    assert (gap["first_frame"], gap["last_frame"]) == (4, 4)
+    assert "m/s (tracking_loss.max_speed_mps 3)" in gap["reason"]
+    raw = tracker.T_world_cam_raw
+    np.testing.assert_allclose(raw[4], raw[3] @ (se3_inv(raw[2]) @ raw[3]), atol=1e-9)
+    assert tracker.edges.count("bridge") == 1 and tracker.edges.count("odometry") == 5

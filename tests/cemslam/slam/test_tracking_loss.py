@@ -32,6 +32,17 @@ def test_uniform_images_are_untrackable() -> None:
     assert loss.untrackable(nan, _frame(6, 5.0)).startswith("reference image 5")
 
 
+def test_an_estimate_faster_than_max_speed_is_implausible() -> None:
+    """Frames 1 s apart (`_frame`): 2.9 m is believable at 3 m/s, 3.1 m is not; no limit at 0; no time, no test."""
+    loss = TrackingLoss(TrackingLossConfig(max_speed_mps=3.0))
+    a, b = _frame(0, 5.0), _frame(1, 5.0)
+    assert loss.implausible(a, b, se3_exp(np.array([2.9, 0.0, 0.0, 0.1, 0.0, 0.0]))) is None
+    fast = se3_exp(np.array([0.0, 3.1, 0.0, 0.0, 0.0, 0.0]))
+    assert loss.implausible(a, b, fast) == "the estimate moves 3.1 m/s (tracking_loss.max_speed_mps 3)"
+    assert TrackingLoss(TrackingLossConfig(max_speed_mps=0.0)).implausible(a, b, fast) is None
+    assert loss.implausible(b, b, fast) is None  # (same timestamp: no speed to judge)
+
+
 def test_bridge_constant_velocity_and_identity() -> None:
     T_last = se3_exp(np.array([0.01, 0.0, 0.02, 0.0, 0.01, 0.0]))
     cfg = TrackingLossConfig(bridge="constant_velocity", sigma_trans_m=0.5, sigma_rot_deg=30.0)
