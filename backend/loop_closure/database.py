@@ -148,10 +148,13 @@ class LoopClosureDetector:
         """
         return [(idx, score) for idx, score, _ in self._scored_candidates(current, T_world_kf_estimates)]
 
-    def _scored_candidates(self, current: KeyframeRecord, T_world_kf_estimates: dict[int, np.ndarray]
-                           ) -> list[tuple[int, float, dict[int, int]]]:
+    def _scored_candidates(self, current: KeyframeRecord, T_world_kf_estimates: dict[int, np.ndarray],
+                           relocalize_before: int | None = None) -> list[tuple[int, float, dict[int, int]]]:
         """`candidates` with each candidate's `forward_matches` (verification reuses them)."""
         cfg = self.config
+        if relocalize_before is not None:  # the estimate is a guess: the last keyframes before, no frame-gap/pose gate
+            near = [(0.0, idx) for idx in sorted((i for i in self._keyframes if i < relocalize_before), reverse=True)]
+            return self._score(current, near)
         gated = cfg.max_distance_m > 0 or cfg.max_angle_deg > 0
         T_w_cur = None
         if gated:
@@ -189,6 +192,11 @@ class LoopClosureDetector:
                     logger.debug("loop %d-%d rejected by the pose gate: estimated %.2f m, %.1f deg", have[k],
                                  current.index, dist[k], ang[k])  # fmt: skip
                 near = sorted((float(dist[k] + ang[k] / 45.0), have[k]) for k in np.flatnonzero(ok))
+        return self._score(current, near)
+
+    def _score(self, current: KeyframeRecord, near: list[tuple[float, int]]) -> list[tuple[int, float, dict[int, int]]]:
+        """The appearance gate on the candidates ``near`` (``(rank key, index)``, in the order to check them)."""
+        cfg = self.config
         if cfg.max_appearance_checks > 0 and len(near) > cfg.max_appearance_checks:
             logger.debug("loop candidates of %d: %d pass the pose gate, the nearest %d are scored", current.index,
                          len(near), cfg.max_appearance_checks)  # fmt: skip
@@ -208,13 +216,18 @@ class LoopClosureDetector:
             logger.debug("loop %d-%d rejected: beyond max_candidates (score %.3f)", idx, current.index, score)
         return scored[: cfg.max_candidates]
 
-    def detect(self, current: KeyframeRecord, T_world_kf_estimates: dict[int, np.ndarray]) -> list[LoopClosure]:
+    def detect(self, current: KeyframeRecord, T_world_kf_estimates: dict[int, np.ndarray],
+               relocalize_before: int | None = None) -> list[LoopClosure]:
         """Find verified, plausible loop closures between ``current`` and older stored keyframes.
 
         Args:
             current: The current keyframe (normally the record `add_keyframe` just returned).
             T_world_kf_estimates: Current pose estimates ``{frame index: T_world_kf (4, 4)}`` (e.g. from the
                 pose graph), used by the proximity gate and the jump check.
+            relocalize_before: ``current`` comes after a tracking gap that started at this frame index, so its
+                estimate is a guess: the ``max_appearance_checks`` most recent stored keyframes before the gap are
+                the candidates, whatever their frame gap and estimated pose, and no jump check is made (appearance
+                and PnP verification still decide).
 
         Returns:
             Accepted closures (``i`` = older, ``j`` = ``current.index``), best appearance first; empty when
@@ -230,11 +243,11 @@ class LoopClosureDetector:
         cfg = self.config
         if not cfg.enabled:
             return []
-        jump_check = cfg.max_translation_jump_m > 0 or cfg.max_rotation_jump_deg > 0
+        jump_check = (cfg.max_translation_jump_m > 0 or cfg.max_rotation_jump_deg > 0) and relocalize_before is None
         if jump_check and current.index not in T_world_kf_estimates:
             raise ValueError(f"T_world_kf_estimates has no estimate for the current keyframe {current.index}")
         accepted: list[LoopClosure] = []
-        for idx, _score, forward in self._scored_candidates(current, T_world_kf_estimates):
+        for idx, _score, forward in self._scored_candidates(current, T_world_kf_estimates, relocalize_before):
             lc, reason = verify_pair(self._keyframes[idx], current, cfg, forward)
             if lc is None:
                 logger.debug("loop %d-%d rejected: %s", idx, current.index, reason)

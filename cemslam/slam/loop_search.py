@@ -46,10 +46,13 @@ class LoopSearch:
         """Every closure added to the graph, in order."""
         self._n_submitted = 0  # keyframes submitted (a search's ordinal)
         self._last_closure = -(1 << 30)  # ordinal of the last search whose closures entered the graph
-        # Submitted searches not joined yet, oldest first: (ordinal, keyframe index, result). The result
+        # Submitted searches not joined yet, oldest first: (ordinal, keyframe index, gap start when
+        # relocalizing, result). The result
         # is the verified closures and the detector's stored keyframe indices after the search.
-        self._pending: deque[tuple[int, int, Future[tuple[list[LoopClosure], tuple[int, ...]]]]] = deque()
+        self._pending: deque[tuple[int, int, int | None, Future[tuple[list[LoopClosure], tuple[int, ...]]]]] = deque()
         self._stored: tuple[int, ...] = ()  # the detector's keyframes after the last joined search
+        self._relocalize: tuple[int, int] | None = None  # (gap start frame, relocalization searches left)
+        self._relocalized: int | None = None  # the gap start of the last relocalization that closed a loop
         self._executor = (ThreadPoolExecutor(1, thread_name_prefix="loop-search")
                           if self.detector is not None and config.runtime.loop_search_thread else None)
 
@@ -61,7 +64,8 @@ class LoopSearch:
             self.detector.add_keyframe(kf.index, kf.gray, kf.depth_m, kf.intrinsics, T_world_cam)
             self._stored = tuple(self.detector.keyframes)
 
-    def add_keyframe(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph) -> bool:
+    def add_keyframe(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph,
+                     gap_start: int | None = None) -> bool:
         """Store keyframe ``kf``, search the earlier keyframes for closures, add the verified ones to ``graph``.
 
         ``T_world_cam_est``: (4, 4) online estimate per tracker frame (the detector's gate uses the ISAM2
@@ -73,7 +77,7 @@ class LoopSearch:
         Returns:
             Whether a loop factor was added.
         """
-        self.submit(kf, T_world_cam_est, graph)
+        self.submit(kf, T_world_cam_est, graph, gap_start)
         return self.join(T_world_cam_est, graph)
 
     @property
@@ -81,12 +85,18 @@ class LoopSearch:
         """Searches submitted and not joined yet."""
         return len(self._pending)
 
-    def submit(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph) -> None:
+    def submit(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph,
+               gap_start: int | None = None) -> None:
         """Start `add_keyframe`'s work for ``kf``: in the background thread (``runtime.loop_search_thread``) or now.
 
         Its closures enter ``graph`` at the `join` that takes it (searches are joined in the order submitted).
         No search for a keyframe within ``loops.min_keyframes_between_closures`` of one whose closures entered the
         graph: decided here from the searches joined so far, and again at its join.
+
+        ``gap_start``: ``kf`` is the first keyframe after a tracking gap that started at this frame. It and the next
+        keyframes, up to ``loops.relocalize_keyframes`` in all or until one of them closes a loop, are searched in
+        any case, against the keyframes before the gap (`LoopClosureDetector.detect`): the estimate across a gap
+        is a guess, and this is how the run finds its way back to the map it had.
         """
         if self.detector is None:
             return
@@ -96,7 +106,13 @@ class LoopSearch:
         i = kf.index
         n = self._n_submitted
         self._n_submitted += 1
-        search = self._may_close(n)
+        if gap_start is not None:
+            self._relocalize = (gap_start, self.config.loops.relocalize_keyframes)
+        reloc_before = None
+        if self._relocalize is not None and self._relocalize[1] > 0:
+            reloc_before = self._relocalize[0]
+            self._relocalize = (reloc_before, self._relocalize[1] - 1)
+        search = reloc_before is not None or self._may_close(n)
         estimates: dict[int, np.ndarray] = {}
         if search:  # the gate's estimates: one ISAM2 calculateEstimate for the stored keyframes (not one query each)
             # The detector's keyframes after the last joined search, the pending ones and this one: a superset of
@@ -105,20 +121,20 @@ class LoopSearch:
             estimates = (graph.incremental_poses(stored) if self.config.backend.incremental
                          else {k: T_world_cam_est[k] for k in stored})
         T_world_cam = np.array(T_world_cam_est[i])
-        work = (kf, T_world_cam, search, estimates)
+        work = (kf, T_world_cam, search, estimates, reloc_before)
         if self._executor is not None:
             future = self._executor.submit(self._search, *work)
         else:
             future = Future()
             future.set_result(self._search(*work))  # (an error leaves nothing pending)
-        self._pending.append((n, i, future))
+        self._pending.append((n, i, reloc_before, future))
 
     def _may_close(self, n: int) -> bool:
         """Whether search ``n`` may add closures, given the closures added so far."""
         return n - self._last_closure > self.config.loops.min_keyframes_between_closures
 
-    def _search(self, kf: PreparedFrame, T_world_cam: np.ndarray, search: bool, estimates: dict[int, np.ndarray]
-                ) -> tuple[list[LoopClosure], tuple[int, ...]]:
+    def _search(self, kf: PreparedFrame, T_world_cam: np.ndarray, search: bool, estimates: dict[int, np.ndarray],
+                relocalize_before: int | None = None) -> tuple[list[LoopClosure], tuple[int, ...]]:
         """Store ``kf`` in the detector; when ``search``, detect and verify its closures (not yet gated).
 
         Returns the closures and the detector's stored keyframe indices afterwards.
@@ -127,7 +143,8 @@ class LoopSearch:
         record = self.detector.add_keyframe(kf.index, kf.gray, kf.depth_m, kf.intrinsics, T_world_cam)
         found = []
         if search:
-            found = [self.verifier.verify(c, kf, self.detector) for c in self.detector.detect(record, estimates)]
+            found = [self.verifier.verify(c, kf, self.detector)
+                     for c in self.detector.detect(record, estimates, relocalize_before)]
         return [c for c in found if c is not None], tuple(self.detector.keyframes)
 
     def join(self, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph, keep: int = 0) -> bool:
@@ -139,15 +156,23 @@ class LoopSearch:
         """
         added = False
         while len(self._pending) > keep:
-            n, i, future = self._pending.popleft()
+            n, i, gap_start, future = self._pending.popleft()
             found, self._stored = future.result()
-            if found and not self._may_close(n):  # a search submitted before an earlier one's closures were known
+            # A relocalization counts as one until one for its gap has closed a loop (later ones were submitted
+            # before that was known: as in the synchronous order, they are ordinary searches).
+            relocalize = gap_start is not None and gap_start != self._relocalized
+            # (an ordinary search submitted before an earlier one's closures were known)
+            if found and not relocalize and not self._may_close(n):
                 log.debug("closures of keyframe %d dropped: within %d keyframes of the last closure", i,
                           self.config.loops.min_keyframes_between_closures)
                 found = []
             closures = [c for c in (self._admitted(c) for c in found) if c is not None]
             if closures:
                 self._last_closure = n
+                if relocalize:  # back on the map: the next keyframes search as usual
+                    self._relocalized = gap_start
+                    if self._relocalize is not None and self._relocalize[0] == gap_start:
+                        self._relocalize = None
             for c in closures:
                 graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop",
                                   robust=self.config.loop_refinement.robust)

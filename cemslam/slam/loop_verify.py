@@ -58,6 +58,8 @@ class LoopVerifier:
             res = self.odometry.track_with_flow(old, cur, self._flow(old.gray, cur.gray), closure.T_i_j)
         else:
             res = self.odometry.track(old, cur, closure.T_i_j)
+        if res.quality.ok and not (np.all(np.isfinite(res.T_ref_cur)) and np.all(np.isfinite(res.cov_v_omega))):
+            res.quality.ok, res.quality.reason = False, "non-finite estimate"
         if not res.quality.ok or res.quality.inlier_ratio < cfg.min_inlier_ratio:
             log.debug("loop %d-%d rejected by dense verification: %s (inliers %.2f)", closure.i, closure.j,
                       res.quality.reason or "low inlier ratio", res.quality.inlier_ratio)

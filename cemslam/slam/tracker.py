@@ -238,10 +238,12 @@ class Tracker:
         """First good pair ``(i - 1, i)`` after a gap: frame ``i - 1`` becomes a keyframe (the new anchor)."""
         self.tracking_loss.recover(i)
         if self._prev is not None:
-            self._prev = self._new_keyframe(self._prev)
+            self._prev = self._new_keyframe(self._prev, gap_start=self.tracking_loss.gaps[-1]["first_frame"])
 
-    def _new_keyframe(self, cur: PreparedFrame) -> PreparedFrame:
+    def _new_keyframe(self, cur: PreparedFrame, gap_start: int | None = None) -> PreparedFrame:
         """Make ``cur`` the keyframe (its moving pixels removed from its depth); update the incremental solution.
+        ``gap_start``: ``cur`` is the first keyframe after a tracking gap that started at this frame (the loop
+        search looks for the place before the gap).
 
         Returns the keyframe as it will be tracked from (with static depth).
         """
@@ -260,12 +262,12 @@ class Tracker:
             self.model_factors.align_keyframe(cur, self.T_world_cam_est)
             if incremental:
                 self._update_incremental(i)
-            self.loop_search.submit(cur, self.T_world_cam_est, self.graph)
+            self.loop_search.submit(cur, self.T_world_cam_est, self.graph, gap_start)
         else:
             self.model_factors.align_keyframe(cur, self.T_world_cam_est)
             if incremental:
                 self._update_incremental(i)
-            if self.loop_search.add_keyframe(cur, self.T_world_cam_est, self.graph) and incremental:
+            if self.loop_search.add_keyframe(cur, self.T_world_cam_est, self.graph, gap_start) and incremental:
                 self._update_incremental(i)
         if self.observer is not None:
             self.observer.on_keyframe(i, self.T_world_cam_est[i])

@@ -413,3 +413,24 @@ def test_bad_intrinsics_on_the_command_line(sample_dir: Path, tmp_path: Path, ca
 def test_output_error_is_a_cemslam_error() -> None:
     assert issubclass(OutputError, CemslamError)
     assert os.path.basename("trajectory_raw.partial.tum") in PARTIAL_FILES
+
+
+def test_after_a_whip_pan_the_run_finds_its_way_back_to_the_map(tmp_path: Path) -> None:
+    """A fast whip pan (frames 60-74, 320x240, 1 m/s) loses tracking twice, and the bridge across the gaps gets the
+    heading wrong. The keyframes after the gaps are matched against those before (``loops.relocalize_keyframes``),
+    whatever the estimate says: a closure ties the two sides and the optimized ATE is a fraction of what it is
+    without that search (measured: 0.011 against 0.077 m)."""
+    seq = generate_sequence(tmp_path / "s", SynthConfig(width=320, height=240, n_frames=100, seed=415,
+                                                        mean_speed_mps=1.0, depth_noise_m=0.003, whip_pan=(60, 75)))
+    res = {}
+    for name, n in (("relocalize", 5), ("off", 0)):
+        res[name] = run_sequence(seq, tmp_path / name, load_config(None, FAST + [f"loops.relocalize_keyframes={n}"]))
+    gaps = res["relocalize"].report["tracking_gaps"]
+    assert gaps and all(60 <= g["first_frame"] <= g["last_frame"] <= 75 for g in gaps)
+    first = min(g["first_frame"] for g in gaps)
+    last = max(g["last_frame"] for g in gaps)
+    across = [(c["i"], c["j"]) for c in res["relocalize"].report["loop_closures"] if c["i"] < first and c["j"] > last]
+    assert across
+    assert not [c for c in res["off"].report["loop_closures"] if c["i"] < first and c["j"] > last]
+    ate = {k: r.report["metrics"]["optimized"]["ate"]["rmse"] for k, r in res.items()}
+    assert ate["relocalize"] < 0.02 and ate["relocalize"] < 0.5 * ate["off"], ate

@@ -25,6 +25,7 @@ class _Detector:
         self.keyframes: dict[int, int] = {}
         self.estimates_seen: dict[int, list[int]] = {}  # keyframe -> the estimate keys its search was given
         self.searched: list[int] = []
+        self.relocalized: dict[int, int] = {}  # keyframe -> the gap start its search was told to look before
 
     def add_keyframe(self, index, gray, depth_m, intrinsics, T_world_kf):  # noqa: ANN001, ANN201
         if index in self.hold:
@@ -32,8 +33,10 @@ class _Detector:
         self.keyframes[index] = index
         return index
 
-    def detect(self, record, estimates):  # noqa: ANN001, ANN201
+    def detect(self, record, estimates, relocalize_before=None):  # noqa: ANN001, ANN201
         self.searched.append(record)
+        if relocalize_before is not None:
+            self.relocalized[record] = relocalize_before
         self.estimates_seen[record] = sorted(estimates)
         return [LoopClosure(i, record, np.eye(4), np.eye(6), 50, 0.8, 1.0, 0.3) for i in self.closures.get(record, [])]
 
@@ -64,14 +67,15 @@ def _kf(i: int) -> SimpleNamespace:
     return SimpleNamespace(index=i, gray=None, depth_m=None, intrinsics=None)
 
 
-def _run(search: LoopSearch, keyframes: list[int], lag: int, graph: _Graph) -> None:
+def _run(search: LoopSearch, keyframes: list[int], lag: int, graph: _Graph, gaps: dict[int, int] | None = None
+         ) -> None:
     """What the tracker does: store the first keyframe; at each later one join down to ``lag - 1`` pending, then
-    submit; at the end join the rest."""
+    submit (``gaps``: keyframe -> start of the tracking gap it ends); at the end join the rest."""
     T = [np.eye(4)] * (max(keyframes) + 1)
     search.store(_kf(keyframes[0]), np.eye(4))
     for k in keyframes[1:]:
         search.join(T, graph, keep=lag - 1)
-        search.submit(_kf(k), T, graph)
+        search.submit(_kf(k), T, graph, (gaps or {}).get(k))
     search.join(T, graph)
 
 
@@ -135,3 +139,19 @@ def test_a_search_gets_the_estimates_of_keyframes_not_joined_yet() -> None:
     _run(search, [0, 10, 20, 30], 2, _Graph())
     search.release()
     assert det.estimates_seen[30] == [0, 10, 20, 30]
+
+
+@pytest.mark.parametrize(("threaded", "lag"), [(False, 1), (True, 2)])
+def test_after_a_gap_the_next_keyframes_look_for_the_place_before_it(threaded: bool, lag: int) -> None:
+    """``loops.relocalize_keyframes`` 3: keyframe 50 ends a gap that started at frame 45. It and the next keyframes
+    are searched against the keyframes before frame 45 until one closes a loop: 60 does. With lag 2, 70 was
+    submitted before that was known and searched the same way; its closure is then dropped as one within
+    ``min_keyframes_between_closures`` of 60's, so the graph gets the synchronous order's closures."""
+    det, graph = _Detector({30: [0], 60: [40], 70: [40]}), _Graph()
+    cfg_search = _search(threaded, lag, det, min_between=3)
+    cfg_search.config.loops.relocalize_keyframes = 3
+    _run(cfg_search, [0, 10, 20, 30, 40, 50, 60, 70, 80, 90], lag, graph, gaps={50: 45})
+    cfg_search.release()
+    expected = {50: 45, 60: 45} if lag == 1 else {50: 45, 60: 45, 70: 45}
+    assert det.relocalized == expected
+    assert graph.loops == [(0, 30), (40, 60)]

@@ -66,6 +66,7 @@ def test_agreeing_closure_gets_the_dense_pose() -> None:
     _FrontEnd(se3_exp(np.array([0.0, 0.0, 0.0, 0.0, np.radians(9.0), 0.0]))),  # 9 degrees
     _FrontEnd(np.eye(4), inliers=0.5),  # too few inliers
     _FrontEnd(np.eye(4), ok=False),  # failed
+    _FrontEnd(np.full((4, 4), np.nan)),  # "ok" but not finite (a numerical bug): never reaches the graph
 ])
 def test_disagreeing_or_failed_closure_is_rejected(front_end: _FrontEnd) -> None:
     assert LoopVerifier(CFG, front_end).verify(_closure(), CUR, _detector()) is None
