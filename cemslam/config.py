@@ -113,9 +113,9 @@ class TrackingLossConfig(Validated):
     sigma_rot_deg: Annotated[float, Range(gt=0, le=90)] = 30.0
     """Standard deviation of the bridging factor's rotation, degrees per lost frame."""
     max_speed_mps: Annotated[float, Range(ge=0)] = 3.0
-    """A pair whose estimate moves the camera faster than this (translation over the frames' time difference,
-    m/s) is lost: a hand-held or robot-mounted RGB-D camera does not, and such an estimate is a failed one that the
-    ``constant_velocity`` bridge would repeat (0: no limit)."""
+    """A pair whose estimate moves the camera faster than this (translation over the frames' time difference, at
+    least the median of the last frame intervals; m/s) is lost: a hand-held or robot-mounted RGB-D camera does not,
+    and such an estimate is a failed one that the ``constant_velocity`` bridge would repeat (0: no limit)."""
     min_image_std: Annotated[float, Range(ge=0)] = 2.0
     """A pair is lost when either grey image (working resolution) has a smaller standard deviation, grey
     levels (0-255): an all-black or uniform frame gives zero flow, which would read as a still camera."""

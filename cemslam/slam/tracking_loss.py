@@ -8,6 +8,7 @@ ends it; the tracker then re-anchors (the pair's reference frame becomes a keyfr
 from __future__ import annotations
 
 import logging
+from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
@@ -31,6 +32,7 @@ class TrackingLoss:
         poses came from the bridging factor)."""
         self.lost = False
         """The last frame was lost (a gap is open)."""
+        self._intervals: deque[float] = deque(maxlen=31)  # the last frame intervals, s (for `implausible`)
 
     def untrackable(self, ref: PreparedFrame, cur: PreparedFrame) -> str | None:
         """Why the pair cannot be tracked before trying (a uniform, e.g. all-black, image), else None."""
@@ -43,11 +45,16 @@ class TrackingLoss:
 
     def implausible(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur: np.ndarray) -> str | None:
         """Why the estimate ``T_ref_cur`` (4, 4) of the pair is not believable (faster than
-        ``tracking_loss.max_speed_mps``), else None."""
+        ``tracking_loss.max_speed_mps``), else None.
+
+        The time between the frames is at least the median of the last pairs' (timestamp jitter that squeezes two
+        frames together does not make a normal motion read as a fast one)."""
         v_max = self.config.max_speed_mps
         dt = cur.timestamp_s - ref.timestamp_s
         if v_max <= 0 or not dt > 0:
             return None
+        self._intervals.append(dt)
+        dt = max(dt, float(np.median(self._intervals)))
         speed = float(np.linalg.norm(T_ref_cur[:3, 3])) / dt
         if speed > v_max:
             return f"the estimate moves {speed:.1f} m/s (tracking_loss.max_speed_mps {v_max:g})"

@@ -62,18 +62,27 @@ def test_frames_in_order_and_no_frame_after_release(sample_dir: Path) -> None:
         tracker.add_frame(f.rgb, f.depth_m, seq.intrinsics.as_array(), f.timestamp_s + 0.1)
 
 
-def test_an_estimate_faster_than_max_speed_is_bridged(sample_dir: Path) -> None:
-    """``tracking_loss.max_speed_mps``: frame 4 stamped 0.1 ms after frame 3, so the pair's (correct) estimate
-    reads as tens of metres per second: the pair is lost and bridged with the last good motion, and tracking
-    goes on from frame 5."""
+def test_an_estimate_faster_than_max_speed_is_bridged(sample_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``tracking_loss.max_speed_mps``: the front end says the camera moved 1 m between frames 3 and 4 (30 m/s at
+    the sample's 30 frames/s) and calls it good: the pair is lost and bridged with the last good motion, and
+    tracking goes on from frame 5."""
     cfg = load_config(None, FAST)
     seq = TumSequence(sample_dir, cfg.dataset)
     K = seq.intrinsics.as_array()
     tracker = Tracker(cfg)
+    orig = type(tracker.odometry).track
+
+    def jump_at_4(self, ref, cur, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        odo = orig(self, ref, cur, *args, **kwargs)
+        if cur.index == 4:
+            odo.T_ref_cur = odo.T_ref_cur.copy()
+            odo.T_ref_cur[0, 3] += 1.0
+        return odo
+
+    monkeypatch.setattr(type(tracker.odometry), "track", jump_at_4)
     for k in range(7):
         f = seq.frame(k)
-        t = seq.frame(3).timestamp_s + 1e-4 if k == 4 else f.timestamp_s
-        tracker.add_frame(f.rgb, f.depth_m, K, t)
+        tracker.add_frame(f.rgb, f.depth_m, K, f.timestamp_s)
     (gap,) = tracker.gaps
     assert (gap["first_frame"], gap["last_frame"]) == (4, 4)
     assert "m/s (tracking_loss.max_speed_mps 3)" in gap["reason"]

@@ -43,6 +43,19 @@ def test_an_estimate_faster_than_max_speed_is_implausible() -> None:
     assert loss.implausible(b, b, fast) is None  # (same timestamp: no speed to judge)
 
 
+def test_timestamp_jitter_does_not_make_a_normal_motion_fast() -> None:
+    """Frames 1 s apart, then one only 0.1 s after its predecessor: its time counts as the median interval."""
+    loss = TrackingLoss(TrackingLossConfig(max_speed_mps=3.0))
+    step = se3_exp(np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    frames = [_frame(i, 5.0) for i in range(6)]
+    for a, b in zip(frames[:-1], frames[1:], strict=True):
+        assert loss.implausible(a, b, step) is None
+    squeezed = _frame(6, 5.0)
+    squeezed.timestamp_s = frames[-1].timestamp_s + 0.1  # (2 m in 0.1 s would read 20 m/s)
+    assert loss.implausible(frames[-1], squeezed, step) is None
+    assert loss.implausible(frames[-1], squeezed, se3_exp(np.array([4.0, 0.0, 0.0, 0.0, 0.0, 0.0]))) is not None
+
+
 def test_bridge_constant_velocity_and_identity() -> None:
     T_last = se3_exp(np.array([0.01, 0.0, 0.02, 0.0, 0.01, 0.0]))
     cfg = TrackingLossConfig(bridge="constant_velocity", sigma_trans_m=0.5, sigma_rot_deg=30.0)
