@@ -108,9 +108,6 @@ class TrackingLossConfig(Validated):
     bridge: Annotated[str, Choice("constant_velocity", "identity")] = "constant_velocity"
     """Motion assumed over a lost pair: ``constant_velocity`` (the last good frame-to-frame motion) or
     ``identity`` (camera still)."""
-    moving_bridge: Annotated[str, Choice("constant_velocity", "identity")] = "identity"
-    """Motion assumed over a pair lost because moving objects fill the view (``frontend.dynamic.lose_above``,
-    ``cemnet2``): the last good motion was measured while they came in and may be theirs, so a still camera."""
     sigma_trans_m: Annotated[float, Range(gt=0)] = 0.5
     """Standard deviation of the bridging factor's translation, metres per lost frame."""
     sigma_rot_deg: Annotated[float, Range(gt=0, le=90)] = 30.0

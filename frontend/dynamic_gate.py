@@ -71,11 +71,6 @@ class DynamicGateConfig:
     max_area: Annotated[float, Range(gt=0, le=1)] = 0.8
     """A gated mask covering more than this fraction of the samples is dropped as a whole: what is left is too little
     to carry the camera motion, and the robust fit of all samples is the better estimate."""
-    lose_above: Annotated[float, Range(gt=0, le=1)] = 0.4
-    """A pair whose gated mask covers more than this fraction of the samples and whose static fit leaves an rms flow
-    residual above ``lose_rms_px`` is failed: what is left of the view holds more than one motion (1: never)."""
-    lose_rms_px: Annotated[float, Range(ge=0)] = 0.75
-    """See ``lose_above``: pixels at working resolution."""
 
     def __post_init__(self) -> None:
         validate(self, "frontend.dynamic")

@@ -54,9 +54,6 @@ class TrackingQuality:
     """Fraction of the samples the flow source proposed as moving (``cemnet2``; 0 otherwise)."""
     dynamic_kept: float = 0.0
     """Fraction of the samples left out as moving after the evidence gate (`cemslam.frontend.dynamic_gate`)."""
-    moving_view: bool = False
-    """Failed because moving objects fill the view (``frontend.dynamic.lose_above``): the motion measured just
-    before may be theirs too."""
 
 
 @dataclass

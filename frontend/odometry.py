@@ -236,12 +236,6 @@ class RgbdOdometry:
             static = ~dynamic_mask[vs, us]
             samples = tuple(a[static] for a in samples)  # type: ignore[assignment]
         odo = self._track_with_flow(ref, cur, samples, T_init, T_start)
-        dyn_cfg = self.config.dynamic
-        if (gate is not None and odo.quality.ok and gate.kept_fraction > dyn_cfg.lose_above
-                and odo.quality.rms_residual_px > dyn_cfg.lose_rms_px):
-            odo.quality.ok, odo.quality.moving_view = False, True
-            odo.quality.reason = (f"moving objects cover {gate.kept_fraction:.2f} of the view and the rest moves "
-                                  f"{odo.quality.rms_residual_px:.2f} px off the static fit")
         if gate is not None:
             odo.quality.dynamic_proposed = gate.proposed_fraction
             odo.quality.dynamic_kept = gate.kept_fraction

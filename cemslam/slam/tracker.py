@@ -134,7 +134,7 @@ class Tracker:
             return
         odo, lost = self._track_pair(cur, flow_from_prev)
         if lost is not None:
-            self._bridge(cur, lost, moving_view=odo is not None and odo.quality.moving_view)
+            self._bridge(cur, lost)
             return
         if self.tracking_loss.lost:
             self._reanchor(i)
@@ -219,11 +219,10 @@ class Tracker:
             log.info("frame %d: keyframe tracking from %d failed (%s)", cur.index, kf.index, kodo.quality.reason)
         return T_kf_cur, kodo.quality.inlier_ratio
 
-    def _bridge(self, cur: PreparedFrame, reason: str, moving_view: bool = False) -> None:
-        """Give the lost frame ``cur`` a pose from a weak factor (see `TrackingLossConfig`); open or extend a gap.
-        ``moving_view``: lost because moving objects fill the view."""
+    def _bridge(self, cur: PreparedFrame, reason: str) -> None:
+        """Give the lost frame ``cur`` a pose from a weak factor (see `TrackingLossConfig`); open or extend a gap."""
         i = cur.index
-        odo = self.tracking_loss.bridge(cur, reason, self._T_ref_cur_last, moving_view)
+        odo = self.tracking_loss.bridge(cur, reason, self._T_ref_cur_last)
         T_prev_cur = odo.T_ref_cur
         self.edges.append(Edge(i - 1, i, odo, "bridge"))
         self.T_world_cam_raw.append(self.T_world_cam_raw[-1] @ T_prev_cur)

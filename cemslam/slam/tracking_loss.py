@@ -60,15 +60,13 @@ class TrackingLoss:
             return f"the estimate moves {speed:.1f} m/s (tracking_loss.max_speed_mps {v_max:g})"
         return None
 
-    def bridge(self, cur: PreparedFrame, reason: str, T_ref_cur_last: np.ndarray, moving_view: bool = False
-               ) -> Odometry:
+    def bridge(self, cur: PreparedFrame, reason: str, T_ref_cur_last: np.ndarray) -> Odometry:
         """Record that frame ``cur`` is lost (open or extend a gap); return the weak measurement bridging it.
 
         Args:
             cur: the lost frame.
             reason: why it is lost (logged, kept in the gap).
             T_ref_cur_last: (4, 4) the last good frame-to-frame motion (for ``bridge = "constant_velocity"``).
-            moving_view: the pair was lost because moving objects fill the view (``moving_bridge`` applies).
 
         Returns:
             The motion from the previous frame to ``cur`` (`Odometry.T_ref_cur`) with the covariance of
@@ -77,8 +75,7 @@ class TrackingLoss:
         i = cur.index
         tl = self.config
         self.failures += 1
-        kind = tl.moving_bridge if moving_view else tl.bridge
-        T_prev_cur = T_ref_cur_last.copy() if kind == "constant_velocity" else np.eye(4)
+        T_prev_cur = T_ref_cur_last.copy() if tl.bridge == "constant_velocity" else np.eye(4)
         sig = np.array([tl.sigma_trans_m] * 3 + [np.radians(tl.sigma_rot_deg)] * 3)
         odo = Odometry(T_prev_cur, np.diag(sig**2), TrackingQuality(reason=reason))
         if self.lost:

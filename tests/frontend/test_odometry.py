@@ -170,37 +170,3 @@ def test_the_carried_mask_is_a_second_proposal(sample: tuple[TumSequence, np.nda
     assert res.reference_dynamic_mask is not None and not res.reference_dynamic_mask[false_static].any()
     no_carry = RgbdOdometry(dataclasses.replace(odo.config, dynamic=dataclasses.replace(odo.config.dynamic, carry=False)))
     assert _errors(no_carry.track_with_flow(ref, cur, flow, dynamic_mask=false_static).T_ref_cur, T_true)[0] > 1e-3
-
-
-def test_a_view_filled_by_movers_with_a_moving_rest_is_lost(sample: tuple[TumSequence, np.ndarray]) -> None:
-    """``frontend.dynamic.lose_above`` / ``lose_rms_px``: a proposed mover over half the view is kept out; when what
-    is left moves rigidly, the pair is tracked; when part of the rest moves too (a mover the network missed), the
-    rest's rms flow residual gives it away and the pair fails as ``moving_view``. A small proposal never fails it."""
-    odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
-    seq, T_world_cam = sample
-    ref, cur = _prepared(odo, seq, 5), _prepared(odo, seq, 9)
-    T_true = se3_inv(T_world_cam[5]) @ T_world_cam[9]
-    flow = _exact_flow(ref, T_true)
-    h, w = flow.shape[:2]
-    big = np.zeros((h, w), bool)
-    big[:, : 11 * w // 20] = True  # (the left 55 %)
-    flow[big] += (3.0, 1.0)
-    clean = odo.track_with_flow(ref, cur, flow, dynamic_mask=big)
-    assert clean.quality.ok and clean.quality.dynamic_kept > odo.config.dynamic.lose_above
-    assert clean.quality.rms_residual_px < 0.5 * odo.config.dynamic.lose_rms_px
-    assert _errors(clean.T_ref_cur, T_true)[0] < 1e-3, _errors(clean.T_ref_cur, T_true)
-    missed = np.zeros((h, w), bool)
-    missed[h // 4: 3 * h // 4, 3 * w // 4:] = True
-    flow_missed = flow.copy()
-    flow_missed[missed] += (-3.0, 2.0)
-    lost = odo.track_with_flow(ref, cur, flow_missed, dynamic_mask=big)
-    assert not lost.quality.ok and lost.quality.moving_view, lost.quality
-    assert lost.quality.rms_residual_px > odo.config.dynamic.lose_rms_px
-    assert "moving objects cover" in lost.quality.reason
-    small = np.zeros((h, w), bool)
-    small[: h // 4, : w // 4] = True
-    flow_small = _exact_flow(ref, T_true)
-    flow_small[small] += (3.0, 1.0)
-    flow_small[missed] += (-3.0, 2.0)
-    res = odo.track_with_flow(ref, cur, flow_small, dynamic_mask=small)
-    assert not res.quality.moving_view and res.quality.dynamic_kept < odo.config.dynamic.lose_above

@@ -66,12 +66,6 @@ def test_bridge_constant_velocity_and_identity() -> None:
     assert not odo.quality.ok and odo.quality.reason == "dark"
     still = TrackingLoss(TrackingLossConfig(bridge="identity")).bridge(_frame(7, 0.0), "dark", T_last)
     np.testing.assert_array_equal(still.T_ref_cur, np.eye(4))
-    # Lost because moving objects fill the view: ``moving_bridge`` (identity by default) instead.
-    moving = TrackingLoss(cfg).bridge(_frame(7, 0.0), "people", T_last, moving_view=True)
-    np.testing.assert_array_equal(moving.T_ref_cur, np.eye(4))
-    cv = TrackingLoss(TrackingLossConfig(moving_bridge="constant_velocity")).bridge(_frame(7, 0.0), "people", T_last,
-                                                                                   moving_view=True)
-    np.testing.assert_array_equal(cv.T_ref_cur, T_last)
 
 
 def test_gaps_open_extend_and_close() -> None:
