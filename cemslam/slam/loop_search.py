@@ -46,9 +46,8 @@ class LoopSearch:
         """Every closure added to the graph, in order."""
         self._n_submitted = 0  # keyframes submitted (a search's ordinal)
         self._last_closure = -(1 << 30)  # ordinal of the last search whose closures entered the graph
-        # Submitted searches not joined yet, oldest first: (ordinal, keyframe index, gap start when
-        # relocalizing, result). The result
-        # is the verified closures and the detector's stored keyframe indices after the search.
+        # Submitted searches not joined yet, oldest first: (ordinal, keyframe index, gap start when relocalizing,
+        # result). The result is the verified closures and the detector's stored keyframe indices after the search.
         self._pending: deque[tuple[int, int, int | None, Future[tuple[list[LoopClosure], tuple[int, ...]]]]] = deque()
         self._stored: tuple[int, ...] = ()  # the detector's keyframes after the last joined search
         self._relocalize: tuple[int, int] | None = None  # (gap start frame, relocalization searches left)
