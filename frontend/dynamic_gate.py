@@ -71,6 +71,12 @@ class DynamicGateConfig:
     max_area: Annotated[float, Range(gt=0, le=1)] = 0.8
     """A gated mask covering more than this fraction of the samples is dropped as a whole: what is left is too little
     to carry the camera motion, and the robust fit of all samples is the better estimate."""
+    far_rms_px: Annotated[float, Range(gt=0)] = 0.75
+    """When a mask is kept and the fit of what is left still leaves an rms flow residual above this (pixels at working
+    resolution; ``inf``: never), more than one motion is left: the camera motion is fitted again to the farther part of
+    the samples left (``far_quantile``), the background the movers pass in front of."""
+    far_quantile: Annotated[float, Range(ge=0, lt=1)] = 0.4
+    """See ``far_rms_px``: the samples deeper than this quantile of the depths left are kept."""
 
     def __post_init__(self) -> None:
         validate(self, "frontend.dynamic")

@@ -54,6 +54,9 @@ class TrackingQuality:
     """Fraction of the samples the flow source proposed as moving (``cemnet2``; 0 otherwise)."""
     dynamic_kept: float = 0.0
     """Fraction of the samples left out as moving after the evidence gate (`cemslam.frontend.dynamic_gate`)."""
+    background_fit: bool = False
+    """The estimate is the refit on the farther samples (``frontend.dynamic.far_rms_px``): after the gated mask, more
+    than one motion was left."""
 
 
 @dataclass

@@ -236,6 +236,8 @@ class RgbdOdometry:
             static = ~dynamic_mask[vs, us]
             samples = tuple(a[static] for a in samples)  # type: ignore[assignment]
         odo = self._track_with_flow(ref, cur, samples, T_init, T_start)
+        if gate is not None and gate.kept_fraction > 0 and odo.quality.ok:
+            odo = self._background_fit(ref, cur, samples, T_init, T_start, odo)
         if gate is not None:
             odo.quality.dynamic_proposed = gate.proposed_fraction
             odo.quality.dynamic_kept = gate.kept_fraction
@@ -243,6 +245,26 @@ class RgbdOdometry:
             odo.reference_dynamic_mask = dynamic_mask
             odo.dynamic_mask = warp_mask_forward(dynamic_mask, flow)
         return odo
+
+    def _background_fit(self, ref: PreparedFrame, cur: PreparedFrame, samples: tuple[np.ndarray, ...],
+                        T_init: np.ndarray, T_start: np.ndarray, odo: Odometry) -> Odometry:
+        """``odo``, or the fit of the farther samples when ``odo`` leaves more than one motion in the view.
+
+        Moving objects pass in front of the static background. When the gate kept a mask and the fit of what is left
+        (``odo``) still leaves an rms flow residual above ``far_rms_px``, what is left holds part of the movers (a
+        person the network missed, most often close to the camera): the samples deeper than ``far_quantile`` of the
+        depths left carry the camera motion. The refit replaces ``odo`` when it succeeds.
+        """
+        cfg = self.config.dynamic
+        if not odo.quality.rms_residual_px > cfg.far_rms_px:
+            return odo
+        Z = samples[2][:, 2]
+        far = Z >= np.quantile(Z, cfg.far_quantile)
+        refit = self._track_with_flow(ref, cur, tuple(a[far] for a in samples), T_init, T_start)
+        if not refit.quality.ok:
+            return odo
+        refit.quality.background_fit = True
+        return refit
 
     def _flow_samples(self, ref: PreparedFrame, cur: PreparedFrame, flow: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

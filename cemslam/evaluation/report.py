@@ -41,7 +41,9 @@ def markdown_report(report: dict[str, Any]) -> str:
         f"- speed: {t['fps']:.2f} frames/s over the whole run ({t['total_s']:.1f} s; "
         f"front end {t['frontend_s']:.1f} s, back end {t['backend_s']:.2f} s)",
         f"- front end: {report['frontend']['name']}, tracking failures {report['frontend']['failures']}, "
-        f"mean inlier ratio {report['frontend']['mean_inlier_ratio']:.3f}",
+        f"mean inlier ratio {report['frontend']['mean_inlier_ratio']:.3f}"
+        + (f", {n} pairs fitted on the background behind moving objects"
+           if (n := report["frontend"].get("background_fits", 0)) else ""),
         f"- pose graph: {report['backend']['n_poses']} poses, factors {report['backend']['n_factors']}, "
         f"error {report['backend']['initial_error']:.4g} -> {report['backend']['final_error']:.4g} "
         f"in {report['backend']['iterations']} iterations",

@@ -37,16 +37,16 @@ class EdgeLog:
     def __init__(self, window: int = 1000) -> None:
         self._recent: collections.deque[Edge] = collections.deque(maxlen=max(2, window))
         self._counts: collections.Counter[str] = collections.Counter()
-        self._sums: dict[str, np.ndarray] = {}  # kind -> [n, inlier sum, iteration sum, rms sum, rms n]
+        self._sums: dict[str, np.ndarray] = {}  # kind -> [n, inlier sum, iteration sum, rms sum, rms n, refits]
 
     def append(self, edge: Edge) -> None:
         self._recent.append(edge)
         self._counts[edge.kind] += 1
         q = edge.odometry.quality
-        acc = self._sums.setdefault(edge.kind, np.zeros(5))
+        acc = self._sums.setdefault(edge.kind, np.zeros(6))
         rms_ok = bool(np.isfinite(q.rms_residual_px))
         acc += (1.0, q.inlier_ratio if np.isfinite(q.inlier_ratio) else 0.0, q.iterations,
-                q.rms_residual_px if rms_ok else 0.0, float(rms_ok))
+                q.rms_residual_px if rms_ok else 0.0, float(rms_ok), float(q.background_fit))
 
     def __iter__(self) -> Iterator[Edge]:
         return iter(self._recent)
@@ -66,11 +66,12 @@ class EdgeLog:
         return self._counts[kind]
 
     def summary(self, kind: str = "odometry") -> dict[str, float]:
-        """Means over every edge of ``kind``: ``mean_inlier_ratio``, ``mean_iterations``, ``mean_rms_residual_px``."""
-        n, inl, its, rms, n_rms = self._sums.get(kind, np.zeros(5))
+        """Means over every edge of ``kind``: ``mean_inlier_ratio``, ``mean_iterations``, ``mean_rms_residual_px``;
+        ``background_fits``: how many are the refit on the background (`TrackingQuality.background_fit`)."""
+        n, inl, its, rms, n_rms, refits = self._sums.get(kind, np.zeros(6))
         nan = float("nan")
         return {"mean_inlier_ratio": inl / n if n else nan, "mean_iterations": its / n if n else nan,
-                "mean_rms_residual_px": rms / n_rms if n_rms else nan}
+                "mean_rms_residual_px": rms / n_rms if n_rms else nan, "background_fits": int(refits)}
 
 
 def motion_size(T_a_b: np.ndarray) -> tuple[float, float]:

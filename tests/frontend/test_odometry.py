@@ -170,3 +170,26 @@ def test_the_carried_mask_is_a_second_proposal(sample: tuple[TumSequence, np.nda
     assert res.reference_dynamic_mask is not None and not res.reference_dynamic_mask[false_static].any()
     no_carry = RgbdOdometry(dataclasses.replace(odo.config, dynamic=dataclasses.replace(odo.config.dynamic, carry=False)))
     assert _errors(no_carry.track_with_flow(ref, cur, flow, dynamic_mask=false_static).T_ref_cur, T_true)[0] > 1e-3
+
+
+def test_a_mover_left_in_front_of_the_background_is_fitted_around(sample: tuple[TumSequence, np.ndarray]) -> None:
+    """``frontend.dynamic.far_rms_px``: the gate keeps one mover, but a second one, the nearest structure, is left in
+    the rest (the network missed it). The rest's rms flow residual gives it away, and the refit on the farther samples
+    recovers the camera motion; with the refit off the estimate follows the missed mover."""
+    odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
+    ref, cur, flow, T_true, mover, _ = _mover_pair(sample, odo)
+    clean = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    assert not clean.quality.background_fit and _errors(clean.T_ref_cur, T_true)[0] < 1e-6
+    depth = ref.depth_m
+    near = (depth > 0) & ~mover & (depth < np.quantile(depth[(depth > 0) & ~mover], 0.3))
+    flow[near] += (4.0, -3.0)  # the missed mover, in front of everything else
+    off_cfg = dataclasses.replace(odo.config, dynamic=dataclasses.replace(odo.config.dynamic, far_rms_px=float("inf")))
+    followed = RgbdOdometry(off_cfg).track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    assert not followed.quality.background_fit
+    assert followed.quality.rms_residual_px > odo.config.dynamic.far_rms_px
+    assert _errors(followed.T_ref_cur, T_true)[0] > 5e-3, _errors(followed.T_ref_cur, T_true)
+    res = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    assert res.quality.ok and res.quality.background_fit
+    assert _errors(res.T_ref_cur, T_true)[0] < 1e-6, _errors(res.T_ref_cur, T_true)
+    no_mask = odo.track_with_flow(ref, cur, flow)  # no moving layer: no refit (a single-layer front end)
+    assert not no_mask.quality.background_fit

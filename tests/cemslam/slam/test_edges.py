@@ -44,8 +44,20 @@ def test_summary_means_over_every_edge_of_a_kind() -> None:
     assert s["mean_inlier_ratio"] == pytest.approx(0.6 / 3)
     assert s["mean_iterations"] == pytest.approx(4.0)
     assert s["mean_rms_residual_px"] == pytest.approx(2.0)
-    assert log.summary("keyframe") == {"mean_inlier_ratio": 1.0, "mean_iterations": 10.0, "mean_rms_residual_px": 9.0}
-    assert all(np.isnan(v) for v in log.summary("bridge").values())
+    assert s["background_fits"] == 0
+    assert log.summary("keyframe") == {"mean_inlier_ratio": 1.0, "mean_iterations": 10.0, "mean_rms_residual_px": 9.0,
+                                       "background_fits": 0}
+    bridge = log.summary("bridge")
+    assert bridge.pop("background_fits") == 0 and all(np.isnan(v) for v in bridge.values())
+
+
+def test_summary_counts_the_background_fits() -> None:
+    log = EdgeLog(window=1)
+    for j, refit in enumerate([True, False, True], start=1):
+        e = _edge(j)
+        e.odometry.quality.background_fit = refit
+        log.append(e)
+    assert log.summary("odometry")["background_fits"] == 2
 
 
 def test_drop_recent_keeps_the_statistics() -> None:
