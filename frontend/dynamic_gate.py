@@ -73,10 +73,14 @@ class DynamicGateConfig:
     to carry the camera motion, and the robust fit of all samples is the better estimate."""
     far_rms_px: Annotated[float, Range(gt=0)] = 0.75
     """When a mask is kept and the fit of what is left still leaves an rms flow residual above this (pixels at working
-    resolution; ``inf``: never), more than one motion is left: the camera motion is fitted again to the farther part of
-    the samples left (``far_quantile``), the background the movers pass in front of."""
+    resolution; ``inf``: never), what is left may hold part of the movers: the camera motion is fitted again to the
+    farther samples (``far_quantile``), the background the movers pass in front of (``far_near_ratio``)."""
     far_quantile: Annotated[float, Range(ge=0, lt=1)] = 0.4
-    """See ``far_rms_px``: the samples deeper than this quantile of the depths left are kept."""
+    """See ``far_rms_px``: the samples deeper than this quantile of the depths left are refitted."""
+    far_near_ratio: Annotated[float, Range(ge=1)] = 1.1
+    """See ``far_rms_px``: the refit is kept when the nearer samples disagree with it, their median flow residual this
+    many times what it is under the first fit (they move on their own); otherwise one motion explains near and far
+    alike, and the first fit, of all the samples, is the better one."""
 
     def __post_init__(self) -> None:
         validate(self, "frontend.dynamic")

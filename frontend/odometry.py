@@ -248,20 +248,33 @@ class RgbdOdometry:
 
     def _background_fit(self, ref: PreparedFrame, cur: PreparedFrame, samples: tuple[np.ndarray, ...],
                         T_init: np.ndarray, T_start: np.ndarray, odo: Odometry) -> Odometry:
-        """``odo``, or the fit of the farther samples when ``odo`` leaves more than one motion in the view.
+        """``odo``, or the fit of the farther samples when the nearer ones move on their own.
 
         Moving objects pass in front of the static background. When the gate kept a mask and the fit of what is left
-        (``odo``) still leaves an rms flow residual above ``far_rms_px``, what is left holds part of the movers (a
-        person the network missed, most often close to the camera): the samples deeper than ``far_quantile`` of the
-        depths left carry the camera motion. The refit replaces ``odo`` when it succeeds.
+        (``odo``) still leaves an rms flow residual above ``far_rms_px``, what is left may hold part of the movers (a
+        person the network missed, most often close to the camera). The samples deeper than ``far_quantile`` of the
+        depths left are fitted again; the refit replaces ``odo`` when it succeeds and the nearer samples disagree
+        with it (median flow residual ``far_near_ratio`` times theirs under ``odo``).
+
+        Args:
+            samples: what is left after the gate (`_flow_samples`); T_init, T_start: as for `_track_with_flow`.
         """
         cfg = self.config.dynamic
         if not odo.quality.rms_residual_px > cfg.far_rms_px:
             return odo
-        Z = samples[2][:, 2]
-        far = Z >= np.quantile(Z, cfg.far_quantile)
+        P = samples[2]
+        far = P[:, 2] >= np.quantile(P[:, 2], cfg.far_quantile)
         refit = self._track_with_flow(ref, cur, tuple(a[far] for a in samples), T_init, T_start)
-        if not refit.quality.ok:
+        if not refit.quality.ok or far.all():
+            return odo
+        near = ~far
+        u_obs, v_obs = samples[3][near], samples[4][near]
+
+        def near_residual(T_ref_cur: np.ndarray) -> float:
+            res, _ = self._flow_residual(P[near], u_obs, v_obs, se3_inv(T_ref_cur), ref.intrinsics)
+            return float(np.median(np.hypot(res[:, 0], res[:, 1])))
+
+        if near_residual(refit.T_ref_cur) <= cfg.far_near_ratio * near_residual(odo.T_ref_cur):
             return odo
         refit.quality.background_fit = True
         return refit

@@ -193,3 +193,17 @@ def test_a_mover_left_in_front_of_the_background_is_fitted_around(sample: tuple[
     assert _errors(res.T_ref_cur, T_true)[0] < 1e-6, _errors(res.T_ref_cur, T_true)
     no_mask = odo.track_with_flow(ref, cur, flow)  # no moving layer: no refit (a single-layer front end)
     assert not no_mask.quality.background_fit
+
+
+def test_flow_noise_alone_keeps_the_fit_of_all_samples(sample: tuple[TumSequence, np.ndarray]) -> None:
+    """``frontend.dynamic.far_near_ratio``: noisy flow of a single motion leaves the same rms residual as a missed
+    mover, but near and far agree with the refit alike, so the fit of all the samples stays."""
+    odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
+    ref, cur, flow, T_true, mover, _ = _mover_pair(sample, odo)
+    rng = np.random.default_rng(1)  # (fixed: with far_near_ratio 1 this refit would be kept)
+    static = ~mover
+    flow[static] += rng.normal(0.0, 1.0, size=(int(static.sum()), 2)).astype(np.float32)
+    res = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    assert res.quality.ok and res.quality.dynamic_kept > 0
+    assert res.quality.rms_residual_px > odo.config.dynamic.far_rms_px  # (the refit was tried)
+    assert not res.quality.background_fit
