@@ -225,6 +225,7 @@ class RgbdOdometry:
         samples = self._flow_samples(ref, cur, flow)
         T_start = se3_inv(T_init)  # T_cur_ref: the scene motion in the camera frame
         gate = None
+        movers_depth_m = float("inf")  # median depth of the samples the gate keeps out
         if dynamic_mask is not None:
             proposals = [dynamic_mask.astype(bool)]
             carried = ref.dynamic_mask
@@ -234,10 +235,12 @@ class RgbdOdometry:
             dynamic_mask = gate.mask
             us, vs = samples[0], samples[1]
             static = ~dynamic_mask[vs, us]
+            if not static.all():
+                movers_depth_m = float(np.median(samples[2][~static, 2]))
             samples = tuple(a[static] for a in samples)  # type: ignore[assignment]
         odo = self._track_with_flow(ref, cur, samples, T_init, T_start)
         if gate is not None and gate.kept_fraction > 0 and odo.quality.ok:
-            odo = self._background_fit(ref, cur, samples, T_init, T_start, odo)
+            odo = self._background_fit(ref, cur, samples, T_init, T_start, odo, movers_depth_m)
         if gate is not None:
             odo.quality.dynamic_proposed = gate.proposed_fraction
             odo.quality.dynamic_kept = gate.kept_fraction
@@ -247,22 +250,25 @@ class RgbdOdometry:
         return odo
 
     def _background_fit(self, ref: PreparedFrame, cur: PreparedFrame, samples: tuple[np.ndarray, ...],
-                        T_init: np.ndarray, T_start: np.ndarray, odo: Odometry) -> Odometry:
+                        T_init: np.ndarray, T_start: np.ndarray, odo: Odometry, movers_depth_m: float) -> Odometry:
         """``odo``, or the fit of the farther samples when the nearer ones move on their own.
 
-        Moving objects pass in front of the static background. When the gate kept a mask and the fit of what is left
-        (``odo``) still leaves an rms flow residual above ``far_rms_px``, what is left may hold part of the movers (a
-        person the network missed, most often close to the camera). The samples deeper than ``far_quantile`` of the
-        depths left are fitted again; the refit replaces ``odo`` when it succeeds and the nearer samples disagree
-        with it (median flow residual ``far_near_ratio`` times theirs under ``odo``).
+        Moving objects pass in front of the static background. When the gate kept a mask in front of what is left
+        (``movers_depth_m`` below the median depth left) and the fit of what is left (``odo``) still leaves an rms
+        flow residual above ``far_rms_px``, what is left may hold more of the movers (a person the network missed,
+        close to the camera). The samples deeper than ``far_quantile`` of the depths left are fitted again; the refit
+        replaces ``odo`` when it succeeds and the nearer samples disagree with it (median flow residual
+        ``far_near_ratio`` times theirs under ``odo``). Movers the gate finds behind the rest say nothing about the
+        depth of those it missed, and a refit on the deeper samples would follow them: no refit then.
 
         Args:
-            samples: what is left after the gate (`_flow_samples`); T_init, T_start: as for `_track_with_flow`.
+            samples: what is left after the gate (`_flow_samples`); T_init, T_start: as for `_track_with_flow`;
+            movers_depth_m: median depth of the samples the gate kept out, metres.
         """
         cfg = self.config.dynamic
-        if not odo.quality.rms_residual_px > cfg.far_rms_px:
-            return odo
         P = samples[2]
+        if not odo.quality.rms_residual_px > cfg.far_rms_px or not movers_depth_m < float(np.median(P[:, 2])):
+            return odo
         far = P[:, 2] >= np.quantile(P[:, 2], cfg.far_quantile)
         refit = self._track_with_flow(ref, cur, tuple(a[far] for a in samples), T_init, T_start)
         if not refit.quality.ok or far.all():

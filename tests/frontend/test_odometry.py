@@ -173,22 +173,27 @@ def test_the_carried_mask_is_a_second_proposal(sample: tuple[TumSequence, np.nda
 
 
 def test_a_mover_left_in_front_of_the_background_is_fitted_around(sample: tuple[TumSequence, np.ndarray]) -> None:
-    """``frontend.dynamic.far_rms_px``: the gate keeps one mover, but a second one, the nearest structure, is left in
-    the rest (the network missed it). The rest's rms flow residual gives it away, and the refit on the farther samples
-    recovers the camera motion; with the refit off the estimate follows the missed mover."""
+    """``frontend.dynamic.far_rms_px``: the gate keeps one mover near the camera, but a second one, the next nearest
+    structure, is left in the rest (the network missed it). The rest's rms flow residual gives it away, and the refit
+    on the farther samples recovers the camera motion; with the refit off the estimate follows the missed mover."""
     odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
-    ref, cur, flow, T_true, mover, _ = _mover_pair(sample, odo)
-    clean = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover)
-    assert not clean.quality.background_fit and _errors(clean.T_ref_cur, T_true)[0] < 1e-6
+    seq, T_world_cam = sample
+    ref, cur = _prepared(odo, seq, 5), _prepared(odo, seq, 9)
+    T_true = se3_inv(T_world_cam[5]) @ T_world_cam[9]
+    flow = _exact_flow(ref, T_true)
     depth = ref.depth_m
-    near = (depth > 0) & ~mover & (depth < np.quantile(depth[(depth > 0) & ~mover], 0.3))
-    flow[near] += (4.0, -3.0)  # the missed mover, in front of everything else
+    q10, q35 = np.quantile(depth[depth > 0], [0.1, 0.35])
+    kept, missed = (depth > 0) & (depth < q10), (depth >= q10) & (depth < q35)
+    flow[kept] += (3.0, 1.0)
+    clean = odo.track_with_flow(ref, cur, flow, dynamic_mask=kept)
+    assert clean.quality.dynamic_kept > 0 and not clean.quality.background_fit  # (one motion left: no refit)
+    flow[missed] += (4.0, -3.0)
     off_cfg = dataclasses.replace(odo.config, dynamic=dataclasses.replace(odo.config.dynamic, far_rms_px=float("inf")))
-    followed = RgbdOdometry(off_cfg).track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    followed = RgbdOdometry(off_cfg).track_with_flow(ref, cur, flow, dynamic_mask=kept)
     assert not followed.quality.background_fit
     assert followed.quality.rms_residual_px > odo.config.dynamic.far_rms_px
     assert _errors(followed.T_ref_cur, T_true)[0] > 5e-3, _errors(followed.T_ref_cur, T_true)
-    res = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    res = odo.track_with_flow(ref, cur, flow, dynamic_mask=kept)
     assert res.quality.ok and res.quality.background_fit
     assert _errors(res.T_ref_cur, T_true)[0] < 1e-6, _errors(res.T_ref_cur, T_true)
     no_mask = odo.track_with_flow(ref, cur, flow)  # no moving layer: no refit (a single-layer front end)
@@ -207,3 +212,22 @@ def test_flow_noise_alone_keeps_the_fit_of_all_samples(sample: tuple[TumSequence
     assert res.quality.ok and res.quality.dynamic_kept > 0
     assert res.quality.rms_residual_px > odo.config.dynamic.far_rms_px  # (the refit was tried)
     assert not res.quality.background_fit
+
+
+def test_no_refit_when_the_movers_found_are_behind_the_rest(sample: tuple[TumSequence, np.ndarray]) -> None:
+    """The depth order is only a prior when the movers the gate keeps are in front of what is left: with the kept
+    mover and a missed one both at the back of the scene, a refit on the deeper samples would follow the missed one."""
+    odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
+    seq, T_world_cam = sample
+    ref, cur = _prepared(odo, seq, 5), _prepared(odo, seq, 9)
+    T_true = se3_inv(T_world_cam[5]) @ T_world_cam[9]
+    flow = _exact_flow(ref, T_true)
+    depth = ref.depth_m
+    q75, q90 = np.quantile(depth[depth > 0], [0.75, 0.9])
+    kept, missed = depth > q90, (depth > q75) & (depth <= q90)
+    flow[kept] += (3.0, 1.0)
+    flow[missed] += (4.0, -3.0)
+    res = odo.track_with_flow(ref, cur, flow, dynamic_mask=kept)
+    assert res.quality.dynamic_kept > 0 and res.quality.rms_residual_px > odo.config.dynamic.far_rms_px
+    assert not res.quality.background_fit
+    assert _errors(res.T_ref_cur, T_true)[0] < 0.01, _errors(res.T_ref_cur, T_true)
