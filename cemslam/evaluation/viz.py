@@ -86,6 +86,9 @@ class PairView:
     left_out: np.ndarray | None = None
     """(h, w) bool pixels of frame I the front end's estimate left out as moving (``cemnet2``: Net_SEG's split after
     the evidence gate, `cemslam.frontend.dynamic_gate`); None: nothing segmented (all False in the panel)."""
+    frontend_background_fit: bool = False
+    """The front end's estimate is its refit on the deeper samples (`TrackingQuality.background_fit`): after the
+    left-out pixels, what was left still held more than one motion."""
 
     def summary(self) -> dict[str, Any]:
         """The numbers of this pair (JSON-ready; a NaN mean is null)."""
@@ -102,6 +105,7 @@ class PairView:
             "twists": {k: [float(x) for x in v] for k, v in self.twists.items()},
             "frontend_twist": None if self.frontend_twist is None else [float(x) for x in self.frontend_twist],
             "frontend_failure": self.frontend_reason,
+            "frontend_background_fit": self.frontend_background_fit,
             "mean_photometric_error": {r: {k: number(v) for k, v in d.items()} for r, d in self.mean_errors.items()},
         }
 
@@ -235,6 +239,6 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
                     static, dynamic, difference.astype(np.float32), errors, _region_means(errors, valid, static),
                     float(np.linalg.norm(flow, axis=2).max()),
                     se3_log(se3_inv(odo.T_ref_cur)) if odo.quality.ok else None, odo.quality.reason,
-                    odo.reference_dynamic_mask)
+                    odo.reference_dynamic_mask, odo.quality.background_fit)
     log.info("viz %s frames %d, %d: mean photometric error %s", seq.root, i, j, view.mean_errors["all"])
     return view

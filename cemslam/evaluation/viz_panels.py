@@ -135,7 +135,8 @@ def _caption(view: PairView, vmax: float) -> str:
         else f"{k} failed ({view.frontend_reason})" for k, t in twists.items())
     return "\n".join([
         f"Layers: {view.layers}. Global: one rigid fit to every pixel with depth.", motion + " (front end: its own "
-        "estimate, IRLS and refinement).",
+        "estimate, IRLS and refinement" + ("; refitted on the deeper samples, behind the movers" if
+                                           view.frontend_background_fit else "") + ").",
         f"Flow and motion fields: hue = direction, saturation up to {view.max_flow_px:.2f} px (the largest optical "
         f"flow), grey = no depth. Errors: |RGB| in [0, 1], mean of the channels, colour scale 0-{vmax:.2f}.",
         *rows])

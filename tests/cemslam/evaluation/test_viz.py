@@ -50,6 +50,7 @@ def test_cli_writes_every_panel(sample_dir: Path, tmp_path: Path, capsys: pytest
     assert summary["frames"] == [3, 4] and summary["frontend"] == "cemnet2"  # the default with the bundled checkpoint
     assert summary["size"] == [320, 240]
     assert "Net_SEG" in summary["layers"]
+    assert summary["frontend_background_fit"] is False  # a static scene: one motion, no refit
     printed = capsys.readouterr().out
     assert "mean photometric error" in printed and str(out) in printed
 
