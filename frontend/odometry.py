@@ -270,8 +270,10 @@ class RgbdOdometry:
         if not odo.quality.rms_residual_px > cfg.far_rms_px or not movers_depth_m < float(np.median(P[:, 2])):
             return odo
         far = P[:, 2] >= np.quantile(P[:, 2], cfg.far_quantile)
+        if far.all():  # (one depth: nothing nearer to test the refit on)
+            return odo
         refit = self._track_with_flow(ref, cur, tuple(a[far] for a in samples), T_init, T_start)
-        if not refit.quality.ok or far.all():
+        if not refit.quality.ok:
             return odo
         near = ~far
         u_obs, v_obs = samples[3][near], samples[4][near]

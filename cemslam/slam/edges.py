@@ -82,3 +82,9 @@ def motion_size(T_a_b: np.ndarray) -> tuple[float, float]:
 def is_finite(odo: Odometry) -> bool:
     """True when the estimate and its covariance hold no NaN or inf (nothing non-finite enters the graph)."""
     return bool(np.all(np.isfinite(odo.T_ref_cur)) and np.all(np.isfinite(odo.cov_v_omega)))
+
+
+def fail_if_not_finite(odo: Odometry) -> None:
+    """Mark a successful estimate ``odo`` failed when it holds a NaN or inf (`is_finite`): it must not enter the graph."""
+    if odo.quality.ok and not is_finite(odo):
+        odo.quality.ok, odo.quality.reason = False, "non-finite estimate"

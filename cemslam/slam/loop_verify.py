@@ -13,7 +13,7 @@ from cemslam.config import LoopRefinementConfig
 from cemslam.frontend.flow_classical import ClassicalFlow
 from cemslam.frontend.odometry import PreparedFrame
 from cemslam.geometry.lie import se3_inv
-from cemslam.slam.edges import is_finite, motion_size
+from cemslam.slam.edges import fail_if_not_finite, motion_size
 from cemslam.slam.frontends import FrontEnd
 
 log = logging.getLogger(__name__)
@@ -58,8 +58,7 @@ class LoopVerifier:
             res = self.odometry.track_with_flow(old, cur, self._flow(old.gray, cur.gray), closure.T_i_j)
         else:
             res = self.odometry.track(old, cur, closure.T_i_j)
-        if res.quality.ok and not is_finite(res):
-            res.quality.ok, res.quality.reason = False, "non-finite estimate"
+        fail_if_not_finite(res)
         if not res.quality.ok or res.quality.inlier_ratio < cfg.min_inlier_ratio:
             log.debug("loop %d-%d rejected by dense verification: %s (inliers %.2f)", closure.i, closure.j,
                       res.quality.reason or "low inlier ratio", res.quality.inlier_ratio)

@@ -19,7 +19,7 @@ from cemslam.config import Config
 from cemslam.frontend.odometry import Odometry, PreparedFrame, working_factor
 from cemslam.geometry.trajectory import PoseBuffer
 from cemslam.slam.consistency import ChainGate
-from cemslam.slam.edges import Edge, EdgeLog, is_finite
+from cemslam.slam.edges import Edge, EdgeLog, fail_if_not_finite, is_finite
 from cemslam.slam.frontends import make_odometry
 from cemslam.slam.keyframes import needs_new_keyframe, static_keyframe, track_from_keyframe
 from cemslam.slam.loop_search import LoopSearch
@@ -191,8 +191,7 @@ class Tracker:
                 odo = self.odometry.track_with_flow(prev, cur, flow, self._T_ref_cur_last, dynamic_mask=dyn)
         except np.linalg.LinAlgError as e:  # a singular system in the front end is a failed pair too
             return None, f"front end: {e}"
-        if odo.quality.ok and not is_finite(odo):
-            odo.quality.ok, odo.quality.reason = False, "non-finite estimate"
+        fail_if_not_finite(odo)
         if odo.quality.ok and (why := self.tracking_loss.implausible(prev, cur, odo.T_ref_cur)) is not None:
             odo.quality.ok, odo.quality.reason = False, why
         return odo, None if odo.quality.ok else odo.quality.reason

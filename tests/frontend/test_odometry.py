@@ -117,14 +117,20 @@ def test_bad_inputs_raise_value_error(sample: tuple[TumSequence, np.ndarray]) ->
         OdometryConfig(robust="l3")
 
 
+def _exact_pair(sample: tuple[TumSequence, np.ndarray], odo: RgbdOdometry
+                ) -> tuple[PreparedFrame, PreparedFrame, np.ndarray, np.ndarray]:
+    """Frames 5 -> 9 of the sample, their exact flow (h, w, 2) pixels and the true (4, 4) ``T_ref_cur``."""
+    seq, T_world_cam = sample
+    ref, cur = _prepared(odo, seq, 5), _prepared(odo, seq, 9)
+    T_true = se3_inv(T_world_cam[5]) @ T_world_cam[9]
+    return ref, cur, _exact_flow(ref, T_true), T_true
+
+
 def _mover_pair(sample: tuple[TumSequence, np.ndarray], odo: RgbdOdometry
                 ) -> tuple[PreparedFrame, PreparedFrame, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Frames 5 -> 9 with their exact flow, except in a box that moves on its own (3 px right, 1 px down), and two
     proposed masks: the mover and a static patch that a segmentation network might call dynamic."""
-    seq, T_world_cam = sample
-    ref, cur = _prepared(odo, seq, 5), _prepared(odo, seq, 9)
-    T_true = se3_inv(T_world_cam[5]) @ T_world_cam[9]
-    flow = _exact_flow(ref, T_true)
+    ref, cur, flow, T_true = _exact_pair(sample, odo)
     h, w = flow.shape[:2]
     mover = np.zeros((h, w), bool)
     mover[h // 4: h // 2, w // 4: w // 2] = True
@@ -177,10 +183,7 @@ def test_a_mover_left_in_front_of_the_background_is_fitted_around(sample: tuple[
     structure, is left in the rest (the network missed it). The rest's rms flow residual gives it away, and the refit
     on the farther samples recovers the camera motion; with the refit off the estimate follows the missed mover."""
     odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
-    seq, T_world_cam = sample
-    ref, cur = _prepared(odo, seq, 5), _prepared(odo, seq, 9)
-    T_true = se3_inv(T_world_cam[5]) @ T_world_cam[9]
-    flow = _exact_flow(ref, T_true)
+    ref, cur, flow, T_true = _exact_pair(sample, odo)
     depth = ref.depth_m
     q10, q35 = np.quantile(depth[depth > 0], [0.1, 0.35])
     kept, missed = (depth > 0) & (depth < q10), (depth >= q10) & (depth < q35)
@@ -218,10 +221,7 @@ def test_no_refit_when_the_movers_found_are_behind_the_rest(sample: tuple[TumSeq
     """The depth order is only a prior when the movers the gate keeps are in front of what is left: with the kept
     mover and a missed one both at the back of the scene, a refit on the deeper samples would follow the missed one."""
     odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
-    seq, T_world_cam = sample
-    ref, cur = _prepared(odo, seq, 5), _prepared(odo, seq, 9)
-    T_true = se3_inv(T_world_cam[5]) @ T_world_cam[9]
-    flow = _exact_flow(ref, T_true)
+    ref, cur, flow, T_true = _exact_pair(sample, odo)
     depth = ref.depth_m
     q75, q90 = np.quantile(depth[depth > 0], [0.75, 0.9])
     kept, missed = depth > q90, (depth > q75) & (depth <= q90)

@@ -7,7 +7,7 @@ import pytest
 
 from cemslam.frontend.odometry import Odometry, TrackingQuality
 from cemslam.geometry.lie import se3_exp
-from cemslam.slam.edges import Edge, EdgeLog, is_finite, motion_size
+from cemslam.slam.edges import Edge, EdgeLog, fail_if_not_finite, is_finite, motion_size
 
 
 def _edge(j: int, kind: str = "odometry", inliers: float = 0.5, iterations: int = 4, rms: float = 1.0) -> Edge:
@@ -83,3 +83,17 @@ def test_motion_size_and_finite() -> None:
     cov = np.eye(6)
     cov[5, 5] = np.inf
     assert not is_finite(Odometry(T, cov, q))
+
+
+def test_a_non_finite_estimate_is_failed() -> None:
+    good = Odometry(np.eye(4), np.eye(6), TrackingQuality(ok=True))
+    fail_if_not_finite(good)
+    assert good.quality.ok and good.quality.reason == ""
+    cov = np.eye(6)
+    cov[2, 2] = np.nan
+    bad = Odometry(np.eye(4), cov, TrackingQuality(ok=True))
+    fail_if_not_finite(bad)
+    assert not bad.quality.ok and bad.quality.reason == "non-finite estimate"
+    failed = Odometry(np.eye(4), cov, TrackingQuality(ok=False, reason="degenerate geometry"))
+    fail_if_not_finite(failed)  # an earlier failure keeps its reason
+    assert failed.quality.reason == "degenerate geometry"
