@@ -40,6 +40,10 @@ class PoseGraphConfig:
     robust_k: _Positive = 1.345
     incremental: bool = True
     """Run ISAM2 during the run (at every keyframe) so keyframe poses are re-anchored on the current optimum."""
+    incremental_window: Annotated[int, Range(ge=0)] = 200
+    """The most keyframes ISAM2 holds (0: all of them). Beyond it ISAM2 keeps the newest half, the older
+    keyframes keep their estimates, and a loop closure to one of them solves the full graph once
+    (`cemslam.backend.incremental`): the memory of a long run stays bounded."""
     final_batch: bool = True
     """Finish with a batch Levenberg-Marquardt over the full graph (else the ISAM2 estimate is final)."""
     marginalize_frames: bool = True

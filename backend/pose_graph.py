@@ -90,7 +90,9 @@ class PoseGraph:
         self._priored: set[int] = set()
         self._result: gtsam.Values | None = None  # last optimised values; None once the graph changes
         # ISAM2 gets every factor and value too; the full graph above is kept for batch LM and marginals.
-        self._incremental = IncrementalSolver()
+        self._incremental = IncrementalSolver(
+            config.incremental_window,
+            lm_params(config.max_iterations, config.relative_error_tol, config.absolute_error_tol))
         self._released = False  # `release` was called: the graph is gone
         self._default_prior_cov = np.diag([config.prior_sigma_trans_m**2] * 3 + [config.prior_sigma_rot_rad**2] * 3)
         # Frame marginalisation (``marginalize_frames``): graph variables, poses and factors of the open
@@ -310,7 +312,7 @@ class PoseGraph:
         if self._incremental.released:
             raise RuntimeError("the incremental solver was released (release_incremental)")
         self._promote_pending()
-        return self._incremental.update()
+        return self._incremental.update(self._graph)
 
     def release(self) -> None:
         """Free everything but `last_stats` (factors, values, segments, solvers) once the results are read.
@@ -359,6 +361,13 @@ class PoseGraph:
             "n_graph_poses": len(self._kept),
         }
         return recover_frames(self.config, self._segments, kept) if complete else kept
+
+    def incremental_report(self) -> dict[str, int]:
+        """What the incremental solver did (for the run's report; still there after `release`): ``window``
+        (``incremental_window``), ``restarts`` (ISAM2 rebuilt over the window) and ``full_solves`` (of those,
+        after a factor reaching behind the window solved the full graph)."""
+        inc = self._incremental
+        return {"window": inc.window, "restarts": inc.restarts, "full_solves": inc.batches}
 
     def incremental_poses(self, indices: list[int] | set[int] | dict[int, object]) -> dict[int, np.ndarray]:
         """ISAM2 estimates of several poses from one ``calculateEstimate`` (index -> (4, 4) ``T_world_cam``).

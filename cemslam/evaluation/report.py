@@ -46,7 +46,10 @@ def markdown_report(report: dict[str, Any]) -> str:
            if (n := report["frontend"].get("background_fits", 0)) else ""),
         f"- pose graph: {report['backend']['n_poses']} poses, factors {report['backend']['n_factors']}, "
         f"error {report['backend']['initial_error']:.4g} -> {report['backend']['final_error']:.4g} "
-        f"in {report['backend']['iterations']} iterations",
+        f"in {report['backend']['iterations']} iterations"
+        + (f"; online ISAM2 rebuilt over its {inc['window']}-keyframe window {inc['restarts']} times, "
+           f"{inc['full_solves']} of them after a full solve for a loop behind it"
+           if (inc := report["backend"].get("incremental") or {}).get("restarts") else ""),
         _marginals_line(report.get("keyframe_marginals") or []),
         _gaps_lines(report.get("tracking_gaps") or []),
         _skipped_lines(report.get("skipped_frames") or []),

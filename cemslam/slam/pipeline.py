@@ -247,6 +247,8 @@ def _report(seq: TumSequence, tracker: Tracker, frame_ids: Sequence[int], timing
     quality = tracker.edges.summary("odometry")
     marginals = _keyframe_marginals(tracker)
     stats = tracker.graph.last_stats
+    if config.backend.incremental:
+        stats = {**stats, "incremental": tracker.graph.incremental_report()}
     tracker.release_graph()  # the evaluation and the outputs reuse its memory
     files = dict(OUTPUT_FILES)
     if not config.output.plot:

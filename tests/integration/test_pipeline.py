@@ -139,3 +139,21 @@ def test_repeated_frames_get_interpolated_poses(sample_dir: Path, tmp_path: Path
     T_9_10_gt = np.linalg.inv(gt.T_world_cam[9]) @ gt.T_world_cam[10]
     assert np.linalg.norm(T_9_10[:3, 3] - T_9_10_gt[:3, 3]) < 0.25 * np.linalg.norm(T_9_10_gt[:3, 3]) + 1e-3
     assert "repeated frames: 2" in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_a_bounded_isam2_window_finds_the_same_loops_and_trajectory(sample_dir: Path, tmp_path: Path) -> None:
+    """With a window of 4 keyframes the loops of the way back reach behind it: the full solves that handle them
+    give the same closures and the same final optimum as one ISAM2 over every keyframe."""
+    seq = _there_and_back(sample_dir, tmp_path / "seq")
+    runs = {w: run_sequence(seq, tmp_path / f"out{w}", load_config(None, ["output.plot=false",
+                                                                         f"backend.incremental_window={w}"]))
+            for w in (0, 4)}
+    unbounded, bounded = runs[0].report, runs[4].report
+    assert unbounded["backend"]["incremental"] == {"window": 0, "restarts": 0, "full_solves": 0}
+    inc = bounded["backend"]["incremental"]
+    assert inc["window"] == 4 and inc["restarts"] > inc["full_solves"] >= 1
+    assert "rebuilt over its 4-keyframe window" in (tmp_path / "out4" / "report.md").read_text()
+    assert bounded["loop_closures"] == unbounded["loop_closures"] and unbounded["loop_closures"]
+    a = read_tum(tmp_path / "out0" / "trajectory_optimized.tum").T_world_cam
+    b = read_tum(tmp_path / "out4" / "trajectory_optimized.tum").T_world_cam
+    assert np.abs(a - b).max() < 1e-6
