@@ -72,7 +72,8 @@ class Segment:
 
 
 class SegmentStore:
-    """Every closed segment in shared chunked arrays (`Rows`), ~600 bytes per frame and no Python objects.
+    """Every closed segment in shared chunked arrays (`Rows`), ~600 bytes per frame and no Python objects; the
+    per-frame arrays keep their full chunks in a temporary file (memory stays at about two chunks of each).
 
     Per inner pose: its index (int64) and local pose (3, 4) float32; per measurement: ``(i, j)`` int64,
     ``T_i_j[:3]`` (3, 4) float64, the covariance's upper triangle (21,) float64 (exact: `floored_covariance`
@@ -81,12 +82,14 @@ class SegmentStore:
 
     def __init__(self) -> None:
         self._index = Rows((6,), np.int64)  # base, end, first pose row, pose stop, first measurement row, stop
-        self._poses = Rows((), np.int64)
-        self._T_base_p = Rows((3, 4), np.float32)
-        self._ij = Rows((2,), np.int64)
-        self._T = Rows((3, 4), np.float64)
-        self._cov = Rows((21,), np.float64)
-        self._robust = Rows((), np.bool_)
+        # Per frame and per measurement: written once, read back at the end (`recover_frames`), so the full
+        # chunks wait in a temporary file (`Rows` ``spill``) and memory does not grow with the run.
+        self._poses = Rows((), np.int64, spill=True)
+        self._T_base_p = Rows((3, 4), np.float32, spill=True)
+        self._ij = Rows((2,), np.int64, spill=True)
+        self._T = Rows((3, 4), np.float64, spill=True)
+        self._cov = Rows((21,), np.float64, spill=True)
+        self._robust = Rows((), np.bool_, spill=True)
 
     def __len__(self) -> int:
         return len(self._index)

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import tempfile
+
 import numpy as np
+import pytest
 
 from cemslam.backend.compact import IndexSet, Rows
 
@@ -37,3 +40,27 @@ def test_index_set_matches_a_python_set() -> None:
     assert all((k in ix) == (k in ref) for k in range(-5, 260))
     assert 10**12 + 1 in ix and 10**12 + 2 not in ix and "1" not in ix
     assert len(ix._starts) < 60  # runs, not one entry per index
+
+
+def test_spilled_rows_come_back_from_the_file_and_leave_memory() -> None:
+    ref = np.arange(60, dtype=np.float64).reshape(20, 3)
+    rows = Rows((3,), np.float64, chunk_rows=4, spill=True)
+    for start in range(0, 20, 3):  # appends that straddle chunk ends
+        rows.extend(ref[start : start + 3])
+    assert len(rows) == 20 and rows.in_memory == 0  # 5 chunks, all full, all spilled
+    assert np.array_equal(rows.get(0, 20), ref)
+    for a, b in [(0, 4), (3, 9), (17, 20), (5, 6), (8, 8)]:
+        assert np.array_equal(rows.get(a, b), ref[a:b])
+    plain = Rows((3,), np.float64, chunk_rows=4)
+    plain.extend(ref)
+    assert plain.in_memory == 5 and np.array_equal(plain.get(0, 20), ref)
+
+
+def test_spill_falls_back_to_memory_without_a_temporary_directory(monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_file(*args: object, **kwargs: object) -> None:
+        raise OSError("read-only file system")
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", no_file)
+    rows = Rows((), np.int64, chunk_rows=2, spill=True)
+    rows.extend(np.arange(7))
+    assert rows.in_memory == 4 and np.array_equal(rows.get(0, 7), np.arange(7))
