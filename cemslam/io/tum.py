@@ -9,6 +9,7 @@ followed by OpenCV distortion coefficients: the frames are then undistorted, `ce
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,7 +94,13 @@ class Frame:
     """(H, W) float32 metres, 0 where there is no reading (undistorted like ``rgb``); None when reading colour
     only (``rgb_only``)."""
     intrinsics: Intrinsics
-    rgb_path: Path = field(repr=False, default=Path())
+    rgb_file: str = field(repr=False, default="")
+    """The colour image's file (a string: a `Path` per frame would intern its parts for the rest of the run)."""
+
+    @property
+    def rgb_path(self) -> Path:
+        """The colour image's file."""
+        return Path(self.rgb_file)
 
 
 def read_list_file(path: Path) -> tuple[np.ndarray, list[str]]:
@@ -151,13 +158,19 @@ class _FileList:
 
     def __init__(self, root: Path, names: list[str]) -> None:
         self.root = root
+        self._root = str(root)
         self._names = np.array([n.encode("utf-8", "surrogateescape") for n in names], dtype=np.bytes_)
 
     def __len__(self) -> int:
         return int(self._names.size)
 
     def __getitem__(self, i: int) -> Path:
-        return self.root / bytes(self._names[i]).decode("utf-8", "surrogateescape")
+        return Path(self.file(i))
+
+    def file(self, i: int) -> str:
+        """File ``i`` as a string (reading every frame through a `Path` would intern its parts in Python's table of
+        interned strings: ~2 MB more memory on a 10,000-frame run)."""
+        return os.path.join(self._root, bytes(self._names[i]).decode("utf-8", "surrogateescape"))
 
 
 def _uniform(image: np.ndarray) -> bool:
@@ -280,12 +293,13 @@ class TumSequence:
         return self.undistorter.coefficients if self.undistorter is not None else ()
 
     @staticmethod
-    def _read_bytes(path: Path, what: str, i: int) -> np.ndarray:
+    def _read_bytes(path: Path | str, what: str, i: int) -> np.ndarray:
         """The bytes of an image file as (N,) uint8; `FrameReadError` if missing, empty or truncated."""
-        if not path.is_file():
+        if not os.path.isfile(path):
             raise FrameReadError(f"frame {i}: {path}: {what} file not found", i)
         try:
-            data = path.read_bytes()
+            with open(path, "rb") as f:
+                data = f.read()
         except OSError as e:
             raise FrameReadError(f"frame {i}: {path}: cannot read {what} file ({e.strerror or e})", i) from None
         if not data:
@@ -303,14 +317,14 @@ class TumSequence:
         return cls._decode_rgb(cls._read_bytes(path, "image", i), path, i)
 
     @staticmethod
-    def _decode_rgb(data: np.ndarray, path: Path, i: int) -> np.ndarray:
+    def _decode_rgb(data: np.ndarray, path: Path | str, i: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB image from the file contents ``data`` ((N,) uint8) of ``path``."""
         bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
         if bgr is None:
             raise FrameReadError(f"frame {i}: {path}: cannot read image (corrupt or unsupported format)", i)
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
-    def _decode_depth(self, data: np.ndarray, path: Path, i: int) -> np.ndarray:
+    def _decode_depth(self, data: np.ndarray, path: Path | str, i: int) -> np.ndarray:
         """(H, W) float32 depth, metres, from the file contents ``data`` ((N,) uint8) of ``path``;
         `FrameReadError` when it cannot be used."""
         raw = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
@@ -337,20 +351,20 @@ class TumSequence:
 
     def _frame_bytes(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
         """The undecoded colour and depth files of frame ``i`` ((N,) uint8 each; depth None with ``rgb_only``)."""
-        rgb_data = self._read_bytes(self._rgb_paths[i], "image", i)
-        depth_data = None if self.config.rgb_only else self._read_bytes(self._depth_paths[i], "depth", i)
+        rgb_data = self._read_bytes(self._rgb_paths.file(i), "image", i)
+        depth_data = None if self.config.rgb_only else self._read_bytes(self._depth_paths.file(i), "depth", i)
         return rgb_data, depth_data
 
     def _decode(self, i: int, rgb_data: np.ndarray, depth_data: np.ndarray | None) -> Frame:
         """Frame ``i`` from its file contents (see `frame` for the errors)."""
         K = self.intrinsics
-        rgb = self._decode_rgb(rgb_data, self._rgb_paths[i], i)
+        rgb = self._decode_rgb(rgb_data, self._rgb_paths.file(i), i)
         if rgb.shape[:2] != (K.height, K.width):
             raise FrameReadError(
                 f"frame {i}: {self._rgb_paths[i]}: image is {rgb.shape[1]}x{rgb.shape[0]}, the sequence is "
                 f"{K.width}x{K.height} (one sequence must keep one resolution and one calibration)", i
             )
-        depth = None if depth_data is None else self._decode_depth(depth_data, self._depth_paths[i], i)
+        depth = None if depth_data is None else self._decode_depth(depth_data, self._depth_paths.file(i), i)
         if depth is not None and depth.shape != rgb.shape[:2]:
             raise FrameReadError(
                 f"frame {i}: {self._depth_paths[i]}: depth is {depth.shape[1]}x{depth.shape[0]} but its colour "
@@ -360,7 +374,7 @@ class TumSequence:
         if self._undistorter is not None:  # (set with the intrinsics above)
             rgb = self._undistorter.rgb(rgb)
             depth = None if depth is None else self._undistorter.depth(depth)
-        return Frame(i, float(self.timestamps_s[i]), rgb, depth, K, self._rgb_paths[i])
+        return Frame(i, float(self.timestamps_s[i]), rgb, depth, K, self._rgb_paths.file(i))
 
     def frames(self, skip_bad: bool | None = None) -> Iterator[Frame]:
         """Iterate over the frames, optionally skipping bad ones and (``config.repeated_images``) repeated ones.
