@@ -18,10 +18,10 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
-from cemslam.backend.compact import Rows
 from cemslam.backend.graph_config import PoseGraphConfig
 from cemslam.backend.gtsam_convert import floored_covariance, from_pose3, lm_params, noise_model, to_pose3
 from cemslam.geometry.lie import cov_to_gtsam_order, se3_inv
+from cemslam.rows import Rows
 
 _FIXED_SIGMA = 1e-7
 """Standard deviation (m / rad) of the priors that hold a segment's keyframes fixed in its local solve."""

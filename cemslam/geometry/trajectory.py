@@ -23,6 +23,7 @@ import numpy as np
 
 from cemslam.errors import TrajectoryError
 from cemslam.geometry.lie import R_to_quat_xyzw, quat_xyzw_to_R, so3_exp, so3_log
+from cemslam.rows import Rows
 
 logger = logging.getLogger(__name__)
 
@@ -114,51 +115,53 @@ class Trajectory:
 
 
 class PoseBuffer:
-    """A growing list of (4, 4) poses in one contiguous float64 array (128 bytes per pose instead of a NumPy object
-    each): ``append``, indexing (ints, negative ints and slices; slices are views) and ``len``.
+    """A growing list of (4, 4) float64 poses in chunks of one array each (128 bytes per pose instead of a NumPy
+    object each): ``append``, indexing (ints, negative ints and slices), assignment and ``len``.
 
-    ``np.stack(buffer[:k])`` and ``buffer.array()`` give a (k, 4, 4) array.
+    ``np.stack(buffer[:k])`` and ``buffer.array()`` give a (k, 4, 4) array. An int index gives a view of the stored
+    pose while its chunk is in memory. With ``spill`` the chunks older than the newest two wait in an unnamed
+    temporary file (`cemslam.rows.Rows`): a long run's memory does not grow with its poses, and the old ones are
+    read back when indexed.
     """
 
-    def __init__(self, capacity: int = 1024) -> None:
-        self._data = np.empty((max(1, capacity), 4, 4))
-        self._n = 0
+    def __init__(self, capacity: int = 1024, spill: bool = False) -> None:
+        """``capacity``: poses per chunk."""
+        self._rows = Rows((4, 4), np.float64, chunk_rows=max(1, capacity), spill=spill, keep_chunks=1)
 
     def __len__(self) -> int:
-        return self._n
+        return len(self._rows)
 
     def append(self, T: np.ndarray) -> None:
         """Add one (4, 4) pose."""
         T = np.asarray(T, dtype=np.float64)
         if T.shape != (4, 4):
             raise ValueError(f"a pose must be (4, 4), got {T.shape}")
-        if self._n == self._data.shape[0]:
-            grown = np.empty((2 * self._data.shape[0], 4, 4))
-            grown[: self._n] = self._data[: self._n]
-            self._data = grown
-        self._data[self._n] = T
-        self._n += 1
+        self._rows.extend(T[None])
 
     def array(self) -> np.ndarray:
-        """(N, 4, 4) view of every pose."""
-        return self._data[: self._n]
+        """(N, 4, 4) array of every pose (a view when they lie in one chunk, else a copy)."""
+        return self._rows.get(0, len(self._rows))
+
+    def _index(self, key: int) -> int:
+        i, n = int(key), len(self._rows)
+        if not -n <= i < n:
+            raise IndexError(f"pose {key} out of range [0, {n})")
+        return i % n
 
     def __getitem__(self, key: int | slice) -> np.ndarray:
         if isinstance(key, slice):
+            start, stop, step = key.indices(len(self._rows))
+            if step == 1:
+                return self._rows.get(start, max(start, stop))
             return self.array()[key]
-        i = int(key)
-        if not -self._n <= i < self._n:
-            raise IndexError(f"pose {key} out of range [0, {self._n})")
-        return self._data[i % self._n]
+        i = self._index(key)
+        return self._rows.get(i, i + 1)[0]
 
     def __setitem__(self, key: int, T: np.ndarray) -> None:
-        i = int(key)
-        if not -self._n <= i < self._n:
-            raise IndexError(f"pose {key} out of range [0, {self._n})")
-        self._data[i % self._n] = T
+        self._rows.set(self._index(key), np.asarray(T, dtype=np.float64))
 
     def __iter__(self) -> Iterator[np.ndarray]:
-        """(4, 4) views of the poses in order."""
+        """(4, 4) poses in order."""
         return iter(self.array())
 
 

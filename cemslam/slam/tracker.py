@@ -52,8 +52,8 @@ class Tracker:
         self.odometry = make_odometry(config)
         self.graph = PoseGraph(config.backend)
         self.timestamps_s = array.array("d")  # per frame, seconds (8 bytes each, not a float object)
-        self.T_world_cam_raw = PoseBuffer()  # per frame: chained front-end motions
-        self.T_world_cam_est = PoseBuffer()  # per frame: the online estimate (keyframe pose x tracking)
+        self.T_world_cam_raw = PoseBuffer(spill=True)  # per frame: chained front-end motions
+        self.T_world_cam_est = PoseBuffer(spill=True)  # per frame: the online estimate (keyframe pose x tracking)
         self.edges = EdgeLog(self.EDGE_WINDOW)
         self.keyframe_indices: list[int] = []
         self.tracking_loss = TrackingLoss(config.tracking_loss)

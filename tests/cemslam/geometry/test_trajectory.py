@@ -228,3 +228,22 @@ def test_detect_format(tmp_path: Path) -> None:
         read_trajectory(tum, "kitti")
     with pytest.raises(ValueError, match="fmt"):
         read_trajectory(tum, "euroc")  # type: ignore[arg-type]
+
+
+def test_pose_buffer_spills_old_chunks_and_reads_them_back() -> None:
+    from cemslam.geometry.trajectory import PoseBuffer
+
+    rng = np.random.default_rng(1)
+    poses = [np.eye(4) + 0.01 * rng.normal(size=(4, 4)) for _ in range(11)]
+    buf = PoseBuffer(capacity=2, spill=True)  # chunks of 2 poses: all but the newest two go to the file
+    for T in poses:
+        buf.append(T)
+    assert buf._rows.in_memory == 2
+    for k in (0, 3, -1, 6):
+        np.testing.assert_array_equal(buf[k], poses[k])
+    buf[1] = np.eye(4)  # a spilled pose
+    poses[1] = np.eye(4)
+    np.testing.assert_array_equal(buf.array(), np.stack(poses))
+    np.testing.assert_array_equal(np.stack(buf[:5]), np.stack(poses[:5]))
+    np.testing.assert_array_equal(buf[1:9:3], np.stack(poses[1:9:3]))
+    assert [float(T[0, 0]) for T in buf] == [float(T[0, 0]) for T in poses]
