@@ -11,8 +11,9 @@ run it would outgrow everything else the run keeps. With a window, ISAM2 holds t
   *anchor* is the oldest of them). The variables before the anchor keep their current estimates (*frozen*);
   those that share a factor with the window enter the new ISAM2 held by a tight prior at that estimate.
 * A new factor that reaches a variable before the anchor (a loop closure to an old place) cannot be absorbed by
-  the window alone: the full graph is solved once with Levenberg-Marquardt from the current estimates, every
-  estimate becomes that optimum, and ISAM2 is rebuilt over the newest ``window // 2`` variables.
+  the window alone: the full graph is solved once (Gauss-Newton from the current estimates, at most
+  `SOLVE_ITERATIONS`), every estimate becomes that solution, and ISAM2 is rebuilt over the newest ``window // 2``
+  variables.
 
 Until a run has more than ``window`` variables this is exactly one ISAM2 over all of them. Memory is then
 bounded by ``window`` (plus the batch's working memory at old loop closures, which the final batch needs
@@ -22,6 +23,7 @@ anyway) instead of growing with the run.
 from __future__ import annotations
 
 import logging
+import time
 
 import gtsam
 import numpy as np
@@ -30,6 +32,12 @@ from gtsam.symbol_shorthand import X
 from cemslam.backend.gtsam_convert import from_pose3
 
 log = logging.getLogger(__name__)
+
+SOLVE_ITERATIONS = 5
+"""Gauss-Newton iterations of the full-graph solve at a loop behind the window, from the current estimates. Like
+ISAM2's one step per update, the online estimate needs no exact convergence (the final batch has it); Levenberg-
+Marquardt took 10-54 iterations there (0.1-0.5 s at 850 keyframes on the tracking thread), 5 Gauss-Newton
+iterations 3-70 ms, with the same closures and final ATE on 5,000 synthetic frames."""
 
 _FROZEN_SIGMA = 1e-7
 """Standard deviation (m / rad) of the priors that hold frozen variables at their estimates in a rebuilt ISAM2."""
@@ -45,24 +53,30 @@ class IncrementalSolver:
     Args:
         window: the most variables ISAM2 holds free (0: no bound, one ISAM2 over every variable). Variables
             must be added in increasing index order once a window is in use (keyframes are).
-        batch_params: Levenberg-Marquardt settings of the full-graph solve at a factor that reaches behind the
-            window (GTSAM defaults when None).
+        relative_error_tol, absolute_error_tol: stops of the full-graph solve at a factor that reaches behind the
+            window (Gauss-Newton, at most `SOLVE_ITERATIONS` iterations).
 
     Attributes:
         released: `release` was called: nothing is queued any more and `update` raises RuntimeError.
         restarts: how often ISAM2 was rebuilt over the window (``window`` > 0).
         batches: how many of those rebuilds followed a full-graph solve (a factor reaching behind the window).
+        batch_s, batch_max_s: time in those solves, seconds: in all of them and in the longest.
     """
 
-    def __init__(self, window: int = 0, batch_params: gtsam.LevenbergMarquardtParams | None = None) -> None:
+    def __init__(self, window: int = 0, relative_error_tol: float = 1e-6, absolute_error_tol: float = 1e-9) -> None:
         if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 0:
             raise ValueError(f"window must be an integer >= 0, got {window!r}")
         self.window = int(window)
-        self._batch_params = batch_params if batch_params is not None else gtsam.LevenbergMarquardtParams()
+        self._solve_params = gtsam.GaussNewtonParams()
+        self._solve_params.setMaxIterations(SOLVE_ITERATIONS)
+        self._solve_params.setRelativeErrorTol(float(relative_error_tol))
+        self._solve_params.setAbsoluteErrorTol(float(absolute_error_tol))
         self._isam: gtsam.ISAM2 | None = None  # created at the first `update`
         self.released = False
         self.restarts = 0
         self.batches = 0
+        self.batch_s = 0.0
+        self.batch_max_s = 0.0
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         self._anchor = 0  # variables with index >= anchor are free in ISAM2, the others frozen
@@ -119,8 +133,14 @@ class IncrementalSolver:
                 values.insert(self._new_values)
                 log.info("incremental: factor %s reaches behind the window (anchor %d): full solve of %d variables",
                          behind, self._anchor, values.size())
-                values = gtsam.LevenbergMarquardtOptimizer(graph, values, self._batch_params).optimize()
+                t0 = time.perf_counter()
+                optimizer = gtsam.GaussNewtonOptimizer(graph, values, self._solve_params)
+                values = optimizer.optimize()
+                dt = time.perf_counter() - t0
                 self.batches += 1
+                self.batch_s += dt
+                self.batch_max_s = max(self.batch_max_s, dt)
+                log.debug("incremental: full solve in %.3f s, %d iterations", dt, optimizer.iterations())
                 self._restart(graph, values)
             elif self._n_free + n_values > self.window:
                 values = self._current_values()

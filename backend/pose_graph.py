@@ -90,9 +90,8 @@ class PoseGraph:
         self._priored: set[int] = set()
         self._result: gtsam.Values | None = None  # last optimised values; None once the graph changes
         # ISAM2 gets every factor and value too; the full graph above is kept for batch LM and marginals.
-        self._incremental = IncrementalSolver(
-            config.incremental_window,
-            lm_params(config.max_iterations, config.relative_error_tol, config.absolute_error_tol))
+        self._incremental = IncrementalSolver(config.incremental_window, config.relative_error_tol,
+                                              config.absolute_error_tol)
         self._released = False  # `release` was called: the graph is gone
         self._default_prior_cov = np.diag([config.prior_sigma_trans_m**2] * 3 + [config.prior_sigma_rot_rad**2] * 3)
         # Frame marginalisation (``marginalize_frames``): graph variables, poses and factors of the open
@@ -364,10 +363,12 @@ class PoseGraph:
 
     def incremental_report(self) -> dict[str, int]:
         """What the incremental solver did (for the run's report; still there after `release`): ``window``
-        (``incremental_window``), ``restarts`` (ISAM2 rebuilt over the window) and ``full_solves`` (of those,
-        after a factor reaching behind the window solved the full graph)."""
+        (``incremental_window``), ``restarts`` (ISAM2 rebuilt over the window), ``full_solves`` (of those, after a
+        factor reaching behind the window solved the full graph) and their time in seconds, ``full_solve_s`` in all
+        and ``full_solve_max_s`` the longest."""
         inc = self._incremental
-        return {"window": inc.window, "restarts": inc.restarts, "full_solves": inc.batches}
+        return {"window": inc.window, "restarts": inc.restarts, "full_solves": inc.batches,
+                "full_solve_s": round(inc.batch_s, 4), "full_solve_max_s": round(inc.batch_max_s, 4)}
 
     def incremental_poses(self, indices: list[int] | set[int] | dict[int, object]) -> dict[int, np.ndarray]:
         """ISAM2 estimates of several poses from one ``calculateEstimate`` (index -> (4, 4) ``T_world_cam``).

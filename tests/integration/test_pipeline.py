@@ -149,8 +149,10 @@ def test_a_bounded_isam2_window_finds_the_same_loops_and_trajectory(sample_dir: 
                                                                          f"backend.incremental_window={w}"]))
             for w in (0, 4)}
     unbounded, bounded = runs[0].report, runs[4].report
-    assert unbounded["backend"]["incremental"] == {"window": 0, "restarts": 0, "full_solves": 0}
+    assert unbounded["backend"]["incremental"] == {"window": 0, "restarts": 0, "full_solves": 0, "full_solve_s": 0.0,
+                                                   "full_solve_max_s": 0.0}
     inc = bounded["backend"]["incremental"]
+    assert 0 < inc["full_solve_max_s"] <= inc["full_solve_s"]
     assert inc["window"] == 4 and inc["restarts"] > inc["full_solves"] >= 1
     assert "rebuilt over its 4-keyframe window" in (tmp_path / "out4" / "report.md").read_text()
     assert bounded["loop_closures"] == unbounded["loop_closures"] and unbounded["loop_closures"]
