@@ -48,7 +48,8 @@ def markdown_report(report: dict[str, Any]) -> str:
         f"error {report['backend']['initial_error']:.4g} -> {report['backend']['final_error']:.4g} "
         f"in {report['backend']['iterations']} iterations"
         + (f"; online ISAM2 rebuilt over its {inc['window']}-keyframe window {inc['restarts']} times, "
-           f"{inc['full_solves']} of them after a full solve for a loop behind it"
+           f"{inc['full_solves']} of them after a full solve for a loop behind it "
+           f"({inc.get('full_solve_s', 0.0):.2f} s, the longest {inc.get('full_solve_max_s', 0.0):.3f} s)"
            if (inc := report["backend"].get("incremental") or {}).get("restarts") else ""),
         _marginals_line(report.get("keyframe_marginals") or []),
         _gaps_lines(report.get("tracking_gaps") or []),
