@@ -198,6 +198,17 @@ class KeyframeModel:
         """Context that keeps Open3D's informational messages and warnings off the console (errors still raise)."""
         return self._o3d.utility.VerbosityContextManager(self._o3d.utility.VerbosityLevel.Error)
 
+    @property
+    def threads(self) -> int:
+        """Open3D's thread limit (process-wide)."""
+        return int(self._o3d.utility.get_max_threads())
+
+    def set_threads(self, n: int) -> None:
+        """Run Open3D on at most ``n`` threads from now on (process-wide; the alignment always uses one)."""
+        if n < 1:
+            raise ValueError(f"threads must be >= 1, got {n}")
+        self._o3d.utility.set_max_threads(int(n))
+
     @contextlib.contextmanager
     def _one_thread(self) -> Iterator[None]:
         """Context that runs Open3D on one thread: its ICP sums the normal equations in a parallel reduction whose

@@ -40,8 +40,10 @@ class ModelFactors:
     """
 
     def __init__(self, config: ModelTrackingConfig, graph: BetweenFactors, working_width: int | None = None,
-                 gate: ChainGate | None = None, worker_process: bool = False) -> None:
+                 gate: ChainGate | None = None, worker_process: bool = False, worker_threads: int = 0) -> None:
         self.config = config
+        self.worker_threads = worker_threads
+        """Open3D threads in the worker process (0: Open3D's default)."""
         self.worker_process = worker_process and not config.every_frame
         """Run the model in a worker process (`cemslam.slam.model_worker`): keyframe k's alignment is sent at k and
         its factor added (and the keyframe fused) at the next keyframe (`join`). Not with ``every_frame``."""
@@ -133,13 +135,13 @@ class ModelFactors:
     def start(self) -> None:
         """Start the worker process now (``worker_process``), so that its imports overlap the first frames' tracking."""
         if self.worker_process and self.process is None and self._to_make:
-            self.process, self._to_make = ModelProcess(self.config), False
+            self.process, self._to_make = ModelProcess(self.config, self.worker_threads), False
 
     def _align_keyframe_in_process(self, kf: PreparedFrame, T_world_cam_est: Sequence[np.ndarray]) -> None:
         """`align_keyframe` with the model in the worker: the previous keyframe's alignment is joined first
         (its factor, then its fusion), then this keyframe's alignment is sent."""
         if self.process is None:
-            self.process, self._to_make = ModelProcess(self.config), False
+            self.process, self._to_make = ModelProcess(self.config, self.worker_threads), False
         self.join()
         i = kf.index
         depth = static_depth(kf.depth_m, kf.dynamic_mask)

@@ -27,12 +27,16 @@ __all__ = ["ModelProcess"]
 
 
 class ModelProcess:
-    """A `KeyframeModel` in a worker process. ``send_*`` queue a request; `receive` reads the oldest reply."""
+    """A `KeyframeModel` in a worker process. ``send_*`` queue a request; `receive` reads the oldest reply.
 
-    def __init__(self, config: ModelTrackingConfig) -> None:
+    ``threads``: Open3D's threads in the worker (0: its default, one per core). On two cores a second one takes the
+    tracking thread's core while it integrates (``runtime.model_threads``).
+    """
+
+    def __init__(self, config: ModelTrackingConfig, threads: int = 0) -> None:
         ctx = multiprocessing.get_context("spawn")  # (a fork would copy the tracker's threads and locks)
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, config), name="keyframe-model", daemon=True)
+        self._proc = ctx.Process(target=_serve, args=(child, config, int(threads)), name="keyframe-model", daemon=True)
         self._proc.start()
         child.close()
         self._due: list[str] = []  # the requests whose replies have not been read, oldest first
@@ -65,7 +69,8 @@ class ModelProcess:
         self._send("integrate", depth_m, intrinsics, T_world_cam)
 
     def send_report(self) -> None:
-        """Queue a size report; its reply is ``{"n_integrated", "n_blocks", "n_restarts", "block_bytes"}``."""
+        """Queue a size report; its reply is ``{"n_integrated", "n_blocks", "n_restarts", "block_bytes", "threads"}``
+        (``threads``: Open3D's thread limit in the worker)."""
         self._send("report")
 
     def _send(self, name: str, *args: Any) -> None:
@@ -110,12 +115,15 @@ class ModelProcess:
         self._conn.close()
 
 
-def _serve(conn: Connection, config: ModelTrackingConfig) -> None:
-    """The worker: one `KeyframeModel`, requests served in order until ``stop``."""
+def _serve(conn: Connection, config: ModelTrackingConfig, threads: int = 0) -> None:
+    """The worker: one `KeyframeModel` (on ``threads`` Open3D threads; 0: Open3D's default), requests served in
+    order until ``stop``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the tracking process's to handle
     from cemslam.backend.model_tracking import KeyframeModel
 
     model = KeyframeModel(config)
+    if threads > 0:
+        model.set_threads(threads)
     while True:
         try:
             name, args = conn.recv()
@@ -132,7 +140,8 @@ def _serve(conn: Connection, config: ModelTrackingConfig) -> None:
                 model.integrate(*args)
             elif name == "report":
                 value = {"n_integrated": model.n_integrated, "n_blocks": model.n_blocks,
-                         "n_restarts": model.n_restarts, "block_bytes": model.block_bytes}
+                         "n_restarts": model.n_restarts, "block_bytes": model.block_bytes,
+                         "threads": model.threads}
             else:
                 raise ValueError(f"unknown request {name!r}")
             conn.send((True, value))

@@ -63,7 +63,8 @@ class Tracker:
         working_width = (None if image_width is None
                          else image_width // working_factor(image_width, config.frontend.max_width))
         self.model_factors = ModelFactors(config.model, self.graph, working_width, self.gate,
-                                          worker_process=config.runtime.model_process)
+                                          worker_process=config.runtime.model_process,
+                                          worker_threads=config.runtime.model_threads)
         self.dynamic_masks: dict[int, tuple[tuple[int, int], np.ndarray]] = {}
         """Per frame index, the front end's mask of moving pixels (``cemnet2``) as ``(shape, packed bits)``, kept for
         every ``map.frame_stride``-th frame (the ones the map fuses); see `dynamic_mask`. A keyframe's static depth

@@ -142,8 +142,9 @@ def test_factors_inconsistent_with_the_chain_are_rejected(fake_model: None) -> N
 class _Process:
     """Stands in for `ModelProcess`: the fake model behind the worker's request/reply protocol, served at once."""
 
-    def __init__(self, config: ModelTrackingConfig) -> None:
+    def __init__(self, config: ModelTrackingConfig, threads: int = 0) -> None:
         self.model = _Model(config)
+        self.threads = threads
         self.replies: list[tuple[str, object]] = []
         self.used = False
 

@@ -40,6 +40,15 @@ def test_the_worker_fuses_aligns_and_reports_in_order() -> None:
     assert not proc._proc.is_alive()
 
 
+def test_the_worker_runs_open3d_on_the_threads_it_is_given() -> None:
+    proc = ModelProcess(ModelTrackingConfig(), threads=1)
+    try:
+        proc.send_report()
+        assert proc.receive("report")["threads"] == 1
+    finally:
+        proc.close()
+
+
 def test_a_worker_that_is_gone_is_an_error_not_a_hang() -> None:
     proc = ModelProcess(ModelTrackingConfig())
     try:
