@@ -71,6 +71,8 @@ class IncrementalSolver:
         self._solve_params.setMaxIterations(SOLVE_ITERATIONS)
         self._solve_params.setRelativeErrorTol(float(relative_error_tol))
         self._solve_params.setAbsoluteErrorTol(float(absolute_error_tol))
+        # QR for the same reason as ISAM2's (`_make_isam`): undamped Cholesky fails beside a tracking-loss bridge.
+        self._solve_params.setLinearSolverType("MULTIFRONTAL_QR")
         self._isam: gtsam.ISAM2 | None = None  # created at the first `update`
         self.released = False
         self.restarts = 0
@@ -134,13 +136,11 @@ class IncrementalSolver:
                 log.info("incremental: factor %s reaches behind the window (anchor %d): full solve of %d variables",
                          behind, self._anchor, values.size())
                 t0 = time.perf_counter()
-                optimizer = gtsam.GaussNewtonOptimizer(graph, values, self._solve_params)
-                values = optimizer.optimize()
+                values = self._full_solve(graph, values)
                 dt = time.perf_counter() - t0
                 self.batches += 1
                 self.batch_s += dt
                 self.batch_max_s = max(self.batch_max_s, dt)
-                log.debug("incremental: full solve in %.3f s, %d iterations", dt, optimizer.iterations())
                 self._restart(graph, values)
             elif self._n_free + n_values > self.window:
                 values = self._current_values()
@@ -205,6 +205,23 @@ class IncrementalSolver:
         params.setRelinearizeThreshold(0.01)
         params.relinearizeSkip = 1
         return gtsam.ISAM2(params)
+
+    def _full_solve(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Values:
+        """The full graph solved from ``values``: Gauss-Newton (`SOLVE_ITERATIONS`), or, where its system is
+        indeterminate, Levenberg-Marquardt (whose damping keeps it solvable) for as many iterations."""
+        try:
+            optimizer = gtsam.GaussNewtonOptimizer(graph, values, self._solve_params)
+            result = optimizer.optimize()
+        except RuntimeError as e:  # GTSAM's IndeterminantLinearSystemException
+            log.info("incremental: Gauss-Newton failed (%s); Levenberg-Marquardt instead",
+                     str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__)
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(SOLVE_ITERATIONS)
+            params.setLinearSolverType("MULTIFRONTAL_QR")
+            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            result = optimizer.optimize()
+        log.debug("incremental: full solve, %d iterations", optimizer.iterations())
+        return result
 
     def _reaches_behind(self) -> tuple[int, ...] | None:
         """The variables of the first queued factor that touches a variable before the anchor, or None."""

@@ -169,3 +169,24 @@ def test_window_refuses_a_missing_graph_and_a_variable_behind_it() -> None:
         late.update(g.graph)
     with pytest.raises(ValueError, match="window"):
         IncrementalSolver(window=-1)
+
+
+def test_a_full_solve_that_gauss_newton_cannot_do_falls_back_to_levenberg_marquardt(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    def indeterminate(*args: object) -> None:
+        raise RuntimeError("\nIndeterminate linear system detected while working near variable x3")
+
+    n, window = 20, 4
+    truth = _chain(n)
+    rng = np.random.default_rng(6)
+    inc = IncrementalSolver(window=window)
+    g = _Graph(inc)
+    _start(g, truth)
+    _grow(g, truth, rng, range(1, n))
+    monkeypatch.setattr(gtsam, "GaussNewtonOptimizer", indeterminate)
+    g.factor(_noisy_between(rng, truth, 1, n - 1))  # a loop behind the window
+    g.update()
+    assert inc.batches == 1
+    opt = g.batch()
+    want = {k: from_pose3(opt.atPose3(X(k))) for k in range(n)}
+    assert _max_diff(inc.poses(range(n)), want) < 1e-5

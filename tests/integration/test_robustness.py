@@ -434,3 +434,19 @@ def test_after_a_whip_pan_the_run_finds_its_way_back_to_the_map(tmp_path: Path) 
     assert not [c for c in res["off"].report["loop_closures"] if c["i"] < first and c["j"] > last]
     ate = {k: r.report["metrics"]["optimized"]["ate"]["rmse"] for k, r in res.items()}
     assert ate["relocalize"] < 0.02 and ate["relocalize"] < 0.5 * ate["off"], ate
+
+
+def test_a_small_isam2_window_with_tracking_gaps_and_loops(tmp_path: Path) -> None:
+    """Loops behind a 4-keyframe window after a whip pan: the full solves have weak bridging factors beside stiff
+    edges (where an undamped Cholesky solve reports an indeterminate system); the run completes like one ISAM2."""
+    seq = generate_sequence(tmp_path / "seq", SynthConfig(width=160, height=120, n_frames=200, seed=415,
+                                                          mean_speed_mps=1.0, whip_pan=(60, 75), depth_noise_m=0.003))
+    res = {w: run_sequence(seq, tmp_path / f"out{w}", load_config(None, [*FAST, "model.min_width=100",
+                                                                         f"backend.incremental_window={w}"]))
+           for w in (0, 4)}
+    bounded = res[4].report
+    assert bounded["tracking_gaps"] and bounded["loop_closures"]
+    assert bounded["backend"]["incremental"]["full_solves"] >= 1
+    assert bounded["loop_closures"] == res[0].report["loop_closures"]
+    ate = [r.report["metrics"]["optimized"]["ate"]["rmse"] for r in (res[0], res[4])]
+    assert abs(ate[1] - ate[0]) < 0.01 * ate[0], ate
