@@ -71,8 +71,6 @@ class IncrementalSolver:
         self._solve_params.setMaxIterations(SOLVE_ITERATIONS)
         self._solve_params.setRelativeErrorTol(float(relative_error_tol))
         self._solve_params.setAbsoluteErrorTol(float(absolute_error_tol))
-        # QR for the same reason as ISAM2's (`_make_isam`): undamped Cholesky fails beside a tracking-loss bridge.
-        self._solve_params.setLinearSolverType("MULTIFRONTAL_QR")
         self._isam: gtsam.ISAM2 | None = None  # created at the first `update`
         self.released = False
         self.restarts = 0
@@ -207,21 +205,34 @@ class IncrementalSolver:
         return gtsam.ISAM2(params)
 
     def _full_solve(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Values:
-        """The full graph solved from ``values``: Gauss-Newton (`SOLVE_ITERATIONS`), or, where its system is
-        indeterminate, Levenberg-Marquardt (whose damping keeps it solvable) for as many iterations."""
-        try:
-            optimizer = gtsam.GaussNewtonOptimizer(graph, values, self._solve_params)
-            result = optimizer.optimize()
-        except RuntimeError as e:  # GTSAM's IndeterminantLinearSystemException
-            log.info("incremental: Gauss-Newton failed (%s); Levenberg-Marquardt instead",
-                     str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__)
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(SOLVE_ITERATIONS)
-            params.setLinearSolverType("MULTIFRONTAL_QR")
-            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-            result = optimizer.optimize()
-        log.debug("incremental: full solve, %d iterations", optimizer.iterations())
-        return result
+        """The full graph solved from ``values`` by Gauss-Newton (`SOLVE_ITERATIONS`): with Cholesky, else QR (2.5x
+        slower; for the reason ISAM2 uses it, `_make_isam`: beside a tracking-loss bridge Cholesky can report an
+        indeterminate system), else Levenberg-Marquardt with QR, whose damping keeps the system solvable."""
+        attempts: list[tuple[str, type, object]] = [
+            ("Gauss-Newton (Cholesky)", gtsam.GaussNewtonOptimizer, self._solve_params)]
+        qr = gtsam.GaussNewtonParams()
+        qr.setMaxIterations(SOLVE_ITERATIONS)
+        qr.setRelativeErrorTol(self._solve_params.getRelativeErrorTol())
+        qr.setAbsoluteErrorTol(self._solve_params.getAbsoluteErrorTol())
+        qr.setLinearSolverType("MULTIFRONTAL_QR")
+        attempts.append(("Gauss-Newton (QR)", gtsam.GaussNewtonOptimizer, qr))
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setMaxIterations(SOLVE_ITERATIONS)
+        lm.setLinearSolverType("MULTIFRONTAL_QR")
+        attempts.append(("Levenberg-Marquardt (QR)", gtsam.LevenbergMarquardtOptimizer, lm))
+        for k, (name, make, params) in enumerate(attempts):
+            try:
+                optimizer = make(graph, values, params)
+                result = optimizer.optimize()
+            except RuntimeError as e:  # GTSAM's IndeterminantLinearSystemException
+                if k == len(attempts) - 1:
+                    raise
+                log.info("incremental: %s failed (%s); trying %s", name,
+                         (str(e).strip().splitlines() or [type(e).__name__])[0], attempts[k + 1][0])
+                continue
+            log.debug("incremental: full solve by %s, %d iterations", name, optimizer.iterations())
+            return result
+        raise AssertionError("unreachable")
 
     def _reaches_behind(self) -> tuple[int, ...] | None:
         """The variables of the first queued factor that touches a variable before the anchor, or None."""
