@@ -67,10 +67,19 @@ class IncrementalSolver:
         if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 0:
             raise ValueError(f"window must be an integer >= 0, got {window!r}")
         self.window = int(window)
-        self._solve_params = gtsam.GaussNewtonParams()
-        self._solve_params.setMaxIterations(SOLVE_ITERATIONS)
-        self._solve_params.setRelativeErrorTol(float(relative_error_tol))
-        self._solve_params.setAbsoluteErrorTol(float(absolute_error_tol))
+        # The full solve's attempts, in order (`_full_solve`): Gauss-Newton with Cholesky, with QR, then LM with QR.
+        self._solvers: list[tuple[str, type, object]] = []
+        for label, linear in (("Cholesky", "MULTIFRONTAL_CHOLESKY"), ("QR", "MULTIFRONTAL_QR")):
+            gn = gtsam.GaussNewtonParams()
+            gn.setMaxIterations(SOLVE_ITERATIONS)
+            gn.setRelativeErrorTol(float(relative_error_tol))
+            gn.setAbsoluteErrorTol(float(absolute_error_tol))
+            gn.setLinearSolverType(linear)
+            self._solvers.append((f"Gauss-Newton ({label})", gtsam.GaussNewtonOptimizer, gn))
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setMaxIterations(SOLVE_ITERATIONS)
+        lm.setLinearSolverType("MULTIFRONTAL_QR")
+        self._solvers.append(("Levenberg-Marquardt (QR)", gtsam.LevenbergMarquardtOptimizer, lm))
         self._isam: gtsam.ISAM2 | None = None  # created at the first `update`
         self.released = False
         self.restarts = 0
@@ -128,25 +137,22 @@ class IncrementalSolver:
             if new_idx and min(new_idx) < self._anchor:
                 raise ValueError(f"variable {min(new_idx)} is before the window's anchor {self._anchor}")
             behind = self._reaches_behind()
-            if behind is not None:
-                values = self._current_values()
-                values.insert(self._new_values)
-                log.info("incremental: factor %s reaches behind the window (anchor %d): full solve of %d variables",
-                         behind, self._anchor, values.size())
-                t0 = time.perf_counter()
-                values = self._full_solve(graph, values)
-                dt = time.perf_counter() - t0
-                self.batches += 1
-                self.batch_s += dt
-                self.batch_max_s = max(self.batch_max_s, dt)
-                self._restart(graph, values)
-            elif self._n_free + n_values > self.window:
-                values = self._current_values()
-                values.insert(self._new_values)
-                self._restart(graph, values)
-            else:
+            if behind is None and self._n_free + n_values <= self.window:
                 self._isam.update(self._new_graph, self._new_values)
                 self._n_free += n_values
+            else:  # ISAM2 rebuilt over the newest variables, after a full solve when a factor reaches behind
+                values = self._current_values()
+                values.insert(self._new_values)
+                if behind is not None:
+                    log.info("incremental: factor %s reaches behind the window (anchor %d): full solve of %d "
+                             "variables", behind, self._anchor, values.size())
+                    t0 = time.perf_counter()
+                    values = self._full_solve(graph, values)
+                    dt = time.perf_counter() - t0
+                    self.batches += 1
+                    self.batch_s += dt
+                    self.batch_max_s = max(self.batch_max_s, dt)
+                self._restart(graph, values)
         self._new_graph = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         return n_new
@@ -208,27 +214,15 @@ class IncrementalSolver:
         """The full graph solved from ``values`` by Gauss-Newton (`SOLVE_ITERATIONS`): with Cholesky, else QR (2.5x
         slower; for the reason ISAM2 uses it, `_make_isam`: beside a tracking-loss bridge Cholesky can report an
         indeterminate system), else Levenberg-Marquardt with QR, whose damping keeps the system solvable."""
-        attempts: list[tuple[str, type, object]] = [
-            ("Gauss-Newton (Cholesky)", gtsam.GaussNewtonOptimizer, self._solve_params)]
-        qr = gtsam.GaussNewtonParams()
-        qr.setMaxIterations(SOLVE_ITERATIONS)
-        qr.setRelativeErrorTol(self._solve_params.getRelativeErrorTol())
-        qr.setAbsoluteErrorTol(self._solve_params.getAbsoluteErrorTol())
-        qr.setLinearSolverType("MULTIFRONTAL_QR")
-        attempts.append(("Gauss-Newton (QR)", gtsam.GaussNewtonOptimizer, qr))
-        lm = gtsam.LevenbergMarquardtParams()
-        lm.setMaxIterations(SOLVE_ITERATIONS)
-        lm.setLinearSolverType("MULTIFRONTAL_QR")
-        attempts.append(("Levenberg-Marquardt (QR)", gtsam.LevenbergMarquardtOptimizer, lm))
-        for k, (name, make, params) in enumerate(attempts):
+        for k, (name, make, params) in enumerate(self._solvers):
             try:
                 optimizer = make(graph, values, params)
                 result = optimizer.optimize()
             except RuntimeError as e:  # GTSAM's IndeterminantLinearSystemException
-                if k == len(attempts) - 1:
+                if k == len(self._solvers) - 1:
                     raise
                 log.info("incremental: %s failed (%s); trying %s", name,
-                         (str(e).strip().splitlines() or [type(e).__name__])[0], attempts[k + 1][0])
+                         (str(e).strip().splitlines() or [type(e).__name__])[0], self._solvers[k + 1][0])
                 continue
             log.debug("incremental: full solve by %s, %d iterations", name, optimizer.iterations())
             return result

@@ -103,6 +103,16 @@ def _start(g: _Graph, truth: list[np.ndarray]) -> None:
     g.update()
 
 
+def _windowed(window: int, truth: list[np.ndarray], rng: np.random.Generator, n: int, extra: int = 0
+              ) -> tuple[IncrementalSolver, _Graph]:
+    """A solver with ``window`` fed the prior and poses 1..n-1 of ``truth`` (see `_grow`)."""
+    inc = IncrementalSolver(window=window)
+    g = _Graph(inc)
+    _start(g, truth)
+    _grow(g, truth, rng, range(1, n), extra)
+    return inc, g
+
+
 def _max_diff(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> float:
     assert sorted(a) == sorted(b)
     return max(float(np.abs(a[k] - b[k]).max()) for k in a)
@@ -125,10 +135,7 @@ def test_window_bounds_isam2_and_a_loop_behind_it_solves_the_full_graph() -> Non
     n, window = 40, 8
     truth = _chain(n)
     rng = np.random.default_rng(4)
-    inc = IncrementalSolver(window=window)
-    g = _Graph(inc)
-    _start(g, truth)
-    _grow(g, truth, rng, range(1, n - 1), extra=2)
+    inc, g = _windowed(window, truth, rng, n - 1, extra=2)
     assert inc.restarts >= (n - 1 - window) // (window // 2) and inc.batches == 0
     # ISAM2 holds the window's free variables and the few frozen ones its factors reach, not the whole run.
     assert inc._isam.getLinearizationPoint().size() <= window + 2
@@ -153,17 +160,11 @@ def test_window_bounds_isam2_and_a_loop_behind_it_solves_the_full_graph() -> Non
 
 def test_window_refuses_a_missing_graph_and_a_variable_behind_it() -> None:
     truth = _chain(6)
-    inc = IncrementalSolver(window=2)
-    g = _Graph(inc)
-    _start(g, truth)
-    _grow(g, truth, np.random.default_rng(5), range(1, 6))
+    inc, g = _windowed(2, truth, np.random.default_rng(5), 6)
     inc.add_value(0 if inc.pose(0) is None else 99, to_pose3(np.eye(4)))
     with pytest.raises(ValueError, match="full graph"):
         inc.update()
-    late = IncrementalSolver(window=2)
-    g = _Graph(late)
-    _start(g, truth)
-    _grow(g, truth, np.random.default_rng(5), range(1, 6))
+    late, g = _windowed(2, truth, np.random.default_rng(5), 6)
     late.add_value(1, to_pose3(np.eye(4)))  # (pose 1 is long frozen; a new variable must be newer)
     with pytest.raises(ValueError, match="before the window"):
         late.update(g.graph)
@@ -179,10 +180,7 @@ def test_a_full_solve_that_gauss_newton_cannot_do_falls_back_to_levenberg_marqua
     n, window = 20, 4
     truth = _chain(n)
     rng = np.random.default_rng(6)
-    inc = IncrementalSolver(window=window)
-    g = _Graph(inc)
-    _start(g, truth)
-    _grow(g, truth, rng, range(1, n))
+    inc, g = _windowed(window, truth, rng, n)
     monkeypatch.setattr(gtsam, "GaussNewtonOptimizer", indeterminate)
     g.factor(_noisy_between(rng, truth, 1, n - 1))  # a loop behind the window
     g.update()
