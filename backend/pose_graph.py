@@ -32,7 +32,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
-from cemslam.backend.compact import IndexSet
+from cemslam.backend.compact import IndexSet, PoseMap
 from cemslam.backend.graph_config import PoseGraphConfig
 from cemslam.backend.gtsam_convert import floored_covariance, from_pose3, lm_params, noise_model, rigid_transform, to_pose3
 from cemslam.backend.incremental import IncrementalSolver
@@ -249,14 +249,14 @@ class PoseGraph:
 
     # ------------------------------------------------------------------ solving
 
-    def optimize(self) -> dict[int, np.ndarray]:
+    def optimize(self) -> PoseMap:
         """Optimise all poses with Levenberg-Marquardt, starting from the initial estimates.
 
         Always starts from the values given to `add_pose` (not from a previous optimum). Fills
         `last_stats` and logs the errors and iteration count.
 
         Returns:
-            Dict pose index -> optimised (4, 4) float64 ``T_world_cam``.
+            Pose index -> optimised (4, 4) float64 ``T_world_cam`` (a `PoseMap`: one array, read-only).
 
         Raises:
             ValueError: If the graph has no poses, or a connected component has no prior (gauge
@@ -341,14 +341,14 @@ class PoseGraph:
         """
         self._incremental.release()
 
-    def incremental_estimate(self) -> dict[int, np.ndarray]:
-        """Current ISAM2 estimate of every pose passed to it so far (index -> (4, 4) ``T_world_cam``).
+    def incremental_estimate(self) -> PoseMap:
+        """Current ISAM2 estimate of every pose passed to it so far (index -> (4, 4) ``T_world_cam``, a `PoseMap`).
 
         Also fills `last_stats` (errors of the full graph at that estimate; ``iterations`` 0).
         """
         est = self._incremental.estimate()
         if est is None:
-            return {}
+            return PoseMap.from_dict({})
         kept = {idx: from_pose3(est.atPose3(X(idx))) for idx in self._kept if est.exists(X(idx))}
         complete = len(kept) == len(self._kept)
         self.last_stats = {
@@ -359,7 +359,7 @@ class PoseGraph:
             "n_poses": len(self._indices),
             "n_graph_poses": len(self._kept),
         }
-        return recover_frames(self.config, self._segments, kept) if complete else kept
+        return recover_frames(self.config, self._segments, kept) if complete else PoseMap.from_dict(kept)
 
     def incremental_report(self) -> dict[str, int]:
         """What the incremental solver did (for the run's report; still there after `release`): ``window``

@@ -18,6 +18,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
+from cemslam.backend.compact import PoseMap
 from cemslam.backend.graph_config import PoseGraphConfig
 from cemslam.backend.gtsam_convert import floored_covariance, from_pose3, lm_params, noise_model, to_pose3
 from cemslam.geometry.lie import cov_to_gtsam_order, se3_inv
@@ -115,6 +116,16 @@ class SegmentStore:
         return Segment(base, end, self._poses.get(p0, p1), self._T_base_p.get(p0, p1), self._ij.get(m0, m1),
                         self._T.get(m0, m1), cov, self._robust.get(m0, m1))
 
+    def keyframes(self, k: int) -> tuple[int, int]:
+        """``(base, end)`` of segment ``k``."""
+        base, end = (int(v) for v in self._index.get(k, k + 1)[0, :2])
+        return base, end
+
+    def inner_poses(self, k: int) -> np.ndarray:
+        """(m,) int64 frame indices of segment ``k``'s inner poses."""
+        p0, p1 = (int(v) for v in self._index.get(k, k + 1)[0, 2:4])
+        return self._poses.get(p0, p1)
+
     def __iter__(self) -> Iterator[Segment]:
         return (self.get(k) for k in range(len(self)))
 
@@ -160,20 +171,25 @@ def solve_segment(config: PoseGraphConfig, base: int, init: dict[int, np.ndarray
     return poses, cov
 
 
-def recover_frames(config: PoseGraphConfig, segments: SegmentStore, kept: dict[int, np.ndarray]
-                   ) -> dict[int, np.ndarray]:
-    """Every pose's ``T_world_cam`` (4, 4) from the keyframes' ``kept`` poses, sorted by index.
+def recover_frames(config: PoseGraphConfig, segments: SegmentStore, kept: dict[int, np.ndarray]) -> PoseMap:
+    """Every pose's ``T_world_cam`` (4, 4) from the keyframes' ``kept`` poses, by index (one array filled in place,
+    not an object per frame: at the end of a long run this is the largest thing built).
 
     Closed segments are re-solved with both keyframes fixed at their ``kept`` poses; a segment whose keyframes
     are not both in ``kept`` is left out.
     """
-    out = dict(kept)
-    for seg in segments:
-        if seg.base not in kept or seg.end not in kept:
-            continue
+    recovered = [k for k in range(len(segments)) if all(i in kept for i in segments.keyframes(k))]
+    kept_idx = np.fromiter(kept, dtype=np.int64, count=len(kept))
+    indices = np.unique(np.concatenate([kept_idx, *(segments.inner_poses(k) for k in recovered)]))
+    T_world_cam = np.empty((len(indices), 4, 4))
+    for i, T in zip(np.searchsorted(indices, kept_idx).tolist(), kept.values(), strict=True):
+        T_world_cam[i] = T
+    for k in recovered:  # (after the keyframes, in order: where poses repeat, the last one wins)
+        seg = segments.get(k)
         T_w_base = kept[seg.base]
         T_base_end = se3_inv(T_w_base) @ kept[seg.end]
-        init = {int(p): seg.pose(k) for k, p in enumerate(seg.poses)}
+        init = {int(p): seg.pose(m) for m, p in enumerate(seg.poses)}
         local, _ = solve_segment(config, seg.base, init, seg.measurements(), (seg.end, T_base_end))
-        out.update({p: T_w_base @ T for p, T in local.items()})
-    return {idx: out[idx] for idx in sorted(out)}
+        for i, T in zip(np.searchsorted(indices, list(local)).tolist(), local.values(), strict=True):
+            T_world_cam[i] = T_w_base @ T
+    return PoseMap(indices, T_world_cam)

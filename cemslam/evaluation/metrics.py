@@ -311,6 +311,10 @@ def rpe_pairs(timestamps_s: np.ndarray, delta: float, delta_unit: DeltaUnit) -> 
     return np.stack([i[keep], j[keep]], axis=1)
 
 
+_RPE_BLOCK = 1024
+"""Pose pairs per block of `rpe`."""
+
+
 def rpe(
     est: Trajectory,
     gt: Trajectory,
@@ -346,17 +350,22 @@ def rpe(
     # E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j), vectorised on the rotation and translation blocks without forming
     # (P, 4, 4) stacks (a 10,000-frame run used to peak ~13 MB here): with relative motions (R_p, t_p), (R_q, t_q),
     # E's translation is R_q^T (t_p - t_q), whose norm is |t_p - t_q|, and trace(R_q^T R_p) = sum(R_q * R_p).
-    i = idx_est[pairs[:, 0]], idx_gt[pairs[:, 0]]
-    j = idx_est[pairs[:, 1]], idx_gt[pairs[:, 1]]
-    rel = []
-    for T, a, b in ((est.T_world_cam, i[0], j[0]), (gt.T_world_cam, i[1], j[1])):
-        R_a = T[a, :3, :3]
-        rel.append((np.einsum("nki,nkj->nij", R_a, T[b, :3, :3]),
-                    np.einsum("nki,nk->ni", R_a, T[b, :3, 3] - T[a, :3, 3])))
-    (R_p, t_p), (R_q, t_q) = rel
-    trans_err = np.linalg.norm(t_p - t_q, axis=1)
-    cos = np.clip((np.einsum("nij,nij->n", R_q, R_p) - 1.0) / 2.0, -1.0, 1.0)
-    rot_err = np.degrees(np.arccos(cos))
+    # Pairs go in blocks, so the temporaries stay a few hundred KB whatever the length (each pair's errors are
+    # computed alone, so the blocks do not change them).
+    trans_err, rot_err = np.empty(len(pairs)), np.empty(len(pairs))
+    for s in range(0, len(pairs), _RPE_BLOCK):
+        block = pairs[s : s + _RPE_BLOCK]
+        i = idx_est[block[:, 0]], idx_gt[block[:, 0]]
+        j = idx_est[block[:, 1]], idx_gt[block[:, 1]]
+        rel = []
+        for T, a, b in ((est.T_world_cam, i[0], j[0]), (gt.T_world_cam, i[1], j[1])):
+            R_a = T[a, :3, :3]
+            rel.append((np.einsum("nki,nkj->nij", R_a, T[b, :3, :3]),
+                        np.einsum("nki,nk->ni", R_a, T[b, :3, 3] - T[a, :3, 3])))
+        (R_p, t_p), (R_q, t_q) = rel
+        trans_err[s : s + len(block)] = np.linalg.norm(t_p - t_q, axis=1)
+        cos = np.clip((np.einsum("nij,nij->n", R_q, R_p) - 1.0) / 2.0, -1.0, 1.0)
+        rot_err[s : s + len(block)] = np.degrees(np.arccos(cos))
     result = RpeResult(
         trans=Stats.from_errors(trans_err),
         rot_deg=Stats.from_errors(rot_err),

@@ -29,7 +29,9 @@ def write_json(path: Path, report: dict[str, Any]) -> None:
             return str(o)
         raise TypeError(f"not JSON serialisable: {type(o)}")
 
-    path.write_text(json.dumps(report, indent=2, default=default) + "\n")
+    with path.open("w", encoding="utf-8") as f:  # (streamed: a long run's report is not built as one string first)
+        json.dump(report, f, indent=2, default=default)
+        f.write("\n")
 
 
 def markdown_report(report: dict[str, Any]) -> str:

@@ -233,14 +233,15 @@ def write_tum(path: str | os.PathLike[str], traj: Trajectory, header: str | None
     """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    lines: list[str] = []
-    if header:
-        lines.extend(f"# {h}".rstrip() for h in header.splitlines())
-    for t, T in zip(traj.timestamps_s, traj.T_world_cam, strict=True):
-        q = R_to_quat_xyzw(T[:3, :3])
-        x, y, z = T[:3, 3]
-        lines.append(f"{t:.6f} {x:.9f} {y:.9f} {z:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
-    p.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    with p.open("w", encoding="utf-8") as f:  # line by line: no list of every line held at once
+        if header:
+            f.writelines(f"# {h}".rstrip() + "\n" for h in header.splitlines())
+        for t, T in zip(traj.timestamps_s, traj.T_world_cam, strict=True):
+            q = R_to_quat_xyzw(T[:3, :3])
+            x, y, z = T[:3, 3]
+            f.write(f"{t:.6f} {x:.9f} {y:.9f} {z:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+        if not header and len(traj) == 0:
+            f.write("\n")
     logger.debug("wrote %d poses to %s", len(traj), p)
 
 

@@ -13,6 +13,8 @@ any two frames whose sums were kept (keyframes, the latest frame) is one subtrac
 
 from __future__ import annotations
 
+import array
+import bisect
 import collections
 import logging
 import math
@@ -22,6 +24,7 @@ import numpy as np
 
 from cemslam.config import GATED_KINDS, GatingConfig
 from cemslam.geometry.lie import adjoint, se3_inv, se3_log
+from cemslam.rows import Rows
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +54,9 @@ def chi2_6_quantile(probability: float) -> float:
     return 0.5 * (lo + hi)
 
 
+_STATE = 16 + 36  # floats per kept frame: T_world_i (4, 4) and the summed covariance (6, 6)
+
+
 class ChainGate:
     """The raw chain's propagated covariance and the chi-square test of factors against it.
 
@@ -64,10 +70,14 @@ class ChainGate:
         self._frame = 0  # the latest frame of the chain
         self._T_world_cur = np.eye(4)  # the raw chain's pose of the latest frame
         self._sum = np.zeros((6, 6))  # world-frame covariance summed from frame 0 to the latest frame
-        self._kept: dict[int, tuple[np.ndarray, np.ndarray]] = {0: (np.eye(4), np.zeros((6, 6)))}
+        # The kept frames' states, one row each: T_world_i (16) then the summed covariance (36). In a long run
+        # these are old keyframes that only a loop closure asks for again, so the full chunks wait in a file.
+        self._kept_frames = array.array("q")  # increasing
+        self._kept = Rows((_STATE,), np.float64, chunk_rows=256, spill=True)
+        self._put(0, np.eye(4), np.zeros((6, 6)))
         self.checked: collections.Counter[str] = collections.Counter()
         self.rejected: collections.Counter[str] = collections.Counter()
-        self._nees: dict[str, list[float]] = collections.defaultdict(list)
+        self._nees: dict[str, array.array[float]] = collections.defaultdict(lambda: array.array("d"))
         self._history: dict[str, collections.deque[tuple[np.ndarray, np.ndarray, np.ndarray]]] = (
             collections.defaultdict(lambda: collections.deque(maxlen=config.calibration_window)))
         self._scale: dict[str, float] = {}
@@ -93,12 +103,24 @@ class ChainGate:
         """Keep the latest frame ``i`` as a start of later factors (a keyframe)."""
         if i != self._frame:
             raise ValueError(f"only the latest frame {self._frame} can be kept, got {i}")
-        self._kept[i] = (self._T_world_cur.copy(), self._sum.copy())
+        self._put(i, self._T_world_cur, self._sum)
+
+    def _put(self, i: int, T_world_i: np.ndarray, sum_i: np.ndarray) -> None:
+        row = np.concatenate([T_world_i.ravel(), sum_i.ravel()])
+        if self._kept_frames and self._kept_frames[-1] == i:  # (kept again: the same state)
+            self._kept.set(len(self._kept) - 1, row)
+        else:
+            self._kept_frames.append(i)
+            self._kept.extend(row[None])
 
     def _state(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
         if i == self._frame:
             return self._T_world_cur, self._sum
-        return self._kept.get(i)
+        k = bisect.bisect_left(self._kept_frames, i)
+        if k == len(self._kept_frames) or self._kept_frames[k] != i:
+            return None
+        row = self._kept.get(k, k + 1)[0]
+        return row[:16].reshape(4, 4), row[16:].reshape(6, 6)
 
     def chain(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray] | None:
         """The chain's ``T_i_j`` (4, 4) and its covariance (6, 6, right perturbation, ``[v, omega]``) for

@@ -132,11 +132,13 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
             note_likely_cause(e, input_checks)
             raise
         ts = np.array(tracker.timestamps_s)
-        optimized_tracked = Trajectory(ts, np.stack([T_world_cam_opt[i] for i in range(len(ts))]))
-        del T_world_cam_opt  # (one (4, 4) array per frame: ~3 MiB at 10,000 frames, freed before the evaluation)
+        optimized_tracked = Trajectory(ts, T_world_cam_opt.dense(len(ts)))  # (the same array: no copy)
+        del T_world_cam_opt
+        # The report frees the pose graph before the raw trajectory is read back and both get their repeated
+        # frames, so that these (and the evaluation) reuse its memory instead of adding to the run's peak.
+        report = _report(seq, tracker, frame_ids, timing, depth_fn, len(ts) + len(seq.repeated))
         raw = with_repeated_frames(Trajectory(ts, tracker.T_world_cam_raw.array()), seq.repeated)
         optimized = with_repeated_frames(optimized_tracked, seq.repeated)
-        report = _report(seq, tracker, frame_ids, timing, depth_fn, len(optimized))  # (frees the pose graph)
         report.input_checks = [c.to_dict() for c in input_checks]
         report.lens_distortion = distortion_report(seq.distortion)
 

@@ -13,11 +13,13 @@ from typing import Any
 
 import numpy as np
 
+from cemslam.backend.compact import PoseMap
 from cemslam.backend.loop_closure import LoopClosure, LoopClosureDetector
 from cemslam.backend.pose_graph import PoseGraph
 from cemslam.config import Config
 from cemslam.frontend.odometry import Odometry, PreparedFrame, working_factor
 from cemslam.geometry.trajectory import PoseBuffer
+from cemslam.memory import release_free_memory
 from cemslam.slam.consistency import ChainGate
 from cemslam.slam.edges import Edge, EdgeLog, fail_if_not_finite, is_finite
 from cemslam.slam.frontends import make_odometry
@@ -280,24 +282,27 @@ class Tracker:
 
     # -- the end ------------------------------------------------------------------------------------------------
 
-    def finish(self) -> dict[int, np.ndarray]:
+    def finish(self) -> PoseMap:
         """Final optimisation: batch LM over the full graph, or the ISAM2 estimate. Call once, after the last frame.
 
-        What only tracking needs is freed first (`release_tracking_state`; with the batch, ISAM2 too), so the
-        final optimisation and the evaluation reuse that memory instead of adding to the run's peak.
+        What only tracking needs is freed first (`release_tracking_state`; with the batch, ISAM2 too) and the
+        heap's free pages are given back (`release_free_memory`), so the final optimisation and the evaluation reuse
+        that memory instead of adding to the run's peak.
 
         Returns:
-            (4, 4) ``T_world_cam`` per tracker frame index.
+            (4, 4) ``T_world_cam`` per tracker frame index (`PoseMap.dense` gives them as one array).
         """
         self.loop_search.join(self.T_world_cam_est, self.graph)  # (the last keyframes' searches, if in the background)
         self.model_factors.join()  # (the last keyframe's model alignment, if in the worker process)
         self.release_tracking_state()
         if self.config.backend.final_batch or not self.config.backend.incremental:
             self.graph.release_incremental()
+            release_free_memory()
             return self.graph.optimize()
         self.graph.update_incremental()
         estimate = self.graph.incremental_estimate()
         self.graph.release_incremental()
+        release_free_memory()
         return estimate
 
     def release_graph(self) -> None:

@@ -1,10 +1,12 @@
-"""Tests of `cemslam.backend.compact`: run-length index sets against a Python set."""
+"""Tests of `cemslam.backend.compact`: run-length index sets against a Python set, pose maps against a dict."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from cemslam.backend.compact import IndexSet
+from cemslam.backend.compact import IndexSet, PoseMap
+from cemslam.geometry.lie import se3_exp
 
 
 def test_index_set_matches_a_python_set() -> None:
@@ -20,3 +22,53 @@ def test_index_set_matches_a_python_set() -> None:
     assert 10**12 + 1 in ix and 10**12 + 2 not in ix and "1" not in ix
     assert len(ix._starts) < 60  # runs, not one entry per index
 
+
+
+def _poses(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.stack([se3_exp(rng.normal(size=6)) for _ in range(n)])
+
+
+def test_pose_map_is_the_dict_it_was_built_from() -> None:
+    T = _poses(5)
+    d = {7: T[0], 2: T[1], 40: T[2], 3: T[3], 0: T[4]}
+    m = PoseMap.from_dict(d)
+    assert list(m) == sorted(d) and len(m) == 5
+    for k, v in d.items():
+        assert k in m and np.array_equal(m[k], v)
+    assert 1 not in m and -1 not in m and "2" not in m and True not in m
+    with pytest.raises(KeyError):
+        m[1]
+    assert dict(m.items()).keys() == d.keys()
+    assert len(PoseMap.from_dict({})) == 0
+
+
+def test_pose_map_from_parts_keeps_the_last_pose_of_a_repeated_index() -> None:
+    T = _poses(6, seed=1)
+    m = PoseMap.from_parts([np.array([4, 0]), np.array([2, 4]), np.array([], dtype=np.int64)],
+                           [T[0:2], T[2:4], np.empty((0, 4, 4))])
+    expected = {4: T[0], 0: T[1]}
+    expected.update({2: T[2], 4: T[3]})  # (what updating a dict in that order gives)
+    assert list(m) == sorted(expected)
+    for k, v in expected.items():
+        assert np.array_equal(m[k], v)
+
+
+def test_pose_map_dense_is_the_array_itself_for_indices_zero_to_n() -> None:
+    T = _poses(4, seed=2)
+    m = PoseMap(np.arange(4), T)
+    assert m.dense(4) is m.array
+    sparse = PoseMap(np.array([0, 1, 3]), T[:3])
+    with pytest.raises(KeyError):
+        sparse.dense(4)
+    np.testing.assert_array_equal(sparse.dense(2), T[:2])
+    assert sparse.dense(0).shape == (0, 4, 4)
+
+
+def test_pose_map_rejects_bad_input() -> None:
+    with pytest.raises(ValueError, match="increasing"):
+        PoseMap(np.array([0, 2, 1]), _poses(3))
+    with pytest.raises(ValueError, match="increasing"):
+        PoseMap(np.array([1, 1]), _poses(2))
+    with pytest.raises(ValueError, match=r"\(M, 4, 4\)"):
+        PoseMap(np.array([0, 1]), _poses(3))

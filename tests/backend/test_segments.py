@@ -88,7 +88,7 @@ def test_recover_frames_places_segments_between_their_keyframes() -> None:
     kept = {0: T_w0, 2: T_w0 @ step @ step, 5: np.eye(4)}  # 7 missing: its segment is left out
     out = recover_frames(CFG, store, kept)
     assert list(out) == [0, 1, 2, 5]
-    assert out[0] is kept[0] and out[2] is kept[2]
+    assert np.array_equal(out[0], kept[0]) and np.array_equal(out[2], kept[2])  # (copied exactly)
     np.testing.assert_allclose(out[1], T_w0 @ step, atol=1e-9)
 
 

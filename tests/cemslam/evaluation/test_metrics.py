@@ -340,11 +340,11 @@ def test_cross_check_evo_tum_fr1_xyz(shared_data: Path, tmp_path: Path) -> None:
     assert 0.9 * len(est) < n_matched < len(est)  # a few camera frames have no gt within 0.02 s
 
 
-def test_rpe_matches_the_4x4_definition_on_random_trajectories() -> None:
+@pytest.mark.parametrize("n", [80, 4200])  # (4200: the pairs go in several blocks)
+def test_rpe_matches_the_4x4_definition_on_random_trajectories(n: int) -> None:
     """`rpe` works on rotation/translation blocks; it must equal ``E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j)`` computed
     with full 4x4 inverses, for frame and time deltas and an estimate sampled at other timestamps."""
     rng = np.random.default_rng(7)
-    n = 80
     ts = 100.0 + np.arange(n) / 30.0
 
     def walk(scale: float) -> np.ndarray:

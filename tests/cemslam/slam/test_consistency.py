@@ -147,6 +147,31 @@ def test_calibration_scales_factors_to_their_disagreement() -> None:
     assert capped.scale("model") == 4.0
 
 
+def test_a_long_chain_reads_old_keyframes_back_exactly() -> None:
+    """Past the first chunks of kept states (they wait in a temporary file), the chain between two kept frames is
+    exactly what the products and sums kept in memory give; frames kept twice or never are handled."""
+    Ts, covs = _motions(1200, seed=4)
+    gate = ChainGate(GatingConfig())
+    gate.keep(0)  # (frame 0 is kept from the start: keeping it again changes nothing)
+    T_world, S_world, ref = np.eye(4), np.zeros((6, 6)), {0: (np.eye(4), np.zeros((6, 6)))}
+    for k, (T, C) in enumerate(zip(Ts, covs, strict=True), start=1):
+        gate.advance(T, C)
+        T_world = T_world @ T
+        A = adjoint(T_world)
+        S_world = S_world + A @ C @ A.T
+        if k % 2 == 0:
+            gate.keep(k)
+            ref[k] = (T_world.copy(), S_world.copy())
+    assert gate._kept.in_memory < len(gate._kept) // 256  # most of the kept states are not in memory
+    for i, j in [(0, 2), (2, 1200), (600, 1198), (0, 1200), (1000, 1100)]:
+        (T_i, S_i), (T_j, S_j) = ref[i], ref[j]
+        A = adjoint(se3_inv(T_j))
+        T_i_j, S = gate.chain(i, j)
+        np.testing.assert_array_equal(T_i_j, se3_inv(T_i) @ T_j)
+        np.testing.assert_array_equal(S, A @ (S_j - S_i) @ A.T)
+    assert gate.chain(3, 1200) is None and gate.chain(0, 1201) is None
+
+
 def test_keep_only_the_latest_frame() -> None:
     gate = ChainGate(GatingConfig())
     gate.advance(np.eye(4), np.eye(6))
