@@ -25,6 +25,7 @@ optimised poses, which gives every frame's pose.
 
 from __future__ import annotations
 
+import array
 import logging
 from collections import Counter
 
@@ -86,7 +87,7 @@ class PoseGraph:
         self._initial = gtsam.Values()
         self._indices = IndexSet()
         self._kind_counts: Counter[str] = Counter()
-        self._edges: list[tuple[int, int]] = []
+        self._edges = array.array("q")  # i0, j0, i1, j1, ...: the graph's factor edges (8 bytes per index)
         self._priored: set[int] = set()
         self._result: gtsam.Values | None = None  # last optimised values; None once the graph changes
         # ISAM2 gets every factor and value too; the full graph above is kept for batch LM and marginals.
@@ -326,7 +327,7 @@ class PoseGraph:
         self._segments = SegmentStore()
         self._pending = {}
         self._pending_factors = []
-        self._edges = []
+        self._edges = array.array("q")
         self._kept = set()
         self._priored = set()
         self._indices = IndexSet()
@@ -426,7 +427,7 @@ class PoseGraph:
     def _add_factor(self, factor: gtsam.NonlinearFactor, edge: tuple[int, int]) -> None:
         self._graph.add(factor)
         self._incremental.add_factor(factor)
-        self._edges.append(edge)
+        self._edges.extend(edge)
 
     def _promote(self, poses: list[int], factors: list[Measurement]) -> None:
         """Make pending ``poses`` graph variables and add their ``factors`` as they are."""
@@ -473,7 +474,7 @@ class PoseGraph:
                 a = parent[a]
             return a
 
-        for i, j in self._edges:
+        for i, j in zip(self._edges[::2], self._edges[1::2], strict=True):
             parent[find(i)] = find(j)
         anchored = {find(idx) for idx in self._priored}
         free = sorted(idx for idx in self._kept if find(idx) not in anchored)
