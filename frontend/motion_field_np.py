@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 
 
-def motion_field_rows_np(x: np.ndarray, y: np.ndarray, inv_depth: np.ndarray, fx: float, fy: float) -> np.ndarray:
+def motion_field_rows_np(x: np.ndarray, y: np.ndarray, inv_depth: np.ndarray, fx: float, fy: float,
+                         out: np.ndarray | None = None) -> np.ndarray:
     """`cemslam.frontend.motion_field.motion_field_matrix` for many points in NumPy, points last.
 
     ``Qt[k, :, i]`` is row k of ``Q`` at point i.
@@ -20,23 +21,35 @@ def motion_field_rows_np(x: np.ndarray, y: np.ndarray, inv_depth: np.ndarray, fx
         x, y: (N,) pixel coordinates relative to the principal point, pixels.
         inv_depth: (N,) ``rho = 1/Z``, 1/metres.
         fx, fy: focal lengths, pixels.
+        out: optional (2, 6, N) float64 array to write the result into (an iterative solver reuses one).
 
     Returns:
-        (2, 6, N) float64, twist order ``[tau, omega]``.
+        (2, 6, N) float64, twist order ``[tau, omega]`` (``out`` when given).
     """
     if not (x.shape == y.shape == inv_depth.shape and x.ndim == 1):
         raise ValueError(f"x, y, inv_depth must share an (N,) shape, got {x.shape}, {y.shape}, {inv_depth.shape}")
+    if out is None:
+        Qt = np.zeros((2, 6, x.size))
+    elif out.shape != (2, 6, x.size) or out.dtype != np.float64:
+        raise ValueError(f"out must be (2, 6, {x.size}) float64, got {out.shape} {out.dtype}")
+    else:
+        Qt = out
+        Qt[0, 1] = 0.0
+        Qt[1, 0] = 0.0
     rho = inv_depth
-    Qt = np.zeros((2, 6, x.size))
     xy = x * y
     np.multiply(rho, fx, out=Qt[0, 0])
     np.multiply(rho, -x, out=Qt[0, 2])
     np.multiply(xy, -1.0 / fy, out=Qt[0, 3])
-    Qt[0, 4] = fx + x * x * (1.0 / fx)
+    np.multiply(x, x, out=Qt[0, 4])  # fx + x^2 / fx
+    Qt[0, 4] *= 1.0 / fx
+    Qt[0, 4] += fx
     np.multiply(y, -fx / fy, out=Qt[0, 5])
     np.multiply(rho, fy, out=Qt[1, 1])
     np.multiply(rho, -y, out=Qt[1, 2])
-    Qt[1, 3] = -fy - y * y * (1.0 / fy)
+    np.multiply(y, y, out=Qt[1, 3])  # -fy - y^2 / fy
+    Qt[1, 3] *= 1.0 / fy
+    np.subtract(-fy, Qt[1, 3], out=Qt[1, 3])
     np.multiply(xy, 1.0 / fx, out=Qt[1, 4])
     np.multiply(x, fy / fx, out=Qt[1, 5])
     return Qt

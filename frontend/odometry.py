@@ -407,6 +407,7 @@ class RgbdOdometry:
         w_all = np.zeros(P.shape[0])
         Pt = np.ascontiguousarray(P.T)  # (3, N): small matrix products are much faster this way round
         obs_u, obs_v = u_obs - cx, v_obs - cy
+        Qt, Qw = np.empty((2, 6, P.shape[0])), np.empty((2, 6, P.shape[0]))  # (written in place each iteration)
         for it in range(1, cfg.max_iterations + 1):  # noqa: B007 (used after the loop)
             P1 = T[:3, :3] @ Pt + T[:3, 3:4]
             z1 = P1[2]
@@ -419,8 +420,8 @@ class RgbdOdometry:
             if cfg.depth_check:
                 bad = (Zcur > 0) & (np.abs(Zcur - z1) > cfg.depth_check_abs_m + cfg.depth_check_rel * z1)
                 w_all = np.where(bad, 0.0, w_all)
-            Qt = motion_field_rows_np(x1, y1, rho, fx, fy)
-            Qw = Qt * w_all
+            motion_field_rows_np(x1, y1, rho, fx, fy, out=Qt)
+            np.multiply(Qt, w_all, out=Qw)
             H = Qw[0] @ Qt[0].T + Qw[1] @ Qt[1].T
             if float(w_all.sum()) < 6:
                 break
@@ -502,6 +503,11 @@ class RgbdOdometry:
         Pt = np.ascontiguousarray(P.T)  # (3, N): small matrix products are much faster this way round
         n = Pt.shape[1]
         uv = np.empty((1, n, 2), np.float32)  # OpenCV map: one row of (u, v), the fastest remap layout
+        # (6, N) work arrays written in place each iteration (fresh temporaries of this size cost more than the
+        # arithmetic: a new allocation, its pages, the cache); after the loop they hold the last iteration's values.
+        Qt = np.empty((2, 6, n))
+        Jt, Jw, tmp = np.empty((6, n)), np.empty((6, n)), np.empty((6, n))
+        Jd, Jdw = (np.empty((6, n)), np.empty((6, n))) if use_depth else (Jt, Jw)
         H = np.eye(6)
         it = 0
         inside_ratio = 0.0
@@ -528,9 +534,10 @@ class RgbdOdometry:
             r = samples[0] - I0
             sigma = _robust_scale(r[inside])
             wts = _robust_weights(np.abs(r / sigma), "huber", cfg.photometric_huber_k) * inside / sigma**2
-            Qt = motion_field_rows_np(x1, y1, rho, fx, fy)
-            Jt = Qt[0] * gx + Qt[1] * gy  # (6, N): d I_cur(warp) / d delta
-            Jw = Jt * wts
+            motion_field_rows_np(x1, y1, rho, fx, fy, out=Qt)
+            np.multiply(Qt[0], gx, out=Jt)  # (6, N): d I_cur(warp) / d delta = Qt[0] gx + Qt[1] gy
+            Jt += np.multiply(Qt[1], gy, out=tmp)
+            np.multiply(Jt, wts, out=Jw)
             H = Jw @ Jt.T
             rhs = -(Jw @ r)
             if use_depth:
@@ -541,12 +548,13 @@ class RgbdOdometry:
                     rd = samples[3] - z1
                     sd = _robust_scale(rd[ok])
                     wd = cfg.depth_weight * _robust_weights(np.abs(rd / sd), "huber", cfg.photometric_huber_k) * ok / sd**2
-                    Jd = Qt[0] * dsamp[0] + Qt[1] * dsamp[1]
+                    np.multiply(Qt[0], dsamp[0], out=Jd)
+                    Jd += np.multiply(Qt[1], dsamp[1], out=tmp)
                     # minus d Z_warped / d delta for P1 -> P1 + v + omega x P1.
                     Jd[2] -= 1.0
                     Jd[3] -= P1[1]
                     Jd[4] += P1[0]
-                    Jdw = Jd * wd
+                    np.multiply(Jd, wd, out=Jdw)
                     H += Jdw @ Jd.T
                     rhs -= Jdw @ rd
             delta = solve_equilibrated(H, rhs)

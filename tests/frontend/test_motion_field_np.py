@@ -43,3 +43,18 @@ def test_mismatched_shapes_are_refused() -> None:
         motion_field_rows_np(np.zeros(3), np.zeros(4), np.zeros(3), 1.0, 1.0)
     with pytest.raises(ValueError, match="share an"):
         motion_field_rows_np(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)), 1.0, 1.0)
+
+
+def test_rows_written_into_a_used_buffer_are_the_same_bits() -> None:
+    rng = np.random.default_rng(8)
+    n = 30
+    x, y = rng.uniform(-160, 160, n), rng.uniform(-120, 120, n)
+    rho = rng.uniform(0.2, 2.0, n)
+    fresh = motion_field_rows_np(x, y, rho, 290.0, 310.0)
+    buf = rng.normal(size=(2, 6, n))  # (a previous iteration's values everywhere, the zero rows included)
+    assert motion_field_rows_np(x, y, rho, 290.0, 310.0, out=buf) is buf
+    assert buf.tobytes() == fresh.tobytes()
+    with pytest.raises(ValueError, match="out must be"):
+        motion_field_rows_np(x, y, rho, 290.0, 310.0, out=np.empty((2, 6, n + 1)))
+    with pytest.raises(ValueError, match="out must be"):
+        motion_field_rows_np(x, y, rho, 290.0, 310.0, out=np.empty((2, 6, n), np.float32))
