@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -36,6 +37,9 @@ class PreparedFrame:
     dynamic_mask: np.ndarray | None = field(default=None, repr=False)
     """(h, w) bool, True on pixels of independently moving objects (set by the pipeline from the
     ``cemnet2`` front end); None when unknown."""
+    cache: dict[tuple[Any, ...], Any] = field(default_factory=dict, init=False, repr=False, compare=False)
+    """What the front end derives from this frame alone, keyed by what it depends on, kept as long as the frame (a
+    keyframe's sample points, reused by every frame tracked against it). `dataclasses.replace` starts a new one."""
 
 
 @dataclass

@@ -458,13 +458,12 @@ class RgbdOdometry:
         ``quality.ok`` is False (with the initial guess returned) when too few points stay in view.
         """
         cfg = self.config
-        fx, fy, cx, cy = ref.intrinsics
-        us, vs, Z = self._sample_points(ref)
         T_init = np.asarray(T_ref_cur_init, dtype=np.float64)
+        us, vs, P, neighbours = self._reference_points(ref)
         if us.size < cfg.min_points:
             return Odometry(T_init, _FAIL_COV.copy(), TrackingQuality(n_points=int(us.size), reason="too few valid depths"))
-        P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
-        refined = self._refine_photometric(ref, cur, P, us, vs, se3_inv(T_init), max(cfg.photometric_iterations, 1))
+        refined = self._refine_photometric(ref, cur, P, us, vs, se3_inv(T_init), max(cfg.photometric_iterations, 1),
+                                           neighbours)
         if refined is None:
             q = TrackingQuality(n_points=int(us.size), reason="too few points in view")
             return Odometry(T_init, _FAIL_COV.copy(), q)
@@ -476,8 +475,25 @@ class RgbdOdometry:
             return Odometry(T_init, _FAIL_COV.copy(), q)
         return Odometry(se3_inv(T), self._covariance_from_information(H), q)
 
+    def _reference_points(self, ref: PreparedFrame
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+        """`_sample_points` of ``ref`` as ``(us, vs, P (N, 3) metres, grid neighbours or None)``, kept in
+        ``ref.cache``: a keyframe's are the same for every frame tracked against it (read-only)."""
+        cfg = self.config
+        key = ("reference_points", cfg.pixel_stride, cfg.border_px, cfg.min_depth_m, cfg.max_depth_m,
+               cfg.covariance == "measured")
+        hit = ref.cache.get(key)
+        if hit is None:
+            fx, fy, cx, cy = ref.intrinsics
+            us, vs, Z = self._sample_points(ref)
+            P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
+            neighbours = grid_neighbours(us, vs, cfg.pixel_stride) if key[-1] and us.size else None
+            hit = ref.cache[key] = (us, vs, P, neighbours)
+        return hit
+
     def _refine_photometric(self, ref: PreparedFrame, cur: PreparedFrame, P: np.ndarray, us: np.ndarray,
-                            vs: np.ndarray, T: np.ndarray, iterations: int | None = None
+                            vs: np.ndarray, T: np.ndarray, iterations: int | None = None,
+                            neighbours: tuple[np.ndarray, np.ndarray] | None = None,
                             ) -> tuple[np.ndarray, np.ndarray, int, float] | None:
         """Gauss-Newton on ``I_cur(warp(x)) - I_ref(x)`` with ``J = grad(I_cur) . Q`` (see `OdometryConfig`),
         plus the depth residual when ``depth_term`` is on. Residuals are whitened by their robust scale, so
@@ -485,6 +501,7 @@ class RgbdOdometry:
 
         Args:
             P: (N, 3) reference points, metres; us, vs: (N,) their pixels; T: (4, 4) ``T_cur_ref`` estimate.
+            neighbours: `grid_neighbours` of ``us, vs`` if known (computed here otherwise).
 
         Returns:
             ``(T_cur_ref, H (6, 6) information in [v, omega] order, iterations, fraction of the points inside the
@@ -562,7 +579,8 @@ class RgbdOdometry:
             if float(np.sqrt(delta @ delta)) < cfg.tol:
                 break
         if cfg.covariance == "measured":  # see `cemslam.frontend.edge_covariance`
-            neighbours = grid_neighbours(us, vs, cfg.pixel_stride)
+            if neighbours is None:
+                neighbours = grid_neighbours(us, vs, cfg.pixel_stride)
             H_p = Jw @ Jt.T
             H = H_p / correlation_inflation(r / sigma, inside, neighbours)
             if use_depth and int(np.count_nonzero(ok)) >= cfg.min_points:

@@ -12,6 +12,7 @@ from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
+import cv2
 import numpy as np
 
 from cemslam.config import TrackingLossConfig
@@ -38,7 +39,7 @@ class TrackingLoss:
         """Why the pair cannot be tracked before trying (a uniform, e.g. all-black, image), else None."""
         min_std = self.config.min_image_std
         for name, f in (("reference", ref), ("current", cur)):
-            std = float(np.std(f.gray))
+            std = float(cv2.meanStdDev(f.gray)[1][0, 0])  # (np.std's value to the last bits, ~20x faster)
             if not std >= min_std:
                 return f"{name} image {f.index} is uniform (grey std {std:.2f} < {min_std})"
         return None

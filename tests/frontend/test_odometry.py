@@ -231,3 +231,25 @@ def test_no_refit_when_the_movers_found_are_behind_the_rest(sample: tuple[TumSeq
     assert res.quality.dynamic_kept > 0 and res.quality.rms_residual_px > odo.config.dynamic.far_rms_px
     assert not res.quality.background_fit
     assert _errors(res.T_ref_cur, T_true)[0] < 0.01, _errors(res.T_ref_cur, T_true)
+
+
+def test_refine_reuses_a_references_points_and_a_replaced_frame_does_not(sample: tuple[TumSequence, np.ndarray]
+                                                                         ) -> None:
+    """The keyframe edge's sample points are kept on the reference frame (the same result from the cache), and
+    `dataclasses.replace` (e.g. the static depth of a keyframe) gives a frame with its own."""
+    seq, T_world_cam = sample
+    odo = RgbdOdometry()
+    ref, cur = _prepared(odo, seq, 30), _prepared(odo, seq, 33)
+    T_init = se3_inv(T_world_cam[30]) @ T_world_cam[33]
+    assert ref.cache == {}
+    first = odo.refine(ref, cur, T_init)
+    assert len(ref.cache) == 1
+    again = odo.refine(ref, cur, T_init)
+    np.testing.assert_array_equal(first.T_ref_cur, again.T_ref_cur)
+    np.testing.assert_array_equal(first.cov_v_omega, again.cov_v_omega)
+    w = ref.depth_m.shape[1]
+    halved = dataclasses.replace(ref, depth_m=np.where(np.arange(w) < w // 2, ref.depth_m, 0.0).astype(np.float32))
+    assert halved.cache == {}
+    odo.refine(halved, cur, T_init)
+    (us_full, *_), (us_half, *_) = next(iter(ref.cache.values())), next(iter(halved.cache.values()))
+    assert 0 < us_half.size < us_full.size
