@@ -65,17 +65,6 @@ class PoseMap(Mapping[int, np.ndarray]):
         self.array = np.asarray(T_world_cam, dtype=np.float64)
 
     @classmethod
-    def from_parts(cls, indices: list[np.ndarray], T_world_cam: list[np.ndarray]) -> PoseMap:
-        """Gather (m_k,) index arrays and their (m_k, 4, 4) poses; where an index comes more than once, its last
-        pose wins (as updating a dict in that order would)."""
-        idx = np.concatenate(indices) if indices else np.empty(0, dtype=np.int64)
-        T = np.concatenate(T_world_cam) if T_world_cam else np.empty((0, 4, 4))
-        order = np.argsort(idx, kind="stable")
-        idx, T = idx[order], T[order]
-        last = np.append(idx[1:] != idx[:-1], True) if len(idx) else np.empty(0, dtype=bool)
-        return cls(idx[last], T[last])
-
-    @classmethod
     def from_dict(cls, T_world_cam: Mapping[int, np.ndarray]) -> PoseMap:
         """From ``{index: (4, 4)}``."""
         keys = sorted(T_world_cam)

@@ -43,17 +43,6 @@ def test_pose_map_is_the_dict_it_was_built_from() -> None:
     assert len(PoseMap.from_dict({})) == 0
 
 
-def test_pose_map_from_parts_keeps_the_last_pose_of_a_repeated_index() -> None:
-    T = _poses(6, seed=1)
-    m = PoseMap.from_parts([np.array([4, 0]), np.array([2, 4]), np.array([], dtype=np.int64)],
-                           [T[0:2], T[2:4], np.empty((0, 4, 4))])
-    expected = {4: T[0], 0: T[1]}
-    expected.update({2: T[2], 4: T[3]})  # (what updating a dict in that order gives)
-    assert list(m) == sorted(expected)
-    for k, v in expected.items():
-        assert np.array_equal(m[k], v)
-
-
 def test_pose_map_dense_is_the_array_itself_for_indices_zero_to_n() -> None:
     T = _poses(4, seed=2)
     m = PoseMap(np.arange(4), T)
