@@ -61,6 +61,11 @@ class RunResult:
     files: list[Path] = field(default_factory=list)
 
 
+EARLY_WORKER_MIN_FRAMES = 100
+"""Runs of at least this many frames start the keyframe model's worker before the input checks: measured on 7-Scenes,
+the first keyframe that needs it waited 0-0.15 s instead of 0.34-0.55 s; a 2-frame run would take 0.1-0.3 s longer."""
+
+
 def run_sequence(
     sequence_dir: Path | str,
     out_dir: Path | str,
@@ -111,14 +116,21 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
                 progress: Callable[[int], Any] | None, map_file: Path | None, observer: RunObserver | None = None
                 ) -> RunResult:
     """`run_sequence` once the sequence is read and the output folder is checked and locked."""
-    input_checks = run_input_checks(seq, gt, config.eval.max_diff_s)  # (warnings only; the data is unchanged)
     frame_ids = array.array("q")  # sequence position of each tracked frame (bad frames are skipped)
     # RGB-only: the depth network's prediction replaces sensor depth everywhere (tracking, keyframes, depth
     # fusion, loop closure, map), since all of them take the depth of the prepared frames.
     depth_fn = TimedDepthPredictor(config) if config.dataset.rgb_only else None
-    # (the keyframe model is made at the first keyframe it aligns: Open3D's import, ~1 s, comes then)
     tracker = Tracker(config, frame_loader=_frame_loader(seq, frame_ids, depth_fn), image_width=seq.intrinsics.width,
                       observer=observer)
+    # The keyframe model's worker process imports Open3D (~1 s) while the input is checked, not while the first
+    # keyframes wait for it (a short run starts it at its first frame: the import would only slow its checks).
+    if len(seq) >= EARLY_WORKER_MIN_FRAMES:
+        tracker.start_workers()
+    try:
+        input_checks = run_input_checks(seq, gt, config.eval.max_diff_s)  # (warnings only; the data is unchanged)
+    except BaseException:
+        tracker.release_tracking_state()  # (stops the worker)
+        raise
     if observer is not None:
         observer.on_start(seq, gt, frame_ids)
     log.info("running on %s: %d frames, intrinsics fx=%.2f fy=%.2f cx=%.2f cy=%.2f", seq.root, len(seq),

@@ -167,6 +167,11 @@ class Tracker:
                 self.model_factors.align_frame(cur, kf_idx, self.T_world_cam_est)
         self._prev = cur
 
+    def start_workers(self) -> None:
+        """Start the keyframe model's worker process now (``runtime.model_process``, if the run uses the model), so
+        that its imports overlap what comes before the first frame; the first frame starts it otherwise."""
+        self.model_factors.start()
+
     def _start(self, cur: PreparedFrame) -> None:
         """The first frame: the origin (prior) and the first keyframe."""
         self.T_world_cam_raw.append(np.eye(4))

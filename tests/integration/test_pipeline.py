@@ -159,3 +159,40 @@ def test_a_bounded_isam2_window_finds_the_same_loops_and_trajectory(sample_dir: 
     a = read_tum(tmp_path / "out0" / "trajectory_optimized.tum").T_world_cam
     b = read_tum(tmp_path / "out4" / "trajectory_optimized.tum").T_world_cam
     assert np.abs(a - b).max() < 1e-6
+
+
+def test_a_long_run_starts_the_model_worker_before_the_input_checks(sample_dir: Path, tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """From `EARLY_WORKER_MIN_FRAMES` frames the keyframe model's worker is started before the input checks (below,
+    at the first frame); the run is the same either way, and a failure in the checks stops the worker."""
+    from cemslam.slam import pipeline
+    from cemslam.slam.tracker import Tracker
+
+    calls: list[str] = []
+    trackers: list[Tracker] = []
+    start, checks = Tracker.start_workers, pipeline.run_input_checks
+
+    def start_workers(self: Tracker) -> None:
+        calls.append("start")
+        trackers.append(self)
+        start(self)
+
+    monkeypatch.setattr(Tracker, "start_workers", start_workers)
+    monkeypatch.setattr(pipeline, "run_input_checks", lambda *a: calls.append("checks") or checks(*a))
+    cfg = load_config(None, ["output.plot=false", "dataset.max_frames=30", "model.min_width=100"])
+    runs = {}
+    for threshold in (1000, 30):
+        calls.clear()
+        monkeypatch.setattr(pipeline, "EARLY_WORKER_MIN_FRAMES", threshold)
+        runs[threshold] = run_sequence(sample_dir, tmp_path / str(threshold), cfg)
+        assert calls == (["checks"] if threshold > 30 else ["start", "checks"])
+    assert runs[30].report["model"]["worker_process"] is True and runs[30].report["model"]["keyframes_fused"] > 0
+    np.testing.assert_array_equal(runs[30].optimized.T_world_cam, runs[1000].optimized.T_world_cam)
+
+    def failing(*a: object) -> None:
+        raise RuntimeError("checks failed")
+
+    monkeypatch.setattr(pipeline, "run_input_checks", failing)
+    with pytest.raises(RuntimeError, match="checks failed"):
+        run_sequence(sample_dir, tmp_path / "failed", cfg)
+    assert trackers[-1].model_factors.process is None  # (stopped)
