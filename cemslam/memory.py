@@ -36,8 +36,8 @@ _malloc_trim = _load_malloc_trim()
 
 
 def release_free_memory() -> bool:
-    """Return the heap's free pages to the operating system (glibc ``malloc_trim(0)``; tens of ms on a long
-    run's heap). Nothing is moved or freed that is in use. Returns whether anything was released."""
+    """Return the heap's free pages to the operating system (glibc ``malloc_trim(0)``; 1-2 ms at the end of a
+    10,000-frame run). Nothing is moved or freed that is in use. Returns whether anything was released."""
     if _malloc_trim is None:
         return False
     t0 = time.perf_counter()

@@ -1,8 +1,8 @@
 """Growing arrays kept in fixed-size chunks, optionally spilled to an unnamed temporary file (`Rows`).
 
 On long runs a Python object (or a NumPy array) per frame would dominate the memory; a `Rows` store keeps a few
-bytes per row, and with ``spill`` only its newest chunks in memory: the pose graph's marginalised segments and the
-tracker's per-frame poses live in them.
+bytes per row, and with ``spill`` only its newest chunks in memory: the pose graph's marginalised segments, the
+tracker's per-frame poses and the consistency gate's per-keyframe states live in them.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ class Rows:
         try:
             if self._file is None:
                 self._file = tempfile.TemporaryFile(prefix="cemslam-rows-")
-            self._file.seek(k * chunk.nbytes)
+            self._file.seek(k * self._chunk_nbytes())
             self._file.write(chunk.tobytes())
             self._file.flush()
         except OSError as e:  # no usable temporary directory (or it is full): keep the rows in memory

@@ -63,7 +63,8 @@ class RunResult:
 
 EARLY_WORKER_MIN_FRAMES = 100
 """Runs of at least this many frames start the keyframe model's worker before the input checks: measured on 7-Scenes,
-the first keyframe that needs it waited 0-0.15 s instead of 0.34-0.55 s; a 2-frame run would take 0.1-0.3 s longer."""
+the slowest frame (the first keyframe that waits for the worker) took 70-431 ms instead of 579-815 ms; a 2-frame run
+would take 0.1-0.3 s longer."""
 
 
 def run_sequence(
