@@ -59,6 +59,8 @@ def _robust_scale(r: np.ndarray) -> float:
 def _robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
     """IRLS weights of non-negative residual magnitudes ``err`` for ``kind`` ``"huber"``, ``"cauchy"`` or none."""
     if kind == "huber":
+        if k >= 1e-12:  # min(1, k / err) in two passes (the same values as the general form below)
+            return k / np.maximum(err, k)
         return np.where(err <= k, 1.0, k / np.maximum(err, 1e-12))
     if kind == "cauchy":
         return 1.0 / (1.0 + (err / k) ** 2)

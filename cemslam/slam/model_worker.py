@@ -14,7 +14,9 @@ from __future__ import annotations
 import multiprocessing
 import queue
 import signal
+import sys
 import threading
+import types
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -115,10 +117,37 @@ class ModelProcess:
         self._conn.close()
 
 
+_PLOTLY_DRAWING = "open3d.visualization.draw_plotly"
+
+
+def _without_plotly_drawing() -> None:
+    """Keep ``import open3d`` from importing Plotly and Dash in this process, which never draws.
+
+    The package's ``__init__`` imports ``open3d.visualization.draw_plotly``, a helper that plots with Plotly and
+    serves with Dash: 0.35 s of the worker's ~0.85 s Open3D import on two cores, at the start of every run. A
+    placeholder module stands in for it; its functions raise if anything calls them.
+    """
+    if _PLOTLY_DRAWING in sys.modules:
+        return
+    stub = types.ModuleType(_PLOTLY_DRAWING, "Placeholder: Plotly drawing is not available in the keyframe-model worker.")
+
+    def missing(name: str) -> Any:
+        if name.startswith("__"):
+            raise AttributeError(name)
+
+        def unavailable(*args: Any, **kwargs: Any) -> Any:
+            raise RuntimeError(f"{_PLOTLY_DRAWING}.{name} is not available in the keyframe-model worker")
+        return unavailable
+
+    stub.__getattr__ = missing  # type: ignore[method-assign]  (PEP 562: `from ... import name` asks it)
+    sys.modules[_PLOTLY_DRAWING] = stub
+
+
 def _serve(conn: Connection, config: ModelTrackingConfig, threads: int = 0) -> None:
     """The worker: one `KeyframeModel` (on ``threads`` Open3D threads; 0: Open3D's default), requests served in
     order until ``stop``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the tracking process's to handle
+    _without_plotly_drawing()
     from cemslam.backend.model_tracking import KeyframeModel
 
     model = KeyframeModel(config)

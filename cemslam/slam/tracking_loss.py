@@ -39,7 +39,9 @@ class TrackingLoss:
         """Why the pair cannot be tracked before trying (a uniform, e.g. all-black, image), else None."""
         min_std = self.config.min_image_std
         for name, f in (("reference", ref), ("current", cur)):
-            std = float(cv2.meanStdDev(f.gray)[1][0, 0])  # (np.std's value to the last bits, ~20x faster)
+            std = f.cache.get(("grey_std",))  # (each frame is tested twice: as current, then as reference)
+            if std is None:
+                std = f.cache[("grey_std",)] = float(cv2.meanStdDev(f.gray)[1][0, 0])  # (np.std's value, ~20x faster)
             if not std >= min_std:
                 return f"{name} image {f.index} is uniform (grey std {std:.2f} < {min_std})"
         return None

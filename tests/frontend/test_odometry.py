@@ -253,3 +253,16 @@ def test_refine_reuses_a_references_points_and_a_replaced_frame_does_not(sample:
     odo.refine(halved, cur, T_init)
     (us_full, *_), (us_half, *_) = next(iter(ref.cache.values())), next(iter(halved.cache.values()))
     assert 0 < us_half.size < us_full.size
+
+
+@pytest.mark.parametrize("k", [1.345, 0.5, 1e-13, 0.0])
+def test_huber_weights_are_min_one_k_over_err_to_the_last_bit(k: float) -> None:
+    from cemslam.frontend.odometry import _robust_weights
+
+    rng = np.random.default_rng(3)
+    err = np.concatenate([np.abs(rng.standard_normal(2000)) * 3, [0.0, k, np.nextafter(k, 2), 1e-300, np.inf, np.nan]])
+    expected = np.where(err <= k, 1.0, k / np.maximum(err, 1e-12))
+    got = _robust_weights(err, "huber", k)
+    assert got.dtype == np.float64
+    np.testing.assert_array_equal(got, expected)
+    assert np.all(got[np.isfinite(err)] <= 1.0)

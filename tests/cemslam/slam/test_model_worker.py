@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import textwrap
+
 import analytic_room as room
 import pytest
 from analytic_room import PERTURB, T_TRUE, K
@@ -78,3 +82,23 @@ def test_an_unused_worker_is_not_waited_for() -> None:
 class _NoGraph:
     def add_between(self, *args: object, **kwargs: object) -> None:
         raise AssertionError("no factor expected")
+
+
+def test_the_worker_imports_open3d_without_plotly_and_dash() -> None:
+    # In a fresh interpreter, as the spawned worker: what the placeholder leaves out, and that Open3D still works.
+    code = textwrap.dedent("""
+        import sys
+        from cemslam.slam.model_worker import _without_plotly_drawing
+        _without_plotly_drawing()
+        import open3d
+        print(sorted(m for m in ("dash", "plotly") if m in sys.modules))
+        print(open3d.t.geometry.VoxelBlockGrid.__name__)
+        try:
+            open3d.visualization.draw_plotly([])
+        except RuntimeError as e:
+            print("RuntimeError", "not available" in str(e))
+        _without_plotly_drawing()  # a second call keeps the placeholder
+        print(sys.modules["open3d.visualization.draw_plotly"].__doc__.startswith("Placeholder"))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True).stdout
+    assert out.split("\n")[:4] == ["[]", "VoxelBlockGrid", "RuntimeError True", "True"], out
