@@ -154,12 +154,16 @@ class RgbdOdometry:
                 timestamp_s: float = 0.0) -> PreparedFrame:
         """Convert a full-resolution frame to the working resolution (`working_resolution`, `shrink`).
 
-        ``rgb`` is (H, W, 3) uint8 RGB, ``depth_m`` (H, W) float32 metres (0 = invalid) and ``intrinsics`` (4,)
-        ``fx, fy, cx, cy`` of the full-resolution image, pixels.
+        ``rgb`` is (H, W, 3) uint8 RGB, or (h, w, 3) already at the working size (decoded smaller), ``depth_m``
+        (H, W) float32 metres (0 = invalid) and ``intrinsics`` (4,) ``fx, fy, cx, cy`` of the full-resolution
+        image, pixels.
         """
         depth, Ks, f = working_resolution(rgb, depth_m, intrinsics, self.config.max_width)
-        gray = shrink(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), f, depth.shape)
-        rgb_small = shrink(rgb, f, depth.shape)
+        if rgb.shape[:2] == depth.shape:  # (at full resolution when f is 1)
+            rgb_small, gray = rgb, cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        else:
+            gray = shrink(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), f, depth.shape)
+            rgb_small = shrink(rgb, f, depth.shape)
         return self.prepare_working(gray, depth, Ks, index, timestamp_s, rgb_small)
 
     def prepare_working(self, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,

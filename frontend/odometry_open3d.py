@@ -160,7 +160,7 @@ class Open3dOdometry:
         """Convert a full-resolution frame to the working resolution and make its Open3D image.
 
         Args:
-            rgb: (H, W, 3) uint8 RGB.
+            rgb: (H, W, 3) uint8 RGB, or (h, w, 3) already at the working size (decoded smaller).
             depth_m: (H, W) float32 metres, 0 = invalid.
             intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
         """

@@ -1,4 +1,5 @@
-"""`FrontEnd`: what the pipeline tracks with, and `make_frontend`, the one place that picks the class for a name.
+"""`FrontEnd`: what the pipeline tracks with, and `make_frontend`, the one place that picks the class for a name
+(and `working_factor_of`, the size it works at).
 
 Two classes satisfy it: `RgbdOdometry` (flow -> motion-field IRLS -> refinement, ``uses_flow`` True) and
 `Open3dOdometry` (Open3D's direct hybrid odometry, ``uses_flow`` False). The names are listed in
@@ -14,6 +15,7 @@ import numpy as np
 from cemslam.frontend.odometry import Odometry, OdometryConfig, PreparedFrame, RgbdOdometry
 from cemslam.frontend.odometry_open3d import Open3dOdometry, Open3dOdometryConfig
 from cemslam.frontend.registry import OPEN3D_SOURCES
+from cemslam.frontend.resolution import working_factor
 
 
 @runtime_checkable
@@ -29,7 +31,9 @@ class FrontEnd(Protocol):
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
                 timestamp_s: float = 0.0) -> PreparedFrame:
         """The frame ``rgb`` (H, W, 3) uint8, ``depth_m`` (H, W) float32 metres (0 = invalid), ``intrinsics`` (4,)
-        ``fx, fy, cx, cy`` pixels, all at full resolution, brought to the working resolution."""
+        ``fx, fy, cx, cy`` pixels, all at full resolution, brought to the working resolution. ``rgb`` may also come
+        already shrunk to the working size, (H / f, W / f, 3) for the factor f of `working_factor_of` (a reader's
+        reduced decode)."""
         ...
 
     def prepare_working(self, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
@@ -50,6 +54,14 @@ class FrontEnd(Protocol):
     def refine(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray) -> Odometry:
         """`track` from a good initial guess ``T_ref_cur_init`` (4, 4) (keyframe edges)."""
         ...
+
+
+def working_factor_of(config: OdometryConfig, o3d_config: Open3dOdometryConfig | None, width: int) -> int:
+    """The integer factor by which the `make_frontend` front end's `prepare` shrinks a frame ``width`` pixels wide
+    (`cemslam.frontend.resolution.working_factor` of its ``max_width``)."""
+    if config.flow_source in OPEN3D_SOURCES:
+        return working_factor(width, (o3d_config or Open3dOdometryConfig()).max_width)
+    return working_factor(width, config.max_width)
 
 
 def make_frontend(config: OdometryConfig, o3d_config: Open3dOdometryConfig | None = None) -> FrontEnd:

@@ -56,7 +56,7 @@ def working_resolution(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndar
     Images wider than ``max_width`` are shrunk by the integer factor ``f = round(W / max_width)``.
 
     Args:
-        rgb: (H, W, 3) uint8 RGB.
+        rgb: (H, W, 3) uint8 RGB, or (h, w, 3) when it was decoded at the working size already.
         depth_m: (H, W) float32 metres, 0 = invalid.
         intrinsics: (4,) ``fx, fy, cx, cy`` of the full-resolution image, pixels.
 
@@ -65,22 +65,27 @@ def working_resolution(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndar
     """
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    if depth_m.shape != rgb.shape[:2]:
-        raise ValueError(f"depth_m must be {rgb.shape[:2]}, got {depth_m.shape}")
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth_m must be (H, W), got {depth_m.shape}")
+    H, W = depth_m.shape
+    f = working_factor(W, max_width)
+    if rgb.shape[:2] != (H, W) and not (f > 1 and rgb.shape[:2] == (H // f, W // f)):
+        raise ValueError(f"rgb must be {depth_m.shape} like depth_m, or already shrunk to {(H // f, W // f)} (the "
+                         f"working size), got {rgb.shape[:2]}")
     K = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
     if K.shape != (4,):
         raise ValueError(f"intrinsics must be (4,) fx, fy, cx, cy, got {K.shape}")
-    f = working_factor(rgb.shape[1], max_width)
     depth = downsample_depth(depth_m, f) if f > 1 else depth_m.astype(np.float32, copy=False)
     h, w = depth.shape
-    sx, sy = w / rgb.shape[1], h / rgb.shape[0]
+    sx, sy = w / W, h / H
     Ks = np.array([K[0] * sx, K[1] * sy, (K[2] + 0.5) * sx - 0.5, (K[3] + 0.5) * sy - 0.5])
     return depth, Ks, f
 
 
 def shrink(img: np.ndarray, factor: int, shape: tuple[int, ...]) -> np.ndarray:
-    """``img`` (H, W[, C]) area-averaged by ``factor`` to ``shape[:2]`` = (h, w) (unchanged when ``factor`` is 1)."""
-    if factor == 1:
+    """``img`` (H, W[, C]) area-averaged by ``factor`` to ``shape[:2]`` = (h, w) (unchanged when ``factor`` is 1 or
+    ``img`` has that size already)."""
+    if factor == 1 or img.shape[:2] == tuple(shape[:2]):
         return img
     h, w = shape[:2]
     return cv2.resize(img[: h * factor, : w * factor], (w, h), interpolation=cv2.INTER_AREA)

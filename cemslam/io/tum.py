@@ -89,13 +89,17 @@ class Frame:
     timestamp_s: float
     """RGB timestamp, seconds."""
     rgb: np.ndarray
-    """(H, W, 3) uint8, RGB order (undistorted when the calibration has distortion, `TumSequence.undistorter`)."""
+    """(H, W, 3) uint8, RGB order (undistorted when the calibration has distortion, `TumSequence.undistorter`);
+    (H / rgb_factor, W / rgb_factor, 3) when decoded smaller (`TumSequence.frames` ``colour_factor``)."""
     depth_m: np.ndarray | None
     """(H, W) float32 metres, 0 where there is no reading (undistorted like ``rgb``); None when reading colour
     only (``rgb_only``)."""
     intrinsics: Intrinsics
     rgb_file: str = field(repr=False, default="")
     """The colour image's file (a string: a `Path` per frame would intern its parts for the rest of the run)."""
+    rgb_factor: int = 1
+    """``rgb`` is the colour image shrunk by this integer factor (1: full resolution, the size of ``depth_m`` and
+    ``intrinsics``, which are always full resolution)."""
 
     @property
     def rgb_path(self) -> Path:
@@ -171,6 +175,10 @@ class _FileList:
         """File ``i`` as a string (reading every frame through a `Path` would intern its parts in Python's table of
         interned strings: ~2 MB more memory on a 10,000-frame run)."""
         return os.path.join(self._root, bytes(self._names[i]).decode("utf-8", "surrogateescape"))
+
+
+_REDUCED_COLOR = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+"""The decode flags of colour images decoded smaller (JPEG: the decoder scales its DCT), by factor."""
 
 
 def _uniform(image: np.ndarray) -> bool:
@@ -317,9 +325,10 @@ class TumSequence:
         return cls._decode_rgb(cls._read_bytes(path, "image", i), path, i)
 
     @staticmethod
-    def _decode_rgb(data: np.ndarray, path: Path | str, i: int) -> np.ndarray:
-        """(H, W, 3) uint8 RGB image from the file contents ``data`` ((N,) uint8) of ``path``."""
-        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    def _decode_rgb(data: np.ndarray, path: Path | str, i: int, factor: int = 1) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image from the file contents ``data`` ((N,) uint8) of ``path``; with ``factor`` 2, 4
+        or 8, (H / factor, W / factor, 3) (only for JPEG: see `_reduced_jpeg`)."""
+        bgr = cv2.imdecode(data, _REDUCED_COLOR[factor] if factor > 1 else cv2.IMREAD_COLOR)
         if bgr is None:
             raise FrameReadError(f"frame {i}: {path}: cannot read image (corrupt or unsupported format)", i)
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -337,8 +346,8 @@ class TumSequence:
                 f"frame {i}: {path}: depth must be 16-bit (got {raw.dtype}); see the README's depth format", i)
         return raw.astype(np.float32) / np.float32(self.config.depth_scale)
 
-    def frame(self, i: int) -> Frame:
-        """Load frame ``i`` (0 <= i < len).
+    def frame(self, i: int, colour_factor: int = 1) -> Frame:
+        """Load frame ``i`` (0 <= i < len); ``colour_factor`` as in `frames`.
 
         Raises:
             FrameReadError: an image of this frame is missing, truncated, unreadable, in the wrong format,
@@ -347,7 +356,7 @@ class TumSequence:
         """
         if not 0 <= i < len(self):
             raise IndexError(f"frame {i} out of range [0, {len(self)})")
-        return self._decode(i, *self._frame_bytes(i))
+        return self._decode(i, *self._frame_bytes(i), colour_factor)
 
     def _frame_bytes(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
         """The undecoded colour and depth files of frame ``i`` ((N,) uint8 each; depth None with ``rgb_only``)."""
@@ -355,28 +364,42 @@ class TumSequence:
         depth_data = None if self.config.rgb_only else self._read_bytes(self._depth_paths.file(i), "depth", i)
         return rgb_data, depth_data
 
-    def _decode(self, i: int, rgb_data: np.ndarray, depth_data: np.ndarray | None) -> Frame:
-        """Frame ``i`` from its file contents (see `frame` for the errors)."""
+    def _reduced_jpeg(self, rgb_data: np.ndarray, factor: int) -> int:
+        """The factor a frame's colour file ``rgb_data`` is decoded smaller by, for a requested ``factor``: the
+        request for a JPEG when the factor is 2, 4 or 8, divides the image size and there is no undistortion (which
+        maps full-resolution pixels), else 1."""
         K = self.intrinsics
-        rgb = self._decode_rgb(rgb_data, self._rgb_paths.file(i), i)
-        if rgb.shape[:2] != (K.height, K.width):
+        if (factor in _REDUCED_COLOR and K.width % factor == 0 and K.height % factor == 0
+                and self._undistorter is None and bytes(rgb_data[:3]) == b"\xff\xd8\xff"):
+            return factor
+        return 1
+
+    def _decode(self, i: int, rgb_data: np.ndarray, depth_data: np.ndarray | None, colour_factor: int = 1) -> Frame:
+        """Frame ``i`` from its file contents (see `frame` for the errors; `frames` for ``colour_factor``)."""
+        K = self.intrinsics
+        f = self._reduced_jpeg(rgb_data, colour_factor) if colour_factor > 1 else 1
+        rgb = self._decode_rgb(rgb_data, self._rgb_paths.file(i), i, f)
+        if f > 1 and rgb.shape[:2] != (K.height // f, K.width // f):  # its full size is not the sequence's
+            rgb = self._decode_rgb(rgb_data, self._rgb_paths.file(i), i)  # (the error below names it)
+            f = 1
+        if f == 1 and rgb.shape[:2] != (K.height, K.width):
             raise FrameReadError(
                 f"frame {i}: {self._rgb_paths[i]}: image is {rgb.shape[1]}x{rgb.shape[0]}, the sequence is "
                 f"{K.width}x{K.height} (one sequence must keep one resolution and one calibration)", i
             )
         depth = None if depth_data is None else self._decode_depth(depth_data, self._depth_paths.file(i), i)
-        if depth is not None and depth.shape != rgb.shape[:2]:
+        if depth is not None and depth.shape != (K.height, K.width):  # (the colour image's full size)
             raise FrameReadError(
                 f"frame {i}: {self._depth_paths[i]}: depth is {depth.shape[1]}x{depth.shape[0]} but its colour "
-                f"image {self._rgb_paths[i].name} is {rgb.shape[1]}x{rgb.shape[0]} (depth must be registered "
+                f"image {self._rgb_paths[i].name} is {K.width}x{K.height} (depth must be registered "
                 "to the colour image)", i
             )
         if self._undistorter is not None:  # (set with the intrinsics above)
             rgb = self._undistorter.rgb(rgb)
             depth = None if depth is None else self._undistorter.depth(depth)
-        return Frame(i, float(self.timestamps_s[i]), rgb, depth, K, self._rgb_paths.file(i))
+        return Frame(i, float(self.timestamps_s[i]), rgb, depth, K, self._rgb_paths.file(i), f)
 
-    def frames(self, skip_bad: bool | None = None) -> Iterator[Frame]:
+    def frames(self, skip_bad: bool | None = None, colour_factor: int = 1) -> Iterator[Frame]:
         """Iterate over the frames, optionally skipping bad ones and (``config.repeated_images``) repeated ones.
 
         A frame is *repeated* when its colour or depth file has the same bytes as the previous frame's (a
@@ -388,6 +411,12 @@ class TumSequence:
         Args:
             skip_bad: skip frames that raise `FrameReadError` (a warning each; recorded in `skipped`);
                 ``None``: ``config.skip_bad_frames``.
+            colour_factor: for a reader that shrinks the colour image by this factor anyway (the front end's
+                working resolution): JPEG colour images are decoded that much smaller, by the decoder's own scaling
+                (its DCT at a lower resolution: a 640x480 image at half size in a third of the time of a full
+                decode and a shrink). Only for a factor of 2, 4 or 8 that divides the image size, without
+                undistortion; the frame's ``rgb_factor`` says which frames were. Other images, and all with 1, are
+                decoded at full resolution.
 
         Raises:
             FrameReadError: a bad frame when not skipping.
@@ -421,7 +450,7 @@ class TumSequence:
                     self.repeated.append({"frame": i, "timestamp_s": t_i, "repeats": what, "pose_at_s": geometry_s})
                     log.debug("frame %d: %s repeats the previous frame's; interpolated", i, what)
                     continue
-                fr = self._decode(i, *data)
+                fr = self._decode(i, *data, colour_factor)
             except FrameReadError as e:
                 if not skip:
                     raise

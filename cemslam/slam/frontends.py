@@ -9,15 +9,22 @@ from __future__ import annotations
 import sys
 
 from cemslam.config import Config
-from cemslam.frontend.protocol import FrontEnd, make_frontend
+from cemslam.frontend.protocol import FrontEnd, make_frontend, working_factor_of
 from cemslam.frontend.registry import OPEN3D_SOURCES, describe
 
-__all__ = ["FrontEnd", "apply_runtime", "frontend_name", "make_odometry", "uses_torch"]
+__all__ = ["FrontEnd", "apply_runtime", "colour_factor", "frontend_name", "make_odometry", "uses_torch"]
 
 
 def make_odometry(config: Config) -> FrontEnd:
     """The front end of ``config.frontend.flow_source``: ours (classical, cemnet, ...) or an Open3D peer."""
     return make_frontend(config.frontend, config.open3d)
+
+
+def colour_factor(config: Config, width: int) -> int:
+    """The factor by which a run of ``config`` may read colour images ``width`` pixels wide smaller (`TumSequence.frames`
+    ``colour_factor``): the front end's working-size factor, or 1 where the full-resolution colour is used (the depth
+    network of an RGB-only run)."""
+    return 1 if config.dataset.rgb_only else working_factor_of(config.frontend, config.open3d, width)
 
 
 def frontend_name(config: Config) -> str:

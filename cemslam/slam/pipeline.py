@@ -27,7 +27,7 @@ from cemslam.io.run_lock import output_lock
 from cemslam.io.tum import TumSequence
 from cemslam.io.undistort import distortion_report
 from cemslam.slam.depth import TimedDepthPredictor, frame_depth
-from cemslam.slam.frontends import FrontEnd, apply_runtime, frontend_name, make_odometry
+from cemslam.slam.frontends import FrontEnd, apply_runtime, colour_factor, frontend_name, make_odometry
 from cemslam.slam.map_output import write_fused_map
 from cemslam.slam.observer import RunObserver
 from cemslam.slam.outputs import (
@@ -121,8 +121,9 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
     # RGB-only: the depth network's prediction replaces sensor depth everywhere (tracking, keyframes, depth
     # fusion, loop closure, map), since all of them take the depth of the prepared frames.
     depth_fn = TimedDepthPredictor(config) if config.dataset.rgb_only else None
-    tracker = Tracker(config, frame_loader=_frame_loader(seq, frame_ids, depth_fn), image_width=seq.intrinsics.width,
-                      observer=observer)
+    colour = colour_factor(config, seq.intrinsics.width)  # (JPEG colour is decoded at the working size)
+    tracker = Tracker(config, frame_loader=_frame_loader(seq, frame_ids, depth_fn, colour),
+                      image_width=seq.intrinsics.width, observer=observer)
     # The keyframe model's worker process imports Open3D (~1 s) while the input is checked, not while the first
     # keyframes wait for it (a short run starts it at its first frame: the import would only slow its checks).
     if len(seq) >= EARLY_WORKER_MIN_FRAMES:
@@ -140,7 +141,8 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
     # A Ctrl-C until the outputs are in place (tracking's own errors are saved by `_track_and_optimize`).
     with partial_on_error(out_dir, seq, tracker, frame_ids, catch=KeyboardInterrupt):
         try:
-            T_world_cam_opt, timing = _track_and_optimize(seq, tracker, frame_ids, depth_fn, progress, out_dir)
+            T_world_cam_opt, timing = _track_and_optimize(seq, tracker, frame_ids, depth_fn, progress, out_dir,
+                                                          colour)
         except CemslamError as e:  # e.g. every depth frame unreadable: say when swapped lists are the likely cause
             note_likely_cause(e, input_checks)
             raise
@@ -184,22 +186,24 @@ def _read(sequence_dir: Path, config: Config) -> tuple[TumSequence, Trajectory |
     return seq, gt
 
 
-def _frame_loader(seq: TumSequence, frame_ids: Sequence[int], depth_fn: TimedDepthPredictor | None
-                  ) -> Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Re-reads tracker frame ``k`` (`FrameLoader`) through ``frame_ids`` (its sequence position)."""
+def _frame_loader(seq: TumSequence, frame_ids: Sequence[int], depth_fn: TimedDepthPredictor | None,
+                  colour_factor: int = 1) -> Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Re-reads tracker frame ``k`` (`FrameLoader`) through ``frame_ids`` (its sequence position), as the stream read
+    it (``colour_factor``: `prepared_stream`)."""
     K = seq.intrinsics.as_array()
 
     def load_frame(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        f = seq.frame(frame_ids[k])
+        f = seq.frame(frame_ids[k], colour_factor)
         return f.rgb, frame_depth(f, depth_fn), K
 
     return load_frame
 
 
 def _track_and_optimize(seq: TumSequence, tracker: Tracker, frame_ids: MutableSequence[int],
-                        depth_fn: TimedDepthPredictor | None, progress: Callable[[int], Any] | None, out_dir: Path
-                        ) -> tuple[dict[int, np.ndarray], RunTiming]:
-    """Stream every frame through ``tracker``, then its final optimisation (partial outputs when stopped).
+                        depth_fn: TimedDepthPredictor | None, progress: Callable[[int], Any] | None, out_dir: Path,
+                        colour_factor: int = 1) -> tuple[dict[int, np.ndarray], RunTiming]:
+    """Stream every frame through ``tracker``, then its final optimisation (partial outputs when stopped);
+    ``colour_factor`` as in `prepared_stream`.
 
     Returns:
         (4, 4) ``T_world_cam`` per tracker frame, and the timing.
@@ -214,7 +218,7 @@ def _track_and_optimize(seq: TumSequence, tracker: Tracker, frame_ids: MutableSe
         with partial_on_error(out_dir, seq, tracker, frame_ids):
             t_prev = t0
             for cur, flow in prepared_stream(seq, tracker.odometry, seq.intrinsics.as_array(),
-                                             config.runtime.prefetch_frames, depth_fn, frame_ids):
+                                             config.runtime.prefetch_frames, depth_fn, frame_ids, colour_factor):
                 tracker.add_prepared(cur, flow)
                 if tracker.observer is not None:
                     tracker.observer.on_frame(cur, flow, tracker.T_world_cam_est[-1])

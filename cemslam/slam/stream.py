@@ -19,7 +19,7 @@ _END = object()
 
 def prepared_stream(
     seq: TumSequence, odometry: FrontEnd, intrinsics: np.ndarray, prefetch: int,
-    depth_fn: DepthFn | None = None, frame_ids: MutableSequence[int] | None = None,
+    depth_fn: DepthFn | None = None, frame_ids: MutableSequence[int] | None = None, colour_factor: int = 1,
 ) -> Iterator[tuple[PreparedFrame, np.ndarray | None]]:
     """Yield ``(prepared frame, flow from the previous frame or None)`` for every usable frame of ``seq``.
 
@@ -31,6 +31,8 @@ def prepared_stream(
         intrinsics: (4,) ``fx, fy, cx, cy`` pixels at full resolution.
         depth_fn: maps a frame's (H, W, 3) uint8 RGB to (H, W) float32 metres; it supplies the depth of
             frames read without depth (``dataset.rgb_only``).
+        colour_factor: colour images are read this much smaller where the format allows (`TumSequence.frames`);
+            the front end's working-size factor (`cemslam.slam.frontends.colour_factor`), or 1.
         prefetch: with ``prefetch > 0`` a worker thread reads, prepares and computes the flow of up to
             ``prefetch`` frames ahead (OpenCV releases the GIL, so this uses a second core while the main
             thread solves). Errors in the worker (e.g. an unreadable image) are re-raised here, in order.
@@ -41,7 +43,7 @@ def prepared_stream(
 
     def produce() -> Iterator[tuple[PreparedFrame, np.ndarray | None]]:
         prev: PreparedFrame | None = None
-        for k, frame in enumerate(seq.frames()):
+        for k, frame in enumerate(seq.frames(colour_factor=colour_factor)):
             cur = odometry.prepare(frame.rgb, frame_depth(frame, depth_fn), intrinsics, k, frame.timestamp_s)
             if frame_ids is not None:
                 frame_ids.append(frame.index)

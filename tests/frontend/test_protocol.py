@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 
+import numpy as np
 import pytest
 
 from cemslam.frontend.odometry import OdometryConfig, RgbdOdometry
@@ -37,3 +38,30 @@ def test_make_frontend(kind) -> None:  # noqa: ANN001
     assert fe.config.flow_source == kind.name
     if not kind.uses_flow:
         assert fe.o3d_config is o3d_config
+
+
+@pytest.mark.parametrize("source", ["classical", "open3d_tensor"])
+@pytest.mark.parametrize("max_width", [128, 64, 32])
+def test_working_factor_of_is_the_factor_prepare_shrinks_by(source: str, max_width: int) -> None:
+    import cv2
+
+    from cemslam.frontend.protocol import working_factor_of
+    from cemslam.frontend.resolution import shrink
+
+    cfg, o3d_cfg = OdometryConfig(flow_source=source, max_width=max_width), Open3dOdometryConfig(max_width=max_width)
+    fe = make_frontend(cfg, o3d_cfg)
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 256, (96, 128, 3), dtype=np.uint8)
+    depth = rng.uniform(1, 2, (96, 128)).astype(np.float32)
+    K = np.array([120.0, 120.0, 63.5, 47.5])
+    f = working_factor_of(cfg, o3d_cfg, 128)
+    assert f == 128 // max_width
+    full = fe.prepare(rgb, depth, K)
+    assert full.gray.shape == (96 // f, 128 // f)
+    # The same frame with its colour already at the working size: that colour, and its grey.
+    small = shrink(rgb, f, full.gray.shape)
+    pre = fe.prepare(small, depth, K)
+    np.testing.assert_array_equal(pre.depth_m, full.depth_m)
+    np.testing.assert_array_equal(pre.intrinsics, full.intrinsics)
+    np.testing.assert_array_equal(pre.rgb, small)
+    np.testing.assert_array_equal(pre.gray, cv2.cvtColor(small, cv2.COLOR_RGB2GRAY))

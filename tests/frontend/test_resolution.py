@@ -43,3 +43,21 @@ def test_working_resolution_rejects_bad_inputs() -> None:
         working_resolution(rgb, np.zeros((4, 8), np.float32), np.ones(4), 4)
     with pytest.raises(ValueError, match="intrinsics"):
         working_resolution(rgb, np.zeros((8, 8), np.float32), np.ones(3), 4)
+
+
+def test_working_resolution_takes_colour_already_at_the_working_size() -> None:
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (8, 12, 3), dtype=np.uint8)
+    depth = rng.uniform(1, 2, (8, 12)).astype(np.float32)
+    K = np.array([100.0, 110.0, 5.5, 3.5])
+    d_full, K_full, f = working_resolution(rgb, depth, K, max_width=6)
+    small = shrink(rgb, f, d_full.shape)
+    d_small, K_small, f_small = working_resolution(small, depth, K, max_width=6)
+    assert f == f_small == 2 and small.shape == (4, 6, 3)
+    np.testing.assert_array_equal(d_small, d_full)
+    np.testing.assert_array_equal(K_small, K_full)
+    assert shrink(small, f, d_small.shape) is small
+    with pytest.raises(ValueError, match=r"already shrunk to \(4, 6\)"):
+        working_resolution(rgb[:6, :9], depth, K, max_width=6)
+    with pytest.raises(ValueError, match="rgb must be"):  # no working size to take at factor 1
+        working_resolution(small, depth, K, max_width=12)

@@ -196,3 +196,29 @@ def test_a_long_run_starts_the_model_worker_before_the_input_checks(sample_dir: 
     with pytest.raises(RuntimeError, match="checks failed"):
         run_sequence(sample_dir, tmp_path / "failed", cfg)
     assert trackers[-1].model_factors.process is None  # (stopped)
+
+
+def test_jpeg_colour_is_decoded_at_the_working_size_for_tracking_and_loop_verification(
+        sample_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from cemslam.io.tum import TumSequence
+
+    seq_dir = _there_and_back(sample_dir, tmp_path / "seq")  # (the sample's colour images are JPEG)
+    factors: list[int] = []
+    decode = TumSequence._decode
+
+    def recording(self, i, rgb_data, depth_data, colour_factor=1):  # noqa: ANN001, ANN202
+        factors.append(colour_factor)
+        return decode(self, i, rgb_data, depth_data, colour_factor)
+
+    monkeypatch.setattr(TumSequence, "_decode", recording)
+    # (loops.keep_images 2: the verification reads the old keyframes again)
+    cfg = load_config(None, ["output.plot=false", "frontend.max_width=160", "loops.keep_images=2"])
+    result = run_sequence(seq_dir, tmp_path / "out", cfg)
+    n = result.report["n_frames"]
+    assert n == 119 and result.report["loop_closures"]
+    # The input checks read a few frames in full first; then every tracked frame, and each keyframe the loop
+    # verification reads again, at half size (160 of 320 pixels).
+    first = factors.index(2)
+    assert set(factors[:first]) == {1} and set(factors[first:]) == {2} and len(factors) - first > n
+    m = result.report["metrics"]
+    assert m["optimized"]["ate"]["rmse"] < 0.02

@@ -510,3 +510,78 @@ def test_non_ascii_file_names(tmp_path: Path) -> None:
     seq = TumSequence(root)
     assert seq.frame(1).rgb_path == root / "rgb" / "bild_ü.png"
     np.testing.assert_array_equal(seq.frame(1).rgb, _rgb_image(1))
+
+
+# --------------------------------------------------------------------------------------------------
+# Colour decoded at the working size
+
+def _smooth_rgb(i: int, h: int, w: int) -> np.ndarray:
+    """(h, w, 3) uint8 RGB of smooth gradients and a square (what JPEG keeps well), different per ``i``."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    img = np.stack([u / w * 200 + 20 * i, v / h * 180 + 30, (u + v) / (h + w) * 150 + 50], axis=2)
+    img[h // 4: h // 2, w // 4: w // 2] = (230, 40, 90)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _sized_sequence(root: Path, h: int, w: int, ext: str, n: int = 3, calibration: str = "50 50 31.5 23.5\n") -> Path:
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    rgb_lines, depth_lines = [], []
+    for i in range(n):
+        t = T0 + 0.1 * i
+        assert cv2.imwrite(str(root / f"rgb/{t:.6f}.{ext}"), _smooth_rgb(i, h, w)[..., ::-1].copy(),
+                           [cv2.IMWRITE_JPEG_QUALITY, 95] if ext == "jpg" else [])
+        assert cv2.imwrite(str(root / f"depth/{t:.6f}.png"), np.full((h, w), 5000 + 100 * i, np.uint16))
+        rgb_lines.append(f"{t:.6f} rgb/{t:.6f}.{ext}")
+        depth_lines.append(f"{t:.6f} depth/{t:.6f}.png")
+    (root / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+    (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+    (root / "calibration.txt").write_text(calibration)
+    return root
+
+
+@pytest.mark.parametrize("factor", [2, 4, 8])
+def test_jpeg_colour_is_decoded_at_the_working_size(tmp_path: Path, factor: int) -> None:
+    from cemslam.frontend.resolution import shrink
+
+    seq = TumSequence(_sized_sequence(tmp_path / "jpg", 48, 64, "jpg"))
+    frames = list(seq.frames(colour_factor=factor))
+    assert len(frames) == 3
+    for fr in frames:
+        full = seq.frame(fr.index)
+        assert fr.rgb_factor == factor and full.rgb_factor == 1
+        assert fr.rgb.shape == (48 // factor, 64 // factor, 3) and fr.rgb.dtype == np.uint8
+        assert fr.depth_m.shape == (48, 64)  # depth and intrinsics stay at full resolution
+        np.testing.assert_array_equal(fr.depth_m, full.depth_m)
+        assert fr.intrinsics == full.intrinsics
+        np.testing.assert_array_equal(seq.frame(fr.index, factor).rgb, fr.rgb)
+        # The decoder's own scaling: the area-averaged full decode, to a few grey levels.
+        ref = shrink(full.rgb, factor, fr.rgb.shape).astype(int)
+        assert np.abs(fr.rgb.astype(int) - ref).mean() < 3.0
+        assert np.abs(fr.rgb.astype(int) - ref).mean() < np.abs(np.roll(fr.rgb, 2, axis=1).astype(int) - ref).mean()
+
+
+def test_colour_is_decoded_in_full_where_the_format_or_size_does_not_allow_a_smaller_decode(tmp_path: Path) -> None:
+    png = TumSequence(_sized_sequence(tmp_path / "png", 48, 64, "png"))  # PNG: no decoder scaling
+    for fr, full in zip(png.frames(colour_factor=2), png.frames(), strict=True):
+        assert fr.rgb_factor == 1
+        np.testing.assert_array_equal(fr.rgb, full.rgb)
+    jpg = TumSequence(_sized_sequence(tmp_path / "jpg", 48, 64, "jpg"))
+    assert {f.rgb_factor for f in jpg.frames(colour_factor=3)} == {1}  # only 2, 4 and 8
+    assert {f.rgb_factor for f in jpg.frames(colour_factor=1)} == {1}
+    odd = TumSequence(_sized_sequence(tmp_path / "odd", 46, 64, "jpg"))  # 46 rows: not a multiple of 4
+    assert {f.rgb_factor for f in odd.frames(colour_factor=4)} == {1}
+    assert {f.rgb_factor for f in odd.frames(colour_factor=2)} == {2}
+    # Undistortion maps full-resolution pixels.
+    distorted = TumSequence(_sized_sequence(tmp_path / "dist", 48, 64, "jpg", calibration="50 50 31.5 23.5 0.05 0 0 0\n"))
+    frames = list(distorted.frames(colour_factor=2))
+    assert {f.rgb_factor for f in frames} == {1} and frames[0].rgb.shape == (48, 64, 3)
+
+
+def test_a_jpeg_of_another_size_is_named_when_decoded_smaller(tmp_path: Path) -> None:
+    root = _sized_sequence(tmp_path / "jpg", 48, 64, "jpg")
+    bad = sorted((root / "rgb").iterdir())[1]
+    assert cv2.imwrite(str(bad), np.zeros((48, 80, 3), np.uint8))
+    seq = TumSequence(root)
+    with pytest.raises(DatasetError, match=rf"{bad.name}: image is 80x48, the sequence is 64x48"):
+        seq.frame(1, 2)

@@ -35,3 +35,15 @@ def test_every_registry_front_end_is_built_and_named_by_the_frontend_package() -
         assert isinstance(fe, FrontEnd) and fe.uses_flow is kind.uses_flow
         assert frontend_name(cfg) == describe(cfg.frontend)
         assert frontend_name(cfg).startswith(f"{kind.name}: ")
+
+
+def test_colour_factor_is_the_front_ends_working_factor_except_for_rgb_only() -> None:
+    from cemslam.slam.frontends import colour_factor
+
+    assert colour_factor(load_config(None, []), 640) == 2  # frontend.max_width 320
+    assert colour_factor(load_config(None, ["frontend.max_width=160"]), 640) == 4
+    assert colour_factor(load_config(None, []), 320) == 1
+    o3d = ["frontend.flow_source=open3d_tensor", "open3d.max_width=640", "frontend.max_width=160"]
+    assert colour_factor(load_config(None, o3d), 640) == 1  # the Open3D peer's own working width
+    # RGB-only: the depth network reads the full-resolution colour.
+    assert colour_factor(load_config(None, ["dataset.rgb_only=true"]), 640) == 1

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from cemslam.config import load_config
+from cemslam.frontend.resolution import shrink
 from cemslam.io.tum import TumSequence
-from cemslam.slam.frontends import make_odometry
+from cemslam.slam.frontends import colour_factor, make_odometry
 from cemslam.slam.stream import prepared_stream
 
 
@@ -41,8 +44,8 @@ def test_worker_error_is_raised_in_order(sample_dir: Path, monkeypatch: pytest.M
     seq = TumSequence(sample_dir, cfg.dataset)
     orig = TumSequence.frames
 
-    def frames(self):  # noqa: ANN001, ANN202
-        for k, f in enumerate(orig(self)):
+    def frames(self, **kwargs):  # noqa: ANN001, ANN003, ANN202
+        for k, f in enumerate(orig(self, **kwargs)):
             if k == 2:
                 raise OSError("disk went away")
             yield f
@@ -62,3 +65,23 @@ def test_stopping_early_ends_the_worker(sample_dir: Path) -> None:
     next(it)
     it.close()
     assert not [t for t in threading.enumerate() if t.name == "cemslam-prefetch" and t.is_alive()]
+
+
+def test_jpeg_colour_is_read_at_the_working_size(copy_sample: Callable[[Path, int], Path], tmp_path: Path) -> None:
+    cfg = load_config(None, ["frontend.max_width=160"])
+    seq = TumSequence(copy_sample(tmp_path / "jpg", 3), cfg.dataset)  # (its colour images are JPEG)
+    factor = colour_factor(cfg, seq.intrinsics.width)
+    assert factor == 2  # the 320-pixel sample at 160
+    odometry, K = make_odometry(cfg), seq.intrinsics.as_array()
+    small = list(prepared_stream(seq, odometry, K, 0, colour_factor=factor))
+    full = list(prepared_stream(seq, odometry, K, 0))
+    assert len(small) == len(full) == 3
+    for k, ((f, _), (g, _)) in enumerate(zip(small, full, strict=True)):
+        data = np.fromfile(seq.rgb_path(k), np.uint8)
+        decoded = cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_REDUCED_COLOR_2), cv2.COLOR_BGR2RGB)
+        np.testing.assert_array_equal(f.rgb, decoded)
+        np.testing.assert_array_equal(f.gray, cv2.cvtColor(decoded, cv2.COLOR_RGB2GRAY))
+        whole = cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        np.testing.assert_array_equal(g.rgb, shrink(whole, 2, g.gray.shape))
+        np.testing.assert_array_equal(f.depth_m, g.depth_m)
+        assert np.abs(f.gray.astype(int) - g.gray.astype(int)).mean() < 2.0
