@@ -218,7 +218,8 @@ def _track_and_optimize(seq: TumSequence, tracker: Tracker, frame_ids: MutableSe
         with partial_on_error(out_dir, seq, tracker, frame_ids):
             t_prev = t0
             for cur, flow in prepared_stream(seq, tracker.odometry, seq.intrinsics.as_array(),
-                                             config.runtime.prefetch_frames, depth_fn, frame_ids, colour_factor):
+                                             config.runtime.prefetch_frames, depth_fn, frame_ids, colour_factor,
+                                             config.runtime.flow_thread):
                 tracker.add_prepared(cur, flow)
                 if tracker.observer is not None:
                     tracker.observer.on_frame(cur, flow, tracker.T_world_cam_est[-1])

@@ -1,11 +1,11 @@
-"""The frame stream: read, prepare and compute the flow of frames ahead of the tracker (a prefetch thread)."""
+"""The frame stream: read, prepare and compute the flow of frames ahead of the tracker (prefetch threads)."""
 
 from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Iterator, MutableSequence
-from typing import Any
+from collections.abc import Callable, Iterator, MutableSequence
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -15,11 +15,18 @@ from cemslam.slam.depth import DepthFn, frame_depth
 from cemslam.slam.frontends import FrontEnd
 
 _END = object()
+_T = TypeVar("_T")
+
+READ_THREAD = "cemslam-prefetch"
+"""The name of the thread that reads and prepares frames (and computes their flow without ``flow_thread``)."""
+FLOW_THREAD = "cemslam-flow"
+"""The name of the thread that computes the flow with ``flow_thread``."""
 
 
 def prepared_stream(
     seq: TumSequence, odometry: FrontEnd, intrinsics: np.ndarray, prefetch: int,
     depth_fn: DepthFn | None = None, frame_ids: MutableSequence[int] | None = None, colour_factor: int = 1,
+    flow_thread: bool = False,
 ) -> Iterator[tuple[PreparedFrame, np.ndarray | None]]:
     """Yield ``(prepared frame, flow from the previous frame or None)`` for every usable frame of ``seq``.
 
@@ -34,26 +41,50 @@ def prepared_stream(
         colour_factor: colour images are read this much smaller where the format allows (`TumSequence.frames`);
             the front end's working-size factor (`cemslam.slam.frontends.colour_factor`), or 1.
         prefetch: with ``prefetch > 0`` a worker thread reads, prepares and computes the flow of up to
-            ``prefetch`` frames ahead (OpenCV releases the GIL, so this uses a second core while the main
-            thread solves). Errors in the worker (e.g. an unreadable image) are re-raised here, in order.
+            ``prefetch`` frames ahead (OpenCV and torch release the interpreter lock, so this uses a second core
+            while the main thread solves). Errors in the workers (e.g. an unreadable image) are re-raised here, in
+            order.
+        flow_thread: with ``prefetch > 0``, the flow is computed in a second worker thread, up to ``prefetch`` frames
+            behind the reading one: reading and a slow flow (a network) overlap instead of adding up. The same
+            frames and flows either way.
 
     The flow is (h, w, 2) pixels at working resolution (from ``cemnet2``: ``(flow, dynamic mask (h, w) bool)``).
     """
     flow = make_flow(odometry.config) if odometry.uses_flow else None
 
-    def produce() -> Iterator[tuple[PreparedFrame, np.ndarray | None]]:
-        prev: PreparedFrame | None = None
+    def read() -> Iterator[PreparedFrame]:
         for k, frame in enumerate(seq.frames(colour_factor=colour_factor)):
             cur = odometry.prepare(frame.rgb, frame_depth(frame, depth_fn), intrinsics, k, frame.timestamp_s)
             if frame_ids is not None:
                 frame_ids.append(frame.index)
-            yield cur, (flow(prev, cur) if prev is not None and flow is not None else None)
-            prev = cur
+            yield cur
+
+    def with_flow(frames: Iterator[PreparedFrame]) -> Iterator[tuple[PreparedFrame, np.ndarray | None]]:
+        prev: PreparedFrame | None = None
+        try:
+            for cur in frames:
+                yield cur, (flow(prev, cur) if prev is not None and flow is not None else None)
+                prev = cur
+        finally:  # (stops the reading thread now, also when the flow fails: the error keeps this frame alive)
+            close = getattr(frames, "close", None)
+            if close is not None:
+                close()
 
     if prefetch <= 0:
-        yield from produce()
-        return
-    q: queue.Queue[Any] = queue.Queue(maxsize=prefetch)
+        yield from with_flow(read())
+    elif flow_thread and flow is not None:
+        yield from _in_thread(lambda: with_flow(_in_thread(read, prefetch, READ_THREAD)), prefetch, FLOW_THREAD)
+    else:
+        yield from _in_thread(lambda: with_flow(read()), prefetch, READ_THREAD)
+
+
+def _in_thread(make: Callable[[], Iterator[_T]], maxsize: int, name: str) -> Iterator[_T]:
+    """The items of the iterator ``make()``, produced by a worker thread ``name`` up to ``maxsize`` ahead.
+
+    An error in the worker is raised here after the items before it. Closing this generator stops the worker (and
+    closes its iterator, which stops any worker that one reads from) before it returns.
+    """
+    q: queue.Queue[Any] = queue.Queue(maxsize=maxsize)
     stop = threading.Event()
 
     def put(item: Any) -> bool:
@@ -66,15 +97,20 @@ def prepared_stream(
         return False
 
     def work() -> None:
+        items = make()
         try:
-            for item in produce():
+            for item in items:
                 if not put(item):
                     return
             put(_END)
         except BaseException as e:  # noqa: BLE001 (handed to the consumer, which re-raises it)
             put(e)
+        finally:
+            close = getattr(items, "close", None)
+            if close is not None:
+                close()
 
-    worker = threading.Thread(target=work, name="cemslam-prefetch", daemon=True)
+    worker = threading.Thread(target=work, name=name, daemon=True)
     worker.start()
     try:
         while True:
