@@ -180,8 +180,9 @@ class RuntimeConfig(Validated):
     prefetch_frames: Annotated[int, Range(ge=0)] = 3
     """Frames read, prepared and given flow ahead of tracking by a worker thread (0: no worker)."""
     flow_thread: bool = True
-    """With ``prefetch_frames``: compute the flow in a thread of its own, behind the one that reads and prepares the
-    frames, so that reading overlaps a slow flow (the learned front ends' networks). The same frames and flows."""
+    """With ``prefetch_frames``: compute the flow in a thread of its own, one frame behind the one that reads and
+    prepares the frames, so that reading overlaps a slow flow (the learned front ends' networks). The same frames and
+    flows; one more prepared frame in memory (~3 MB at 320x240)."""
     model_process: bool = True
     """Run the keyframe model (`model.enabled`) in a worker process, off the tracking thread (p90 and p99 latency
     halve on two cores): each keyframe's model factor enters the pose graph at the next keyframe instead of at its

@@ -44,9 +44,9 @@ def prepared_stream(
             ``prefetch`` frames ahead (OpenCV and torch release the interpreter lock, so this uses a second core
             while the main thread solves). Errors in the workers (e.g. an unreadable image) are re-raised here, in
             order.
-        flow_thread: with ``prefetch > 0``, the flow is computed in a second worker thread, up to ``prefetch`` frames
-            behind the reading one: reading and a slow flow (a network) overlap instead of adding up. The same
-            frames and flows either way.
+        flow_thread: with ``prefetch > 0``, the flow is computed in a second worker thread, one frame behind the
+            reading one: reading and a slow flow (a network) overlap instead of adding up. The same frames and flows
+            either way.
 
     The flow is (h, w, 2) pixels at working resolution (from ``cemnet2``: ``(flow, dynamic mask (h, w) bool)``).
     """
@@ -72,8 +72,8 @@ def prepared_stream(
 
     if prefetch <= 0:
         yield from with_flow(read())
-    elif flow_thread and flow is not None:
-        yield from _in_thread(lambda: with_flow(_in_thread(read, prefetch, READ_THREAD)), prefetch, FLOW_THREAD)
+    elif flow_thread and flow is not None:  # (one prepared frame waits for the flow thread: a frame is ~3 MB at 320x240)
+        yield from _in_thread(lambda: with_flow(_in_thread(read, 1, READ_THREAD)), max(1, prefetch - 1), FLOW_THREAD)
     else:
         yield from _in_thread(lambda: with_flow(read()), prefetch, READ_THREAD)
 
