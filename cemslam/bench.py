@@ -156,6 +156,42 @@ def machine_info() -> dict[str, Any]:
             "os": platform.platform(), "versions": versions}
 
 
+_CORE_PROBE = (
+    "import time\n"
+    "t = time.perf_counter()\n"
+    "x = 0\n"
+    "for i in range(1_000_000):\n"
+    "    x += i * i\n"
+    "print(time.perf_counter() - t)\n"
+)
+"""A fixed pure-Python loop, timed inside its own interpreter (0.15-0.25 s on one core of the 2-core AMD EPYC this
+project is measured on, depending on how much of it the host gives)."""
+
+
+def core_speed() -> dict[str, Any]:
+    """How fast the cores are now: the seconds of `_CORE_PROBE` alone, then on every core at once.
+
+    The load average does not show a virtual machine's host taking time from it; this does. A run that keeps every
+    core busy slows down with the slowest core, so ``all_cores_s`` (one time per core, run together) is the one to
+    compare between benches. Takes well under a second (two interpreter starts and two probes).
+    """
+    def probe(n: int) -> list[float]:
+        procs = [subprocess.Popen([sys.executable, "-c", _CORE_PROBE], stdout=subprocess.PIPE, text=True)
+                 for _ in range(n)]
+        return sorted(float(p.communicate(timeout=60)[0]) for p in procs)
+
+    try:
+        return {"one_core_s": probe(1)[0], "all_cores_s": probe(os.cpu_count() or 1)}
+    except (OSError, ValueError, subprocess.SubprocessError):  # (a probe that cannot run is left out, not fatal)
+        return {}
+
+
+def _speed_text(speed: dict[str, Any]) -> str:
+    if not speed:
+        return "n/a"
+    return f"{speed['one_core_s']:.2f} s alone, {'/'.join(f'{t:.2f}' for t in speed['all_cores_s'])} s on all cores"
+
+
 def _score(run_dir: Path, gt_path: Path | None, align: str, max_diff_s: float) -> dict[str, Any]:
     from cemslam.evaluation.metrics import evaluate
     from cemslam.geometry.trajectory import read_tum
@@ -279,6 +315,9 @@ def markdown_table(result: dict[str, Any]) -> str:
               f"{', '.join(f'{x:.1f}' for x in result['load_start'])}, at end "
               f"{', '.join(f'{x:.1f}' for x in result['load_end'])}; "
               + ", ".join(f"{k} {v}" for k, v in m["versions"].items()) + ".", "",
+              f"Core speed (a fixed Python loop; lower is faster, see `cemslam.bench.core_speed`): at start "
+              f"{_speed_text(result.get('core_speed_start', {}))}, at end {_speed_text(result.get('core_speed_end', {}))}.",
+              "",
               f"Command: `{result['command']}`", ""]
     for seq in result["sequences"]:
         lines += [f"## {seq['sequence']} ({seq['rows'][0]['n_frames'] if seq['rows'] else 0} frames)", ""]
@@ -388,8 +427,8 @@ def run_bench(
             raise CemslamError(f"{s}: sequence folder not found")
     out_dir.mkdir(parents=True, exist_ok=True)
     result: dict[str, Any] = {"command": command, "machine": machine_info(), "load_start": list(os.getloadavg()),
-                              "frontends": frontends, "max_frames": max_frames, "overrides": overrides,
-                              "sequences": []}
+                              "core_speed_start": core_speed(), "frontends": frontends, "max_frames": max_frames,
+                              "overrides": overrides, "sequences": []}
     runs_total = len(sequences) * len(frontends)
     k = 0
     for seq in sequences:
@@ -421,6 +460,7 @@ def run_bench(
         result["scaling"] = run_scaling(scaling, out_dir, scaling_frames or [100, 1000, 10000], scaling_frontend,
                                         overrides, config.output.plot, progress)
     result["load_end"] = list(os.getloadavg())
+    result["core_speed_end"] = core_speed()
     (out_dir / "bench.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
     (out_dir / "bench.md").write_text(markdown_table(result))
     return result

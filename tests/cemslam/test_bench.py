@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from cemslam.cli import main
@@ -37,6 +38,8 @@ def test_bench_smoke(sample_dir: Path, tmp_path: Path) -> None:
         assert (out / name).stat().st_size > 0
     md = (out / "bench.md").read_text()
     assert "| classical | raw |" in md and "Machine:" in md
+    assert set(res["core_speed_start"]) == set(res["core_speed_end"]) == {"one_core_s", "all_cores_s"}
+    assert "Core speed" in md and " s on all cores" in md
 
 
 def test_scaling_summary_and_plot(sample_dir: Path, tmp_path: Path, monkeypatch) -> None:
@@ -63,3 +66,16 @@ def test_scaling_summary_and_plot(sample_dir: Path, tmp_path: Path, monkeypatch)
 def test_bench_rejects_unknown_frontend(sample_dir: Path, tmp_path: Path, capsys) -> None:
     assert main(["bench", str(sample_dir), "--out", str(tmp_path / "b"), "--frontends", "classical,orbslam"]) == 1
     assert "orbslam" in capsys.readouterr().err
+
+
+def test_core_speed_times_one_core_then_all_at_once() -> None:
+    from cemslam import bench
+
+    speed = bench.core_speed()
+    assert set(speed) == {"one_core_s", "all_cores_s"}
+    assert len(speed["all_cores_s"]) == (os.cpu_count() or 1)
+    assert all(0.0 < t < 60.0 for t in [speed["one_core_s"], *speed["all_cores_s"]])
+    assert speed["all_cores_s"] == sorted(speed["all_cores_s"])
+    md = bench.markdown_table({"command": "x", "machine": bench.machine_info(), "load_start": [0.0], "load_end": [0.0],
+                               "core_speed_start": speed, "core_speed_end": {}, "sequences": []})
+    assert f"at start {speed['one_core_s']:.2f} s alone" in md and "at end n/a" in md
