@@ -123,7 +123,7 @@ _PLOTLY_DRAWING = "open3d.visualization.draw_plotly"
 def _without_plotly_drawing() -> None:
     """Keep ``import open3d`` from importing Plotly and Dash in this process, which never draws.
 
-    The package's ``__init__`` imports ``open3d.visualization.draw_plotly``, a helper that plots with Plotly and
+    The package's ``__init__`` imports ``open3d.visualization.draw_plotly``, a module that plots with Plotly and
     serves with Dash: 0.35 s of the worker's ~0.85 s Open3D import on two cores, at the start of every run. A
     placeholder module stands in for it; its functions raise if anything calls them.
     """
