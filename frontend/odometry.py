@@ -486,14 +486,14 @@ class RgbdOdometry:
         """`_sample_points` of ``ref`` as ``(us, vs, P (N, 3) metres, grid neighbours or None)``, kept in
         ``ref.cache``: a keyframe's are the same for every frame tracked against it (read-only)."""
         cfg = self.config
-        key = ("reference_points", cfg.pixel_stride, cfg.border_px, cfg.min_depth_m, cfg.max_depth_m,
-               cfg.covariance == "measured")
+        measured = cfg.covariance == "measured"  # (only the measured covariance needs the neighbours)
+        key = ("reference_points", cfg.pixel_stride, cfg.border_px, cfg.min_depth_m, cfg.max_depth_m, measured)
         hit = ref.cache.get(key)
         if hit is None:
             fx, fy, cx, cy = ref.intrinsics
             us, vs, Z = self._sample_points(ref)
             P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
-            neighbours = grid_neighbours(us, vs, cfg.pixel_stride) if key[-1] and us.size else None
+            neighbours = grid_neighbours(us, vs, cfg.pixel_stride) if measured and us.size else None
             hit = ref.cache[key] = (us, vs, P, neighbours)
         return hit
 

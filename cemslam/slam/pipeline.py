@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from cemslam.backend.compact import PoseMap
 from cemslam.config import Config, config_to_toml
 from cemslam.errors import CemslamError, DatasetError, TrajectoryError
 from cemslam.evaluation.metrics import ate, evaluate
@@ -187,7 +188,7 @@ def _read(sequence_dir: Path, config: Config) -> tuple[TumSequence, Trajectory |
 
 
 def _frame_loader(seq: TumSequence, frame_ids: Sequence[int], depth_fn: TimedDepthPredictor | None,
-                  colour_factor: int = 1) -> Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                  colour_factor: int) -> Callable[[int], tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Re-reads tracker frame ``k`` (`FrameLoader`) through ``frame_ids`` (its sequence position), as the stream read
     it (``colour_factor``: `prepared_stream`)."""
     K = seq.intrinsics.as_array()
@@ -201,12 +202,12 @@ def _frame_loader(seq: TumSequence, frame_ids: Sequence[int], depth_fn: TimedDep
 
 def _track_and_optimize(seq: TumSequence, tracker: Tracker, frame_ids: MutableSequence[int],
                         depth_fn: TimedDepthPredictor | None, progress: Callable[[int], Any] | None, out_dir: Path,
-                        colour_factor: int = 1) -> tuple[dict[int, np.ndarray], RunTiming]:
+                        colour_factor: int) -> tuple[PoseMap, RunTiming]:
     """Stream every frame through ``tracker``, then its final optimisation (partial outputs when stopped);
     ``colour_factor`` as in `prepared_stream`.
 
     Returns:
-        (4, 4) ``T_world_cam`` per tracker frame, and the timing.
+        (4, 4) ``T_world_cam`` per tracker frame (`Tracker.finish`), and the timing.
     """
     n = len(seq)
     config = tracker.config
