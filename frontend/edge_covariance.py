@@ -30,11 +30,27 @@ def grid_neighbours(us: np.ndarray, vs: np.ndarray, stride: int) -> tuple[np.nda
         us, vs: (N,) int pixel coordinates of the samples (on a grid of spacing ``stride``).
 
     Returns:
-        ``(a, b)``: (M,) int indices into the samples, ``b`` the right or lower neighbour of ``a``.
+        ``(a, b)``: (M,) int indices into the samples, ``b`` the right or lower neighbour of ``a``: first every
+        right pair, then every lower one, each in the order of ``a``. Where several samples share a grid cell, the
+        first of them stands for it.
     """
     gu, gv = us // stride, vs // stride
     w = int(gu.max()) + 2 if gu.size else 1
     key = gv.astype(np.int64) * w + gu
+    if key.size:
+        # One lookup table over the grid: (cell -> sample) in O(N), where every cell holds one sample at most.
+        key = key - int(key.min())
+        cell = np.full(int(key.max()) + w + 1, -1, np.int64)
+        cell[key] = np.arange(key.size)
+        if np.count_nonzero(cell >= 0) == key.size:
+            a_all, b_all = [], []
+            for step in (1, w):
+                nb = cell[key + step]
+                hit = nb >= 0
+                a_all.append(np.nonzero(hit)[0])
+                b_all.append(nb[hit])
+            return np.concatenate(a_all), np.concatenate(b_all)
+    # Shared cells (or none): search the sorted keys, the first sample of a cell first.
     order = np.argsort(key, kind="stable")
     sk = key[order]
     a_all, b_all = [], []

@@ -556,21 +556,26 @@ class RgbdOdometry:
                 gx, gy = 0.5 * (gx + g0[:, 0]), 0.5 * (gy + g0[:, 1])
             r = samples[0] - I0
             sigma = _robust_scale(r[inside])
-            wts = _robust_weights(np.abs(r / sigma), "huber", cfg.photometric_huber_k) * inside / sigma**2
+            z = r / sigma  # (whitened)
+            wts = _robust_weights(np.abs(z), "huber", cfg.photometric_huber_k) * inside / sigma**2
             motion_field_rows_np(x1, y1, rho, fx, fy, out=Qt)
             np.multiply(Qt[0], gx, out=Jt)  # (6, N): d I_cur(warp) / d delta = Qt[0] gx + Qt[1] gy
             Jt += np.multiply(Qt[1], gy, out=tmp)
             np.multiply(Jt, wts, out=Jw)
-            H = Jw @ Jt.T
-            rhs = -(Jw @ r)
+            # Each term's information and gradient, kept for the measured covariance after the last iteration.
+            H_p, g_p = Jw @ Jt.T, -(Jw @ r)
+            H, rhs = H_p, g_p
+            depth_used = False
             if use_depth:
                 dsamp = cv2.remap(cur.interp_depth, uv, None, cv2.INTER_LINEAR)[0].T  # (4, N) float32
                 # Valid only where every bilinear neighbour is (the validity map is eroded, so depth is clean).
                 ok = inside & (dsamp[2] > 0.999)
                 if int(np.count_nonzero(ok)) >= cfg.min_points:
+                    depth_used = True
                     rd = samples[3] - z1
                     sd = _robust_scale(rd[ok])
-                    wd = cfg.depth_weight * _robust_weights(np.abs(rd / sd), "huber", cfg.photometric_huber_k) * ok / sd**2
+                    zd = rd / sd
+                    wd = cfg.depth_weight * _robust_weights(np.abs(zd), "huber", cfg.photometric_huber_k) * ok / sd**2
                     np.multiply(Qt[0], dsamp[0], out=Jd)
                     Jd += np.multiply(Qt[1], dsamp[1], out=tmp)
                     # minus d Z_warped / d delta for P1 -> P1 + v + omega x P1.
@@ -578,8 +583,8 @@ class RgbdOdometry:
                     Jd[3] -= P1[1]
                     Jd[4] += P1[0]
                     np.multiply(Jd, wd, out=Jdw)
-                    H += Jdw @ Jd.T
-                    rhs -= Jdw @ rd
+                    H_d, g_d = Jdw @ Jd.T, -(Jdw @ rd)
+                    H, rhs = H_p + H_d, g_p + g_d
             delta = solve_equilibrated(H, rhs)
             T = se3_exp(delta) @ T
             if float(np.sqrt(delta @ delta)) < cfg.tol:
@@ -587,10 +592,8 @@ class RgbdOdometry:
         if cfg.covariance == "measured":  # see `cemslam.frontend.edge_covariance`
             if neighbours is None:
                 neighbours = grid_neighbours(us, vs, cfg.pixel_stride)
-            H_p = Jw @ Jt.T
-            H = H_p / correlation_inflation(r / sigma, inside, neighbours)
-            if use_depth and int(np.count_nonzero(ok)) >= cfg.min_points:
-                H_d = Jdw @ Jd.T
-                H = H + H_d / correlation_inflation(rd / sd, ok, neighbours)
-                H = H / split_inflation(H_p, -(Jw @ r), H_d, -(Jdw @ rd), cfg.depth_weight)
+            H = H_p / correlation_inflation(z, inside, neighbours)
+            if depth_used:
+                H = H + H_d / correlation_inflation(zd, ok, neighbours)
+                H = H / split_inflation(H_p, g_p, H_d, g_d, cfg.depth_weight)
         return T, H, it, inside_ratio

@@ -25,6 +25,41 @@ def test_grid_neighbours_right_and_below_only() -> None:
     assert a.size == b.size == 0
 
 
+def _neighbours_by_search(us: np.ndarray, vs: np.ndarray, stride: int) -> tuple[list[int], list[int]]:
+    """`grid_neighbours` written out: for each sample in order, the first sample of the cell to its right, then the
+    same for the cell below."""
+    cells = list(zip((us // stride).tolist(), (vs // stride).tolist(), strict=True))
+    first = {}
+    for k, c in enumerate(cells):
+        first.setdefault(c, k)
+    a, b = [], []
+    for du, dv in ((1, 0), (0, 1)):
+        for k, (cu, cv) in enumerate(cells):
+            if (cu + du, cv + dv) in first:
+                a.append(k)
+                b.append(first[(cu + du, cv + dv)])
+    return a, b
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_grid_neighbours_of_any_subset_order_and_shared_cells(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    st = int(rng.integers(1, 5))
+    h, w = (int(x) for x in rng.integers(1, 25, 2))
+    vs, us = np.mgrid[0 : h * st : st, 0 : w * st : st]
+    us, vs = us.ravel() + int(rng.integers(0, st)), vs.ravel() + int(rng.integers(0, st))  # (off the grid's origin)
+    keep = rng.random(us.size) < rng.uniform(0.2, 1.0)
+    us, vs = us[keep], vs[keep]
+    if seed % 2:  # any order
+        p = rng.permutation(us.size)
+        us, vs = us[p], vs[p]
+    if seed % 4 == 3 and us.size:  # samples sharing a cell
+        k = rng.integers(0, us.size, us.size // 3 + 1)
+        us, vs = np.concatenate([us, us[k]]), np.concatenate([vs, vs[k]])
+    a, b = grid_neighbours(us, vs, st)
+    assert (a.tolist(), b.tolist()) == _neighbours_by_search(us, vs, st)
+
+
 def _field(rho: float, h: int, w: int, seed: int) -> np.ndarray:
     """A separable AR(1) field with neighbour correlation ``rho`` in both directions, unit variance."""
     rng = np.random.default_rng(seed)
