@@ -26,21 +26,21 @@ def downsample_depth(depth_m: np.ndarray, factor: int, max_spread_m: float = 0.1
     """
     h, w = depth_m.shape[0] // factor, depth_m.shape[1] // factor
     d = np.asarray(depth_m[: h * factor, : w * factor], dtype=np.float32)
-    # Element-wise over the factor^2 strided sub-images: much faster than reductions over small axes.
+    # The factor^2 strided sub-images as contiguous planes (one copy): the element-wise passes over them are several
+    # times faster than over strided views, and much faster than reductions over small axes.
+    planes = np.ascontiguousarray(d.reshape(h, factor, w, factor).transpose(1, 3, 0, 2)).reshape(factor * factor, h, w)
+    valid = planes > 0
     total = np.zeros((h, w), np.float32)
-    count = np.zeros((h, w), np.float32)
-    hi = np.zeros((h, w), np.float32)
     lo = np.full((h, w), np.float32(1e6))
-    for dv in range(factor):
-        for du in range(factor):
-            q = d[dv::factor, du::factor]
-            valid = q > 0
-            total += q
-            count += valid
-            np.maximum(hi, q, out=hi)
-            np.minimum(lo, np.where(valid, q, np.float32(1e6)), out=lo)
+    for q, v in zip(planes, valid, strict=True):  # (the sum in the sub-images' row-major order)
+        total += q
+        np.minimum(lo, q, out=lo, where=v)
+    count = valid.sum(axis=0, dtype=np.float32)
+    hi = np.maximum(planes.max(axis=0), np.float32(0.0))
     bad = (count <= 0.5 * factor * factor) | (hi - lo > max_spread_m)
-    return np.where(bad, np.float32(0.0), total / np.maximum(count, 1.0)).astype(np.float32)
+    np.divide(total, np.maximum(count, 1.0, out=count), out=total)
+    total[bad] = 0.0
+    return total
 
 
 def working_factor(width: int, max_width: int) -> int:

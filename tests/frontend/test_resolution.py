@@ -17,6 +17,33 @@ def test_downsample_depth_blocks() -> None:
     assert np.allclose(out, [[1.1, 0.0], [3.0, 0.0]])
 
 
+def _block_average(d: np.ndarray, f: int, max_spread_m: float) -> np.ndarray:
+    """`downsample_depth` written out block by block (float32 sums in the block's row-major order)."""
+    out = np.zeros((d.shape[0] // f, d.shape[1] // f), np.float32)
+    for y in range(out.shape[0]):
+        for x in range(out.shape[1]):
+            block = d[y * f : (y + 1) * f, x * f : (x + 1) * f].ravel()
+            valid = block[block > 0]
+            total = np.float32(0.0)
+            for q in block:
+                total = np.float32(total + q)
+            if valid.size > 0.5 * f * f and float(np.float32(valid.max() - valid.min())) <= max_spread_m:
+                out[y, x] = np.float32(total / np.float32(valid.size))
+    return out
+
+
+@pytest.mark.parametrize("f", [1, 2, 3, 4])
+def test_downsample_depth_is_the_block_average_to_the_bit(f: int) -> None:
+    rng = np.random.default_rng(f)
+    d = rng.uniform(0.3, 4.0, size=(4 * f + 3, 5 * f + 2)).astype(np.float32)  # (edges that no block covers)
+    d[rng.random(d.shape) < 0.3] = 0.0
+    d[: 2 * f, : 2 * f] = np.float32(2.0) + rng.uniform(0, 0.05, size=(2 * f, 2 * f)).astype(np.float32)  # (smooth)
+    got = downsample_depth(d, f, max_spread_m=0.5)
+    assert got.dtype == np.float32
+    assert np.array_equal(got.view(np.uint32), _block_average(d, f, 0.5).view(np.uint32))
+    assert np.count_nonzero(got) > 0 and np.count_nonzero(got == 0) > 0  # (both outcomes are tested)
+
+
 def test_working_factor() -> None:
     assert working_factor(640, 320) == 2
     assert working_factor(320, 320) == 1
