@@ -105,16 +105,28 @@ def _run_child(seq: Path, out: Path, overrides: list[str], timeout_s: float | No
     result.unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "cemslam.bench", "--child", str(seq), str(out), str(result), *overrides]
     log.info("bench child: %s", " ".join(cmd))
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _children_cpu_s()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
-    wall_s = time.perf_counter() - t0
+    wall_s, cpu1 = time.perf_counter() - t0, _children_cpu_s()
     (out / "child.log").write_text(proc.stdout + proc.stderr)
     if proc.returncode != 0 or not result.is_file():
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
         raise BenchError(f"{seq}: bench run {' '.join(overrides)} failed ({tail[0]}); log in {out / 'child.log'}")
     child = json.loads(result.read_text())
     child["process_wall_s"] = wall_s  # the whole child process: interpreter start, imports, the run, its outputs
+    # The CPU it used, its own workers included: the same work takes more of it when the host gives the machine less
+    child["process_cpu_s"] = cpu1 - cpu0 if cpu0 is not None and cpu1 is not None else None
     return child
+
+
+def _children_cpu_s() -> float | None:
+    """User + system CPU seconds of this process's finished children and theirs (None where unknown)."""
+    try:
+        import resource
+    except ImportError:  # (not on Windows)
+        return None
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 # --------------------------------------------------------------------------------------------------
@@ -228,6 +240,7 @@ def _row(fe: str, child: dict[str, Any], metrics: dict[str, Any]) -> dict[str, A
         "run_s": child["run_s"],
         "process_s": child["process_s"],
         "process_wall_s": child.get("process_wall_s"),
+        "process_cpu_s": child.get("process_cpu_s"),
         "startup_s": (child["process_wall_s"] - child["run_s"]) if child.get("process_wall_s") else None,
         "peak_rss_mb": child["peak_rss_mb"],
         "rss_after_imports_mb": child["rss_after_imports_mb"],
@@ -322,15 +335,15 @@ def markdown_table(result: dict[str, Any]) -> str:
     for seq in result["sequences"]:
         lines += [f"## {seq['sequence']} ({seq['rows'][0]['n_frames'] if seq['rows'] else 0} frames)", ""]
         lines += ["| front end | traj | RPE m/frame | RPE deg/frame | RPE m/s | RPE deg/s | ATE m | fps | "
-                  "ms/frame p50/p90/p99 | start-up s | process s | peak RSS MB | loops |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "ms/frame p50/p90/p99 | start-up s | process s | CPU s | peak RSS MB | loops |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in seq["rows"]:
             fm = r.get("frame_ms") or {}
             for kind in ("raw", "optimized"):
                 mm = r["metrics"].get(kind, {})
                 speed = (f"{r['fps']:.1f}", f"{_f(fm.get('p50'), 0)}/{_f(fm.get('p90'), 0)}/{_f(fm.get('p99'), 0)}",
-                         _f(r.get("startup_s"), 1), _f(r.get("process_wall_s"), 1), f"{r['peak_rss_mb']:.0f}",
-                         str(r["loop_closures"])) if kind == "raw" else ("",) * 6
+                         _f(r.get("startup_s"), 1), _f(r.get("process_wall_s"), 1), _f(r.get("process_cpu_s"), 1),
+                         f"{r['peak_rss_mb']:.0f}", str(r["loop_closures"])) if kind == "raw" else ("",) * 7
                 lines.append(
                     f"| {r['frontend'] if kind == 'raw' else ''} | {kind} | {_f(mm.get('rpe_frame_trans_m'), 4)} | "
                     f"{_f(mm.get('rpe_frame_rot_deg'), 3)} | {_f(mm.get('rpe_second_trans_m'), 3)} | "
@@ -359,7 +372,10 @@ def markdown_table(result: dict[str, Any]) -> str:
                   f"(bar: <= 0.10); time per frame, last / second to last: {_f(s.get('time_per_frame_ratio'), 2)}", ""]
     lines += ["Notes: fps and ms/frame are the pipeline's wall clock from the first read to the final "
               "optimisation (`report.json` `timing`); process s is the whole child process (interpreter start, "
-              "imports, the run, evaluation and outputs) and start-up s that minus the run itself. Each front end "
+              "imports, the run, evaluation and outputs) and start-up s that minus the run itself; CPU s is the CPU time "
+              "the child process and its workers used (user + system): for the same front end and sequence it rises "
+              "when the machine is slower (a virtual machine's host taking time from it), so it tells the machine's "
+              "state during each run, where the core-speed probe tells it at the start and the end. Each front end "
               "ran alone in a fresh process, one after another. Open3D peers run inside the same keyframe logic, "
               "pose graph and loop closure.", ""]
     return "\n".join(lines)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 from cemslam.cli import main
@@ -27,6 +29,7 @@ def test_bench_smoke(sample_dir: Path, tmp_path: Path) -> None:
         assert r["frame_ms"]["p50"] <= r["frame_ms"]["p90"] <= r["frame_ms"]["p99"]
         # the whole process (interpreter start, imports, run, outputs) is longer than the run it holds
         assert r["process_wall_s"] > r["run_s"] > 0 and r["startup_s"] == r["process_wall_s"] - r["run_s"]
+        assert r["process_cpu_s"] > 0.2  # (an interpreter that imports NumPy, OpenCV and GTSAM, and runs)
         for kind in ("raw", "optimized"):
             m = r["metrics"][kind]
             assert {"rpe_frame_trans_m", "rpe_frame_rot_deg", "rpe_second_trans_m", "ate_m"} <= set(m)
@@ -37,7 +40,7 @@ def test_bench_smoke(sample_dir: Path, tmp_path: Path) -> None:
     for name in seq["plots"].values():
         assert (out / name).stat().st_size > 0
     md = (out / "bench.md").read_text()
-    assert "| classical | raw |" in md and "Machine:" in md
+    assert "| classical | raw |" in md and "Machine:" in md and "| CPU s |" in md
     assert set(res["core_speed_start"]) == set(res["core_speed_end"]) == {"one_core_s", "all_cores_s"}
     assert "Core speed" in md and " s on all cores" in md
 
@@ -79,3 +82,18 @@ def test_core_speed_times_one_core_then_all_at_once() -> None:
     md = bench.markdown_table({"command": "x", "machine": bench.machine_info(), "load_start": [0.0], "load_end": [0.0],
                                "core_speed_start": speed, "core_speed_end": {}, "sequences": []})
     assert f"at start {speed['one_core_s']:.2f} s alone" in md and "at end n/a" in md
+
+
+def test_children_cpu_counts_a_finished_child_and_its_own_children() -> None:
+    from cemslam import bench
+
+    # A child that starts a grandchild; each burns CPU and prints the CPU time it used.
+    burn = "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.2: pass\nprint(time.process_time())"
+    code = (f"import subprocess, sys\nout = subprocess.run([sys.executable, '-c', {burn!r}], capture_output=True, "
+            f"text=True).stdout\nexec({burn!r})\nprint(out.strip())")
+    before = bench._children_cpu_s()
+    own, grandchild = (float(x) for x in subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                                        check=True).stdout.split())
+    after = bench._children_cpu_s()
+    assert before is not None and after is not None
+    assert after - before >= own + grandchild - 0.02  # (both, within the clock's resolution)
