@@ -80,6 +80,11 @@ class LoopClosureConfig:
             look for none (the pipeline skips `LoopClosureDetector.detect`; they are still stored). 0 detects at
             every keyframe. On revisit-heavy runs nearly every keyframe closes a loop, and each closure adds
             fill-in to ISAM2 and a verification to the frame's latency. Measured effect: docs/tuning/backend.md.
+        min_frames_between_searches: A keyframe fewer than this many frames after the last keyframe that searched
+            looks for none (it is still stored): when the camera turns fast, keyframes come every few frames and a
+            search each would take longer than the frames between them. Searches after a tracking gap
+            (``relocalize_keyframes``) always run. 0 searches at every keyframe. Measured effect:
+            docs/tuning/backend.md.
         relocalize_keyframes: After a tracking gap, the first this many keyframes (fewer once one closes a loop)
             are matched against the last keyframes before the gap, whatever the frame gap and the estimated pose
             (which is a guess across a gap): the way back to the map. 0: no such search.
@@ -112,6 +117,7 @@ class LoopClosureConfig:
     keep_images: Annotated[int, Range(ge=0)] = 20
     max_keyframes: Annotated[int, Range(ge=0)] = 500
     min_keyframes_between_closures: Annotated[int, Range(ge=0)] = 3
+    min_frames_between_searches: Annotated[int, Range(ge=0)] = 6
     relocalize_keyframes: Annotated[int, Range(ge=0)] = 5
 
     def __post_init__(self) -> None:

@@ -46,6 +46,7 @@ class LoopSearch:
         """Every closure added to the graph, in order."""
         self._n_submitted = 0  # keyframes submitted (a search's ordinal)
         self._last_closure = -(1 << 30)  # ordinal of the last search whose closures entered the graph
+        self._last_searched = -(1 << 30)  # frame index of the last keyframe searched (not a relocalization)
         # Submitted searches not joined yet, oldest first: (ordinal, keyframe index, gap start when relocalizing,
         # result). The result is the verified closures and the detector's stored keyframe indices after the search.
         self._pending: deque[tuple[int, int, int | None, Future[tuple[list[LoopClosure], tuple[int, ...]]]]] = deque()
@@ -90,7 +91,9 @@ class LoopSearch:
 
         Its closures enter ``graph`` at the `join` that takes it (searches are joined in the order submitted).
         No search for a keyframe within ``loops.min_keyframes_between_closures`` of one whose closures entered the
-        graph: decided here from the searches joined so far, and again at its join.
+        graph: decided here from the searches joined so far, and again at its join. None either for a keyframe
+        fewer than ``loops.min_frames_between_searches`` frames after the last one that searched (by frame index:
+        the same whatever the timing).
 
         ``gap_start``: ``kf`` is the first keyframe after a tracking gap that started at this frame. It and the next
         keyframes, up to ``loops.relocalize_keyframes`` in all or until one of them closes a loop, are searched in
@@ -111,7 +114,10 @@ class LoopSearch:
         if self._relocalize is not None and self._relocalize[1] > 0:
             reloc_before = self._relocalize[0]
             self._relocalize = (reloc_before, self._relocalize[1] - 1)
-        search = reloc_before is not None or self._may_close(n)
+        spaced = i - self._last_searched >= self.config.loops.min_frames_between_searches
+        search = reloc_before is not None or (self._may_close(n) and spaced)
+        if search and reloc_before is None:
+            self._last_searched = i
         estimates: dict[int, np.ndarray] = {}
         if search:  # the gate's estimates: one ISAM2 calculateEstimate for the stored keyframes (not one query each)
             # The detector's keyframes after the last joined search, the pending ones and this one: a superset of

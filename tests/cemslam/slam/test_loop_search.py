@@ -155,3 +155,29 @@ def test_after_a_gap_the_next_keyframes_look_for_the_place_before_it(threaded: b
     expected = {50: 45, 60: 45} if lag == 1 else {50: 45, 60: 45, 70: 45}
     assert det.relocalized == expected
     assert graph.loops == [(0, 30), (40, 60)]
+
+
+@pytest.mark.parametrize(("threaded", "lag"), [(False, 1), (True, 2), (True, 3)])
+def test_keyframes_close_behind_the_last_search_are_stored_not_searched(threaded: bool, lag: int) -> None:
+    """``loops.min_frames_between_searches`` 6: with a keyframe every 3 frames, every other one searches (by frame
+    index, whatever the lag); all are stored. After the gap that starts at frame 20, keyframes 24 and 27 relocalize
+    (searches of their own, whatever the spacing); 24's search does not move the spacing (30 searches, 33 not)."""
+    det = _Detector({})
+    search = _search(threaded, lag, det, min_between=0)
+    search.config.loops.min_frames_between_searches = 6
+    search.config.loops.relocalize_keyframes = 2
+    keyframes = list(range(0, 40, 3))  # 0, 3, ..., 39
+    _run(search, keyframes, lag, _Graph(), gaps={24: 20})
+    search.release()
+    assert det.searched == [3, 9, 15, 21, 24, 27, 30, 36]
+    assert det.relocalized == {24: 20, 27: 20}
+    assert sorted(det.keyframes) == keyframes
+
+
+def test_no_spacing_searches_at_every_keyframe() -> None:
+    det = _Detector({})
+    search = _search(False, 1, det, min_between=0)
+    search.config.loops.min_frames_between_searches = 0
+    _run(search, [0, 1, 2, 3], 1, _Graph())
+    search.release()
+    assert det.searched == [1, 2, 3]
