@@ -115,16 +115,12 @@ def _run_child(seq: Path, out: Path, overrides: list[str], timeout_s: float | No
     child = json.loads(result.read_text())
     child["process_wall_s"] = wall_s  # the whole child process: interpreter start, imports, the run, its outputs
     # The CPU it used, its own workers included: the same work takes more of it when the host gives the machine less
-    child["process_cpu_s"] = cpu1 - cpu0 if cpu0 is not None and cpu1 is not None else None
+    child["process_cpu_s"] = cpu1 - cpu0
     return child
 
 
-def _children_cpu_s() -> float | None:
-    """User + system CPU seconds of this process's finished children and theirs (None where unknown)."""
-    try:
-        import resource
-    except ImportError:  # (not on Windows)
-        return None
+def _children_cpu_s() -> float:
+    """User + system CPU seconds of this process's finished children and theirs."""
     r = resource.getrusage(resource.RUSAGE_CHILDREN)
     return r.ru_utime + r.ru_stime
 

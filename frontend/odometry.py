@@ -159,11 +159,8 @@ class RgbdOdometry:
         image, pixels.
         """
         depth, Ks, f = working_resolution(rgb, depth_m, intrinsics, self.config.max_width)
-        if rgb.shape[:2] == depth.shape:  # (at full resolution when f is 1)
-            rgb_small, gray = rgb, cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        else:
-            gray = shrink(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), f, depth.shape)
-            rgb_small = shrink(rgb, f, depth.shape)
+        gray = shrink(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), f, depth.shape)  # (as they are when already that size)
+        rgb_small = shrink(rgb, f, depth.shape)
         return self.prepare_working(gray, depth, Ks, index, timestamp_s, rgb_small)
 
     def prepare_working(self, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,

@@ -66,9 +66,7 @@ def prepared_stream(
                 yield cur, (flow(prev, cur) if prev is not None and flow is not None else None)
                 prev = cur
         finally:  # (stops the reading thread now, also when the flow fails: the error keeps this frame alive)
-            close = getattr(frames, "close", None)
-            if close is not None:
-                close()
+            _close(frames)
 
     if prefetch <= 0:
         yield from with_flow(read())
@@ -76,6 +74,13 @@ def prepared_stream(
         yield from _in_thread(lambda: with_flow(_in_thread(read, 1, READ_THREAD)), max(1, prefetch - 1), FLOW_THREAD)
     else:
         yield from _in_thread(lambda: with_flow(read()), prefetch, READ_THREAD)
+
+
+def _close(items: Iterator[Any]) -> None:
+    """Close the iterator ``items`` if it can be closed (a generator: its ``finally`` clauses run now)."""
+    close = getattr(items, "close", None)
+    if close is not None:
+        close()
 
 
 def _in_thread(make: Callable[[], Iterator[_T]], maxsize: int, name: str) -> Iterator[_T]:
@@ -106,9 +111,7 @@ def _in_thread(make: Callable[[], Iterator[_T]], maxsize: int, name: str) -> Ite
         except BaseException as e:  # noqa: BLE001 (handed to the consumer, which re-raises it)
             put(e)
         finally:
-            close = getattr(items, "close", None)
-            if close is not None:
-                close()
+            _close(items)
 
     worker = threading.Thread(target=work, name=name, daemon=True)
     worker.start()
