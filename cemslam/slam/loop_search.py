@@ -30,6 +30,8 @@ class LoopSearch:
     With ``runtime.loop_search_thread`` the searches run one after another in a background thread, in the order
     submitted; the tracker joins each ``runtime.loop_search_lag`` keyframes after its own. The detector is only
     touched by that thread once a search is pending, so what `submit` needs of it comes from the joined searches.
+    Which keyframes search is decided in that order too, so it is the same at any lag; what the lag changes is the
+    pose estimates a search is given (closures joined later reach the incremental solution later).
     """
 
     def __init__(self, config: Config, odometry: FrontEnd, frame_loader: FrameLoader | None = None,
@@ -45,14 +47,15 @@ class LoopSearch:
         self.loops: list[LoopClosure] = []
         """Every closure added to the graph, in order."""
         self._n_submitted = 0  # keyframes submitted (a search's ordinal)
-        self._last_closure = -(1 << 30)  # ordinal of the last search whose closures entered the graph
-        self._last_searched = -(1 << 30)  # frame index of the last keyframe searched (not a relocalization)
-        # Submitted searches not joined yet, oldest first: (ordinal, keyframe index, gap start when relocalizing,
-        # result). The result is the verified closures and the detector's stored keyframe indices after the search.
-        self._pending: deque[tuple[int, int, int | None, Future[tuple[list[LoopClosure], tuple[int, ...]]]]] = deque()
+        # Submitted searches not joined yet, oldest first: (keyframe index, result). The result is the verified
+        # closures and the detector's stored keyframe indices after the search.
+        self._pending: deque[tuple[int, Future[tuple[list[LoopClosure], tuple[int, ...]]]]] = deque()
         self._stored: tuple[int, ...] = ()  # the detector's keyframes after the last joined search
+        # Whether a keyframe searches is decided in the searches' own order (`_search`), from the searches before
+        # it: the same decisions at any lag, in the background or not. Only `_search` touches these.
+        self._last_closure = -(1 << 30)  # ordinal of the last search that found closures
+        self._last_searched = -(1 << 30)  # frame index of the last keyframe searched (not a relocalization)
         self._relocalize: tuple[int, int] | None = None  # (gap start frame, relocalization searches left)
-        self._relocalized: int | None = None  # the gap start of the last relocalization that closed a loop
         self._executor = (ThreadPoolExecutor(1, thread_name_prefix="loop-search")
                           if self.detector is not None and config.runtime.loop_search_thread else None)
 
@@ -90,10 +93,13 @@ class LoopSearch:
         """Start `add_keyframe`'s work for ``kf``: in the background thread (``runtime.loop_search_thread``) or now.
 
         Its closures enter ``graph`` at the `join` that takes it (searches are joined in the order submitted).
-        No search for a keyframe within ``loops.min_keyframes_between_closures`` of one whose closures entered the
-        graph: decided here from the searches joined so far, and again at its join. None either for a keyframe
-        fewer than ``loops.min_frames_between_searches`` frames after the last one that searched (by frame index:
-        the same whatever the timing).
+        Whether ``kf`` searches at all is decided when its turn comes, from the searches before it, so the
+        decisions are those of the synchronous order at any lag:
+
+        - none for a keyframe within ``loops.min_keyframes_between_closures`` of one whose search found closures
+          (verified; with ``gating.kinds`` testing loops, also when the gate then rejects them);
+        - none for a keyframe fewer than ``loops.min_frames_between_searches`` frames after the last one that
+          searched (by frame index).
 
         ``gap_start``: ``kf`` is the first keyframe after a tracking gap that started at this frame. It and the next
         keyframes, up to ``loops.relocalize_keyframes`` in all or until one of them closes a loop, are searched in
@@ -108,49 +114,48 @@ class LoopSearch:
         i = kf.index
         n = self._n_submitted
         self._n_submitted += 1
-        if gap_start is not None:
-            self._relocalize = (gap_start, self.config.loops.relocalize_keyframes)
-        reloc_before = None
-        if self._relocalize is not None and self._relocalize[1] > 0:
-            reloc_before = self._relocalize[0]
-            self._relocalize = (reloc_before, self._relocalize[1] - 1)
-        spaced = i - self._last_searched >= self.config.loops.min_frames_between_searches
-        search = reloc_before is not None or (self._may_close(n) and spaced)
-        if search and reloc_before is None:
-            self._last_searched = i
-        estimates: dict[int, np.ndarray] = {}
-        if search:  # the gate's estimates: one ISAM2 calculateEstimate for the stored keyframes (not one query each)
-            # The detector's keyframes after the last joined search, the pending ones and this one: a superset of
-            # what it will hold when this search runs (it forgets keyframes, never gains others).
-            stored = sorted({*self._stored, *(p[1] for p in self._pending), i})
-            estimates = (graph.incremental_poses(stored) if self.config.backend.incremental
-                         else {k: T_world_cam_est[k] for k in stored})
-        T_world_cam = np.array(T_world_cam_est[i])
-        work = (kf, T_world_cam, search, estimates, reloc_before)
+        # The gate's estimates: one ISAM2 calculateEstimate for the stored keyframes (not one query each). The
+        # detector's keyframes after the last joined search, the pending ones and this one: a superset of what it
+        # will hold when this search runs (it forgets keyframes, never gains others).
+        stored = sorted({*self._stored, *(p[0] for p in self._pending), i})
+        estimates = (graph.incremental_poses(stored) if self.config.backend.incremental
+                     else {k: T_world_cam_est[k] for k in stored})
+        work = (n, kf, np.array(T_world_cam_est[i]), estimates, gap_start)
         if self._executor is not None:
             future = self._executor.submit(self._search, *work)
         else:
             future = Future()
             future.set_result(self._search(*work))  # (an error leaves nothing pending)
-        self._pending.append((n, i, reloc_before, future))
+        self._pending.append((i, future))
 
-    def _may_close(self, n: int) -> bool:
-        """Whether search ``n`` may add closures, given the closures added so far."""
-        return n - self._last_closure > self.config.loops.min_keyframes_between_closures
-
-    def _search(self, kf: PreparedFrame, T_world_cam: np.ndarray, search: bool, estimates: dict[int, np.ndarray],
-                relocalize_before: int | None = None) -> tuple[list[LoopClosure], tuple[int, ...]]:
-        """Store ``kf`` in the detector; when ``search``, detect and verify its closures (not yet gated).
+    def _search(self, n: int, kf: PreparedFrame, T_world_cam: np.ndarray, estimates: dict[int, np.ndarray],
+                gap_start: int | None) -> tuple[list[LoopClosure], tuple[int, ...]]:
+        """Store keyframe ``kf`` (search ``n``) in the detector; decide whether it searches (see `submit`); if so,
+        detect and verify its closures (not yet gated).
 
         Returns the closures and the detector's stored keyframe indices afterwards.
         """
         assert self.detector is not None
+        loops = self.config.loops
         record = self.detector.add_keyframe(kf.index, kf.gray, kf.depth_m, kf.intrinsics, T_world_cam)
-        found = []
-        if search:
-            found = [self.verifier.verify(c, kf, self.detector)
-                     for c in self.detector.detect(record, estimates, relocalize_before)]
-        return [c for c in found if c is not None], tuple(self.detector.keyframes)
+        if gap_start is not None:
+            self._relocalize = (gap_start, loops.relocalize_keyframes)
+        before = None  # relocalizing: search the keyframes before this frame
+        if self._relocalize is not None and self._relocalize[1] > 0:
+            before = self._relocalize[0]
+            self._relocalize = (before, self._relocalize[1] - 1)
+        spaced = kf.index - self._last_searched >= loops.min_frames_between_searches
+        if before is None and not (n - self._last_closure > loops.min_keyframes_between_closures and spaced):
+            return [], tuple(self.detector.keyframes)
+        if before is None:
+            self._last_searched = kf.index
+        found = [c for c in (self.verifier.verify(c, kf, self.detector)
+                             for c in self.detector.detect(record, estimates, before)) if c is not None]
+        if found:
+            self._last_closure = n
+            if before is not None:  # back on the map: the next keyframes search as usual
+                self._relocalize = None
+        return found, tuple(self.detector.keyframes)
 
     def join(self, T_world_cam_est: Sequence[np.ndarray], graph: PoseGraph, keep: int = 0) -> bool:
         """Wait for the oldest submitted searches until at most ``keep`` are pending; add their closures that the
@@ -161,23 +166,9 @@ class LoopSearch:
         """
         added = False
         while len(self._pending) > keep:
-            n, i, gap_start, future = self._pending.popleft()
+            _, future = self._pending.popleft()
             found, self._stored = future.result()
-            # A relocalization counts as one until one for its gap has closed a loop (later ones were submitted
-            # before that was known: as in the synchronous order, they are ordinary searches).
-            relocalize = gap_start is not None and gap_start != self._relocalized
-            # (an ordinary search submitted before an earlier one's closures were known)
-            if found and not relocalize and not self._may_close(n):
-                log.debug("closures of keyframe %d dropped: within %d keyframes of the last closure", i,
-                          self.config.loops.min_keyframes_between_closures)
-                found = []
             closures = [c for c in (self._admitted(c) for c in found) if c is not None]
-            if closures:
-                self._last_closure = n
-                if relocalize:  # back on the map: the next keyframes search as usual
-                    self._relocalized = gap_start
-                    if self._relocalize is not None and self._relocalize[0] == gap_start:
-                        self._relocalize = None
             for c in closures:
                 graph.add_between(c.i, c.j, c.T_i_j, c.cov_v_omega, kind="loop",
                                   robust=self.config.loop_refinement.robust)
@@ -197,7 +188,7 @@ class LoopSearch:
     def release(self) -> None:
         """Free the keyframe database and the verification flow; `loops` stay. No keyframe may be added after.
         A search still pending is waited for and dropped (`join` it first to keep its closures)."""
-        for *_, future in self._pending:
+        for _, future in self._pending:
             future.result()
         self._pending.clear()
         if self._executor is not None:

@@ -112,10 +112,11 @@ def test_submit_refuses_more_searches_than_the_lag() -> None:
         search.release()
 
 
-@pytest.mark.parametrize("lag", [2, 3])
+@pytest.mark.parametrize("lag", [2, 3, 5])
 def test_closures_after_a_closure_are_the_synchronous_ones(lag: int) -> None:
-    """``loops.min_keyframes_between_closures``: a search submitted before an earlier keyframe's closures were
-    joined may find closures the synchronous order would not have searched for; they are dropped at its join."""
+    """``loops.min_keyframes_between_closures``: whether a keyframe searches is decided in the searches' own order,
+    so a lagged search skips the keyframes after a closure exactly as the synchronous order does (none is searched
+    and then dropped)."""
     keyframes = list(range(0, 100, 10))
     closures = {30: [0], 40: [0], 50: [10], 70: [0], 80: [10], 90: [20]}
     graphs = {}
@@ -126,9 +127,32 @@ def test_closures_after_a_closure_are_the_synchronous_ones(lag: int) -> None:
         search.release()
         graphs[name] = (graph.loops, det.searched)
     # Synchronous: 30 closes; 40, 50, 60 are not searched; 70 closes; 80, 90 are not searched.
-    assert graphs["sync"][0] == [(0, 30), (0, 70)]
-    assert 40 not in graphs["sync"][1] and 40 in graphs["lagged"][1]  # (searched before 30's closure was joined)
-    assert graphs["lagged"][0] == graphs["sync"][0]
+    assert graphs["sync"] == ([(0, 30), (0, 70)], [10, 20, 30, 70])
+    assert graphs["lagged"] == graphs["sync"]
+
+
+class _Gate:
+    """Rejects the loop factors into the keyframes in ``reject``; admits the others with their covariance."""
+
+    def __init__(self, reject: set[int]) -> None:
+        self.reject = reject
+
+    def admit(self, kind, i, j, T_i_j, cov):  # noqa: ANN001, ANN201
+        return None if j in self.reject else cov
+
+
+@pytest.mark.parametrize(("threaded", "lag"), [(False, 1), (True, 2), (True, 4)])
+def test_closures_the_gate_rejects_hold_back_the_next_searches_too(threaded: bool, lag: int) -> None:
+    """With loops tested by the chain gate: keyframe 30's closure is found and rejected, and still counts as the last
+    closure for ``min_keyframes_between_closures`` (the search order cannot wait for the gate): 40-60 are not
+    searched, 70's closure enters the graph. The same at any lag."""
+    det, graph = _Detector({30: [0], 40: [0], 70: [0]}), _Graph()
+    search = _search(threaded, lag, det, min_between=3)
+    search.gate = _Gate({30})  # type: ignore[assignment]
+    _run(search, list(range(0, 100, 10)), lag, graph)
+    search.release()
+    assert det.searched == [10, 20, 30, 70]
+    assert graph.loops == [(0, 70)]
 
 
 def test_a_search_gets_the_estimates_of_keyframes_not_joined_yet() -> None:
@@ -141,20 +165,20 @@ def test_a_search_gets_the_estimates_of_keyframes_not_joined_yet() -> None:
     assert det.estimates_seen[30] == [0, 10, 20, 30]
 
 
-@pytest.mark.parametrize(("threaded", "lag"), [(False, 1), (True, 2)])
+@pytest.mark.parametrize(("threaded", "lag"), [(False, 1), (True, 2), (True, 4)])
 def test_after_a_gap_the_next_keyframes_look_for_the_place_before_it(threaded: bool, lag: int) -> None:
     """``loops.relocalize_keyframes`` 3: keyframe 50 ends a gap that started at frame 45. It and the next keyframes
-    are searched against the keyframes before frame 45 until one closes a loop: 60 does. With lag 2, 70 was
-    submitted before that was known and searched the same way; its closure is then dropped as one within
-    ``min_keyframes_between_closures`` of 60's, so the graph gets the synchronous order's closures."""
-    det, graph = _Detector({30: [0], 60: [40], 70: [40]}), _Graph()
-    cfg_search = _search(threaded, lag, det, min_between=3)
+    are searched against the keyframes before frame 45 until one closes a loop: 60 does. 70 and 80 are then within
+    ``min_keyframes_between_closures`` of 60's closure and not searched, 90 searches as usual. The same at any
+    lag: 70 was submitted before 60's closure was joined, but searches only after 60's search."""
+    det, graph = _Detector({30: [0], 60: [40], 70: [40], 90: [0]}), _Graph()
+    cfg_search = _search(threaded, lag, det, min_between=2)
     cfg_search.config.loops.relocalize_keyframes = 3
     _run(cfg_search, [0, 10, 20, 30, 40, 50, 60, 70, 80, 90], lag, graph, gaps={50: 45})
     cfg_search.release()
-    expected = {50: 45, 60: 45} if lag == 1 else {50: 45, 60: 45, 70: 45}
-    assert det.relocalized == expected
-    assert graph.loops == [(0, 30), (40, 60)]
+    assert det.relocalized == {50: 45, 60: 45}
+    assert det.searched == [10, 20, 30, 50, 60, 90]
+    assert graph.loops == [(0, 30), (40, 60), (0, 90)]
 
 
 @pytest.mark.parametrize(("threaded", "lag"), [(False, 1), (True, 2), (True, 3)])
