@@ -195,10 +195,12 @@ class RuntimeConfig(Validated):
     """Search and verify each keyframe's loop closures in a background thread while the next frames are tracked.
     Its closures enter the pose graph ``loop_search_lag`` keyframes later instead of at their own (see
     docs/tuning/backend.md)."""
-    loop_search_lag: Annotated[int, Range(ge=1)] = 2
+    loop_search_lag: Annotated[int, Range(ge=1)] = 6
     """With ``loop_search_thread``: keyframe k's search is joined, and its closures enter the pose graph, at keyframe
-    k + lag. 1: at the next keyframe, where a search slower than the keyframe interval stalls tracking; 2 lets one
-    slow search overlap the next keyframe's."""
+    k + lag. 1: at the next keyframe, where a search slower than the keyframe interval stalls tracking; a longer lag
+    lets a run of slow searches (a revisit, where every keyframe has many candidates) overlap the next keyframes'
+    frames. Which keyframes search is the same at any lag; a search holds its keyframe (~4 MB at 320x240) until it
+    has run."""
 
 
 @dataclass
