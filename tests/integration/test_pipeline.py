@@ -69,8 +69,9 @@ def test_revisit_gets_loop_closures(sample_dir: Path, tmp_path: Path, flow_sourc
 
 
 def test_loop_search_in_the_background_finds_the_same_closures(sample_dir: Path, tmp_path: Path) -> None:
-    """``runtime.loop_search_thread``: the closures of keyframe k enter the graph at keyframe k+1 instead of k. The
-    same closures are found, the trajectory agrees to the last printed digit, and two runs are identical."""
+    """``runtime.loop_search_thread``: the closures of keyframe k enter the graph ``runtime.loop_search_lag`` keyframes
+    later instead of at k. The same closures are found, the trajectory agrees to the last printed digit, and two runs
+    are identical."""
     seq = _there_and_back(sample_dir, tmp_path / "seq")
     runs = {}
     for name, threaded in (("sync", False), ("thread", True), ("thread_again", True)):
