@@ -144,10 +144,15 @@ class LoopSearch:
         if self._relocalize is not None and self._relocalize[1] > 0:
             before = self._relocalize[0]
             self._relocalize = (before, self._relocalize[1] - 1)
-        spaced = kf.index - self._last_searched >= loops.min_frames_between_searches
-        if before is None and not (n - self._last_closure > loops.min_keyframes_between_closures and spaced):
-            return [], tuple(self.detector.keyframes)
         if before is None:
+            why = None
+            if n - self._last_closure <= loops.min_keyframes_between_closures:
+                why = f"within {loops.min_keyframes_between_closures} keyframes of the last closure"
+            elif kf.index - self._last_searched < loops.min_frames_between_searches:
+                why = f"fewer than {loops.min_frames_between_searches} frames after the last search"
+            if why is not None:
+                log.debug("keyframe %d stored, not searched: %s", kf.index, why)
+                return [], tuple(self.detector.keyframes)
             self._last_searched = kf.index
         found = [c for c in (self.verifier.verify(c, kf, self.detector)
                              for c in self.detector.detect(record, estimates, before)) if c is not None]

@@ -205,3 +205,18 @@ def test_no_spacing_searches_at_every_keyframe() -> None:
     _run(search, [0, 1, 2, 3], 1, _Graph())
     search.release()
     assert det.searched == [1, 2, 3]
+
+
+def test_a_keyframe_not_searched_says_why(caplog: pytest.LogCaptureFixture) -> None:
+    """The debug log names the rule that held a keyframe back: 20 closes, 30 is within a keyframe of it, 33 is
+    13 frames after the last search, 20's (30 was held back, so it does not count as one)."""
+    det = _Detector({20: [0]})
+    search = _search(True, 2, det, min_between=1)
+    search.config.loops.min_frames_between_searches = 15
+    with caplog.at_level("DEBUG", logger="cemslam.slam.loop_search"):
+        _run(search, [0, 20, 30, 33, 40], 2, _Graph())
+    search.release()
+    assert det.searched == [20, 40]
+    said = [r.getMessage() for r in caplog.records if "not searched" in r.getMessage()]
+    assert said == ["keyframe 30 stored, not searched: within 1 keyframes of the last closure",
+                    "keyframe 33 stored, not searched: fewer than 15 frames after the last search"]
