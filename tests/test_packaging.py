@@ -27,8 +27,8 @@ def test_the_wheel_ships_the_subpackages_checkpoints_and_licence(tmp_path: Path)
     (wheel,) = (tmp_path / "dist").glob("cemslam-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     expected = set()
-    for src, pkg in (("cemslam", "cemslam"), ("frontend", "cemslam/frontend"), ("backend", "cemslam/backend")):
-        expected |= {f"{pkg}/{p.relative_to(REPO / src).as_posix()}" for p in (REPO / src).rglob("*.py")}
+    for tree, pkg in (("cemslam", "cemslam"), ("frontend", "cemslam/frontend"), ("backend", "cemslam/backend")):
+        expected |= {f"{pkg}/{p.relative_to(REPO / tree).as_posix()}" for p in (REPO / tree).rglob("*.py")}
     expected |= {f"cemslam/frontend/models/{p.name}" for p in (REPO / "frontend" / "models").glob("*.pt")}
     assert len([n for n in expected if n.endswith(".pt")]) >= 3  # (cemnet, cemnet2, depth_net)
     assert expected - names == set()

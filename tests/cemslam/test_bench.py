@@ -95,5 +95,4 @@ def test_children_cpu_counts_a_finished_child_and_its_own_children() -> None:
     own, grandchild = (float(x) for x in subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                                         check=True).stdout.split())
     after = bench._children_cpu_s()
-    assert before is not None and after is not None
     assert after - before >= own + grandchild - 0.02  # (both, within the clock's resolution)
