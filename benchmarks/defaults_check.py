@@ -13,6 +13,18 @@ the ratios optimized / raw and whether the graph passes (optimized ATE <= raw, R
 every factor the graph received against the ground truth: the normalised squared error (NEES)
 ``e^T Sigma^-1 e`` of ``e = log(T_meas^-1 T_gt)`` with the factor's own covariance, median per factor kind. For a
 calibrated 6-DoF factor the median is that of chi-square(6), 5.35. Writes ``table.md`` and ``results.json``.
+
+Tune/check mode: the sequences a default may be chosen on and the ones it is only checked on, in two tables:
+
+    python benchmarks/defaults_check.py --tune path/to/7scenes_seq_a@0:300 path/to/tum_fr1_rpy_dev \
+        path/to/bonn_crowd_dev synth:7 --check path/to/7scenes_seq_a@300:600 path/to/tum_fr1_rpy_dev_b \
+        path/to/bonn_crowd_dev_b synth:11 --out out/defaults_check
+
+``PATH@START:END`` runs frames START to END - 1 of a folder on their own; ``synth:SEED`` is a noisy synthetic
+sequence rendered into ``OUT/synth_SEED`` (as ``--synthetic``, with that seed). A sequence passes when the optimized
+ATE is at most the raw chain's, the per-frame RPE (translation and rotation) at most 1.02x the raw chain's, and
+the median NEES of its frame-to-frame edges within 2x of the chi-square(6) median (2.67-10.7). The script exits 1
+when a checking sequence fails (a failing tuning sequence is reported, not fatal).
 """
 
 from __future__ import annotations
@@ -100,17 +112,43 @@ def nees_by_kind(rec: FactorRecorder, gt_path: Path, max_gap_s: float = 0.02) ->
     return res
 
 
-def run_one(seq: Path, out: Path, overrides: list[str], factors_path: Path | None = None) -> dict[str, Any]:
-    """Default run of ``seq`` into ``out``: the report's metrics and the factors' NEES (every factor saved to
-    ``factors_path`` (``.npz``: ``ij``, ``kind``, ``T``, ``cov`` [v, omega], ``frames``, ``timestamps_s``), if given)."""
+def parse_spec(spec: str) -> tuple[Path, int, int]:
+    """``PATH`` or ``PATH@START:END`` -> (folder, first frame, frame count (0: to the end))."""
+    path, sep, rng = spec.rpartition("@") if "@" in spec else (spec, "", "")
+    if not sep:
+        return Path(spec), 0, 0
+    try:
+        start_s, end_s = rng.split(":")
+        start, end = int(start_s), int(end_s)
+    except ValueError:
+        raise SystemExit(f"{spec}: expected PATH@START:END with integer frame indices") from None
+    if not 0 <= start < end:
+        raise SystemExit(f"{spec}: need 0 <= START < END")
+    return Path(path), start, end - start
+
+
+def spec_name(spec: str) -> str:
+    """A short name of a sequence spec for tables and file names (folder name, plus the frame range)."""
+    if spec.startswith("synth:"):
+        return f"synth_{spec.split(':', 1)[1]}"
+    path, start, count = parse_spec(spec)
+    return path.name if count == 0 and start == 0 else f"{path.name}@{start}:{start + count}"
+
+
+def run_one(seq: Path, out: Path, overrides: list[str], factors_path: Path | None = None, start: int = 0,
+            count: int = 0, name: str | None = None) -> dict[str, Any]:
+    """Default run of ``seq`` (frames ``start`` to ``start + count - 1``; count 0: to the end) into ``out``: the
+    report's metrics and the factors' NEES (every factor saved to ``factors_path`` (``.npz``: ``ij``, ``kind``,
+    ``T``, ``cov`` [v, omega], ``frames``, ``timestamps_s``), if given)."""
     from cemslam.config import load_config
     from cemslam.slam.pipeline import run_sequence
 
-    config = load_config(None, overrides)
+    frames = [f"dataset.start={start}", f"dataset.max_frames={count}"] if (start or count) else []
+    config = load_config(None, frames + list(overrides))
     with FactorRecorder() as rec:
         run_sequence(seq, out, config)
     report = json.loads((out / "report.json").read_text())
-    row: dict[str, Any] = {"sequence": str(seq)}
+    row: dict[str, Any] = {"sequence": name or str(seq)}
     for which in ("raw", "optimized"):
         m = report["metrics"][which]
         row[which] = {"ate_m": m["ate"]["rmse"], "rpe_mm": 1e3 * m["rpe_per_frame"]["trans_m"]["rmse"],
@@ -140,24 +178,46 @@ def open3d_row(seq: Path) -> dict[str, float]:
             "rpe_deg": m["rpe_per_frame"]["rot_deg"]["rmse"]}
 
 
-def passes(row: dict[str, Any]) -> bool:
+NEES_BAND = (CHI2_6_MEDIAN / 2, 2 * CHI2_6_MEDIAN)
+"""The frame-to-frame edges' median NEES must lie within 2x of the chi-square(6) median."""
+
+
+def graph_passes(row: dict[str, Any]) -> bool:
+    """The graph is never worse than the chain: optimized ATE <= raw, per-frame RPE <= 1.02x raw."""
     raw, opt = row["raw"], row["optimized"]
     return bool(opt["ate_m"] <= raw["ate_m"] and opt["rpe_mm"] <= MAX_RPE_RATIO * raw["rpe_mm"]
                 and opt["rpe_deg"] <= MAX_RPE_RATIO * raw["rpe_deg"])
 
 
+def nees_passes(row: dict[str, Any]) -> bool:
+    """The frame-to-frame edges are calibrated: their median NEES against ground truth is within `NEES_BAND`."""
+    odo = row["nees"].get("odometry")
+    return odo is not None and NEES_BAND[0] <= odo["median_nees"] <= NEES_BAND[1]
+
+
+def passes(row: dict[str, Any]) -> bool:
+    """Both bars: `graph_passes` and `nees_passes`."""
+    return graph_passes(row) and nees_passes(row)
+
+
 def table(rows: list[dict[str, Any]]) -> list[str]:
     peer = any("open3d" in r for r in rows)
-    head = "| sequence | raw ATE (m) | optimized ATE (m) | raw RPE (mm, deg) | optimized RPE (mm, deg) | passes |"
-    sep = "|---|---:|---:|---:|---:|---|"
+    head = ("| sequence | raw ATE (m) | optimized ATE (m) | raw RPE (mm, deg) | optimized RPE (mm, deg) | RPE ratio "
+            "(trans, rot) | frame-edge NEES | passes |")
+    sep = "|---|---:|---:|---:|---:|---:|---:|---|"
     if peer:
         head += " Open3D legacy ATE (m), RPE (mm, deg) |"
         sep += "---:|"
     lines = [head, sep]
     for r in rows:
         raw, opt = r["raw"], r["optimized"]
-        line = (f"| {Path(r['sequence']).name} | {raw['ate_m']:.4f} | {opt['ate_m']:.4f} | {raw['rpe_mm']:.1f}, "
-                f"{raw['rpe_deg']:.3f} | {opt['rpe_mm']:.1f}, {opt['rpe_deg']:.3f} | {'yes' if passes(r) else 'NO'} |")
+        odo = r["nees"].get("odometry")
+        verdict = "yes" if passes(r) else "NO (" + ", ".join(
+            w for w, ok in (("graph", graph_passes(r)), ("NEES", nees_passes(r))) if not ok) + ")"
+        line = (f"| {Path(r['sequence']).name} | {raw['ate_m']:.4f} | {opt['ate_m']:.4f} | {raw['rpe_mm']:.2f}, "
+                f"{raw['rpe_deg']:.3f} | {opt['rpe_mm']:.2f}, {opt['rpe_deg']:.3f} | "
+                f"{opt['rpe_mm'] / raw['rpe_mm']:.3f}, {opt['rpe_deg'] / raw['rpe_deg']:.3f} | "
+                + (f"{odo['median_nees']:.2f}" if odo else "") + f" | {verdict} |")
         if peer:
             o = r.get("open3d")
             line += f" {o['ate_m']:.4f}, {o['rpe_mm']:.1f}, {o['rpe_deg']:.3f} |" if o else " |"
@@ -170,26 +230,73 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def render_synthetic(out: Path, seed: int) -> Path:
+    """The noisy synthetic sequence of ``seed`` (150 frames, 3 mm depth noise) in ``out``, rendered if missing."""
+    if not (out / "groundtruth.txt").is_file():
+        subprocess.run([sys.executable, "-m", "cemslam.cli", "-q", "synth", str(out), "--frames", "150",
+                        "--depth-noise", "0.003", "--seed", str(seed)], check=True)
+    return out
+
+
+def run_specs(specs: list[str], out: Path, tmp: Path, overrides: list[str], open3d: bool, label: str
+              ) -> list[dict[str, Any]]:
+    """`run_one` on every sequence spec (``PATH``, ``PATH@START:END`` or ``synth:SEED``), printing one line each."""
+    rows = []
+    for k, spec in enumerate(specs):
+        name = spec_name(spec)
+        if spec.startswith("synth:"):
+            seq, start, count = render_synthetic(out / name, int(spec.split(":", 1)[1])), 0, 0
+        else:
+            seq, start, count = parse_spec(spec)
+        row = run_one(seq, tmp / f"{label}{k}_{seq.name}", overrides, out / f"factors_{name}.npz", start, count,
+                      name=name)
+        row["set"] = label
+        if open3d:
+            row["open3d"] = open3d_row(seq)
+        rows.append(row)
+        print(f"{name} ({label}): raw ATE {row['raw']['ate_m']:.4f} m, optimized {row['optimized']['ate_m']:.4f} m"
+              f", {'passes' if passes(row) else 'FAILS'}", flush=True)
+    return rows
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("sequences", nargs="*", type=Path, help="TUM RGB-D folders with groundtruth.txt")
     p.add_argument("--synthetic", type=Path, help="noisy synthetic sequence folder (rendered first if missing)")
+    p.add_argument("--tune", nargs="+", default=[], metavar="SPEC",
+                   help="tuning sequences: PATH, PATH@START:END (frames START..END-1) or synth:SEED")
+    p.add_argument("--check", nargs="+", default=[], metavar="SPEC",
+                   help="checking sequences (same forms); the script exits 1 when one fails")
     p.add_argument("--out", type=Path, required=True, help="output folder: table.md, results.json, runs/")
     p.add_argument("--open3d", action="store_true", help="add Open3D legacy hybrid odometry as the peer")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting for every run (repeatable)")
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.tune or args.check:
+        if args.sequences or args.synthetic:
+            p.error("give either --tune/--check or plain sequences, not both")
+        with tempfile.TemporaryDirectory(dir=args.out) as tmp:
+            tune = run_specs(args.tune, args.out, Path(tmp), args.overrides, args.open3d, "tune")
+            check = run_specs(args.check, args.out, Path(tmp), args.overrides, args.open3d, "check")
+        lines = []
+        for title, rows in (("Tuning sequences", tune), ("Checking sequences", check)):
+            if rows:
+                lines += [f"## {title}", "", *table(rows), ""]
+        ok = all(passes(r) for r in check)
+        write_table(args.out, lines, {"overrides": args.overrides, "tune": tune, "check": check,
+                                      "tune_pass": all(passes(r) for r in tune), "check_pass": ok})
+        if not ok:
+            print("defaults check: a checking sequence fails", file=sys.stderr)
+            sys.exit(1)
+        return
     seqs = list(args.sequences)
     if args.synthetic is not None:
-        if not (args.synthetic / "groundtruth.txt").is_file():
-            subprocess.run([sys.executable, "-m", "cemslam.cli", "synth", str(args.synthetic), "--frames", "150",
-                            "--depth-noise", "0.003", "--seed", "7", "-q"], check=True)
-        seqs.append(args.synthetic)
+        seqs.append(render_synthetic(args.synthetic, 7))
     if not seqs:
-        p.error("give at least one sequence or --synthetic")
+        p.error("give at least one sequence, --synthetic, or --tune/--check")
     rows = []
-    args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=args.out) as tmp:
         for k, seq in enumerate(seqs):
             row = run_one(seq, Path(tmp) / f"{k}_{seq.name}", args.overrides, args.out / f"factors_{seq.name}.npz")
