@@ -233,8 +233,8 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
 def render_synthetic(out: Path, seed: int) -> Path:
     """The noisy synthetic sequence of ``seed`` (150 frames, 3 mm depth noise) in ``out``, rendered if missing."""
     if not (out / "groundtruth.txt").is_file():
-        subprocess.run([sys.executable, "-m", "cemslam.cli", "-q", "synth", str(out), "--frames", "150",
-                        "--depth-noise", "0.003", "--seed", str(seed)], check=True)
+        subprocess.run([sys.executable, "-m", "cemslam.cli", "synth", str(out), "--frames", "150",
+                        "--depth-noise", "0.003", "--seed", str(seed)], check=True, stdout=subprocess.DEVNULL)
     return out
 
 
