@@ -46,16 +46,14 @@ class KeyframeConfig(Validated):
     """New keyframe after this many frames at most."""
     min_inlier_ratio: float = 0.5
     """New keyframe when tracking from the keyframe has fewer inliers than this."""
-    cov_scale: float = 10.0
-    """Factor on the covariance of keyframe-to-frame edges in the graph. With the keyframe model
-    (``model.enabled``) the model factors should dominate them. Measured effect: docs/tuning/config.md."""
     use_flow: bool = False
     """Compute flow for keyframe edges too; by default they are refined (photometric + depth) from the
     chained frame-to-frame estimate, which is already within the refinement's reach and costs no flow."""
 
 
 GATED_KINDS = ("keyframe", "model", "loop")
-CALIBRATED_KINDS = ("model", "loop")
+CALIBRATED_KINDS = ("keyframe", "model")
+"""The factor kinds whose covariance `gating.calibrate` scales: the ones that share the chain's images or poses."""
 
 
 @dataclass
@@ -74,13 +72,15 @@ class GatingConfig(Validated):
     """The factor kinds tested, of ``keyframe``, ``model``, ``loop``. Loops are not tested by default: over the long
     stretch a loop bridges, the chain's covariance (its edges' errors taken as independent) understates its drift,
     and the loops have a verification of their own (`LoopRefinementConfig`). Measured: docs/tuning/gating.md."""
-    calibrate: list[str] = field(default_factory=lambda: ["model"])
-    """The kinds whose covariances are scaled online until their disagreement with the chain is chi-square(6)
-    (`ChainGate.scale`): ``model``, ``loop`` (also in ``kinds``)."""
+    calibrate: bool = True
+    """Scale the covariances of keyframe and model factors by what their disagreement with the chain shows on this
+    run (`cemslam.slam.covariance_calibration`); false: each enters with its own covariance. Loops keep theirs:
+    over the long stretch a loop bridges, the chain's covariance is no reference (see ``kinds``)."""
     calibration_window: Annotated[int, Range(ge=1)] = 50
     """The last this many factors of a kind calibrate it."""
     calibration_min_factors: Annotated[int, Range(ge=1)] = 5
-    """A kind is calibrated once this many of its factors were tested (scale 1 before)."""
+    """A kind is calibrated on its own once this many of its factors were compared with the chain (on the factors
+    of every kind together before)."""
     max_scale: Annotated[float, Range(ge=1)] = 100.0
     """The calibrated scale of a covariance stays at or below this (standard deviations 10x)."""
 
@@ -89,9 +89,6 @@ class GatingConfig(Validated):
         bad = [k for k in self.kinds if k not in GATED_KINDS]
         if bad:
             raise ValueError(f"gating.kinds: unknown kind(s) {bad}; choose from {list(GATED_KINDS)}")
-        bad = [k for k in self.calibrate if k not in self.kinds or k not in CALIBRATED_KINDS]
-        if bad:
-            raise ValueError(f"gating.calibrate: {bad} must be among gating.kinds and of {list(CALIBRATED_KINDS)}")
 
 
 @dataclass

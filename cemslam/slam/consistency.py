@@ -5,7 +5,8 @@ along it. A keyframe, model or loop factor between frames ``i`` and ``j`` measur
 also predicts; if the two disagree by more than both covariances together allow (the normalised squared error
 ``d^T (S_chain + C_factor)^-1 d`` over the chi-square(6) quantile ``gating.probability``), one of them is wrong,
 and the chain is what the trajectory falls back to. Such a factor is rejected and counted (``report.json``
-``gating``). Measured effect: docs/tuning/gating.md.
+``gating``). Measured effect: docs/tuning/gating.md. The same comparison calibrates each kind's covariance
+(`cemslam.slam.covariance_calibration`).
 
 The chain's covariance is kept in the world frame of the raw chain, summed per frame, so the covariance between
 any two frames whose sums were kept (keyframes, the latest frame) is one subtraction and one adjoint.
@@ -22,16 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from cemslam.config import GATED_KINDS, GatingConfig
+from cemslam.config import CALIBRATED_KINDS, GATED_KINDS, GatingConfig
 from cemslam.geometry.lie import adjoint, se3_inv, se3_log
 from cemslam.rows import Rows
+from cemslam.slam.covariance_calibration import CHI2_6_MEDIAN, FactorCalibration
 
 log = logging.getLogger(__name__)
 
-CHI2_6_MEDIAN = 5.348
-"""The median of chi-square(6): what a calibrated factor's normalised squared error has half the time."""
-
-__all__ = ["GATED_KINDS", "ChainGate", "GatingConfig", "chi2_6_quantile"]
+__all__ = ["CHI2_6_MEDIAN", "GATED_KINDS", "ChainGate", "GatingConfig", "chi2_6_quantile"]
 
 def chi2_6_quantile(probability: float) -> float:
     """The ``probability`` quantile of chi-square with 6 degrees of freedom (exact CDF, bisection).
@@ -78,9 +77,9 @@ class ChainGate:
         self.checked: collections.Counter[str] = collections.Counter()
         self.rejected: collections.Counter[str] = collections.Counter()
         self._nees: dict[str, array.array[float]] = collections.defaultdict(lambda: array.array("d"))
-        self._history: dict[str, collections.deque[tuple[np.ndarray, np.ndarray, np.ndarray]]] = (
-            collections.defaultdict(lambda: collections.deque(maxlen=config.calibration_window)))
-        self._scale: dict[str, float] = {}
+        self.calibration = FactorCalibration(config.calibration_window, config.calibration_min_factors,
+                                             config.max_scale)
+        """Each factor kind's covariance scale from its disagreements with this chain."""
 
     @property
     def frame(self) -> int:
@@ -154,57 +153,31 @@ class ChainGate:
             return None
 
     def scale(self, kind: str) -> float:
-        """The calibrated factor on the covariances of ``kind`` (1 until enough factors were tested).
-
-        The smallest ``s >= 1`` for which the median normalised disagreement of the last
-        ``gating.calibration_window`` factors of ``kind`` with the chain, ``d^T (S + s C)^-1 d``, is the median
-        of chi-square(6): the factors are made as uncertain as their disagreement with the chain shows
-        (never more certain than they say), capped at ``gating.max_scale``.
-        """
-        return self._scale.get(kind, 1.0)
-
-    def _calibrate(self, kind: str) -> None:
-        hist = self._history[kind]
-        if len(hist) < self.config.calibration_min_factors:
-            return
-        target = CHI2_6_MEDIAN
-
-        def median_nees(s: float) -> float:
-            return float(np.median([d @ np.linalg.solve(S + s * C, d) for d, S, C in hist]))
-
-        if median_nees(1.0) <= target:
-            self._scale[kind] = 1.0
-            return
-        hi = self.config.max_scale
-        if median_nees(hi) > target:
-            self._scale[kind] = hi
-            return
-        lo = 1.0
-        for _ in range(30):  # bisection in log s
-            mid = math.sqrt(lo * hi)
-            lo, hi = (mid, hi) if median_nees(mid) > target else (lo, mid)
-        self._scale[kind] = hi
+        """The calibrated factor on the covariances of ``kind`` (`FactorCalibration.scale` for the kinds in
+        `CALIBRATED_KINDS`; 1 for the others and with ``gating.calibrate`` off)."""
+        return self.calibration.scale(kind) if self.config.calibrate and kind in CALIBRATED_KINDS else 1.0
 
     def admit(self, kind: str, i: int, j: int, T_i_j: np.ndarray, cov_v_omega: np.ndarray) -> np.ndarray | None:
-        """The covariance the factor of ``kind`` between ``i`` and ``j`` enters the graph with (its own, times the
-        calibrated `scale` for the kinds in ``gating.calibrate``), or None when the chain rules it out."""
-        if not self.config.enabled or kind not in self.config.kinds:
-            return cov_v_omega
+        """The covariance the factor of ``kind`` between ``i`` and ``j`` enters the graph with (its own times the
+        calibrated `scale`), or None when the chain rules it out (kinds in ``gating.kinds``).
+
+        Every factor whose chain is known is compared with it: it calibrates its kind for the factors after it.
+        """
+        cov = cov_v_omega * self.scale(kind)
         dis = self._disagreement(i, j, T_i_j)
         if dis is None:
-            return cov_v_omega
+            return cov
         d, S = dis
-        calibrate = kind in self.config.calibrate
-        cov = cov_v_omega * self.scale(kind) if calibrate else cov_v_omega
+        if kind in CALIBRATED_KINDS:
+            self.calibration.observe(kind, d, S, cov_v_omega)
+        if not self.config.enabled or kind not in self.config.kinds:
+            return cov
         try:
             value = float(d @ np.linalg.solve(S + cov, d))
         except np.linalg.LinAlgError:
             return cov
         self.checked[kind] += 1
         self._nees[kind].append(value)
-        if calibrate:
-            self._history[kind].append((d, S, np.asarray(cov_v_omega, dtype=np.float64)))
-            self._calibrate(kind)
         if value > self.max_nees:
             self.rejected[kind] += 1
             log.info("%s factor %d -> %d rejected: disagrees with the front-end chain (NEES %.1f > %.1f)",
@@ -218,4 +191,5 @@ class ChainGate:
         return {"enabled": self.config.enabled, "max_nees": self.max_nees, "checked": dict(self.checked),
                 "rejected": dict(self.rejected),
                 "median_nees": {k: float(np.median(v)) for k, v in self._nees.items() if v},
-                "scale": {k: self.scale(k) for k in self.config.calibrate if k in self.checked}}
+                "scale": {k: v["scale"] for k, v in self.calibration.report().items()} if self.config.calibrate else {},
+                "calibration": self.calibration.report() if self.config.calibrate else {}}

@@ -25,6 +25,12 @@ class Edge:
     j: int
     odometry: Odometry
     kind: str
+    cov_v_omega: np.ndarray | None = None
+    """(6, 6) ``[v, omega]`` covariance the graph gets, if not the front end's (a keyframe edge's, calibrated)."""
+
+    def graph_covariance(self) -> np.ndarray:
+        """(6, 6) ``[v, omega]``: the covariance this edge enters the pose graph with."""
+        return self.odometry.cov_v_omega if self.cov_v_omega is None else self.cov_v_omega
 
 
 class EdgeLog:

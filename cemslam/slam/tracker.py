@@ -156,8 +156,7 @@ class Tracker:
         self.graph.add_pose(i, T_world_cam_cur)
         for e in self.edges[-2:]:
             if e.j == i:
-                scale = self.config.keyframes.cov_scale if e.kind == "keyframe" else 1.0
-                self.graph.add_between(e.i, e.j, e.odometry.T_ref_cur, e.odometry.cov_v_omega * scale, kind=e.kind)
+                self.graph.add_between(e.i, e.j, e.odometry.T_ref_cur, e.graph_covariance(), kind=e.kind)
         self._T_ref_cur_last = odo.T_ref_cur
         if needs_new_keyframe(self.config.keyframes, T_kf_cur, i - kf_idx, kf_inliers):
             cur = self._new_keyframe(cur)
@@ -215,12 +214,14 @@ class Tracker:
         if not kcfg.enabled or kf.index == cur.index - 1:
             return T_kf_cur, inlier_ratio
         kodo = track_from_keyframe(self.odometry, kcfg, kf, cur, T_kf_cur)
-        if (kodo.quality.ok and is_finite(kodo)
-                and self.gate.admit("keyframe", kf.index, cur.index, kodo.T_ref_cur, kodo.cov_v_omega * kcfg.cov_scale)
-                is None):
-            kodo.quality.ok, kodo.quality.reason = False, "disagrees with the front-end chain"
+        cov = None
         if kodo.quality.ok and is_finite(kodo):
-            self.edges.append(Edge(kf.index, cur.index, kodo, "keyframe"))
+            # (calibrated: the edge shares most of its error with the frame edges it spans, see ChainGate.scale)
+            cov = self.gate.admit("keyframe", kf.index, cur.index, kodo.T_ref_cur, kodo.cov_v_omega)
+            if cov is None:
+                kodo.quality.ok, kodo.quality.reason = False, "disagrees with the front-end chain"
+        if kodo.quality.ok and is_finite(kodo):
+            self.edges.append(Edge(kf.index, cur.index, kodo, "keyframe", cov))
             T_kf_cur = kodo.T_ref_cur
         else:
             log.info("frame %d: keyframe tracking from %d failed (%s)", cur.index, kf.index, kodo.quality.reason)

@@ -101,7 +101,7 @@ def test_admit_rejects_what_the_chain_rules_out() -> None:
     off = ChainGate(GatingConfig(enabled=False))
     off.advance(np.eye(4), cov)
     assert np.array_equal(off.admit("model", 0, 1, bad, cov), cov) and off.report()["checked"] == {}
-    only_loops = ChainGate(GatingConfig(kinds=["loop"], calibrate=["loop"]))
+    only_loops = ChainGate(GatingConfig(kinds=["loop"]))
     only_loops.advance(np.eye(4), cov)
     assert np.array_equal(only_loops.admit("model", 0, 1, bad, cov), cov)
     assert only_loops.admit("loop", 0, 1, bad, cov) is None
@@ -117,7 +117,8 @@ def _gate_with_chain(n: int, sigma: float, config: GatingConfig) -> ChainGate:
 
 def test_calibration_scales_factors_to_their_disagreement() -> None:
     """Factors that scatter about the chain 4x more than they claim get covariances ~16x theirs (once calibrated);
-    factors that agree keep their own (never smaller); the scale is capped."""
+    factors that agree with it better than their covariances allow are divided by that share (never smaller);
+    the scale is capped."""
     rng = np.random.default_rng(7)
     chain_sigma, claimed, true = 1e-4, 1e-3, 4e-3  # the chain is far more certain than the factors
     cov = np.eye(6) * claimed**2
@@ -138,7 +139,15 @@ def test_calibration_scales_factors_to_their_disagreement() -> None:
     for k in range(20):
         T_chain, _ = agree.chain(k, k + 1)
         agree.admit("model", k, k + 1, T_chain @ se3_exp(0.3 * claimed * rng.normal(size=6)), cov)
-    assert agree.scale("model") == 1.0
+    # The disagreement is 0.3^2 = 9 % of what the covariances allow: the factors enter with ~1 / 0.09 = 11x theirs
+    # (the median of 20 draws scatters by ~ +-35 %).
+    assert 6 < agree.scale("model") < 20
+    off = _gate_with_chain(40, chain_sigma, GatingConfig(calibrate=False))
+    for k in range(20):
+        T_chain, _ = off.chain(k, k + 1)
+        assert np.array_equal(off.admit("model", k, k + 1, T_chain @ se3_exp(0.3 * claimed * rng.normal(size=6)), cov),
+                              cov)
+    assert off.scale("model") == 1.0 and off.report()["calibration"] == {}
 
     capped = _gate_with_chain(40, chain_sigma, GatingConfig(max_scale=4.0, probability=0.999999))
     for k in range(20):
@@ -182,9 +191,20 @@ def test_keep_only_the_latest_frame() -> None:
 def test_config_rejects_unknown_kinds() -> None:
     with pytest.raises(ValueError, match="gating.kinds"):
         GatingConfig(kinds=["odometry"])
-    with pytest.raises(ValueError, match="gating.calibrate"):
-        GatingConfig(calibrate=["keyframe"])
-    with pytest.raises(ValueError, match="gating.calibrate"):
-        GatingConfig(kinds=["keyframe"])  # model and loop calibrated by default, but not tested
     with pytest.raises(ValueError, match="gating.probability"):
         GatingConfig(probability=1.5)
+
+
+def test_loops_keep_their_own_covariance() -> None:
+    """Keyframe and model factors are calibrated; a loop, whose long stretch of chain is no reference, is not."""
+    rng = np.random.default_rng(3)
+    cov = np.eye(6) * 1e-6
+    gate = _gate_with_chain(60, 1e-4, GatingConfig(kinds=["keyframe", "model", "loop"], probability=0.999999))
+    for k in range(30):
+        T_chain, _ = gate.chain(k, k + 1)
+        gate.admit("model", k, k + 1, T_chain @ se3_exp(0.1e-3 * rng.normal(size=6)), cov)
+        gate.admit("loop", k, k + 30, gate.chain(k, k + 30)[0] @ se3_exp(0.1e-3 * rng.normal(size=6)), cov)
+    assert gate.scale("model") > 10.0
+    assert gate.scale("loop") == 1.0 and "loop" not in gate.report()["calibration"]
+    T_chain, _ = gate.chain(40, 59)
+    assert np.array_equal(gate.admit("loop", 40, 59, T_chain, cov), cov)
