@@ -90,6 +90,25 @@ def inverse_equilibrated(H: np.ndarray) -> np.ndarray:
     return dsc[:, None] * np.linalg.inv(H * dsc[:, None] * dsc[None, :]) * dsc[None, :]
 
 
+NOISE_ONLY_FACTOR = 3.0
+"""What the corrected information misses when the two halves of the data agree (split factor 1): the residuals'
+noise model alone (robust weights, interpolation). Measured on noisy synthetic sequences, whose only error is
+white depth noise: docs/tuning/covariance.md."""
+
+
+def systematic_inflation(split: float, scale: float) -> float:
+    """Factor on the correlation-corrected covariance of a photometric + depth refinement.
+
+    ``NOISE_ONLY_FACTOR`` where the halves agree, plus ``scale`` per unit of `split_inflation` beyond 1: the
+    systematic error the split sees is a part of all there is (what is shared by both halves, it cannot see), and
+    ``scale`` is the whole over that part. For the large splits of real sensors this is ``scale * split``.
+
+    Args:
+        split: `split_inflation` (>= 1); scale: ``frontend.measured_cov_scale``.
+    """
+    return NOISE_ONLY_FACTOR + scale * (max(split, 1.0) - 1.0)
+
+
 MAX_NEIGHBOUR_CORRELATION = 0.98
 """Upper bound of the neighbour correlation in `correlation_inflation` (an inflation of at most ~10^4)."""
 

@@ -28,6 +28,7 @@ from cemslam.frontend.edge_covariance import (
     inverse_equilibrated,
     solve_equilibrated,
     split_inflation,
+    systematic_inflation,
     twist_covariance,
 )
 from cemslam.frontend.flow_classical import ClassicalFlow
@@ -592,5 +593,8 @@ class RgbdOdometry:
             H = H_p / correlation_inflation(z, inside, neighbours)
             if depth_used:
                 H = H + H_d / correlation_inflation(zd, ok, neighbours)
-                H = H / split_inflation(H_p, g_p, H_d, g_d, cfg.depth_weight)
+                # (times measured_cov_scale in _covariance_from_information: the covariance is the corrected one
+                # times systematic_inflation)
+                split = split_inflation(H_p, g_p, H_d, g_d, cfg.depth_weight)
+                H = H * (cfg.measured_cov_scale / systematic_inflation(split, cfg.measured_cov_scale))
         return T, H, it, inside_ratio

@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 
 from cemslam.frontend.edge_covariance import (
+    NOISE_ONLY_FACTOR,
     correlation_inflation,
     grid_neighbours,
     inverse_equilibrated,
     split_inflation,
+    systematic_inflation,
 )
 
 
@@ -129,3 +131,14 @@ def test_split_inflation_is_chi_square_under_the_model() -> None:
 def test_inverse_equilibrated() -> None:
     H = _spd(6) * np.array([1e6, 1e6, 1e6, 1, 1, 1])[:, None] * np.array([1e6, 1e6, 1e6, 1, 1, 1])[None, :]
     np.testing.assert_allclose(inverse_equilibrated(H) @ H, np.eye(6), atol=1e-8)
+
+
+def test_systematic_inflation_from_noise_only_to_the_real_sensor_scale() -> None:
+    """Halves that agree: the noise-only factor; large splits: the scale per unit of split (as before it)."""
+    assert systematic_inflation(1.0, 24.0) == NOISE_ONLY_FACTOR
+    assert systematic_inflation(0.5, 24.0) == NOISE_ONLY_FACTOR  # (below 1 is no split)
+    assert systematic_inflation(2.0, 24.0) == pytest.approx(NOISE_ONLY_FACTOR + 24.0)
+    # The median split of a real tuning sequence is 30-150: within 3 % of scale * split there.
+    assert systematic_inflation(30.0, 24.0) == pytest.approx(24.0 * 30.0, rel=0.03)
+    values = [systematic_inflation(s, 24.0) for s in np.linspace(1.0, 50.0, 20)]
+    assert all(b > a for a, b in zip(values, values[1:], strict=False))
