@@ -36,12 +36,12 @@ def _scores(seq: Path, out: Path, overrides: list[str]) -> tuple[dict[str, float
 
 def test_defaults_do_not_hurt(noisy: Path, tmp_path: Path) -> None:
     raw, opt = _scores(noisy, tmp_path / "default", [])
-    # Measured (runs are repeatable bit for bit): raw ATE 1.5 mm, optimized 1.0 mm; RPE 0.7 mm, 0.013 -> 0.012 deg.
+    # Measured (runs are repeatable bit for bit): raw ATE 1.4 mm, optimized 1.1 mm; RPE 0.72 -> 0.61 mm, 0.013 -> 0.012 deg.
     assert opt["ate"] <= raw["ate"]
     assert opt["rpe_m"] <= 1.02 * raw["rpe_m"] and opt["rpe_deg"] <= 1.02 * raw["rpe_deg"]
 
 
 def test_former_settings_did_hurt(noisy: Path, tmp_path: Path) -> None:
-    """The same check fails with the former settings (so the test above can fail): 1.5 mm raw, 5.3 mm optimized."""
+    """The same check fails with the former settings (so the test above can fail): 1.4 mm raw, 9.1 mm optimized."""
     raw, opt = _scores(noisy, tmp_path / "former", FORMER)
     assert opt["ate"] > 2 * raw["ate"]
