@@ -58,6 +58,7 @@ def markdown_report(report: dict[str, Any]) -> str:
         _skipped_lines(report.get("skipped_frames") or []),
         _repeated_line(report.get("repeated_frames") or {}),
         _model_line(report.get("model") or {}),
+        _calibration_line((report["backend"].get("gating") or {}).get("calibration") or {}),
         _distortion_line(report.get("lens_distortion") or {}),
         *_input_check_lines(report.get("input_checks") or []),
         f"- loop closures: {len(report.get('loop_closures', []))}"
@@ -127,6 +128,16 @@ def _model_line(model: dict[str, Any]) -> str:
     return (f"- keyframe model ({model['voxel_m'] * 100:.1f} cm TSDF): {model['alignments']} keyframes aligned, "
             f"rejected: {counts(model.get('rejected', {}))}; {model['blocks']} blocks "
             f"({model['block_bytes'] / 2**20:.0f} MiB), {model['restarts']} restarts{every}")
+
+
+def _calibration_line(calibration: dict[str, Any]) -> str:
+    """One line: each calibrated factor kind's covariance scale (``backend.gating.calibration``)."""
+    if not calibration:
+        return "- covariance calibration: off"
+    parts = [f"{kind} x{c['scale']:.1f} ({c['n']} factors" + (f", disagreement ratio {c['ratio']:.3f})"
+                                                              if c.get("ratio") is not None else ", pooled)")
+             for kind, c in sorted(calibration.items())]
+    return "- covariance calibration: " + "; ".join(parts)
 
 
 def _distortion_line(distortion: dict[str, Any]) -> str:
