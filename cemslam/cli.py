@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 
 from cemslam.errors import CemslamError
 from cemslam.frontend.registry import BENCH_DEFAULT, FLOW_SOURCES, FRONT_ENDS
+from cemslam.io.camera_presets import preset_names
 
 T = TypeVar("T")
 
@@ -57,6 +58,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     after = []
     if args.intrinsics:
         after.append("dataset.intrinsics=" + "[" + ",".join(args.intrinsics.replace(",", " ").split()) + "]")
+    if args.camera:
+        after.append(f"dataset.camera={args.camera!r}")
     if args.max_frames is not None:
         after.append(f"dataset.max_frames={args.max_frames}")
     if args.rgb_only:
@@ -300,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--intrinsics", help="'fx fy cx cy' in pixels, optionally followed by OpenCV distortion "
                    "coefficients 'k1 k2 p1 p2 [k3 ...]' (4, 5, 8, 12 or 14; the images are then undistorted); "
                    "instead of calibration.txt")
+    p.add_argument("--camera", choices=preset_names(), help="a known camera's calibration instead of calibration.txt "
+                   "(TUM Freiburg 1/2/3 with their distortion, 7-Scenes); a TUM folder without calibration.txt whose "
+                   "name or rgb.txt names freiburg1/2/3 gets it without asking")
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
     p.add_argument("--frontend", choices=FLOW_SOURCES, default=None,
                    help="front end (default: classical, or the config's frontend.flow_source): "

@@ -21,6 +21,7 @@ import numpy as np
 from cemslam.errors import CalibrationError, DatasetError, FrameReadError
 from cemslam.io.association import associate
 from cemslam.io.calibration import Calibration, Intrinsics, check_intrinsics, read_calibration, split_calibration
+from cemslam.io.camera_presets import guess_preset, preset_names, read_preset
 from cemslam.io.text import read_text as _read_text
 from cemslam.io.text import shorten as _shorten
 from cemslam.io.undistort import CALIBRATION_VALUES, Undistorter, distortion_count_ok, distortion_text, make_undistorter
@@ -48,6 +49,10 @@ class DatasetConfig:
     """``[fx, fy, cx, cy]`` in pixels, optionally followed by 4, 5, 8, 12 or 14 OpenCV distortion coefficients
     ``k1 k2 p1 p2 [k3 ...]`` (the frames are then undistorted); overrides ``calibration.txt`` when set.
     (``__post_init__`` checks the count: `Length` cannot say which counts.)"""
+    camera: str = ""
+    """A known camera's calibration by name (`cemslam.io.camera_presets`: ``tum1``, ``tum2``, ``tum3``,
+    ``7scenes``), instead of ``calibration.txt``; ``intrinsics`` overrides it. Empty: ``calibration.txt``, else the
+    TUM camera the folder's name or ``rgb.txt`` header names."""
     start: Annotated[int, Range(ge=0)] = 0
     """First associated frame to use."""
     max_frames: Annotated[int, Range(ge=0)] = 0
@@ -73,6 +78,9 @@ class DatasetConfig:
     ``"track"``: track it like any other frame."""
 
     def __post_init__(self) -> None:
+        if self.camera and self.camera not in preset_names():
+            raise FieldError(type(self), "dataset", "camera", f"must be one of {', '.join(preset_names())}",
+                             self.camera)
         validate(self, "dataset")
         if self.intrinsics is not None:
             if not distortion_count_ok(len(self.intrinsics) - 4):
@@ -234,6 +242,8 @@ class TumSequence:
         if not self.groundtruth_path.is_file():
             self.groundtruth_path = None
         self._intrinsics: Intrinsics | None = None
+        self.calibration_source = str(self.root / "calibration.txt")
+        """Where `calibration` took the intrinsics from (for messages): a path, ``dataset.intrinsics`` or a camera."""
         self._undistorter: Undistorter | None = None
         self.skipped: list[dict[str, float | int | str]] = []
         """Frames `frames` skipped in its last pass: ``{"frame", "timestamp_s", "reason"}`` each."""
@@ -271,7 +281,7 @@ class TumSequence:
             else:  # the loop ran at least once (a sequence has >= 1 frame), so first_error is set
                 raise DatasetError(f"{first_error} (no readable colour image among the first frames)")
             (fx, fy, cx, cy), distortion = self.calibration()
-            source = "dataset.intrinsics" if self.config.intrinsics is not None else str(self.root / "calibration.txt")
+            source = self.calibration_source
             K = check_intrinsics(fx, fy, cx, cy, w, h, source)
             if not all(np.isfinite(distortion)):
                 raise CalibrationError(f"{source}: distortion coefficients must be finite, got {list(distortion)}")
@@ -282,11 +292,31 @@ class TumSequence:
         return self._intrinsics
 
     def calibration(self) -> Calibration:
-        """``((fx, fy, cx, cy), distortion coefficients)`` from ``dataset.intrinsics`` or ``calibration.txt``
-        (not checked against the images: see `intrinsics`)."""
+        """``((fx, fy, cx, cy), distortion coefficients)`` (not checked against the images: see `intrinsics`), from
+        the first of: ``dataset.intrinsics``, ``dataset.camera``, ``calibration.txt``, the TUM camera the folder
+        names (`guess_preset`, said in one warning). `calibration_source` says which."""
         if self.config.intrinsics is not None:
+            self.calibration_source = "dataset.intrinsics"
             return split_calibration(list(self.config.intrinsics), "dataset.intrinsics")
-        return read_calibration(self.root / "calibration.txt")
+        if self.config.camera:
+            self.calibration_source = f"camera {self.config.camera!r}"
+            return read_preset(self.config.camera)
+        path = self.root / "calibration.txt"
+        guess = None if path.is_file() else guess_preset(self.root)
+        if guess is None:
+            self.calibration_source = str(path)
+            try:
+                return read_calibration(path)
+            except CalibrationError as e:
+                if path.is_file():
+                    raise
+                raise CalibrationError(f"{e}; or name a known camera with --camera "
+                                       f"({', '.join(preset_names())})") from None
+        name, why = guess
+        log.warning("%s: no calibration.txt; %s names TUM's Freiburg %s camera: using its published calibration "
+                    "(--camera %s; --intrinsics or a calibration.txt to override)", self.root, why, name[-1], name)
+        self.calibration_source = f"camera {name!r} (from {why})"
+        return read_preset(name)
 
     @property
     def undistorter(self) -> Undistorter | None:
