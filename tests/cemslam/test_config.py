@@ -358,3 +358,32 @@ def test_load_dataclass_any_config(tmp_path: Path) -> None:
         load_dataclass(_Whole, p, ["part.m=0"])
     with pytest.raises(ConfigError, match=r"^name: expected a string, got 3$"):
         load_dataclass(_Whole, None, ["name=3"])
+
+
+def test_default_toml_lists_every_key() -> None:
+    """configs/default.toml names every setting (an unset optional one, such as ``dataset.intrinsics``, in a
+    comment) and no setting the code does not have."""
+    import dataclasses
+    import tomllib
+
+    from cemslam.config import Config
+
+    def flat(d: dict, prefix: str = "") -> set[str]:
+        keys: set[str] = set()
+        for k, v in d.items():
+            keys |= flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}"}
+        return keys
+
+    text = (REPO / "configs" / "default.toml").read_text()
+    in_file = flat(tomllib.loads(text))
+    in_code = flat(dataclasses.asdict(Config()))
+    unset = {k for k in in_code if _lookup(dataclasses.asdict(Config()), k) is None}
+    assert in_file == in_code - unset
+    for key in unset:  # (documented in a comment: "# name = ...")
+        assert f"# {key.rsplit('.', 1)[-1]} = " in text, key
+
+
+def _lookup(d: dict, dotted: str) -> object:
+    for part in dotted.split("."):
+        d = d[part]
+    return d
