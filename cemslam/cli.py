@@ -60,6 +60,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         after.append("dataset.intrinsics=" + "[" + ",".join(args.intrinsics.replace(",", " ").split()) + "]")
     if args.camera:
         after.append(f"dataset.camera={args.camera!r}")
+    if args.format:
+        after.append(f"dataset.format={args.format!r}")
     if args.max_frames is not None:
         after.append(f"dataset.max_frames={args.max_frames}")
     if args.rgb_only:
@@ -68,6 +70,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         after.append(f"mono_depth.checkpoint={str(args.depth_checkpoint)!r}")
     before = [f"frontend.flow_source={args.frontend}"] if args.frontend is not None else []
     config = _config_from_args(Config, args, before, after)
+    if not args.quiet:
+        from cemslam.io.layouts import LAYOUTS, detect_format
+
+        fmt = detect_format(args.sequence) if config.dataset.format == "auto" else config.dataset.format
+        print(f"{args.sequence}: {LAYOUTS[fmt]}" + (" (detected)" if config.dataset.format == "auto" else ""))
     observer = None
     if args.rerun or args.rrd is not None:  # (the Rerun SDK is imported only here)
         from cemslam.slam.viewer import open_viewer
@@ -298,7 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="track a TUM RGB-D folder; write raw/optimized trajectories and a report")
-    p.add_argument("sequence", type=Path, help="TUM RGB-D folder (rgb.txt, depth.txt, rgb/, depth/, calibration.txt)")
+    p.add_argument("sequence", type=Path, help="TUM RGB-D folder (rgb.txt, depth.txt, rgb/, depth/, calibration.txt) "
+                   "or 7-Scenes sequence folder (frame-XXXXXX.color.png, .depth.png, .pose.txt)")
     p.add_argument("--out", type=Path, required=True, help="output folder (created if needed)")
     p.add_argument("--intrinsics", help="'fx fy cx cy' in pixels, optionally followed by OpenCV distortion "
                    "coefficients 'k1 k2 p1 p2 [k3 ...]' (4, 5, 8, 12 or 14; the images are then undistorted); "
@@ -306,6 +314,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", choices=preset_names(), help="a known camera's calibration instead of calibration.txt "
                    "(TUM Freiburg 1/2/3 with their distortion, 7-Scenes); a TUM folder without calibration.txt whose "
                    "name or rgb.txt names freiburg1/2/3 gets it without asking")
+    p.add_argument("--format", choices=["tum", "7scenes"], help="the input's layout (default: detected: rgb.txt is a "
+                   "TUM folder, frame-XXXXXX.color.png files a 7-Scenes sequence)")
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
     p.add_argument("--frontend", choices=FLOW_SOURCES, default=None,
                    help="front end (default: classical, or the config's frontend.flow_source): "

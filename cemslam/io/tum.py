@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from cemslam.errors import CalibrationError, DatasetError, FrameReadError
+from cemslam.geometry.trajectory import Trajectory, read_tum
 from cemslam.io.association import associate
 from cemslam.io.calibration import Calibration, Intrinsics, check_intrinsics, read_calibration, split_calibration
 from cemslam.io.camera_presets import guess_preset, preset_names, read_preset
@@ -49,6 +50,9 @@ class DatasetConfig:
     """``[fx, fy, cx, cy]`` in pixels, optionally followed by 4, 5, 8, 12 or 14 OpenCV distortion coefficients
     ``k1 k2 p1 p2 [k3 ...]`` (the frames are then undistorted); overrides ``calibration.txt`` when set.
     (``__post_init__`` checks the count: `Length` cannot say which counts.)"""
+    format: Annotated[str, Choice("auto", "tum", "7scenes")] = "auto"
+    """The input's layout (`cemslam.io.layouts`): ``auto`` (what the folder holds: ``rgb.txt`` is TUM,
+    ``frame-XXXXXX.color.png`` files are 7-Scenes), ``tum`` or ``7scenes``."""
     camera: str = ""
     """A known camera's calibration by name (`cemslam.io.camera_presets`: ``tum1``, ``tum2``, ``tum3``,
     ``7scenes``), instead of ``calibration.txt``; ``intrinsics`` overrides it. Empty: ``calibration.txt``, else the
@@ -216,12 +220,11 @@ class TumSequence:
         self.config = config or DatasetConfig()
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: sequence folder not found")
-        rgb_t, rgb_names = read_list_file(self.root / "rgb.txt")
+        rgb_t, rgb_names, depth_t, depth_names = self._lists()
         if self.config.rgb_only:  # colour only: depth.txt and depth/ are not touched, even when present
             depth_t, depth_names = rgb_t, [""] * len(rgb_names)
             ia = ib = np.arange(rgb_t.size)
         else:
-            depth_t, depth_names = read_list_file(self.root / "depth.txt")
             ia, ib = associate(rgb_t, depth_t, self.config.max_time_diff_s)
         if ia.size == 0:
             raise DatasetError(
@@ -251,6 +254,19 @@ class TumSequence:
         """Repeated frames `frames` passed over in its last pass (``repeated_images = "interpolate"``):
         ``{"frame", "timestamp_s", "repeats": "colour" | "depth" | "colour+depth", "pose_at_s"}`` each, where
         ``pose_at_s`` is the capture time of the frame's depth image (colour with ``rgb_only``), seconds."""
+
+    def _lists(self) -> tuple[np.ndarray, list[str], np.ndarray, list[str]]:
+        """``(rgb timestamps (N,) s, rgb files, depth timestamps (M,) s, depth files)``, files relative to the root:
+        ``rgb.txt`` and ``depth.txt`` (the depth list is not read with ``rgb_only``)."""
+        rgb_t, rgb_names = read_list_file(self.root / "rgb.txt")
+        if self.config.rgb_only:
+            return rgb_t, rgb_names, rgb_t, [""] * len(rgb_names)
+        depth_t, depth_names = read_list_file(self.root / "depth.txt")
+        return rgb_t, rgb_names, depth_t, depth_names
+
+    def groundtruth(self) -> Trajectory | None:
+        """The ground-truth trajectory (``groundtruth.txt``), or None when the sequence has none."""
+        return read_tum(self.groundtruth_path) if self.groundtruth_path is not None else None
 
     def __len__(self) -> int:
         return len(self._rgb_paths)

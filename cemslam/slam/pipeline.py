@@ -22,8 +22,9 @@ from cemslam.config import Config, config_to_toml
 from cemslam.errors import CemslamError, DatasetError, TrajectoryError
 from cemslam.evaluation.metrics import ate, evaluate
 from cemslam.evaluation.report import markdown_report, plot_top_view, write_json
-from cemslam.geometry.trajectory import Trajectory, read_tum, write_tum
+from cemslam.geometry.trajectory import Trajectory, write_tum
 from cemslam.io.input_checks import explain_sequence_error, note_likely_cause, run_input_checks
+from cemslam.io.layouts import open_sequence
 from cemslam.io.run_lock import output_lock
 from cemslam.io.tum import TumSequence
 from cemslam.io.undistort import distortion_report
@@ -177,14 +178,13 @@ def _run_locked(seq: TumSequence, gt: Trajectory | None, out_dir: Path, config: 
 def _read(sequence_dir: Path, config: Config) -> tuple[TumSequence, Trajectory | None]:
     """The sequence (at least 2 frames) and its ground truth, if any."""
     try:
-        seq = TumSequence(sequence_dir, config.dataset)
+        seq = open_sequence(sequence_dir, config.dataset)
     except DatasetError as e:  # (with a note when the timestamps are not seconds)
         raise explain_sequence_error(sequence_dir, e) from None
     n = len(seq)
     if n < 2:
         raise CemslamError(f"{sequence_dir}: need at least 2 frames, found {n}")
-    gt = read_tum(seq.groundtruth_path) if seq.groundtruth_path is not None else None
-    return seq, gt
+    return seq, seq.groundtruth()
 
 
 def _frame_loader(seq: TumSequence, frame_ids: Sequence[int], depth_fn: TimedDepthPredictor | None,
