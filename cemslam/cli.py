@@ -178,6 +178,27 @@ def _cmd_eval_compare(args: argparse.Namespace, groundtruth: Path, estimates: li
     return 0
 
 
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from cemslam.config import load_config
+    from cemslam.io.convert import convert_to_tum
+
+    overrides = []
+    if args.format:
+        overrides.append(f"dataset.format={args.format!r}")
+    if args.camera:
+        overrides.append(f"dataset.camera={args.camera!r}")
+    if args.intrinsics:
+        overrides.append("dataset.intrinsics=[" + ",".join(args.intrinsics.replace(",", " ").split()) + "]")
+    res = convert_to_tum(args.sequence, args.out, load_config(None, overrides).dataset,
+                         progress=None if args.quiet else (lambda n: tqdm(total=n, unit="frame", desc="converting")))
+    print(f"{args.sequence}: {res.frames} frames of a {'7-Scenes sequence' if res.layout == '7scenes' else 'TUM folder'}"
+          f" written as a TUM folder in {args.out}" + (", with groundtruth.txt" if res.groundtruth else "")
+          + (f"; {res.depth_clipped} depth pixels beyond 13.1 m written as no reading" if res.depth_clipped else ""))
+    return 0
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from cemslam.errors import SynthError
     from cemslam.synth import SynthConfig, generate_sequence
@@ -354,6 +375,16 @@ def build_parser() -> argparse.ArgumentParser:
                    "time) and DIR/trajectories_top.png (top view, estimates aligned to ground truth)")
     p.add_argument("--json", type=Path, help="also write the metrics as JSON")
     p.set_defaults(func=_cmd_eval, eval_parser=p)
+
+    p = sub.add_parser("convert", help="write any sequence cemslam reads as a TUM RGB-D folder (colour copied, depth "
+                       "lossless at 5000 units per metre, calibration.txt, groundtruth.txt)")
+    p.add_argument("sequence", type=Path, help="input: a TUM folder or a 7-Scenes sequence folder")
+    p.add_argument("out", type=Path, help="the TUM folder to write (must not exist or be empty)")
+    p.add_argument("--format", choices=["tum", "7scenes"], help="the input's layout (default: detected)")
+    p.add_argument("--camera", choices=preset_names(), help="a known camera's calibration for the input")
+    p.add_argument("--intrinsics", help="'fx fy cx cy [k1 k2 p1 p2 ...]' of the input, pixels")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_convert)
 
     p = sub.add_parser("synth", help="render a synthetic RGB-D sequence with exact ground truth (TUM layout)")
     p.add_argument("out", type=Path)

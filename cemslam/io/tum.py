@@ -404,6 +404,17 @@ class TumSequence:
             raise IndexError(f"frame {i} out of range [0, {len(self)})")
         return self._decode(i, *self._frame_bytes(i), colour_factor)
 
+    def stored_depth_m(self, i: int) -> np.ndarray:
+        """(H, W) float32 depth of frame ``i`` in metres as stored (not undistorted), 0 = no reading.
+
+        Raises:
+            FrameReadError: the depth file is missing or unusable; DatasetError: with ``rgb_only``.
+        """
+        if self.config.rgb_only:
+            raise DatasetError(f"{self.root}: no depth (dataset.rgb_only)")
+        path = self._depth_paths.file(i)
+        return self._decode_depth(self._read_bytes(path, "depth", i), path, i)
+
     def _frame_bytes(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
         """The undecoded colour and depth files of frame ``i`` ((N,) uint8 each; depth None with ``rgb_only``)."""
         rgb_data = self._read_bytes(self._rgb_paths.file(i), "image", i)

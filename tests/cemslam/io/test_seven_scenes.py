@@ -13,6 +13,7 @@ from cemslam.cli import main
 from cemslam.config import load_config
 from cemslam.errors import CemslamError, DatasetError
 from cemslam.geometry.trajectory import read_tum, write_tum
+from cemslam.io.convert import convert_to_tum
 from cemslam.io.layouts import detect_format, open_sequence
 from cemslam.io.seven_scenes import FRAME_RATE_HZ, NO_DEPTH_MM, SevenScenesSequence
 from cemslam.io.tum import DatasetConfig, TumSequence
@@ -123,3 +124,30 @@ def test_a_bad_pose_file_is_one_clear_error(pair: tuple[Path, Path], tmp_path: P
         open_sequence(bad).groundtruth()
     (bad / "frame-000002.pose.txt").unlink()
     assert open_sequence(bad).groundtruth() is None  # (a frame without a pose: no ground truth)
+
+
+def test_convert_writes_the_same_frames_as_a_tum_folder(pair: tuple[Path, Path], tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    seven, tum = pair
+    out = tmp_path / "converted"
+    assert main(["convert", str(seven), str(out), "-q"]) == 0
+    assert "12 frames of a 7-Scenes sequence written as a TUM folder" in capsys.readouterr().out
+    a, b = open_sequence(seven), TumSequence(out)
+    assert len(a) == len(b) == N
+    for i in (0, 7):
+        fa, fb = a.frame(i), b.frame(i)
+        np.testing.assert_array_equal(fa.rgb, fb.rgb)
+        np.testing.assert_array_equal(fa.depth_m, fb.depth_m)  # (mm -> 1/5000 m is exact)
+    assert a.calibration() == b.calibration()
+    np.testing.assert_allclose(a.groundtruth().T_world_cam, b.groundtruth().T_world_cam, atol=1e-8)
+    # The runs give the same trajectory.
+    base = load_config(None, ["output.plot=false", "runtime.model_process=false"])
+    ra, rb = run_sequence(seven, tmp_path / "a", base), run_sequence(out, tmp_path / "b", base)
+    np.testing.assert_array_equal(ra.optimized.T_world_cam, rb.optimized.T_world_cam)
+    # A TUM folder converts to itself, and the output must be new.
+    again = tmp_path / "again"
+    assert convert_to_tum(tum, again, DatasetConfig(depth_scale=1000.0, format="tum")).frames == N
+    np.testing.assert_array_equal(TumSequence(again).frame(5).depth_m,
+                                  TumSequence(tum, DatasetConfig(depth_scale=1000.0)).frame(5).depth_m)
+    with pytest.raises(DatasetError, match="not empty"):
+        convert_to_tum(tum, again)
