@@ -62,6 +62,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         after.append(f"dataset.camera={args.camera!r}")
     if args.format:
         after.append(f"dataset.format={args.format!r}")
+    if args.topics:
+        after.append("dataset.topics=[" + ", ".join(f'"{t}"' for t in args.topics) + "]")
     if args.max_frames is not None:
         after.append(f"dataset.max_frames={args.max_frames}")
     if args.rgb_only:
@@ -183,6 +185,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
     from cemslam.config import load_config
     from cemslam.io.convert import convert_to_tum
+    from cemslam.io.layouts import LAYOUTS
 
     overrides = []
     if args.format:
@@ -191,9 +194,11 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         overrides.append(f"dataset.camera={args.camera!r}")
     if args.intrinsics:
         overrides.append("dataset.intrinsics=[" + ",".join(args.intrinsics.replace(",", " ").split()) + "]")
+    if args.topics:
+        overrides.append("dataset.topics=[" + ", ".join(f'"{t}"' for t in args.topics) + "]")
     res = convert_to_tum(args.sequence, args.out, load_config(None, overrides).dataset,
                          progress=None if args.quiet else (lambda n: tqdm(total=n, unit="frame", desc="converting")))
-    print(f"{args.sequence}: {res.frames} frames of a {'7-Scenes sequence' if res.layout == '7scenes' else 'TUM folder'}"
+    print(f"{args.sequence}: {res.frames} frames of a {LAYOUTS[res.layout]}"
           f" written as a TUM folder in {args.out}" + (", with groundtruth.txt" if res.groundtruth else "")
           + (f"; {res.depth_clipped} depth pixels beyond 13.1 m written as no reading" if res.depth_clipped else ""))
     return 0
@@ -326,8 +331,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="track a TUM RGB-D folder; write raw/optimized trajectories and a report")
-    p.add_argument("sequence", type=Path, help="TUM RGB-D folder (rgb.txt, depth.txt, rgb/, depth/, calibration.txt) "
-                   "or 7-Scenes sequence folder (frame-XXXXXX.color.png, .depth.png, .pose.txt)")
+    p.add_argument("sequence", type=Path, help="TUM RGB-D folder (rgb.txt, depth.txt, rgb/, depth/, calibration.txt), "
+                   "7-Scenes sequence folder (frame-XXXXXX.color.png, .depth.png, .pose.txt) or ROS bag (.bag, or a "
+                   "ROS 2 bag folder)")
     p.add_argument("--out", type=Path, required=True, help="output folder (created if needed)")
     p.add_argument("--intrinsics", help="'fx fy cx cy' in pixels, optionally followed by OpenCV distortion "
                    "coefficients 'k1 k2 p1 p2 [k3 ...]' (4, 5, 8, 12 or 14; the images are then undistorted); "
@@ -335,8 +341,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", choices=preset_names(), help="a known camera's calibration instead of calibration.txt "
                    "(TUM Freiburg 1/2/3 with their distortion, 7-Scenes); a TUM folder without calibration.txt whose "
                    "name or rgb.txt names freiburg1/2/3 gets it without asking")
-    p.add_argument("--format", choices=["tum", "7scenes"], help="the input's layout (default: detected: rgb.txt is a "
-                   "TUM folder, frame-XXXXXX.color.png files a 7-Scenes sequence)")
+    p.add_argument("--format", choices=["tum", "7scenes", "bag"], help="the input's layout (default: detected: rgb.txt "
+                   "is a TUM folder, frame-XXXXXX.color.png files a 7-Scenes sequence, a .bag file or a ROS 2 bag "
+                   "folder a bag)")
+    p.add_argument("--topics", nargs=2, metavar=("RGB", "DEPTH"), help="a bag's colour and depth image topics "
+                   "(default: found by message type and name)")
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
     p.add_argument("--frontend", choices=FLOW_SOURCES, default=None,
                    help="front end (default: classical, or the config's frontend.flow_source): "
@@ -378,9 +387,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("convert", help="write any sequence cemslam reads as a TUM RGB-D folder (colour copied, depth "
                        "lossless at 5000 units per metre, calibration.txt, groundtruth.txt)")
-    p.add_argument("sequence", type=Path, help="input: a TUM folder or a 7-Scenes sequence folder")
+    p.add_argument("sequence", type=Path, help="input: a TUM folder, a 7-Scenes sequence folder or a ROS bag")
     p.add_argument("out", type=Path, help="the TUM folder to write (must not exist or be empty)")
-    p.add_argument("--format", choices=["tum", "7scenes"], help="the input's layout (default: detected)")
+    p.add_argument("--format", choices=["tum", "7scenes", "bag"], help="the input's layout (default: detected)")
+    p.add_argument("--topics", nargs=2, metavar=("RGB", "DEPTH"), help="a bag's colour and depth image topics")
     p.add_argument("--camera", choices=preset_names(), help="a known camera's calibration for the input")
     p.add_argument("--intrinsics", help="'fx fy cx cy [k1 k2 p1 p2 ...]' of the input, pixels")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

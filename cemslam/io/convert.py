@@ -1,6 +1,7 @@
 """Any readable sequence written as a TUM RGB-D folder, for other tools (`cemslam convert`).
 
-Colour files are copied byte for byte (distorted as recorded; the distortion goes into ``calibration.txt``), depth
+Colour files are copied byte for byte (a bag's colour messages written as PNG; distorted as recorded: the distortion
+goes into ``calibration.txt``), depth
 is written as TUM's 16-bit PNG at 5000 units per metre: exact for millimetre and TUM depth alike. A depth beyond
 what 16 bits hold there (13.1 m) becomes "no reading", counted in the result. Ground truth, when the input has
 it, becomes ``groundtruth.txt``.
@@ -67,8 +68,13 @@ def convert_to_tum(root: Path | str, out: Path | str, config: DatasetConfig | No
     for i in range(len(seq)):
         t = float(seq.timestamps_s[i])
         src = seq.rgb_path(i)
-        rgb_name = f"rgb/{t:.6f}{src.suffix.lower()}"
-        shutil.copyfile(src, out / rgb_name)
+        if src.is_file():  # (a file: copied as it is)
+            rgb_name = f"rgb/{t:.6f}{src.suffix.lower()}"
+            shutil.copyfile(src, out / rgb_name)
+        else:  # (a message: written as PNG, lossless)
+            rgb_name = f"rgb/{t:.6f}.png"
+            if not cv2.imwrite(str(out / rgb_name), cv2.cvtColor(seq.stored_rgb(i), cv2.COLOR_RGB2BGR)):
+                raise DatasetError(f"{out / rgb_name}: cannot write")
         rgb_lines.append(f"{t:.6f} {rgb_name}")
         if not config.rgb_only:
             td = float(seq.depth_timestamps_s[i])

@@ -50,9 +50,12 @@ class DatasetConfig:
     """``[fx, fy, cx, cy]`` in pixels, optionally followed by 4, 5, 8, 12 or 14 OpenCV distortion coefficients
     ``k1 k2 p1 p2 [k3 ...]`` (the frames are then undistorted); overrides ``calibration.txt`` when set.
     (``__post_init__`` checks the count: `Length` cannot say which counts.)"""
-    format: Annotated[str, Choice("auto", "tum", "7scenes")] = "auto"
-    """The input's layout (`cemslam.io.layouts`): ``auto`` (what the folder holds: ``rgb.txt`` is TUM,
-    ``frame-XXXXXX.color.png`` files are 7-Scenes), ``tum`` or ``7scenes``."""
+    format: Annotated[str, Choice("auto", "tum", "7scenes", "bag")] = "auto"
+    """The input's layout (`cemslam.io.layouts`): ``auto`` (what the path is: ``rgb.txt`` is TUM,
+    ``frame-XXXXXX.color.png`` files are 7-Scenes, a ``.bag`` file or a ROS 2 bag folder a bag), ``tum``,
+    ``7scenes`` or ``bag``."""
+    topics: list[str] = field(default_factory=list)
+    """A bag's colour and depth image topics (two names; empty: found by message type and name)."""
     camera: str = ""
     """A known camera's calibration by name (`cemslam.io.camera_presets`: ``tum1``, ``tum2``, ``tum3``,
     ``7scenes``), instead of ``calibration.txt``; ``intrinsics`` overrides it. Empty: ``calibration.txt``, else the
@@ -82,6 +85,8 @@ class DatasetConfig:
     ``"track"``: track it like any other frame."""
 
     def __post_init__(self) -> None:
+        if self.topics and len(self.topics) != 2:
+            raise FieldError(type(self), "dataset", "topics", "must name two topics, colour then depth", self.topics)
         if self.camera and self.camera not in preset_names():
             raise FieldError(type(self), "dataset", "camera", f"must be one of {', '.join(preset_names())}",
                              self.camera)
@@ -238,6 +243,7 @@ class TumSequence:
             raise DatasetError(f"{self.root}: no frames left after start={self.config.start}")
         self.timestamps_s = rgb_t[ia]
         self.depth_timestamps_s = depth_t[ib]
+        self._selected = (ia, ib)  # each frame's place in the colour and depth lists
         self._rgb_paths = _FileList(self.root, [rgb_names[i] for i in ia])
         self._depth_paths = _FileList(self.root, [depth_names[j] for j in ib])
         log.info("%s: %d associated rgb/depth frames (of %d rgb, %d depth)", self.root, ia.size, rgb_t.size, depth_t.size)
@@ -403,6 +409,14 @@ class TumSequence:
         if not 0 <= i < len(self):
             raise IndexError(f"frame {i} out of range [0, {len(self)})")
         return self._decode(i, *self._frame_bytes(i), colour_factor)
+
+    def stored_rgb(self, i: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of frame ``i`` as stored (not undistorted).
+
+        Raises:
+            FrameReadError: the colour file is missing or unusable.
+        """
+        return self._read_rgb(self._rgb_paths[i], i)
 
     def stored_depth_m(self, i: int) -> np.ndarray:
         """(H, W) float32 depth of frame ``i`` in metres as stored (not undistorted), 0 = no reading.
