@@ -17,6 +17,9 @@ from cemslam.errors import CemslamError
 from cemslam.frontend.registry import BENCH_DEFAULT, FLOW_SOURCES, FRONT_ENDS
 from cemslam.io.camera_presets import preset_names
 
+LAYOUT_NAMES = ["tum", "7scenes", "scannet", "replica", "bag"]
+"""The input layouts `cemslam.io.layouts` reads (``--format``; kept here so the CLI starts without NumPy)."""
+
 T = TypeVar("T")
 
 
@@ -339,11 +342,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "coefficients 'k1 k2 p1 p2 [k3 ...]' (4, 5, 8, 12 or 14; the images are then undistorted); "
                    "instead of calibration.txt")
     p.add_argument("--camera", choices=preset_names(), help="a known camera's calibration instead of calibration.txt "
-                   "(TUM Freiburg 1/2/3 with their distortion, 7-Scenes); a TUM folder without calibration.txt whose "
+                   "(TUM Freiburg 1/2/3 with their distortion, 7-Scenes, Replica); a TUM folder without calibration.txt whose "
                    "name or rgb.txt names freiburg1/2/3 gets it without asking")
-    p.add_argument("--format", choices=["tum", "7scenes", "bag"], help="the input's layout (default: detected: rgb.txt "
-                   "is a TUM folder, frame-XXXXXX.color.png files a 7-Scenes sequence, a .bag file or a ROS 2 bag "
-                   "folder a bag)")
+    p.add_argument("--format", choices=LAYOUT_NAMES, help="the input's layout (default: detected: rgb.txt is a TUM "
+                   "folder, frame-XXXXXX.color.png files a 7-Scenes sequence, color/ and depth/ a ScanNet export, "
+                   "results/frameXXXXXX.jpg a Replica sequence, a .bag file or a ROS 2 bag folder a bag)")
     p.add_argument("--topics", nargs=2, metavar=("RGB", "DEPTH"), help="a bag's colour and depth image topics "
                    "(default: found by message type and name)")
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
@@ -389,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "lossless at 5000 units per metre, calibration.txt, groundtruth.txt)")
     p.add_argument("sequence", type=Path, help="input: a TUM folder, a 7-Scenes sequence folder or a ROS bag")
     p.add_argument("out", type=Path, help="the TUM folder to write (must not exist or be empty)")
-    p.add_argument("--format", choices=["tum", "7scenes", "bag"], help="the input's layout (default: detected)")
+    p.add_argument("--format", choices=LAYOUT_NAMES, help="the input's layout (default: detected)")
     p.add_argument("--topics", nargs=2, metavar=("RGB", "DEPTH"), help="a bag's colour and depth image topics")
     p.add_argument("--camera", choices=preset_names(), help="a known camera's calibration for the input")
     p.add_argument("--intrinsics", help="'fx fy cx cy [k1 k2 p1 p2 ...]' of the input, pixels")

@@ -50,10 +50,10 @@ class DatasetConfig:
     """``[fx, fy, cx, cy]`` in pixels, optionally followed by 4, 5, 8, 12 or 14 OpenCV distortion coefficients
     ``k1 k2 p1 p2 [k3 ...]`` (the frames are then undistorted); overrides ``calibration.txt`` when set.
     (``__post_init__`` checks the count: `Length` cannot say which counts.)"""
-    format: Annotated[str, Choice("auto", "tum", "7scenes", "bag")] = "auto"
+    format: Annotated[str, Choice("auto", "tum", "7scenes", "scannet", "replica", "bag")] = "auto"
     """The input's layout (`cemslam.io.layouts`): ``auto`` (what the path is: ``rgb.txt`` is TUM,
-    ``frame-XXXXXX.color.png`` files are 7-Scenes, a ``.bag`` file or a ROS 2 bag folder a bag), ``tum``,
-    ``7scenes`` or ``bag``."""
+    ``frame-XXXXXX.color.png`` files 7-Scenes, ``color/`` and ``depth/`` a ScanNet export, ``results/frame*.jpg``
+    Replica, a ``.bag`` file or a ROS 2 bag folder a bag), or one of those names."""
     topics: list[str] = field(default_factory=list)
     """A bag's colour and depth image topics (two names; empty: found by message type and name)."""
     camera: str = ""

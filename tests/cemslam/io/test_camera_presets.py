@@ -15,12 +15,12 @@ from cemslam.synth import SynthConfig, generate_sequence
 
 
 def test_presets_hold_the_published_calibrations() -> None:
-    assert preset_names() == ["7scenes", "tum1", "tum2", "tum3"]
+    assert preset_names() == ["7scenes", "replica", "tum1", "tum2", "tum3"]
     assert read_preset("tum1") == ((517.3, 516.5, 318.6, 255.3), (0.2624, -0.9531, -0.0054, 0.0026, 1.1633))
     assert read_preset("tum2") == ((520.9, 521.0, 325.1, 249.7), (0.2312, -0.7849, -0.0033, -0.0001, 0.9172))
     assert read_preset("tum3") == ((535.4, 539.2, 320.1, 247.6), ())
     assert read_preset("7scenes") == ((585.0, 585.0, 320.0, 240.0), ())
-    with pytest.raises(CalibrationError, match="unknown camera 'kinect': choose one of 7scenes, tum1, tum2, tum3"):
+    with pytest.raises(CalibrationError, match="unknown camera 'kinect': choose one of 7scenes, replica, tum1, tum2, tum3"):
         read_preset("kinect")
 
 
