@@ -342,8 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "coefficients 'k1 k2 p1 p2 [k3 ...]' (4, 5, 8, 12 or 14; the images are then undistorted); "
                    "instead of calibration.txt")
     p.add_argument("--camera", choices=preset_names(), help="a known camera's calibration instead of calibration.txt "
-                   "(TUM Freiburg 1/2/3 with their distortion, 7-Scenes, Replica); a TUM folder without calibration.txt whose "
-                   "name or rgb.txt names freiburg1/2/3 gets it without asking")
+                   "(TUM Freiburg 1/2/3 with their distortion, 7-Scenes, Replica); a TUM folder without calibration.txt "
+                   "whose name or rgb.txt names freiburg1/2/3 gets it without asking")
     p.add_argument("--format", choices=LAYOUT_NAMES, help="the input's layout (default: detected: rgb.txt is a TUM "
                    "folder, frame-XXXXXX.color.png files a 7-Scenes sequence, color/ and depth/ a ScanNet export, "
                    "results/frameXXXXXX.jpg a Replica sequence, a .bag file or a ROS 2 bag folder a bag)")
