@@ -55,8 +55,8 @@ def _config_from_args(cls: type[T], args: argparse.Namespace, before: Sequence[s
 def _cmd_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    import cemslam
     from cemslam.config import Config
-    from cemslam.slam.pipeline import run_sequence
 
     after = []
     if args.intrinsics:
@@ -86,7 +86,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         observer = open_viewer(config.viewer, spawn=args.rerun, rrd=args.rrd)
     try:
-        result = run_sequence(
+        result = cemslam.run(
             args.sequence, args.out, config, map_path=args.map, observer=observer,
             progress=None if args.quiet else (lambda total: tqdm(total=total, unit="frame", desc="tracking")),
         )
