@@ -138,6 +138,61 @@ def check_depth_unit(seq: TumSequence) -> CheckResult:
         f"{raw_median / best:.2f} m", details)
 
 
+STRUCTURED_LIGHT_STEP = 2.85e-3
+"""Depth step of a structured-light sensor (Kinect, Xtion) at depth ``z``: ``STRUCTURED_LIGHT_STEP * z^2`` metres
+(an eighth of a pixel of disparity at a 580 px focal length and a 7.5 cm baseline). Measured on TUM fr1, Bonn and
+7-Scenes: their depth steps are 0.94-1.25 times it."""
+MAX_STEP_RATIO = 2.5
+"""`check_depth_steps` warns above this ratio of the measured steps to `STRUCTURED_LIGHT_STEP`'s: millimetres read
+as 1/5000 m give 4.5-6.7 (5: the depth is 5x too near, its steps 5x too coarse for where it seems to be)."""
+
+
+def depth_step_ratio(depths_m: list[np.ndarray]) -> float | None:
+    """Median over 10 cm depth bands (with at least 20 distinct values) of the median gap between the distinct
+    depths there, over `STRUCTURED_LIGHT_STEP` ``z^2``; None with no such band.
+
+    Args:
+        depths_m: (H, W) depth maps, metres, 0 = no reading.
+    """
+    v = np.concatenate([d[d > 0].astype(np.float64).ravel() for d in depths_m]) if depths_m else np.zeros(0)
+    ratios = []
+    for lo in np.arange(0.1, 8.0, 0.1):
+        band = np.unique(v[(v >= lo) & (v < lo + 0.1)])
+        if band.size >= 20:
+            z = lo + 0.05
+            ratios.append(float(np.median(np.diff(band))) / (STRUCTURED_LIGHT_STEP * z * z))
+    return float(np.median(ratios)) if ratios else None
+
+
+def check_depth_steps(seq: TumSequence) -> CheckResult:
+    """Whether the depth's quantisation steps are too coarse for the depth they seem to be at (`depth_step_ratio`
+    of up to 10 frames against `MAX_STEP_RATIO`): the sign of millimetre depth read at TUM's 5000 units per metre,
+    which a median depth check cannot see (the scene is only 5x too near). A TUM folder only: the other layouts say
+    their unit. Silent for depth without such steps (time-of-flight sensors, rendered depth)."""
+    name, scale = "depth_steps", float(seq.config.depth_scale)
+    if seq.config.rgb_only or type(seq) is not TumSequence:
+        return CheckResult(name, True, "the depth unit is the layout's" if not seq.config.rgb_only else
+                           "colour only: depth not read")
+    depths = []
+    for i in sorted({round(k) for k in np.linspace(0, len(seq) - 1, min(10, len(seq)))}):
+        try:
+            depths.append(seq.stored_depth_m(i))
+        except CemslamError:
+            continue
+    ratio = depth_step_ratio(depths)
+    details: dict[str, Any] = {"step_ratio": ratio, "frames_read": len(depths)}
+    if ratio is None or ratio <= MAX_STEP_RATIO:
+        return CheckResult(name, True, "depth steps as a structured-light sensor's" if ratio is not None else
+                           "no depth steps to judge", details)
+    best = min(DEPTH_SCALES, key=lambda s: abs(math.log(scale / ratio / s)))
+    details["suggested_depth_scale"] = best
+    return CheckResult(
+        name, False,
+        f"the depth steps are {ratio:.1f}x a structured-light sensor's at the depths they seem to be at: the depth "
+        f"looks like another unit read with dataset.depth_scale={scale:g} (millimetres read as 1/5000 m make the "
+        f"scene and the trajectory 5x too small); if so, --set dataset.depth_scale={best:g}", details)
+
+
 def check_timestamp_unit(seq: TumSequence) -> CheckResult:
     """Frame rate from the median frame interval against `PLAUSIBLE_RATE_HZ` (timestamps must be seconds)."""
     return check_timestamps(seq.timestamps_s)
@@ -374,7 +429,8 @@ def run_input_checks(seq: TumSequence, gt: Trajectory | None, max_diff_s: float)
         intrinsics = check_sequence_intrinsics(seq)
     except CalibrationError as e:
         raise explain_calibration_error(seq, e) from None
-    results = [check_swapped_lists(seq), check_depth_unit(seq), check_timestamp_unit(seq), intrinsics,
+    results = [check_swapped_lists(seq), check_depth_unit(seq), check_depth_steps(seq), check_timestamp_unit(seq),
+               intrinsics,
                check_groundtruth_overlap(seq, gt, max_diff_s), check_registration(seq)]
     for r in results:
         if not r.ok:

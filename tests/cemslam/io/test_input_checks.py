@@ -15,6 +15,7 @@ from cemslam.errors import CalibrationError, DatasetError, DepthUnitError
 from cemslam.geometry.trajectory import read_tum
 from cemslam.io.input_checks import (
     CheckResult,
+    check_depth_steps,
     check_depth_unit,
     check_groundtruth_overlap,
     check_intrinsics_fit,
@@ -29,7 +30,7 @@ from cemslam.io.tum import DatasetConfig, TumSequence
 
 CopySample = Callable[[Path, int], Path]  # the conftest fixture `copy_sample`
 
-CHECKS = ["colour_depth_lists", "depth_unit", "timestamp_unit", "intrinsics", "groundtruth_overlap",
+CHECKS = ["colour_depth_lists", "depth_unit", "depth_steps", "timestamp_unit", "intrinsics", "groundtruth_overlap",
           "colour_depth_registration"]
 
 
@@ -113,11 +114,42 @@ def test_depth_in_metres_read_as_tum_units_suggests_1(tmp_path: Path, copy_sampl
 
 def test_millimetre_depth_read_with_5000_in_a_close_scene(tmp_path: Path, copy_sample: CopySample,
                                                           caplog: pytest.LogCaptureFixture) -> None:
-    """Millimetres read as 1/5000 m: 5x too near, caught when that is below 0.2 m (here a 0.7 m scene)."""
+    """Millimetres read as 1/5000 m: 5x too near, caught when that is below 0.2 m (here a 0.7 m scene); the depth
+    steps (1 mm where 0.06 mm would be expected at 0.14 m) say so too, and both name 1000."""
     root = copy_sample(tmp_path / "seq", 5)
     _edit_depth(root, lambda d: (d / 4.0 / 5.0).astype(np.uint16))  # a scene 4x nearer, in millimetres
-    r = _failed(root, "depth_unit", caplog)
-    assert r.details["suggested_depth_scale"] == 1000.0
+    seq = TumSequence(root)
+    failed = {r.check: r for r in run_input_checks(seq, None, 0.02) if not r.ok}
+    assert sorted(failed) == ["depth_steps", "depth_unit"]
+    assert {r.details["suggested_depth_scale"] for r in failed.values()} == {1000.0}
+
+
+def _structured_light(z_m: np.ndarray) -> np.ndarray:
+    """Depth (metres) as a structured-light sensor measures it: an eighth of a pixel of disparity, f b = 43.5 px m."""
+    q = np.round(8.0 * 43.5 / np.maximum(z_m, 1e-6)) / 8.0
+    return np.where(z_m > 0, 43.5 / np.maximum(q, 1e-6), 0.0)
+
+
+def test_millimetres_read_as_tum_units_are_caught_by_the_depth_steps(tmp_path: Path, copy_sample: CopySample,
+                                                                    caplog: pytest.LogCaptureFixture) -> None:
+    """The same sensor-like depth: in TUM units nothing is said; in millimetres read at 5000 (5x too near, a median
+    depth still plausible) the steps are 5x too coarse, and the warning names depth_scale 1000."""
+    tum = copy_sample(tmp_path / "tum", 5)
+    _edit_depth(tum, lambda d: np.round(_structured_light(d / 5000.0) * 5000.0).astype(np.uint16))
+    _all_pass(tum, caplog)
+    mm = copy_sample(tmp_path / "mm", 5)
+    _edit_depth(mm, lambda d: np.round(_structured_light(d / 5000.0) * 1000.0).astype(np.uint16))
+    r = _failed(mm, "depth_steps", caplog)
+    assert r.details["suggested_depth_scale"] == 1000.0 and 4.0 < r.details["step_ratio"] < 7.0
+    assert "--set dataset.depth_scale=1000" in r.message
+    assert check_depth_steps(TumSequence(mm, DatasetConfig(depth_scale=1000.0))).ok
+
+
+@pytest.mark.needs_data("7scenes_seq_a", "tum_fr1_rpy_dev", "bonn_crowd_dev", "tum_fr1_rpy_dev_b", "bonn_crowd_dev_b")
+def test_the_depth_steps_are_silent_on_every_real_folder(shared_data: Path) -> None:
+    for name in ("7scenes_seq_a", "tum_fr1_rpy_dev", "bonn_crowd_dev", "tum_fr1_rpy_dev_b", "bonn_crowd_dev_b"):
+        r = check_depth_steps(TumSequence(shared_data / name))
+        assert r.ok and 0.8 < r.details["step_ratio"] < 1.5, (name, r.details)  # (measured 0.97-1.16)
 
 
 def test_depth_in_no_usual_unit_is_fatal(tmp_path: Path, copy_sample: CopySample) -> None:
