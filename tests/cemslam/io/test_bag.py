@@ -14,6 +14,7 @@ import pytest
 pytest.importorskip("rosbags")
 
 from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
+from rosbags.rosbag2 import StoragePlugin  # noqa: E402
 from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
@@ -50,10 +51,10 @@ def tum_mm(tmp_path_factory: pytest.TempPathFactory, sample_dir: Path) -> Path:
 
 
 def write_bag(tum: Path, out: Path, ros: int = 1, colour: str = "raw", depth: str = "16UC1",
-              camera_info: bool = True, images: bool = True) -> Path:
+              camera_info: bool = True, images: bool = True, mcap: bool = False) -> Path:
     """The frames of the TUM folder ``tum`` (millimetre depth) as a bag: ROS ``ros`` (1: ``out``.bag, 2: a folder),
     colour ``raw`` (rgb8) or ``png`` (CompressedImage), depth ``16UC1``, ``32FC1``, ``compressed`` (compressedDepth
-    16UC1) or another encoding, with or without the colour camera_info."""
+    16UC1) or another encoding, with or without the colour camera_info; ROS 2 in sqlite3, or MCAP with ``mcap``."""
     store = get_typestore(Stores.ROS1_NOETIC if ros == 1 else Stores.ROS2_HUMBLE)
     T = store.types
     fx, fy, cx, cy = (float(v) for v in (tum / "calibration.txt").read_text().split()[:4])
@@ -65,7 +66,8 @@ def write_bag(tum: Path, out: Path, ros: int = 1, colour: str = "raw", depth: st
             return T["std_msgs/msg/Header"](seq=0, stamp=stamp, frame_id="camera")
         return T["std_msgs/msg/Header"](stamp=stamp, frame_id="camera")
 
-    writer = Writer1(out.with_suffix(".bag")) if ros == 1 else Writer2(out, version=8)
+    plugin = StoragePlugin.MCAP if mcap else StoragePlugin.SQLITE3
+    writer = Writer1(out.with_suffix(".bag")) if ros == 1 else Writer2(out, version=8, storage_plugin=plugin)
     ser = store.serialize_ros1 if ros == 1 else store.serialize_cdr
     with writer:
         def conn(topic: str, typ: str) -> object:
@@ -118,11 +120,12 @@ def write_bag(tum: Path, out: Path, ros: int = 1, colour: str = "raw", depth: st
     return out.with_suffix(".bag") if ros == 1 else out
 
 
-@pytest.mark.parametrize(("ros", "colour", "depth"), [(1, "raw", "16UC1"), (2, "png", "compressed"),
-                                                       (2, "raw", "32FC1"), (1, "png", "32FC1")])
+@pytest.mark.parametrize(("ros", "colour", "depth", "mcap"), [
+    (1, "raw", "16UC1", False), (2, "png", "compressed", False), (2, "raw", "32FC1", False), (1, "png", "32FC1", False),
+    (2, "raw", "16UC1", True)])
 def test_a_bag_reads_as_the_tum_folder_of_its_frames(tum_mm: Path, tmp_path: Path, ros: int, colour: str,
-                                                     depth: str) -> None:
-    bag = write_bag(tum_mm, tmp_path / "rec", ros, colour, depth)
+                                                     depth: str, mcap: bool) -> None:
+    bag = write_bag(tum_mm, tmp_path / "rec", ros, colour, depth, mcap=mcap)
     assert detect_format(bag) == "bag"
     a, b = open_sequence(bag), TumSequence(tum_mm, DatasetConfig(depth_scale=1000.0))
     assert (a.colour_topic.startswith("/camera/rgb"), a.depth_topic.startswith("/camera/depth")) == (True, True)
