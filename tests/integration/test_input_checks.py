@@ -32,8 +32,8 @@ def _copy(copy_sample: CopySample, dst: Path, gt_offset_s: float = 0.0) -> Path:
 def test_checks_are_listed_and_silent_on_good_input(tmp_path: Path, copy_sample: CopySample) -> None:
     result = run_sequence(_copy(copy_sample, tmp_path / "seq"), tmp_path / "out", load_config(None, ["output.plot=false"]))
     checks = json.loads((tmp_path / "out" / "report.json").read_text())["input_checks"]
-    assert [c["check"] for c in checks] == ["colour_depth_lists", "depth_unit", "timestamp_unit", "intrinsics",
-                                            "groundtruth_overlap", "colour_depth_registration"]
+    assert [c["check"] for c in checks] == ["colour_depth_lists", "depth_unit", "depth_steps", "timestamp_unit",
+                                            "intrinsics", "groundtruth_overlap", "colour_depth_registration"]
     assert all(c["ok"] for c in checks) and checks == result.report["input_checks"]
     assert "input checks" not in (tmp_path / "out" / "report.md").read_text()
     assert not (tmp_path / "out" / ".cemslam.lock").exists()
