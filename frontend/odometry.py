@@ -9,7 +9,7 @@ identity is the paper's ``MF†(rho, U, w)``. Weights are IRLS (Huber or Cauchy)
 image borders and, optionally, agreement with the current frame's depth.
 
 The settings are `cemslam.frontend.odometry_config.OdometryConfig`, the records (`PreparedFrame`, `Odometry`,
-`TrackingQuality`) live in `cemslam.frontend.frames` and the working resolution in `cemslam.frontend.resolution`;
+`TrackingQuality`) live in `cemslam.frontend.frames` and the working resolution in `cemslam.geometry.resolution`;
 all are importable from here too.
 """
 
@@ -35,8 +35,8 @@ from cemslam.frontend.flow_classical import ClassicalFlow
 from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
 from cemslam.frontend.motion_field_np import motion_field_rows_np
 from cemslam.frontend.odometry_config import OdometryConfig
-from cemslam.frontend.resolution import downsample_depth, shrink, working_factor, working_resolution
 from cemslam.geometry.lie import se3_exp, se3_inv
+from cemslam.geometry.resolution import downsample_depth, shrink, working_factor, working_resolution
 
 __all__ = ["FlowFn", "Odometry", "OdometryConfig", "PreparedFrame", "RgbdOdometry", "TrackingQuality",
            "downsample_depth", "make_flow", "shrink", "warp_mask_forward", "working_factor", "working_resolution"]

@@ -15,7 +15,7 @@ import numpy as np
 from cemslam.frontend.odometry import Odometry, OdometryConfig, PreparedFrame, RgbdOdometry
 from cemslam.frontend.odometry_open3d import Open3dOdometry, Open3dOdometryConfig
 from cemslam.frontend.registry import OPEN3D_SOURCES
-from cemslam.frontend.resolution import working_factor
+from cemslam.geometry.resolution import working_factor
 
 
 @runtime_checkable
@@ -58,7 +58,7 @@ class FrontEnd(Protocol):
 
 def working_factor_of(config: OdometryConfig, o3d_config: Open3dOdometryConfig | None, width: int) -> int:
     """The integer factor by which the `make_frontend` front end's `prepare` shrinks a frame ``width`` pixels wide
-    (`cemslam.frontend.resolution.working_factor` of its ``max_width``)."""
+    (`cemslam.geometry.resolution.working_factor` of its ``max_width``)."""
     if config.flow_source in OPEN3D_SOURCES:
         return working_factor(width, (o3d_config or Open3dOdometryConfig()).max_width)
     return working_factor(width, config.max_width)

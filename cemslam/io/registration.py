@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from cemslam.frontend.resolution import shrink, working_resolution
+from cemslam.geometry.resolution import shrink, working_resolution
 
 WORK_WIDTH = 320
 """Images wider than this are shrunk by the integer factor ``round(W / WORK_WIDTH)`` first."""

@@ -46,7 +46,7 @@ def test_working_factor_of_is_the_factor_prepare_shrinks_by(source: str, max_wid
     import cv2
 
     from cemslam.frontend.protocol import working_factor_of
-    from cemslam.frontend.resolution import shrink
+    from cemslam.geometry.resolution import shrink
 
     cfg, o3d_cfg = OdometryConfig(flow_source=source, max_width=max_width), Open3dOdometryConfig(max_width=max_width)
     fe = make_frontend(cfg, o3d_cfg)

@@ -542,7 +542,7 @@ def _sized_sequence(root: Path, h: int, w: int, ext: str, n: int = 3, calibratio
 
 @pytest.mark.parametrize("factor", [2, 4, 8])
 def test_jpeg_colour_is_decoded_at_the_working_size(tmp_path: Path, factor: int) -> None:
-    from cemslam.frontend.resolution import shrink
+    from cemslam.geometry.resolution import shrink
 
     seq = TumSequence(_sized_sequence(tmp_path / "jpg", 48, 64, "jpg"))
     frames = list(seq.frames(colour_factor=factor))

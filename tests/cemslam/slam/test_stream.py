@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cemslam.config import load_config
-from cemslam.frontend.resolution import shrink
+from cemslam.geometry.resolution import shrink
 from cemslam.io.tum import TumSequence
 from cemslam.slam.frontends import colour_factor, make_odometry
 from cemslam.slam.stream import FLOW_THREAD, READ_THREAD, prepared_stream

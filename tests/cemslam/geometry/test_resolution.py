@@ -1,11 +1,11 @@
-"""Tests for cemslam.frontend.resolution: the shrink factor, block-averaged depth, intrinsics at working size."""
+"""Tests for cemslam.geometry.resolution: the shrink factor, block-averaged depth, intrinsics at working size."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from cemslam.frontend.resolution import downsample_depth, shrink, working_factor, working_resolution
+from cemslam.geometry.resolution import downsample_depth, shrink, working_factor, working_resolution
 
 
 def test_downsample_depth_blocks() -> None:
