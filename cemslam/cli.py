@@ -301,7 +301,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_viz(args: argparse.Namespace) -> int:
     from cemslam.config import Config
-    from cemslam.evaluation.viz import WARPS, compute_pair
+    from cemslam.diagnostics.pair import compute_pair
+    from cemslam.evaluation.viz import WARPS
     from cemslam.evaluation.viz_panels import PANEL_NAMES, write_pair
     from cemslam.frontend.flow_learned import BUNDLED_CEMNET2
 

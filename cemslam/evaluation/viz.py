@@ -1,36 +1,19 @@
-"""What the network sees for one frame pair: flow, the motion fields of the fitted twists, layers, warp errors.
-
-`compute_pair` reproduces the panels of the CeMNet paper's Fig. 3/4 for frames ``I`` and ``J`` of a TUM folder,
-at the front end's working resolution, with the front end's own pieces: frames prepared by the front end of the
-config (`cemslam.slam.frontends.make_odometry`), the flow of its flow source (`cemslam.frontend.odometry.make_flow`),
-the ``MF†`` fits and ``MF(rho, T)`` of `cemslam.frontend.segmentation.LayerFitter` / `two_layer_fit` /
-`robust_single_fit`, and the bilinear warp `cemslam.frontend.warp.backward_warp`.
-
-* global: one rigid fit (plain least squares) to every pixel with depth;
-* static / dynamic: the two layers. With ``cemnet2`` they are Net_SEG's split (the dynamic mask of the flow
-  source); without a learned split (``classical``, ``cemnet``) they are the inliers / outliers of the robust single
-  fit (flow residual below ``3 frontend.robust_k_px``, the front end's inlier rule). Each layer gets its own
-  ``MF†`` fit (`two_layer_fit`).
-* photometric error of a warp ``U``: ``|I_J(x + U(x)) - I_I(x)|``, RGB in [0, 1], averaged over the channels.
-
-The panels and the overview figure are drawn by `cemslam.evaluation.viz_panels`.
+"""What the network sees for one frame pair, as data: flow, the motion fields of the fitted twists, layers, warp
+errors (`PairView`), and the computations on arrays that make it: the ``MF†`` fits and ``MF(rho, T)`` of
+`cemslam.frontend.segmentation.LayerFitter` / `two_layer_fit` / `robust_single_fit` (`layer_fits`), the bilinear
+warp `cemslam.frontend.warp.backward_warp` (`photometric_error`). Running the front end on two frames of a sequence
+is `cemslam.diagnostics.pair.compute_pair`'s; the panels are drawn by `cemslam.evaluation.viz_panels`.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cemslam.config import Config
-from cemslam.errors import ConfigError, DatasetError
-from cemslam.frontend.registry import FRONT_ENDS
-from cemslam.geometry.lie import se3_inv, se3_log
-
-__all__ = ["FIELDS", "VIZ_FRONTENDS", "WARPS", "PairView", "compute_pair", "photometric_error"]
+__all__ = ["FIELDS", "WARPS", "PairView", "layer_fits", "photometric_error", "region_means"]
 
 log = logging.getLogger(__name__)
 
@@ -38,8 +21,6 @@ FIELDS = ("global", "static", "dynamic")
 """The motion fields, in panel order."""
 WARPS = ("flow", *FIELDS)
 """The warps whose photometric error is shown: the optical flow, then each motion field."""
-VIZ_FRONTENDS = tuple(k.name for k in FRONT_ENDS if k.uses_flow)
-"""Flow sources `compute_pair` can show (the Open3D peers compute no flow)."""
 
 
 @dataclass
@@ -136,7 +117,7 @@ def photometric_error(rgb_i: np.ndarray, rgb_j: np.ndarray, flow: np.ndarray) ->
     return np.where(in_view[0, 0].numpy() > 0, err, np.nan).astype(np.float32)
 
 
-def _fits(flow: np.ndarray, depth_m: np.ndarray, valid: np.ndarray, intrinsics: np.ndarray,
+def layer_fits(flow: np.ndarray, depth_m: np.ndarray, valid: np.ndarray, intrinsics: np.ndarray,
           dynamic: np.ndarray | None, inlier_px: float) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:
     """The global, static and dynamic fits of ``flow`` (h, w, 2) px with depth ``depth_m`` (h, w) m, ``valid`` (h, w)
     bool and ``intrinsics`` (4,) px; the layers are ``dynamic`` (h, w) bool or, when None, the outliers of the robust
@@ -169,76 +150,8 @@ def _fits(flow: np.ndarray, depth_m: np.ndarray, valid: np.ndarray, intrinsics: 
     return fields, {k: tw[0].numpy().copy() for k, tw in twists.items()}, dynamic
 
 
-def _region_means(errors: dict[str, np.ndarray], valid: np.ndarray, static: np.ndarray) -> dict[str, dict[str, float]]:
+def region_means(errors: dict[str, np.ndarray], valid: np.ndarray, static: np.ndarray) -> dict[str, dict[str, float]]:
     """Mean of each error map over the pixels (of ``valid``, split by ``static``) where every map is evaluated."""
     common = valid & np.all([np.isfinite(e) for e in errors.values()], axis=0)
     regions = {"all": common, "static": common & static, "dynamic": common & ~static}
     return {r: {k: float(e[m].mean()) if m.any() else float("nan") for k, e in errors.items()} for r, m in regions.items()}
-
-
-def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> PairView:
-    """The flow, motion fields, layers and warp errors of frames ``i`` and ``j`` of a TUM folder.
-
-    Args:
-        sequence_dir: a TUM RGB-D folder.
-        i, j: frame positions in the (strided) sequence of ``config.dataset``.
-        config: the run config; ``frontend.flow_source`` must be one of `VIZ_FRONTENDS`.
-
-    Raises:
-        ConfigError: a front end without flow, or a checkpoint that cannot be used.
-        DatasetError: a frame out of range, unreadable, or without any usable depth (FrameReadError for a missing
-            depth image).
-    """
-    from cemslam.frontend.odometry import make_flow
-    from cemslam.io.tum import TumSequence
-    from cemslam.slam.depth import frame_depth
-    from cemslam.slam.frontends import apply_runtime, make_odometry
-
-    fcfg = config.frontend
-    if fcfg.flow_source not in VIZ_FRONTENDS:
-        raise ConfigError(f"cemslam viz shows flow front ends ({', '.join(VIZ_FRONTENDS)}); "
-                          f"frontend.flow_source={fcfg.flow_source} computes no flow")
-    seq = TumSequence(sequence_dir, config.dataset)
-    for name, k in (("I", i), ("J", j)):
-        if not 0 <= k < len(seq):
-            raise DatasetError(f"{seq.root}: frame {name}={k} out of range: the sequence has {len(seq)} frames "
-                               f"(0-{len(seq) - 1})")
-    apply_runtime(config)
-    depth_fn = None
-    if config.dataset.rgb_only:
-        from cemslam.frontend.depth_predictor import DepthPredictor
-
-        depth_fn = DepthPredictor(config.mono_depth.checkpoint or None)
-    odometry = make_odometry(config)
-    K = seq.intrinsics.as_array()
-    prepared = []
-    for k in (i, j):
-        frame = seq.frame(k)
-        prepared.append(odometry.prepare(frame.rgb, frame_depth(frame, depth_fn), K, k, frame.timestamp_s))
-    ref, cur = prepared
-    valid = (ref.depth_m > fcfg.min_depth_m) & (ref.depth_m < fcfg.max_depth_m)
-    if int(valid.sum()) < 6:
-        raise DatasetError(f"{seq.root}: frame I={i} has no usable depth ({int(valid.sum())} pixels between "
-                           f"{fcfg.min_depth_m} and {fcfg.max_depth_m} m at working resolution): the motion fields need it")
-    out = make_flow(fcfg)(ref, cur)
-    flow, learned = out if isinstance(out, tuple) else (out, None)
-    inlier_px = 3.0 * fcfg.robust_k_px
-    fields, twists, dynamic = _fits(flow, ref.depth_m, valid, ref.intrinsics, learned, inlier_px)
-    layers = ("CeMNet^2 Net_SEG split" if learned is not None else
-              f"no learned split with {fcfg.flow_source}: robust single fit, inliers (static) / outliers (dynamic, "
-              f"flow residual >= {inlier_px:g} px)")
-    if ref.rgb is None or cur.rgb is None:
-        raise ValueError("the front end's prepared frames carry no RGB")
-    errors = {"flow": photometric_error(ref.rgb, cur.rgb, flow)}
-    for name, f in fields.items():
-        errors[name] = np.where(valid, photometric_error(ref.rgb, cur.rgb, f), np.nan).astype(np.float32)
-    difference = np.abs(cur.rgb.astype(np.float32) - ref.rgb.astype(np.float32)).mean(axis=2) / 255.0
-    static = ~dynamic
-    odo = odometry.track_with_flow(ref, cur, flow, dynamic_mask=learned)
-    view = PairView((i, j), fcfg.flow_source, layers, ref.rgb, cur.rgb, valid, flow.astype(np.float32), fields, twists,
-                    static, dynamic, difference.astype(np.float32), errors, _region_means(errors, valid, static),
-                    float(np.linalg.norm(flow, axis=2).max()),
-                    se3_log(se3_inv(odo.T_ref_cur)) if odo.quality.ok else None, odo.quality.reason,
-                    odo.reference_dynamic_mask, odo.quality.background_fit)
-    log.info("viz %s frames %d, %d: mean photometric error %s", seq.root, i, j, view.mean_errors["all"])
-    return view

@@ -13,8 +13,9 @@ import pytest
 
 from cemslam.cli import main
 from cemslam.config import Config, load_dataclass
+from cemslam.diagnostics.pair import VIZ_FRONTENDS, compute_pair
 from cemslam.errors import ConfigError, DatasetError, FrameReadError
-from cemslam.evaluation.viz import VIZ_FRONTENDS, compute_pair, photometric_error
+from cemslam.evaluation.viz import photometric_error
 from cemslam.evaluation.viz_panels import OVERVIEW, PANEL_NAMES, SUMMARY
 from cemslam.geometry.lie import se3_inv, se3_log
 from cemslam.geometry.trajectory import read_tum
