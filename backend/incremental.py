@@ -35,9 +35,8 @@ log = logging.getLogger(__name__)
 
 SOLVE_ITERATIONS = 5
 """Gauss-Newton iterations of the full-graph solve at a loop behind the window, from the current estimates. Like
-ISAM2's one step per update, the online estimate needs no exact convergence (the final batch has it); Levenberg-
-Marquardt took 10-54 iterations there (0.1-0.5 s at 850 keyframes on the tracking thread), 5 Gauss-Newton
-iterations 3-70 ms, with the same closures and final ATE on 5,000 synthetic frames."""
+ISAM2's one step per update, the online estimate needs no exact convergence (the final batch has it); measured
+against Levenberg-Marquardt: docs/tuning/speed.md."""
 
 _FROZEN_SIGMA = 1e-7
 """Standard deviation (m / rad) of the priors that hold frozen variables at their estimates in a rebuilt ISAM2."""

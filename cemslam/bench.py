@@ -172,8 +172,8 @@ _CORE_PROBE = (
     "    x += i * i\n"
     "print(time.perf_counter() - t)\n"
 )
-"""A fixed pure-Python loop, timed inside its own interpreter (0.15-0.25 s on one core of the 2-core AMD EPYC this
-project is measured on, depending on how much of it the host gives)."""
+"""A fixed pure-Python loop, timed inside its own interpreter: how fast a core is right now (a virtual machine's
+host gives it more or less; readings with each bench in benchmarks/RESULTS.md)."""
 
 
 def core_speed() -> dict[str, Any]:

@@ -16,10 +16,7 @@ Design (sized for CPU inference at >= 30 fps on one thread at 160x128):
 
 Input: (B, 3, H, W) RGB in [0, 1] (centred internally).
 
-Measured (default config: 885,249 parameters, 1.8 MB as the float16 checkpoint; the bundled checkpoint,
-eval mode, ``torch.no_grad()``, batch 1, 160x128, ``torch.set_num_threads(1)``, torch 2.13 CPU, 2 cores
-shared with other jobs at load average ~6): median of 50 runs after 5 warm-up runs **17.2 ms wall clock
-(58 fps)**, fastest 11.4 ms, median CPU time of the thread 9.1 ms (``time.thread_time``).
+Speed (about 17 ms per 160x128 frame on one CPU thread): docs/tuning/speed.md.
 """
 
 from __future__ import annotations

@@ -29,35 +29,7 @@ Design (sized for real-time CPU inference):
 Flow convention (as `cemslam.frontend.flow_classical`): channel 0 is ``u`` (x, right), channel 1 is ``v``
 (y, down); pixel ``p`` of ``rgb0`` moves to ``p + flow[p]`` in ``rgb1``.
 
-Measured speed (default config: base_channels=16, levels=4, use_depth=False; 186,507 parameters, 186,651
-with ``use_depth``; 2 CPU cores shared with other jobs, ``torch.set_num_threads(2)``, torch 2.13 CPU,
-float32; runs visibly disturbed by other jobs, up to 100x slower from OpenMP spinning, were repeated):
-
-* inference, eval mode, ``torch.no_grad()``, batch 1, 320x240 **padded to 320x256** (240 is not divisible by
-  2**4): median of 20 runs after 3 warm-up runs = **28-38 ms, i.e. 26-35 fps** in four runs (fastest
-  single run 25 ms; a fourth run, disturbed by another job, gave 53 ms = 19 fps); ``return_confidence=True``
-  costs no measurable extra (29-54 ms medians, the same noise);
-* training step (forward + backward of an L1 loss on all five scales + Adam step), batch 8, 160x120
-  **padded to 160x128**: median of 10 steps after 2 warm-up steps = 145-230 ms, **~35-55 pairs/s**.
-
-Command::
-
-    /work/venv/bin/python - <<'EOF'
-    import time, statistics, torch
-    from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
-    torch.set_num_threads(2); torch.manual_seed(0)
-    net = FlowNet(FlowNetConfig()).eval()
-    a, b = torch.rand(1, 3, 256, 320), torch.rand(1, 3, 256, 320)
-    with torch.no_grad():
-        for _ in range(3): net(a, b)
-        ts = []
-        for _ in range(20):
-            t0 = time.perf_counter(); net(a, b); ts.append(time.perf_counter() - t0)
-    print("fps", 1 / statistics.median(ts))
-    EOF
-
-(the training measurement is the same with ``net.train()``, batch-8 160x128 inputs, and
-``sum((f - t).abs().mean() for f, t in zip(net(a, b), targets))`` backward + ``torch.optim.Adam`` step).
+Speed (about 30 fps at 320x256 on two CPU cores; training ~35-55 pairs/s at 160x128): docs/tuning/speed.md.
 
 Pad 320x240 frames to 320x256 with `pad_to_multiple` (replicate padding at the bottom/right) and crop the
 flows back with ``flow[..., :240, :320]``.

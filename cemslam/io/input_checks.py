@@ -140,11 +140,12 @@ def check_depth_unit(seq: TumSequence) -> CheckResult:
 
 STRUCTURED_LIGHT_STEP = 2.85e-3
 """Depth step of a structured-light sensor (Kinect, Xtion) at depth ``z``: ``STRUCTURED_LIGHT_STEP * z^2`` metres
-(an eighth of a pixel of disparity at a 580 px focal length and a 7.5 cm baseline). Measured on TUM fr1, Bonn and
-7-Scenes: their depth steps are 0.94-1.25 times it."""
+(an eighth of a pixel of disparity at a 580 px focal length and a 7.5 cm baseline); what real TUM, Bonn and
+7-Scenes depth shows (docs/input.md)."""
 MAX_STEP_RATIO = 2.5
 """`check_depth_steps` warns above this ratio of the measured steps to `STRUCTURED_LIGHT_STEP`'s: millimetres read
-as 1/5000 m give 4.5-6.7 (5: the depth is 5x too near, its steps 5x too coarse for where it seems to be)."""
+as 1/5000 m give about 5 (the depth is 5x too near, its steps 5x too coarse for where it seems to be), real
+folders about 1."""
 
 
 def depth_step_ratio(depths_m: list[np.ndarray]) -> float | None:

@@ -64,9 +64,8 @@ class RunResult:
 
 
 EARLY_WORKER_MIN_FRAMES = 100
-"""Runs of at least this many frames start the keyframe model's worker before the input checks: measured on 7-Scenes,
-the slowest frame (the first keyframe that waits for the worker) took 70-431 ms instead of 579-815 ms; a 2-frame run
-would take 0.1-0.3 s longer."""
+"""Runs of at least this many frames start the keyframe model's worker before the input checks, so the first keyframe
+does not wait for its imports; a short run would only pay for them (measured: docs/tuning/startup.md)."""
 
 
 def run_sequence(
