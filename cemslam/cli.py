@@ -183,6 +183,13 @@ def _cmd_eval_compare(args: argparse.Namespace, groundtruth: Path, estimates: li
     return 0
 
 
+def _cmd_config(args: argparse.Namespace) -> int:
+    from cemslam.config_schema import reference_markdown, user_toml
+
+    print(reference_markdown() if args.all else user_toml(), end="")
+    return 0
+
+
 def _cmd_convert(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -388,6 +395,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "time) and DIR/trajectories_top.png (top view, estimates aligned to ground truth)")
     p.add_argument("--json", type=Path, help="also write the metrics as JSON")
     p.set_defaults(func=_cmd_eval, eval_parser=p)
+
+    p = sub.add_parser("config", help="print the settings a user sets with their defaults (configs/default.toml); "
+                       "--all: every setting with its meaning (docs/configuration.md)")
+    p.add_argument("--all", action="store_true", help="every setting, as the Markdown reference")
+    p.set_defaults(func=_cmd_config)
 
     p = sub.add_parser("convert", help="write any sequence cemslam reads as a TUM RGB-D folder (colour copied, depth "
                        "lossless at 5000 units per metre, calibration.txt, groundtruth.txt)")

@@ -294,7 +294,7 @@ def test_repo_configs_load(tmp_path: Path) -> None:
 
 
 def test_default_toml_matches_the_code_defaults() -> None:
-    """configs/default.toml documents every default: it must not drift from the dataclasses."""
+    """configs/default.toml's values are the code's defaults."""
     from cemslam.config import Config, load_config
 
     path = REPO / "configs" / "default.toml"
@@ -360,30 +360,25 @@ def test_load_dataclass_any_config(tmp_path: Path) -> None:
         load_dataclass(_Whole, None, ["name=3"])
 
 
-def test_default_toml_lists_every_key() -> None:
-    """configs/default.toml names every setting (an unset optional one, such as ``dataset.intrinsics``, in a
-    comment) and no setting the code does not have."""
-    import dataclasses
-    import tomllib
+def test_the_generated_files_are_what_the_code_generates() -> None:
+    """configs/default.toml (the user tier) and docs/configuration.md (every setting) are generated from the
+    dataclasses: a setting added, removed or changed in code without ``python -m cemslam.config_schema --write``
+    fails here."""
+    from cemslam.config_schema import USER_KEYS, outputs, settings
 
-    from cemslam.config import Config
-
-    def flat(d: dict, prefix: str = "") -> set[str]:
-        keys: set[str] = set()
-        for k, v in d.items():
-            keys |= flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}"}
-        return keys
-
-    text = (REPO / "configs" / "default.toml").read_text()
-    in_file = flat(tomllib.loads(text))
-    in_code = flat(dataclasses.asdict(Config()))
-    unset = {k for k in in_code if _lookup(dataclasses.asdict(Config()), k) is None}
-    assert in_file == in_code - unset
-    for key in unset:  # (documented in a comment: "# name = ...")
-        assert f"# {key.rsplit('.', 1)[-1]} = " in text, key
+    for path, text in outputs().items():
+        assert path.read_text(encoding="utf-8") == text, f"{path} is stale: run python -m cemslam.config_schema --write"
+    assert len(USER_KEYS) <= 40 and len(set(USER_KEYS)) == len(USER_KEYS)
+    keys = [k for k, _, _ in settings()]
+    reference = (REPO / "docs" / "configuration.md").read_text()
+    assert all(f"| `{k}`" in reference for k in keys)
+    assert len(keys) > 150  # (every setting, not only the user's)
 
 
-def _lookup(d: dict, dotted: str) -> object:
-    for part in dotted.split("."):
-        d = d[part]
-    return d
+def test_cli_config_prints_the_generated_files(capsys: pytest.CaptureFixture[str]) -> None:
+    from cemslam.cli import main
+
+    assert main(["config"]) == 0
+    assert capsys.readouterr().out == (REPO / "configs" / "default.toml").read_text()
+    assert main(["config", "--all"]) == 0
+    assert capsys.readouterr().out == (REPO / "docs" / "configuration.md").read_text()
