@@ -44,7 +44,7 @@ class KeyframeConfig(Validated):
     """New keyframe once the camera has turned this much from the keyframe, degrees."""
     max_frames: Annotated[int, Range(ge=2)] = 12
     """New keyframe after this many frames at most."""
-    min_inlier_ratio: float = 0.5
+    min_inlier_ratio: Annotated[float, Range(ge=0, le=1)] = 0.5
     """New keyframe when tracking from the keyframe has fewer inliers than this."""
     use_flow: bool = False
     """Compute flow for keyframe edges too; by default they are refined (photometric + depth) from the
@@ -125,12 +125,12 @@ class LoopRefinementConfig(Validated):
     SECTION: ClassVar[str] = "loop_refinement"
 
     enabled: bool = True
-    min_inlier_ratio: float = 0.6
+    min_inlier_ratio: Annotated[float, Range(ge=0, le=1)] = 0.6
     """The dense estimate's inlier ratio must reach this."""
-    max_disagreement_m: float = 0.15
-    max_disagreement_deg: float = 8.0
+    max_disagreement_m: Annotated[float, Range(gt=0)] = 0.15
+    max_disagreement_deg: Annotated[float, Range(gt=0)] = 8.0
     """The dense pose may move this far from the PnP pose at most."""
-    cov_scale: float = 1.0
+    cov_scale: Annotated[float, Range(gt=0)] = 1.0
     """Factor on the front end's covariance for loop edges."""
     robust: bool = True
     """Wrap loop edges in the back end's robust kernel."""
@@ -147,7 +147,7 @@ class EvalConfig(Validated):
 
     align: Annotated[str, Choice("se3", "sim3", "none")] = "se3"
     """ATE alignment: ``se3`` (rigid, the default), ``sim3`` (with scale) or ``none``."""
-    max_diff_s: float = 0.02
+    max_diff_s: Annotated[float, Range(gt=0)] = 0.02
     """Largest estimate/ground-truth timestamp difference, seconds."""
 
 

@@ -8,7 +8,7 @@ from typing import Annotated
 import cv2
 import numpy as np
 
-from cemslam.validation import Choice, validate
+from cemslam.validation import Choice, Range, validate
 
 _PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -24,7 +24,7 @@ class ClassicalFlowConfig:
     preset: Annotated[str, Choice(*_PRESETS)] = "fast"
     """DIS preset: ``ultrafast`` | ``fast`` | ``medium``. The refinement after the flow stage makes the front end's
     accuracy independent of it, and ``fast`` costs little: the default. Measured effect: docs/tuning/frontend.md."""
-    variational_iterations: int = -1
+    variational_iterations: Annotated[int, Range(ge=-1)] = -1
     """Override of the variational refinement iterations (-1: keep the preset's)."""
 
     def __post_init__(self) -> None:

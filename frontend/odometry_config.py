@@ -43,9 +43,9 @@ class OdometryConfig:
     number of points (stride 4: ~4,000 at 320x240). Measured effect: docs/tuning/frontend.md."""
     min_depth_m: Annotated[float, Range(gt=0)] = 0.1
     """Reference depths below this are ignored, metres."""
-    max_depth_m: float = 6.0
+    max_depth_m: Annotated[float, Range(gt=0)] = 6.0
     """Reference depths above this are ignored, metres."""
-    border_px: int = 4
+    border_px: Annotated[int, Range(ge=0)] = 4
     """Pixels this close to the border (working resolution), or whose flow leaves it, are ignored."""
     robust: Annotated[str, Choice(*ROBUST_KERNELS)] = "huber"
     """IRLS kernel on the flow residual norm: ``huber`` | ``cauchy`` | ``none``."""
@@ -53,7 +53,7 @@ class OdometryConfig:
     """Kernel width, pixels at working resolution."""
     max_iterations: Annotated[int, Range(ge=1)] = 15
     """Gauss-Newton iterations at most."""
-    tol: float = 3e-4
+    tol: Annotated[float, Range(gt=0)] = 3e-4
     """Stop when the update's norm (metres + radians) is below this (0.3 mm, 0.02 degrees)."""
     depth_check: bool = True
     """Drop points whose warped depth disagrees with the current frame's depth (occlusion, motion)."""
@@ -64,19 +64,19 @@ class OdometryConfig:
     """Fewer usable points than this flags the estimate as failed."""
     min_inlier_ratio: Annotated[float, Range(ge=0, le=1)] = 0.3
     """A smaller fraction of points within ``3 robust_k_px`` flags the estimate as failed."""
-    max_condition: float = 1e8
+    max_condition: Annotated[float, Range(gt=0)] = 1e8
     """A larger condition number of the (equilibrated) normal matrix flags the estimate as failed."""
-    photometric_iterations: int = 8
+    photometric_iterations: Annotated[int, Range(ge=0)] = 8
     """Final refinement on the residual flow measured by brightness constancy (0: off): after warping
     with the flow-based estimate the remaining flow is sub-pixel, where the optical-flow constraint
     ``grad(I1) . u = -(I1(warp) - I0)`` measures it better than a dense matcher. Each iteration fits a twist
     to that constraint with the same motion-field matrix ``Q``."""
-    photometric_huber_k: float = 1.345
+    photometric_huber_k: Annotated[float, Range(gt=0)] = 1.345
     """Huber width on the intensity (and depth) residuals, in robust standard deviations (MAD scale)."""
     depth_term: bool = True
     """Add the current frame's depth to the refinement: residual ``D_cur(warp(x)) - Z_warped(x)`` with the
     same motion-field Jacobian (as in hybrid RGB-D odometry). Each term is whitened by its robust scale."""
-    depth_weight: float = 4.0
+    depth_weight: Annotated[float, Range(ge=0)] = 4.0
     """Relative weight of the (whitened) depth term against the photometric one. More weight lowers the
     per-frame noise but adds drift to the frame-to-frame chain. Measured effect: docs/tuning/frontend.md."""
     esm_gradient: bool = False

@@ -60,7 +60,7 @@ class Open3dOdometryConfig:
     at full resolution, as Open3D is normally used)."""
     depth_min_m: Annotated[float, Range(ge=0)] = 0.0
     """Depths below this are ignored, metres (legacy only)."""
-    depth_max_m: float = 4.0
+    depth_max_m: Annotated[float, Range(gt=0)] = 4.0
     """Depths above this are ignored, metres."""
     legacy_iterations: Annotated[list[int], Length(1), Range(ge=1)] = field(default_factory=lambda: [20, 10, 5])
     """Gauss-Newton iterations per pyramid level, fine to coarse (legacy ``OdometryOption``)."""

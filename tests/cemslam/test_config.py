@@ -382,3 +382,26 @@ def test_cli_config_prints_the_generated_files(capsys: pytest.CaptureFixture[str
     assert capsys.readouterr().out == (REPO / "configs" / "default.toml").read_text()
     assert main(["config", "--all"]) == 0
     assert capsys.readouterr().out == (REPO / "docs" / "configuration.md").read_text()
+
+
+def test_every_numeric_setting_has_a_range() -> None:
+    """A number without a declared range accepts anything (a negative scale, a ratio of 1.5): every int and float
+    field carries `Range`."""
+    import dataclasses
+    import typing
+
+    from cemslam.config import Config
+
+    def unbounded(obj: object, prefix: str = "") -> list[str]:
+        hints = typing.get_type_hints(type(obj), include_extras=True)
+        out = []
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if dataclasses.is_dataclass(v):
+                out += unbounded(v, f"{prefix}{f.name}.")
+            elif (isinstance(v, (int, float)) and not isinstance(v, bool)
+                  and typing.get_origin(hints.get(f.name)) is not typing.Annotated):
+                out.append(f"{prefix}{f.name}")
+        return out
+
+    assert unbounded(Config()) == []
