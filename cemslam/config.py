@@ -125,6 +125,7 @@ class LoopRefinementConfig(Validated):
     SECTION: ClassVar[str] = "loop_refinement"
 
     enabled: bool = True
+    """Verify each feature-based loop closure densely before it enters the graph."""
     min_inlier_ratio: Annotated[float, Range(ge=0, le=1)] = 0.6
     """The dense estimate's inlier ratio must reach this."""
     max_disagreement_m: Annotated[float, Range(gt=0)] = 0.15

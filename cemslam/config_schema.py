@@ -65,10 +65,21 @@ def _class_docs(cls: type) -> dict[str, str]:
     except (OSError, TypeError, SyntaxError):
         return docs
     body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-    for node, nxt in zip(body, body[1:], strict=False):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
-            docs[node.target.id] = " ".join(inspect.cleandoc(nxt.value.value).split())
+    pending: list[str] = []  # fields without a docstring of their own, documented with the next one
+    for node, nxt in zip(body, [*body[1:], None], strict=True):
+        if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+            continue
+        if (isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)):
+            doc = " ".join(inspect.cleandoc(nxt.value.value).split())
+            for name in pending:  # (an Attributes entry of their own comes first)
+                docs.setdefault(name, doc)
+            docs[node.target.id] = doc
+            pending = []
+        elif isinstance(nxt, ast.AnnAssign):
+            pending.append(node.target.id)
+        else:
+            pending = []
     return docs
 
 
