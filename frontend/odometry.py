@@ -23,18 +23,16 @@ import numpy as np
 
 from cemslam.frontend.dynamic_gate import GateResult, depth_disagrees, gate_dynamic_mask
 from cemslam.frontend.edge_covariance import (
-    correlation_inflation,
     grid_neighbours,
     inverse_equilibrated,
     solve_equilibrated,
-    split_inflation,
-    systematic_inflation,
     twist_covariance,
 )
 from cemslam.frontend.flow_classical import ClassicalFlow
 from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
 from cemslam.frontend.motion_field_np import motion_field_rows_np
 from cemslam.frontend.odometry_config import OdometryConfig
+from cemslam.frontend.photometric_refinement import refine_photometric, robust_weights
 from cemslam.geometry.lie import se3_exp, se3_inv
 from cemslam.geometry.resolution import downsample_depth, shrink, working_factor, working_resolution
 
@@ -47,25 +45,6 @@ log = logging.getLogger(__name__)
 def _sobel(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(h, w) float32 -> ``(d/du, d/dv)``, each (h, w) float32: the smoothed central-difference (Sobel) gradient."""
     return cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8), cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
-
-
-def _robust_scale(r: np.ndarray) -> float:
-    """MAD-based standard deviation of residuals ``r`` (from at most ~4000 evenly spaced samples)."""
-    r = r[:: max(1, r.size // 4000)]
-    k = r.size // 2  # the (upper) median by one partial sort: several times faster than np.median
-    med = np.partition(r, k)[k]
-    return 1.4826 * float(np.partition(np.abs(r - med), k)[k]) + 1e-9
-
-
-def _robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
-    """IRLS weights of non-negative residual magnitudes ``err`` for ``kind`` ``"huber"``, ``"cauchy"`` or none."""
-    if kind == "huber":
-        if k >= 1e-12:  # min(1, k / err) in two passes (the same values as the general form below)
-            return k / np.maximum(err, k)
-        return np.where(err <= k, 1.0, k / np.maximum(err, 1e-12))
-    if kind == "cauchy":
-        return 1.0 / (1.0 + (err / k) ** 2)
-    return np.ones_like(err)
 
 
 def warp_mask_forward(mask: np.ndarray, flow: np.ndarray, close_px: int = 5) -> np.ndarray:
@@ -379,7 +358,7 @@ class RgbdOdometry:
                 sel = (err < 3 * cfg.robust_k_px) & (w_all > 0)
                 if int(sel.sum()) >= cfg.min_points:
                     P, us, vs = P[sel], us[sel], vs[sel]
-            refined = self._refine_photometric(ref, cur, P, us, vs, T)
+            refined = refine_photometric(self.config, ref, cur, P, us, vs, T)
             if refined is not None:
                 T, H_ref, n_it, _ = refined
                 q.iterations += n_it
@@ -420,7 +399,7 @@ class RgbdOdometry:
             x1, y1 = fx * P1[0] * rho, fy * P1[1] * rho
             ru, rv = obs_u - x1, obs_v - y1
             err = np.sqrt(ru * ru + rv * rv)
-            w_all = _robust_weights(err, cfg.robust, cfg.robust_k_px) * front
+            w_all = robust_weights(err, cfg.robust, cfg.robust_k_px) * front
             if cfg.depth_check:
                 bad = (Zcur > 0) & (np.abs(Zcur - z1) > cfg.depth_check_abs_m + cfg.depth_check_rel * z1)
                 w_all = np.where(bad, 0.0, w_all)
@@ -466,7 +445,7 @@ class RgbdOdometry:
         us, vs, P, neighbours = self._reference_points(ref)
         if us.size < cfg.min_points:
             return Odometry(T_init, _FAIL_COV.copy(), TrackingQuality(n_points=int(us.size), reason="too few valid depths"))
-        refined = self._refine_photometric(ref, cur, P, us, vs, se3_inv(T_init), max(cfg.photometric_iterations, 1),
+        refined = refine_photometric(self.config, ref, cur, P, us, vs, se3_inv(T_init), max(cfg.photometric_iterations, 1),
                                            neighbours)
         if refined is None:
             q = TrackingQuality(n_points=int(us.size), reason="too few points in view")
@@ -495,106 +474,3 @@ class RgbdOdometry:
             hit = ref.cache[key] = (us, vs, P, neighbours)
         return hit
 
-    def _refine_photometric(self, ref: PreparedFrame, cur: PreparedFrame, P: np.ndarray, us: np.ndarray,
-                            vs: np.ndarray, T: np.ndarray, iterations: int | None = None,
-                            neighbours: tuple[np.ndarray, np.ndarray] | None = None,
-                            ) -> tuple[np.ndarray, np.ndarray, int, float] | None:
-        """Gauss-Newton on ``I_cur(warp(x)) - I_ref(x)`` with ``J = grad(I_cur) . Q`` (see `OdometryConfig`),
-        plus the depth residual when ``depth_term`` is on. Residuals are whitened by their robust scale, so
-        the returned normal matrix is an information matrix.
-
-        Args:
-            P: (N, 3) reference points, metres; us, vs: (N,) their pixels; T: (4, 4) ``T_cur_ref`` estimate.
-            neighbours: `grid_neighbours` of ``us, vs`` if known (computed here otherwise).
-
-        Returns:
-            ``(T_cur_ref, H (6, 6) information in [v, omega] order, iterations, fraction of the points inside the
-            current image at the last iteration)``, or None when too few points stay inside it.
-        """
-        cfg = self.config
-        fx, fy, cx, cy = ref.intrinsics
-        h, w = ref.gray.shape
-        if ref.gray_f32 is None or cur.interp is None:
-            raise ValueError("frames must come from RgbdOdometry.prepare / prepare_working")
-        use_depth = cfg.depth_term and cur.interp_depth is not None
-        I0 = ref.gray_f32[vs, us].astype(np.float64)
-        g0 = ref.grad[vs, us].astype(np.float64) if cfg.esm_gradient and ref.grad is not None else None
-        b = float(cfg.border_px)
-        n_iter = cfg.photometric_iterations if iterations is None else iterations
-        Pt = np.ascontiguousarray(P.T)  # (3, N): small matrix products are much faster this way round
-        n = Pt.shape[1]
-        uv = np.empty((1, n, 2), np.float32)  # OpenCV map: one row of (u, v), the fastest remap layout
-        # (6, N) work arrays written in place each iteration (fresh temporaries of this size cost more than the
-        # arithmetic: a new allocation, its pages, the cache); after the loop they hold the last iteration's values.
-        Qt = np.empty((2, 6, n))
-        Jt, Jw, tmp = np.empty((6, n)), np.empty((6, n)), np.empty((6, n))
-        Jd, Jdw = (np.empty((6, n)), np.empty((6, n))) if use_depth else (Jt, Jw)
-        H = np.eye(6)
-        it = 0
-        inside_ratio = 0.0
-        for it in range(1, n_iter + 1):  # noqa: B007 (reported after the loop)
-            P1 = T[:3, :3] @ Pt + T[:3, 3:4]
-            z1 = P1[2]
-            front = z1 > 1e-3
-            z1s = np.where(front, z1, 1.0)
-            rho = 1.0 / z1s
-            x1, y1 = fx * P1[0] * rho, fy * P1[1] * rho
-            uv[0, :, 0] = x1 + cx
-            uv[0, :, 1] = y1 + cy
-            mu, mv = uv[0, :, 0], uv[0, :, 1]
-            inside = front & (mu >= b) & (mu <= w - 1 - b) & (mv >= b) & (mv <= h - 1 - b)
-            n_inside = int(np.count_nonzero(inside))
-            if n_inside < cfg.min_points:
-                return None
-            inside_ratio = n_inside / n
-            # One bilinear lookup for grey, its gradient and depth.
-            samples = cv2.remap(cur.interp, uv, None, cv2.INTER_LINEAR)[0].T  # (4, N) float32
-            gx, gy = samples[1], samples[2]
-            if g0 is not None:
-                gx, gy = 0.5 * (gx + g0[:, 0]), 0.5 * (gy + g0[:, 1])
-            r = samples[0] - I0
-            sigma = _robust_scale(r[inside])
-            z = r / sigma  # (whitened)
-            wts = _robust_weights(np.abs(z), "huber", cfg.photometric_huber_k) * inside / sigma**2
-            motion_field_rows_np(x1, y1, rho, fx, fy, out=Qt)
-            np.multiply(Qt[0], gx, out=Jt)  # (6, N): d I_cur(warp) / d delta = Qt[0] gx + Qt[1] gy
-            Jt += np.multiply(Qt[1], gy, out=tmp)
-            np.multiply(Jt, wts, out=Jw)
-            # Each term's information and gradient, kept for the measured covariance after the last iteration.
-            H_p, g_p = Jw @ Jt.T, -(Jw @ r)
-            H, rhs = H_p, g_p
-            depth_used = False
-            if use_depth:
-                dsamp = cv2.remap(cur.interp_depth, uv, None, cv2.INTER_LINEAR)[0].T  # (4, N) float32
-                # Valid only where every bilinear neighbour is (the validity map is eroded, so depth is clean).
-                ok = inside & (dsamp[2] > 0.999)
-                if int(np.count_nonzero(ok)) >= cfg.min_points:
-                    depth_used = True
-                    rd = samples[3] - z1
-                    sd = _robust_scale(rd[ok])
-                    zd = rd / sd
-                    wd = cfg.depth_weight * _robust_weights(np.abs(zd), "huber", cfg.photometric_huber_k) * ok / sd**2
-                    np.multiply(Qt[0], dsamp[0], out=Jd)
-                    Jd += np.multiply(Qt[1], dsamp[1], out=tmp)
-                    # minus d Z_warped / d delta for P1 -> P1 + v + omega x P1.
-                    Jd[2] -= 1.0
-                    Jd[3] -= P1[1]
-                    Jd[4] += P1[0]
-                    np.multiply(Jd, wd, out=Jdw)
-                    H_d, g_d = Jdw @ Jd.T, -(Jdw @ rd)
-                    H, rhs = H_p + H_d, g_p + g_d
-            delta = solve_equilibrated(H, rhs)
-            T = se3_exp(delta) @ T
-            if float(np.sqrt(delta @ delta)) < cfg.tol:
-                break
-        if cfg.covariance == "measured":  # see `cemslam.frontend.edge_covariance`
-            if neighbours is None:
-                neighbours = grid_neighbours(us, vs, cfg.pixel_stride)
-            H = H_p / correlation_inflation(z, inside, neighbours)
-            if depth_used:
-                H = H + H_d / correlation_inflation(zd, ok, neighbours)
-                # (times measured_cov_scale in _covariance_from_information: the covariance is the corrected one
-                # times systematic_inflation)
-                split = split_inflation(H_p, g_p, H_d, g_d, cfg.depth_weight)
-                H = H * (cfg.measured_cov_scale / systematic_inflation(split, cfg.measured_cov_scale))
-        return T, H, it, inside_ratio

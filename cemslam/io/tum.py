@@ -13,7 +13,6 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
 
 import cv2
 import numpy as np
@@ -23,78 +22,14 @@ from cemslam.geometry.trajectory import Trajectory, read_tum
 from cemslam.io.association import associate
 from cemslam.io.calibration import Calibration, Intrinsics, check_intrinsics, read_calibration, split_calibration
 from cemslam.io.camera_presets import guess_preset, preset_names, read_preset
-from cemslam.io.text import read_text as _read_text
-from cemslam.io.text import shorten as _shorten
-from cemslam.io.undistort import CALIBRATION_VALUES, Undistorter, distortion_count_ok, distortion_text, make_undistorter
-from cemslam.validation import Choice, FieldError, Range, validate
+from cemslam.io.dataset_config import REPEATED_IMAGE_MODES, DatasetConfig
+from cemslam.io.list_files import FileList, read_list_file
+from cemslam.io.undistort import Undistorter, distortion_text, make_undistorter
 
-__all__ = ["Calibration", "DatasetConfig", "Frame", "Intrinsics", "TumSequence", "check_intrinsics",
-           "read_calibration", "read_list_file", "split_calibration"]
+__all__ = ["REPEATED_IMAGE_MODES", "Calibration", "DatasetConfig", "Frame", "Intrinsics", "TumSequence",
+           "check_intrinsics", "read_calibration", "read_list_file", "split_calibration"]
 
 log = logging.getLogger(__name__)
-
-
-REPEATED_IMAGE_MODES = ("interpolate", "track")
-"""Values of `DatasetConfig.repeated_images`."""
-
-
-@dataclass
-class DatasetConfig:
-    """How a sequence is read."""
-
-    depth_scale: Annotated[float, Range(gt=0, finite=True)] = 5000.0
-    """Depth PNG units per metre (TUM: 5000)."""
-    max_time_diff_s: Annotated[float, Range(gt=0)] = 0.02
-    """Largest rgb/depth timestamp difference accepted by the association, seconds."""
-    intrinsics: list[float] | None = None
-    """``[fx, fy, cx, cy]`` in pixels, optionally followed by 4, 5, 8, 12 or 14 OpenCV distortion coefficients
-    ``k1 k2 p1 p2 [k3 ...]`` (the frames are then undistorted); overrides ``calibration.txt`` when set.
-    (``__post_init__`` checks the count: `Length` cannot say which counts.)"""
-    format: Annotated[str, Choice("auto", "tum", "7scenes", "scannet", "replica", "bag")] = "auto"
-    """The input's layout (`cemslam.io.layouts`): ``auto`` (what the path is: ``rgb.txt`` is TUM,
-    ``frame-XXXXXX.color.png`` files 7-Scenes, ``color/`` and ``depth/`` a ScanNet export, ``results/frame*.jpg``
-    Replica, a ``.bag`` file or a ROS 2 bag folder a bag), or one of those names."""
-    topics: list[str] = field(default_factory=list)
-    """A bag's colour and depth image topics (two names; empty: found by message type and name)."""
-    camera: str = ""
-    """A known camera's calibration by name (`cemslam.io.camera_presets`: ``tum1``, ``tum2``, ``tum3``,
-    ``7scenes``), instead of ``calibration.txt``; ``intrinsics`` overrides it. Empty: ``calibration.txt``, else the
-    TUM camera the folder's name or ``rgb.txt`` header names."""
-    start: Annotated[int, Range(ge=0)] = 0
-    """First associated frame to use."""
-    max_frames: Annotated[int, Range(ge=0)] = 0
-    """Number of frames to use (0: all)."""
-    stride: Annotated[int, Range(ge=1)] = 1
-    """Use every n-th associated frame."""
-    rgb_only: bool = False
-    """Colour only: ``depth.txt`` and ``depth/`` are never read (they may be absent); frames carry
-    ``depth_m = None`` and every ``rgb.txt`` entry is a frame (``cemslam run --rgb-only`` predicts the depth)."""
-    skip_bad_frames: bool = True
-    """Skip a frame whose images are missing, truncated, unreadable or of the wrong size (with a warning;
-    listed under ``skipped_frames`` in the report) instead of stopping the run. Skipped frames get no pose:
-    the next good frame is tracked from the previous good one."""
-    max_consecutive_bad_frames: Annotated[int, Range(ge=1)] = 10
-    """Stop the run (the trajectory so far is saved as partial) when this many frames in a row are bad."""
-    repeated_images: Annotated[str, Choice(*REPEATED_IMAGE_MODES)] = "interpolate"
-    """What to do with a frame whose colour or depth file is byte-for-byte the previous frame's (a sensor
-    driver re-sending its last image for a dropped one; 7-Scenes has ~60 in 600 frames, and its colour and
-    depth repeats often fall on different frames). ``"interpolate"``: the frame is not tracked (one of its
-    images is stale, so the colour and depth no longer match); it gets the pose at the capture time of its
-    depth image (of its colour image with ``rgb_only``), interpolated between the tracked frames around it,
-    which is the pose its depth must be fused with. Listed under ``repeated_frames`` in the report.
-    ``"track"``: track it like any other frame."""
-
-    def __post_init__(self) -> None:
-        if self.topics and len(self.topics) != 2:
-            raise FieldError(type(self), "dataset", "topics", "must name two topics, colour then depth", self.topics)
-        if self.camera and self.camera not in preset_names():
-            raise FieldError(type(self), "dataset", "camera", f"must be one of {', '.join(preset_names())}",
-                             self.camera)
-        validate(self, "dataset")
-        if self.intrinsics is not None:
-            if not distortion_count_ok(len(self.intrinsics) - 4):
-                raise FieldError(type(self), "dataset", "intrinsics", f"must have {CALIBRATION_VALUES}",
-                                 self.intrinsics)
 
 
 @dataclass
@@ -122,76 +57,6 @@ class Frame:
     def rgb_path(self) -> Path:
         """The colour image's file."""
         return Path(self.rgb_file)
-
-
-def read_list_file(path: Path) -> tuple[np.ndarray, list[str]]:
-    """Read a TUM ``timestamp filename`` list.
-
-    Timestamps must be finite and strictly increasing (the order frames are tracked in); blank lines and
-    ``#`` comments are skipped; fields may be separated by spaces, tabs or commas.
-
-    Returns:
-        ``(timestamps_s (N,), filenames)``.
-
-    Raises:
-        DatasetError: the file is missing, unreadable or empty; a line is malformed (the message names the
-            file and the 1-based line); a timestamp repeats or goes backwards.
-    """
-    if not path.is_file():
-        raise DatasetError(f"{path}: file not found (a TUM folder needs rgb.txt and depth.txt, "
-                           "one 'timestamp filename' per line)")
-    stamps: list[float] = []
-    names: list[str] = []
-    line_of: list[int] = []
-    for lineno, line in enumerate(_read_text(path).splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.replace(",", " ").split()
-        if len(parts) < 2:
-            raise DatasetError(f"{path}:{lineno}: expected 'timestamp filename', got {_shorten(line)}")
-        try:
-            t = float(parts[0])
-        except ValueError:
-            raise DatasetError(f"{path}:{lineno}: bad timestamp {_shorten(parts[0], 30)} "
-                               "(expected seconds, e.g. 1305031102.175304)") from None
-        if not np.isfinite(t):
-            raise DatasetError(f"{path}:{lineno}: timestamp {parts[0]!r} is not a finite number")
-        if stamps and t == stamps[-1]:
-            raise DatasetError(f"{path}:{lineno}: timestamp {parts[0]} repeats line {line_of[-1]}; "
-                               "each timestamp must appear once (remove the duplicate line)")
-        if stamps and t < stamps[-1]:
-            raise DatasetError(f"{path}:{lineno}: timestamp {parts[0]} is earlier than {stamps[-1]:.6f} on line "
-                               f"{line_of[-1]}; the list must be sorted by time (e.g. sort -n)")
-        stamps.append(t)
-        names.append(parts[1])
-        line_of.append(lineno)
-    if not stamps:
-        raise DatasetError(f"{path}: no entries (the file is empty or holds only comments); "
-                           "expected one 'timestamp filename' per line")
-    return np.asarray(stamps, dtype=np.float64), names
-
-
-class _FileList:
-    """File paths under one folder, kept as one fixed-width byte array (~50 B per file instead of a `Path` object
-    and its strings, ~700 B): on 10,000-frame sequences the two per-frame lists were 7 MB of the peak memory.
-    Indexing makes the `Path`."""
-
-    def __init__(self, root: Path, names: list[str]) -> None:
-        self.root = root
-        self._root = str(root)
-        self._names = np.array([n.encode("utf-8", "surrogateescape") for n in names], dtype=np.bytes_)
-
-    def __len__(self) -> int:
-        return int(self._names.size)
-
-    def __getitem__(self, i: int) -> Path:
-        return Path(self.file(i))
-
-    def file(self, i: int) -> str:
-        """File ``i`` as a string (reading every frame through a `Path` would intern its parts in Python's table of
-        interned strings: ~2 MB more memory on a 10,000-frame run)."""
-        return os.path.join(self._root, bytes(self._names[i]).decode("utf-8", "surrogateescape"))
 
 
 _REDUCED_COLOR = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
@@ -244,8 +109,8 @@ class TumSequence:
         self.timestamps_s = rgb_t[ia]
         self.depth_timestamps_s = depth_t[ib]
         self._selected = (ia, ib)  # each frame's place in the colour and depth lists
-        self._rgb_paths = _FileList(self.root, [rgb_names[i] for i in ia])
-        self._depth_paths = _FileList(self.root, [depth_names[j] for j in ib])
+        self._rgb_paths = FileList(self.root, [rgb_names[i] for i in ia])
+        self._depth_paths = FileList(self.root, [depth_names[j] for j in ib])
         log.info("%s: %d associated rgb/depth frames (of %d rgb, %d depth)", self.root, ia.size, rgb_t.size, depth_t.size)
         self.groundtruth_path: Path | None = self.root / "groundtruth.txt"
         if not self.groundtruth_path.is_file():

@@ -257,7 +257,7 @@ def test_refine_reuses_a_references_points_and_a_replaced_frame_does_not(sample:
 
 @pytest.mark.parametrize("k", [1.345, 0.5, 1e-13, 0.0])
 def test_huber_weights_are_min_one_k_over_err_to_the_last_bit(k: float) -> None:
-    from cemslam.frontend.odometry import _robust_weights
+    from cemslam.frontend.photometric_refinement import robust_weights as _robust_weights
 
     rng = np.random.default_rng(3)
     err = np.concatenate([np.abs(rng.standard_normal(2000)) * 3, [0.0, k, np.nextafter(k, 2), 1e-300, np.inf, np.nan]])
