@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -115,6 +116,27 @@ def make_flow(config: OdometryConfig) -> FlowFn:
     return lambda ref, cur: dis(ref.gray, cur.gray)
 
 
+
+
+class FlowSamples(NamedTuple):
+    """The flow stage's samples (`RgbdOdometry._flow_samples`), one entry per sample each."""
+
+    us: np.ndarray
+    """(N,) int reference pixel column."""
+    vs: np.ndarray
+    """(N,) int reference pixel row."""
+    P: np.ndarray
+    """(N, 3) reference points, metres (camera frame of the reference)."""
+    u_obs: np.ndarray
+    """(N,) float flow target column in the current frame, pixels."""
+    v_obs: np.ndarray
+    """(N,) float flow target row, pixels."""
+    Zcur: np.ndarray
+    """(N,) current depth at the flow target, metres (0: none)."""
+
+    def take(self, keep: np.ndarray) -> FlowSamples:
+        """The samples where ``keep`` ((N,) bool) is True."""
+        return FlowSamples(*(a[keep] for a in self))
 
 
 class RgbdOdometry:
@@ -216,11 +238,11 @@ class RgbdOdometry:
                 proposals.append(carried)  # the previous pair's mask carried along its flow (or a keyframe's)
             gate, T_start = self._gate_dynamic(proposals, samples, T_start, ref.intrinsics)
             dynamic_mask = gate.mask
-            us, vs = samples[0], samples[1]
+            us, vs = samples.us, samples.vs
             static = ~dynamic_mask[vs, us]
             if not static.all():
-                movers_depth_m = float(np.median(samples[2][~static, 2]))
-            samples = tuple(a[static] for a in samples)  # type: ignore[assignment]
+                movers_depth_m = float(np.median(samples.P[~static, 2]))
+            samples = samples.take(static)
         odo = self._track_with_flow(ref, cur, samples, T_init, T_start)
         if gate is not None and gate.kept_fraction > 0 and odo.quality.ok:
             odo = self._background_fit(ref, cur, samples, T_init, T_start, odo, movers_depth_m)
@@ -232,7 +254,7 @@ class RgbdOdometry:
             odo.dynamic_mask = warp_mask_forward(dynamic_mask, flow)
         return odo
 
-    def _background_fit(self, ref: PreparedFrame, cur: PreparedFrame, samples: tuple[np.ndarray, ...],
+    def _background_fit(self, ref: PreparedFrame, cur: PreparedFrame, samples: FlowSamples,
                         T_init: np.ndarray, T_start: np.ndarray, odo: Odometry, movers_depth_m: float) -> Odometry:
         """``odo``, or the fit of the farther samples when the nearer ones move on their own.
 
@@ -249,17 +271,17 @@ class RgbdOdometry:
             movers_depth_m: median depth of the samples the gate kept out, metres.
         """
         cfg = self.config.dynamic
-        P = samples[2]
+        P = samples.P
         if not odo.quality.rms_residual_px > cfg.far_rms_px or not movers_depth_m < float(np.median(P[:, 2])):
             return odo
         far = P[:, 2] >= np.quantile(P[:, 2], cfg.far_quantile)
         if far.all():  # (one depth: nothing nearer to test the refit on)
             return odo
-        refit = self._track_with_flow(ref, cur, tuple(a[far] for a in samples), T_init, T_start)
+        refit = self._track_with_flow(ref, cur, samples.take(far), T_init, T_start)
         if not refit.quality.ok:
             return odo
         near = ~far
-        u_obs, v_obs = samples[3][near], samples[4][near]
+        u_obs, v_obs = samples.u_obs[near], samples.v_obs[near]
 
         def near_residual(T_ref_cur: np.ndarray) -> float:
             res, _ = self._flow_residual(P[near], u_obs, v_obs, se3_inv(T_ref_cur), ref.intrinsics)
@@ -271,7 +293,7 @@ class RgbdOdometry:
         return refit
 
     def _flow_samples(self, ref: PreparedFrame, cur: PreparedFrame, flow: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                      ) -> FlowSamples:
         """The flow stage's samples: pixels with a usable depth whose flow stays inside the image.
 
         Returns:
@@ -288,9 +310,9 @@ class RgbdOdometry:
         us, vs, Z, u_obs, v_obs = us[keep], vs[keep], Z[keep], u_obs[keep], v_obs[keep]
         P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
         Zcur = cur.depth_m[np.rint(v_obs).astype(np.int64), np.rint(u_obs).astype(np.int64)].astype(np.float64)
-        return us, vs, P, u_obs, v_obs, Zcur
+        return FlowSamples(us, vs, P, u_obs, v_obs, Zcur)
 
-    def _gate_dynamic(self, proposals: list[np.ndarray], samples: tuple[np.ndarray, ...], T: np.ndarray,
+    def _gate_dynamic(self, proposals: list[np.ndarray], samples: FlowSamples, T: np.ndarray,
                       intrinsics: np.ndarray) -> tuple[GateResult, np.ndarray]:
         """Fit the camera motion to the samples no proposal takes, then keep each proposal's regions that move
         against it (`gate_dynamic_mask`). When the proposals leave fewer than ``min_points`` static samples, they stand
@@ -315,7 +337,7 @@ class RgbdOdometry:
         z1 = np.where(P1[:, 2] > 1e-3, P1[:, 2], 1e-3)
         return np.stack([u_obs - (fx * P1[:, 0] / z1 + cx), v_obs - (fy * P1[:, 1] / z1 + cy)], axis=1), z1
 
-    def _track_with_flow(self, ref: PreparedFrame, cur: PreparedFrame, samples: tuple[np.ndarray, ...],
+    def _track_with_flow(self, ref: PreparedFrame, cur: PreparedFrame, samples: FlowSamples,
                          T_init: np.ndarray, T_start: np.ndarray) -> Odometry:
         """The flow stage from ``T_start`` (``T_cur_ref``) on ``samples`` (`_flow_samples`), then the refinement.
         A failed estimate returns ``T_init`` (``T_ref_cur``)."""
