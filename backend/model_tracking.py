@@ -57,8 +57,7 @@ class ModelTrackingConfig:
 
     Attributes:
         enabled: Align every keyframe to the model and add a model factor.
-        voxel_m: TSDF voxel size, metres. 2 cm: as accurate as 1 cm on every sequence measured, and the keyframe
-            model costs ~30 % less (measured: docs/tuning/backend.md#voxel_m).
+        voxel_m: TSDF voxel size, metres (2 cm: as accurate as 1 cm, and cheaper; docs/tuning/backend.md#voxel_m).
         block_resolution: Voxels per block side (Open3D's voxel block grid).
         initial_blocks: Hash map capacity allocated up front (it grows on demand).
         max_blocks: Memory bound: above this many blocks the model is cleared and restarted (each block costs
@@ -80,17 +79,15 @@ class ModelTrackingConfig:
         sigma_trans_m: Standard deviation of each translation component of a model factor, metres (the factor's
             covariance is then calibrated online against the front-end chain, ``gating.calibrate``).
         sigma_rot_deg: Standard deviation of each rotation component of a model factor, degrees. The depth-only
-            alignment pins rotation far less well than translation (median errors against ground truth
-            0.4-0.85 degrees per keyframe on real sequences), and tighter values raise the per-frame rotation
+            alignment pins rotation far less well than translation, and tighter values raise the per-frame rotation
             error. Measured effect: docs/tuning/gating.md.
         integration_pixel_offset: Pixels added to ``cx`` and ``cy`` when integrating (not when ray-casting or
             aligning), and
         integration_voxel_offset: voxels added to the integration pose's translation along each world axis:
             together they undo two convention mismatches between Open3D 0.20's TSDF integration and its ray cast
             (which the alignment uses), half a pixel and half a voxel. The defaults (0.5, -0.5) make the model
-            geometrically consistent: without them it drifts on exact synthetic data (noisy synthetic sequence:
-            optimized ATE 0.0106 m against 0.0036 m). 0 and 0 gives a lower ATE on 7-Scenes, whose ground truth
-            comes from a TSDF tracker of its own. Measured effect: docs/tuning/model.md, docs/tuning/gating.md.
+            geometrically consistent: without them it drifts on exact synthetic data (0 and 0 suits 7-Scenes' ground
+            truth, a TSDF tracker's own). Measured effect: docs/tuning/model.md, docs/tuning/gating.md.
         min_width: The pipeline skips the model when the working image is narrower than this, pixels: at
             160x120 that inconsistency (~1.5 cm) exceeds the front end's own error. Measured effect:
             docs/tuning/backend.md.

@@ -188,7 +188,7 @@ class RuntimeConfig(Validated):
     model_threads: Annotated[int, Range(ge=0)] = 1
     """Open3D's threads in the keyframe model's worker process (``model_process``; 0: one per core). Its fusion is the
     only multi-threaded step there; on two cores a second thread takes the tracking thread's core while it runs
-    (7-Scenes p99 2-10 ms lower with 1, the same trajectory)."""
+    (measured: docs/tuning/backend.md)."""
     loop_search_thread: bool = True
     """Search and verify each keyframe's loop closures in a background thread while the next frames are tracked.
     Its closures enter the pose graph ``loop_search_lag`` keyframes later instead of at their own (see

@@ -92,9 +92,8 @@ class OdometryConfig:
     `cemslam.frontend.edge_covariance`), inverted, times ``measured_cov_scale``. ``"inflated"``: inverted and times
     ``cov_inflation``, one constant for every sequence. Measured effect: docs/tuning/covariance.md."""
     measured_cov_scale: Annotated[float, Range(gt=0)] = 24.0
-    """Factor on the ``"measured"`` covariance: what the two measured factors leave unexplained, the same on
-    every real sequence of the tuning set (normalised squared error of frame-to-frame edges against ground truth:
-    median 4.9-5.7 where a calibrated covariance gives 5.35)."""
+    """Factor on the ``"measured"`` covariance per unit of split beyond 1: what the two measured factors leave
+    unexplained on real sensors, one constant for every real sequence (measured: docs/tuning/covariance.md)."""
     cov_inflation: Annotated[float, Range(gt=0)] = 3000.0
     """Factor on the covariance of the flow fit ``sigma^2 (Q^T W Q)^-1`` (used when the photometric refinement does
     not run) and, with ``covariance = "inflated"``, on the refinement's. Pixel errors are spatially correlated

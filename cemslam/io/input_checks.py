@@ -50,9 +50,8 @@ MAX_REGISTRATION_OFFSET_PX = 6.0
 """A frame whose colour/depth offset (`cemslam.io.registration`, pixels at a width of about 320) is larger is
 off."""
 MAX_FRAMES_OFF = 2 / 3
-"""The registration check warns when at least this fraction of its frames is off. Measured (docs/input.md): at
-most 25 % of the frames of good data are off (7-Scenes' unregistered cameras, TUM's depth ~15 ms out of phase
-with a fast camera), at least 80 % of misregistered, mirrored or desynchronised twins'."""
+"""The registration check warns when at least this fraction of its frames is off: between what good data and
+misregistered, mirrored or desynchronised twins give (measured: docs/input.md)."""
 MIN_REGISTRATION_FRAMES = 3
 """Fewer frames with enough depth contours than this: the registration check does not judge."""
 
