@@ -89,8 +89,9 @@ class OdometryConfig:
     """How the refined estimate's covariance is made. ``"measured"``: the refinement's information ``J^T W J``
     divided by two factors measured on each pair (the correlation of neighbouring samples' residuals, and how much
     the photometric and the depth halves of the data disagree beyond their information; see
-    `cemslam.frontend.edge_covariance`), inverted, times ``measured_cov_scale``. ``"inflated"``: inverted and times
-    ``cov_inflation``, one constant for every sequence. Measured effect: docs/tuning/covariance.md."""
+    `cemslam.frontend.edge_covariance`), inverted, times ``3 + measured_cov_scale (split - 1)``. ``"inflated"``:
+    inverted and times ``cov_inflation``, one constant for every sequence. Measured effect:
+    docs/tuning/covariance.md."""
     measured_cov_scale: Annotated[float, Range(gt=0)] = 24.0
     """Factor on the ``"measured"`` covariance per unit of split beyond 1: what the two measured factors leave
     unexplained on real sensors, one constant for every real sequence (measured: docs/tuning/covariance.md)."""
