@@ -94,6 +94,8 @@ class FactorCalibration:
         self._scale: dict[str, float] = {}
         self._ratio: dict[str, float] = {}
         self._pooled: tuple[float, float] | None = None  # (ratio, scale) over every kind's records
+        self._stale: set[str] = set()  # kinds observed since their estimate
+        self._pooled_stale = False
 
     def observe(self, kind: str, d: np.ndarray, S: np.ndarray, C: np.ndarray) -> None:
         """Record one factor of ``kind``: disagreement ``d`` (6,) ``[v, omega]`` with the chain, the chain's
@@ -105,11 +107,8 @@ class FactorCalibration:
             return  # (a factor the chain cannot be compared with says nothing about the kind)
         self._records[kind].append((d, S, C))
         self._counts[kind] += 1
-        if len(self._records[kind]) >= self.min_factors:
-            self._ratio[kind], self._scale[kind] = self._estimate(list(self._records[kind]))
-        pooled = [r for recs in self._records.values() for r in recs]
-        if len(pooled) >= self.min_factors:
-            self._pooled = self._estimate(pooled)
+        self._stale.add(kind)  # (estimated when next asked for: one estimate per factor, not two)
+        self._pooled_stale = True
 
     def _estimate(self, records: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[float, float]:
         d = np.stack([r[0] for r in records])
@@ -122,13 +121,26 @@ class FactorCalibration:
             return 1.0, 1.0
         return r, min(max(s, 1.0), self.max_scale)
 
+    def _refresh(self, kind: str) -> None:
+        if kind in self._stale:
+            self._stale.discard(kind)
+            if len(self._records[kind]) >= self.min_factors:
+                self._ratio[kind], self._scale[kind] = self._estimate(list(self._records[kind]))
+
     def scale(self, kind: str) -> float:
         """The factor on the covariances of ``kind`` (its own estimate, else the pooled one, else 1)."""
+        self._refresh(kind)
         if kind in self._scale:
             return self._scale[kind]
+        if self._pooled_stale:
+            self._pooled_stale = False
+            pooled = [r for recs in self._records.values() for r in recs]
+            if len(pooled) >= self.min_factors:
+                self._pooled = self._estimate(pooled)
         return self._pooled[1] if self._pooled is not None else 1.0
 
     def report(self) -> dict[str, Any]:
         """Per kind observed: factors seen, the disagreement ratio ``r`` (None while it borrows the pooled scale)
         and the scale in use (for ``report.json``)."""
-        return {k: {"n": int(n), "ratio": self._ratio.get(k), "scale": self.scale(k)} for k, n in self._counts.items()}
+        scales = {k: self.scale(k) for k in self._counts}  # (brings every estimate up to date)
+        return {k: {"n": int(n), "ratio": self._ratio.get(k), "scale": scales[k]} for k, n in self._counts.items()}
