@@ -1,5 +1,5 @@
 """The working resolution: full-resolution frames shrunk by an integer factor (the front end tracks at it; input
-reading and its checks use the same helpers, so they live below both).
+reading and its checks shrink frames the same way, so these functions sit below both).
 
 Images wider than ``max_width`` are shrunk by ``f = round(W / max_width)``: RGB and grey by area averaging
 (`shrink`), depth by averaging the valid depths of each ``f x f`` block (`downsample_depth`), and the

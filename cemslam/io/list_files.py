@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ from cemslam.errors import DatasetError
 from cemslam.io.text import read_text as _read_text
 from cemslam.io.text import shorten as _shorten
 
-__all__ = ["FileList", "read_list_file"]
+__all__ = ["FileList", "numbered_files", "read_list_file"]
 
 
 def read_list_file(path: Path) -> tuple[np.ndarray, list[str]]:
@@ -82,3 +83,15 @@ class FileList:
         """File ``i`` as a string (reading every frame through a `Path` would intern its parts in Python's table of
         interned strings: ~2 MB more memory on a 10,000-frame run)."""
         return os.path.join(self._root, bytes(self._names[i]).decode("utf-8", "surrogateescape"))
+
+
+def numbered_files(folder: Path, pattern: re.Pattern[str], prefix: str = "") -> list[tuple[int, str]]:
+    """``(number, prefix + name)`` of the files in ``folder`` whose name matches ``pattern`` (its first group: the
+    frame number), by number; empty when ``folder`` is not a directory. For layouts that name frames by number
+    instead of listing them (7-Scenes, ScanNet, Replica)."""
+    found = []
+    for p in folder.iterdir() if folder.is_dir() else ():
+        m = pattern.match(p.name)
+        if m:
+            found.append((int(m.group(1)), prefix + p.name))
+    return sorted(found)

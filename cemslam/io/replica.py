@@ -19,6 +19,7 @@ from cemslam.errors import DatasetError, FrameReadError, TrajectoryError
 from cemslam.geometry.trajectory import Trajectory
 from cemslam.io.calibration import Calibration
 from cemslam.io.camera_presets import read_preset
+from cemslam.io.list_files import numbered_files
 from cemslam.io.tum import TumSequence
 
 log = logging.getLogger(__name__)
@@ -30,13 +31,7 @@ _COLOUR = re.compile(r"^frame(\d+)\.(jpg|png)$")
 
 def colour_files(root: Path) -> list[tuple[int, str]]:
     """``(frame number, path relative to root)`` of the colour images in ``root/results``, by number."""
-    res = root / "results"
-    found = []
-    for p in res.iterdir() if res.is_dir() else ():
-        m = _COLOUR.match(p.name)
-        if m:
-            found.append((int(m.group(1)), f"results/{p.name}"))
-    return sorted(found)
+    return numbered_files(root / "results", _COLOUR, "results/")
 
 
 class ReplicaSequence(TumSequence):

@@ -20,6 +20,7 @@ import numpy as np
 from cemslam.errors import CalibrationError, DatasetError, FrameReadError
 from cemslam.geometry.trajectory import Trajectory
 from cemslam.io.calibration import Calibration, split_calibration
+from cemslam.io.list_files import numbered_files
 from cemslam.io.tum import TumSequence
 
 log = logging.getLogger(__name__)
@@ -30,13 +31,7 @@ _COLOUR = re.compile(r"^(\d+)\.(jpg|png)$")
 
 def colour_files(root: Path) -> list[tuple[int, str]]:
     """``(frame number, path relative to root)`` of the colour images in ``root/color``, by number."""
-    d = root / "color"
-    found = []
-    for p in d.iterdir() if d.is_dir() else ():
-        m = _COLOUR.match(p.name)
-        if m:
-            found.append((int(m.group(1)), f"color/{p.name}"))
-    return sorted(found)
+    return numbered_files(root / "color", _COLOUR, "color/")
 
 
 class ScanNetSequence(TumSequence):

@@ -20,6 +20,7 @@ from cemslam.errors import DatasetError, FrameReadError, TrajectoryError
 from cemslam.geometry.trajectory import Trajectory
 from cemslam.io.calibration import Calibration
 from cemslam.io.camera_presets import read_preset
+from cemslam.io.list_files import numbered_files
 from cemslam.io.tum import TumSequence
 
 log = logging.getLogger(__name__)
@@ -33,12 +34,7 @@ _COLOUR = re.compile(r"^frame-(\d+)\.color\.(png|jpg)$")
 
 def colour_files(root: Path) -> list[tuple[int, str]]:
     """``(frame number, file name)`` of the colour images in ``root``, by number."""
-    found = []
-    for p in root.iterdir() if root.is_dir() else ():
-        m = _COLOUR.match(p.name)
-        if m:
-            found.append((int(m.group(1)), p.name))
-    return sorted(found)
+    return numbered_files(root, _COLOUR)
 
 
 class SevenScenesSequence(TumSequence):
