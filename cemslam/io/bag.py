@@ -166,22 +166,29 @@ class BagSequence(TumSequence):
                 struct.pack("<I", len(enc)) + enc
         return np.concatenate([np.frombuffer(head, np.uint8), np.asarray(msg.data, dtype=np.uint8).reshape(-1)])
 
-    def _frame_bytes(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+    def _packed(self, topic: str, t_ns: int, i: int) -> np.ndarray:
+        """The message of ``topic`` at record time ``t_ns``, packed for the decoders (frame ``i``, for errors)."""
         try:
-            rgb = self._pack(self._message(self.colour_topic, int(self._rgb_ns[self._selected[0][i]])))
-            depth = None if self.config.rgb_only else self._pack(
-                self._message(self.depth_topic, int(self._depth_ns[self._selected[1][i]])))
+            return self._pack(self._message(topic, t_ns))
         except FrameReadError as e:
             raise FrameReadError(f"frame {i}: {e}", i) from None
-        return rgb, depth
+
+    def _colour_bytes(self, i: int) -> np.ndarray:
+        return self._packed(self.colour_topic, int(self._rgb_ns[self._selected[0][i]]), i)
+
+    def _depth_bytes(self, i: int) -> np.ndarray:
+        return self._packed(self.depth_topic, int(self._depth_ns[self._selected[1][i]]), i)
+
+    def _frame_bytes(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        return self._colour_bytes(i), None if self.config.rgb_only else self._depth_bytes(i)
 
     def stored_depth_m(self, i: int) -> np.ndarray:
         if self.config.rgb_only:
             raise DatasetError(f"{self._path}: no depth (dataset.rgb_only)")
-        return self._decode_depth(self._frame_bytes(i)[1], self._depth_paths.file(i), i)
+        return self._decode_depth(self._depth_bytes(i), self._depth_paths.file(i), i)
 
     def _read_rgb(self, path: Path, i: int = -1) -> np.ndarray:  # type: ignore[override]
-        return self._decode_rgb(self._frame_bytes(max(i, 0))[0], path, i)
+        return self._decode_rgb(self._colour_bytes(max(i, 0)), path, i)
 
     @staticmethod
     def _unpack(data: np.ndarray) -> tuple[str, dict[str, Any], np.ndarray]:
