@@ -168,7 +168,7 @@ class ChainGate:
         if dis is None:
             return cov
         d, S = dis
-        if kind in CALIBRATED_KINDS:
+        if self.config.calibrate and kind in CALIBRATED_KINDS:
             self.calibration.observe(kind, d, S, cov_v_omega)
         if not self.config.enabled or kind not in self.config.kinds:
             return cov
@@ -188,8 +188,8 @@ class ChainGate:
     def report(self) -> dict[str, Any]:
         """What the gate did (for ``report.json``): the threshold, factors tested and rejected per kind, the median
         normalised disagreement per kind."""
+        calibration = self.calibration.report() if self.config.calibrate else {}
         return {"enabled": self.config.enabled, "max_nees": self.max_nees, "checked": dict(self.checked),
                 "rejected": dict(self.rejected),
                 "median_nees": {k: float(np.median(v)) for k, v in self._nees.items() if v},
-                "scale": {k: v["scale"] for k, v in self.calibration.report().items()} if self.config.calibrate else {},
-                "calibration": self.calibration.report() if self.config.calibrate else {}}
+                "scale": {k: v["scale"] for k, v in calibration.items()}, "calibration": calibration}
