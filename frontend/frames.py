@@ -22,6 +22,7 @@ class PreparedFrame:
     """(4,) ``fx, fy, cx, cy`` at working resolution, pixels."""
     index: int = -1
     timestamp_s: float = 0.0
+    """Colour capture time, seconds."""
     rgb: np.ndarray | None = field(default=None, repr=False)
     """(h, w, 3) uint8 RGB at working resolution (for learned flow)."""
     gray_f32: np.ndarray | None = field(default=None, repr=False)
@@ -37,6 +38,9 @@ class PreparedFrame:
     dynamic_mask: np.ndarray | None = field(default=None, repr=False)
     """(h, w) bool, True on pixels of independently moving objects (set by the pipeline from the
     ``cemnet2`` front end); None when unknown."""
+    depth_timestamp_s: float | None = None
+    """Depth capture time, seconds, where the input says it (a TUM folder's ``depth.txt``, a bag's depth messages);
+    None: captured with the colour. The refinement's depth term uses it (`depth_time_ratio`)."""
     cache: dict[tuple[Any, ...], Any] = field(default_factory=dict, init=False, repr=False, compare=False)
     """What the front end derives from this frame alone, keyed by what it depends on, kept as long as the frame (a
     keyframe's sample points, reused by every frame tracked against it). `dataclasses.replace` starts a new one."""

@@ -153,20 +153,22 @@ class RgbdOdometry:
         self.flow = make_flow(self.config)
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
-                timestamp_s: float = 0.0) -> PreparedFrame:
+                timestamp_s: float = 0.0, depth_timestamp_s: float | None = None) -> PreparedFrame:
         """Convert a full-resolution frame to the working resolution (`working_resolution`, `shrink`).
 
         ``rgb`` is (H, W, 3) uint8 RGB, or (h, w, 3) already at the working size (decoded smaller), ``depth_m``
         (H, W) float32 metres (0 = invalid) and ``intrinsics`` (4,) ``fx, fy, cx, cy`` of the full-resolution
-        image, pixels.
+        image, pixels; ``timestamp_s`` the colour and ``depth_timestamp_s`` the depth capture time, seconds (None:
+        captured with the colour).
         """
         depth, Ks, f = working_resolution(rgb, depth_m, intrinsics, self.config.max_width)
         gray = shrink(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), f, depth.shape)  # (as they are when already that size)
         rgb_small = shrink(rgb, f, depth.shape)
-        return self.prepare_working(gray, depth, Ks, index, timestamp_s, rgb_small)
+        return self.prepare_working(gray, depth, Ks, index, timestamp_s, rgb_small, depth_timestamp_s)
 
     def prepare_working(self, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
-                        timestamp_s: float = 0.0, rgb: np.ndarray | None = None) -> PreparedFrame:
+                        timestamp_s: float = 0.0, rgb: np.ndarray | None = None,
+                        depth_timestamp_s: float | None = None) -> PreparedFrame:
         """A `PreparedFrame` from images already at working resolution (e.g. a stored keyframe).
 
         Args:
@@ -187,7 +189,7 @@ class RgbdOdometry:
         interp = cv2.merge([gray_f32, gu, gv, depth])
         interp_depth = cv2.merge([du, dv, valid_f, np.zeros_like(valid_f)])
         return PreparedFrame(gray, depth, np.asarray(intrinsics, dtype=np.float64), index, timestamp_s, rgb, gray_f32,
-                             interp[..., 1:3], interp, interp_depth)
+                             interp[..., 1:3], interp, interp_depth, depth_timestamp_s=depth_timestamp_s)
 
     def track(self, ref: PreparedFrame, cur: PreparedFrame, T_ref_cur_init: np.ndarray | None = None) -> Odometry:
         """Estimate the camera motion from ``ref`` to ``cur``.

@@ -156,7 +156,7 @@ class Open3dOdometry:
     # ------------------------------------------------------------------ frames
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
-                timestamp_s: float = 0.0) -> Open3dFrame:
+                timestamp_s: float = 0.0, depth_timestamp_s: float | None = None) -> Open3dFrame:
         """Convert a full-resolution frame to the working resolution and make its Open3D image.
 
         Args:
@@ -168,10 +168,11 @@ class Open3dOdometry:
         depth = np.ascontiguousarray(depth)
         rgb = shrink(rgb, f, depth.shape)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        return self.prepare_working(gray, depth, Ks, index, timestamp_s, np.ascontiguousarray(rgb))
+        return self.prepare_working(gray, depth, Ks, index, timestamp_s, np.ascontiguousarray(rgb), depth_timestamp_s)
 
     def prepare_working(self, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
-                        timestamp_s: float = 0.0, rgb: np.ndarray | None = None) -> Open3dFrame:
+                        timestamp_s: float = 0.0, rgb: np.ndarray | None = None,
+                        depth_timestamp_s: float | None = None) -> Open3dFrame:
         """An `Open3dFrame` from images already at working resolution (e.g. a stored keyframe).
 
         Args:
@@ -194,7 +195,8 @@ class Open3dOdometry:
                                             o3d.t.geometry.Image(depth))
         n_valid = int(np.count_nonzero((depth > max(oc.depth_min_m, 0.0)) & (depth <= oc.depth_max_m)))
         return Open3dFrame(gray=gray, depth_m=depth, intrinsics=np.asarray(intrinsics, dtype=np.float64), index=index,
-                           timestamp_s=timestamp_s, rgb=rgb, o3d_rgbd=rgbd, n_valid=n_valid)
+                           timestamp_s=timestamp_s, rgb=rgb, depth_timestamp_s=depth_timestamp_s, o3d_rgbd=rgbd,
+                           n_valid=n_valid)
 
     # ------------------------------------------------------------------ tracking
 

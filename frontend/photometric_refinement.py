@@ -21,9 +21,9 @@ from cemslam.frontend.edge_covariance import (
 from cemslam.frontend.frames import PreparedFrame
 from cemslam.frontend.motion_field_np import motion_field_rows_np
 from cemslam.frontend.odometry_config import OdometryConfig
-from cemslam.geometry.lie import se3_exp
+from cemslam.geometry.lie import se3_exp, se3_log
 
-__all__ = ["refine_photometric", "robust_scale", "robust_weights"]
+__all__ = ["depth_time_ratio", "refine_photometric", "robust_scale", "robust_weights"]
 
 
 def robust_scale(r: np.ndarray) -> float:
@@ -45,13 +45,32 @@ def robust_weights(err: np.ndarray, kind: str, k: float) -> np.ndarray:
     return np.ones_like(err)
 
 
+def depth_time_ratio(ref: PreparedFrame, cur: PreparedFrame) -> float:
+    """How much of the colour motion ``ref -> cur`` lies between the two depth captures: ``(t_d,cur - t_d,ref) /
+    (t_c,cur - t_c,ref)``, clipped to [0, 2]; 1 when either frame's depth capture time is unknown.
+
+    A sensor that captures depth and colour apart (TUM's Kinect: up to 30 ms, the offset changing from frame to frame,
+    so that the interval between two depth images differs from that between their colour images) sees the camera
+    move by a different amount between the two depth images; at constant velocity over the pair, the motion between
+    them is the colour motion's twist times this ratio. Only differences of each stream's own timestamps enter, so a
+    constant offset between the two streams' clocks changes nothing.
+    """
+    td0, td1 = ref.depth_timestamp_s, cur.depth_timestamp_s
+    dt = cur.timestamp_s - ref.timestamp_s
+    if td0 is None or td1 is None or not dt > 0:
+        return 1.0
+    return float(np.clip((td1 - td0) / dt, 0.0, 2.0))
+
+
 def refine_photometric(cfg: OdometryConfig, ref: PreparedFrame, cur: PreparedFrame, P: np.ndarray, us: np.ndarray,
                        vs: np.ndarray, T: np.ndarray, iterations: int | None = None,
                        neighbours: tuple[np.ndarray, np.ndarray] | None = None,
                        ) -> tuple[np.ndarray, np.ndarray, int, float] | None:
     """Gauss-Newton on ``I_cur(warp(x)) - I_ref(x)`` with ``J = grad(I_cur) . Q`` (see `OdometryConfig`),
     plus the depth residual when ``depth_term`` is on. Residuals are whitened by their robust scale, so
-    the returned normal matrix is an information matrix.
+    the returned normal matrix is an information matrix. The depth residual compares the two depth images under
+    the motion between their own capture times (the twist times `depth_time_ratio`: the colour motion when the
+    depth images are as far apart in time as the colour images).
 
     Args:
         P: (N, 3) reference points, metres; us, vs: (N,) their pixels; T: (4, 4) ``T_cur_ref`` estimate.
@@ -78,6 +97,9 @@ def refine_photometric(cfg: OdometryConfig, ref: PreparedFrame, cur: PreparedFra
     Qt = np.empty((2, 6, n))
     Jt, Jw, tmp = np.empty((6, n)), np.empty((6, n)), np.empty((6, n))
     Jd, Jdw = (np.empty((6, n)), np.empty((6, n))) if use_depth else (Jt, Jw)
+    k_depth = depth_time_ratio(ref, cur) if use_depth else 1.0
+    if k_depth != 1.0:
+        uvd, Qdt = np.empty((1, n, 2), np.float32), np.empty((2, 6, n))
     H = np.eye(6)
     it = 0
     inside_ratio = 0.0
@@ -114,21 +136,38 @@ def refine_photometric(cfg: OdometryConfig, ref: PreparedFrame, cur: PreparedFra
         H, rhs = H_p, g_p
         depth_used = False
         if use_depth:
-            dsamp = cv2.remap(cur.interp_depth, uv, None, cv2.INTER_LINEAR)[0].T  # (4, N) float32
+            if k_depth == 1.0:  # (depth captured with colour: the colour warp's lookups serve)
+                P1d, z1d, okd, dsamp = P1, z1, inside, cv2.remap(cur.interp_depth, uv, None, cv2.INTER_LINEAR)[0].T
+                depth_cur, Qd = samples[3], Qt
+            else:  # the motion between the depth captures: its own warp and lookups
+                Td = se3_exp(k_depth * se3_log(T))
+                P1d = Td[:3, :3] @ Pt + Td[:3, 3:4]
+                z1d = P1d[2]
+                rho_d = 1.0 / np.where(z1d > 1e-3, z1d, 1.0)
+                x1d, y1d = fx * P1d[0] * rho_d, fy * P1d[1] * rho_d
+                uvd[0, :, 0] = x1d + cx
+                uvd[0, :, 1] = y1d + cy
+                okd = ((z1d > 1e-3) & (uvd[0, :, 0] >= b) & (uvd[0, :, 0] <= w - 1 - b) & (uvd[0, :, 1] >= b)
+                       & (uvd[0, :, 1] <= h - 1 - b))
+                dsamp = cv2.remap(cur.interp_depth, uvd, None, cv2.INTER_LINEAR)[0].T
+                depth_cur = cv2.remap(cur.interp, uvd, None, cv2.INTER_LINEAR)[0, :, 3]
+                Qd = motion_field_rows_np(x1d, y1d, rho_d, fx, fy, out=Qdt)
             # Valid only where every bilinear neighbour is (the validity map is eroded, so depth is clean).
-            ok = inside & (dsamp[2] > 0.999)
+            ok = okd & (dsamp[2] > 0.999)
             if int(np.count_nonzero(ok)) >= cfg.min_points:
                 depth_used = True
-                rd = samples[3] - z1
+                rd = depth_cur - z1d
                 sd = robust_scale(rd[ok])
                 zd = rd / sd
                 wd = cfg.depth_weight * robust_weights(np.abs(zd), "huber", cfg.photometric_huber_k) * ok / sd**2
-                np.multiply(Qt[0], dsamp[0], out=Jd)
-                Jd += np.multiply(Qt[1], dsamp[1], out=tmp)
+                np.multiply(Qd[0], dsamp[0], out=Jd)
+                Jd += np.multiply(Qd[1], dsamp[1], out=tmp)
                 # minus d Z_warped / d delta for P1 -> P1 + v + omega x P1.
                 Jd[2] -= 1.0
-                Jd[3] -= P1[1]
-                Jd[4] += P1[0]
+                Jd[3] -= P1d[1]
+                Jd[4] += P1d[0]
+                if k_depth != 1.0:  # (the depth warp moves k_depth times the update, to first order)
+                    Jd *= k_depth
                 np.multiply(Jd, wd, out=Jdw)
                 H_d, g_d = Jdw @ Jd.T, -(Jdw @ rd)
                 H, rhs = H_p + H_d, g_p + g_d

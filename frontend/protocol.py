@@ -29,7 +29,7 @@ class FrontEnd(Protocol):
     `track_with_flow`. False: a direct method; `track_with_flow` ignores the flow."""
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
-                timestamp_s: float = 0.0) -> PreparedFrame:
+                timestamp_s: float = 0.0, depth_timestamp_s: float | None = None) -> PreparedFrame:
         """The frame ``rgb`` (H, W, 3) uint8, ``depth_m`` (H, W) float32 metres (0 = invalid), ``intrinsics`` (4,)
         ``fx, fy, cx, cy`` pixels, all at full resolution, brought to the working resolution. ``rgb`` may also come
         already shrunk to the working size, (H / f, W / f, 3) for the factor f of `working_factor_of` (a reader's
@@ -37,7 +37,8 @@ class FrontEnd(Protocol):
         ...
 
     def prepare_working(self, gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
-                        timestamp_s: float = 0.0, rgb: np.ndarray | None = None) -> PreparedFrame:
+                        timestamp_s: float = 0.0, rgb: np.ndarray | None = None,
+                        depth_timestamp_s: float | None = None) -> PreparedFrame:
         """A frame from images already at working resolution: ``gray`` (h, w) uint8, ``depth_m`` (h, w) float32
         metres (0 = invalid), ``intrinsics`` (4,) pixels at that size, ``rgb`` (h, w, 3) uint8 or None."""
         ...

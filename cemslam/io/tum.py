@@ -52,6 +52,8 @@ class Frame:
     rgb_factor: int = 1
     """``rgb`` is the colour image shrunk by this integer factor (1: full resolution, the size of ``depth_m`` and
     ``intrinsics``, which are always full resolution)."""
+    depth_timestamp_s: float | None = None
+    """Depth capture time, seconds, where the input gives one apart from the colour's (None: captured with it)."""
 
     @property
     def rgb_path(self) -> Path:
@@ -333,7 +335,9 @@ class TumSequence:
         if self._undistorter is not None:  # (set with the intrinsics above)
             rgb = self._undistorter.rgb(rgb)
             depth = None if depth is None else self._undistorter.depth(depth)
-        return Frame(i, float(self.timestamps_s[i]), rgb, depth, K, self._rgb_paths.file(i), f)
+        t_c, t_d = float(self.timestamps_s[i]), float(self.depth_timestamps_s[i])
+        return Frame(i, t_c, rgb, depth, K, self._rgb_paths.file(i), f,
+                     t_d if depth is not None and t_d != t_c else None)
 
     def frames(self, skip_bad: bool | None = None, colour_factor: int = 1) -> Iterator[Frame]:
         """Iterate over the frames, optionally skipping bad ones and (``config.repeated_images``) repeated ones.

@@ -50,6 +50,6 @@ def static_keyframe(cur: PreparedFrame, odometry: FrontEnd) -> PreparedFrame:
     if dyn is None:
         return cur
     kf = odometry.prepare_working(cur.gray, static_depth(cur.depth_m, dyn), cur.intrinsics, cur.index,
-                                  cur.timestamp_s, cur.rgb)
+                                  cur.timestamp_s, cur.rgb, cur.depth_timestamp_s)
     kf.dynamic_mask = dyn
     return kf

@@ -54,7 +54,8 @@ def prepared_stream(
 
     def read() -> Iterator[PreparedFrame]:
         for k, frame in enumerate(seq.frames(colour_factor=colour_factor)):
-            cur = odometry.prepare(frame.rgb, frame_depth(frame, depth_fn), intrinsics, k, frame.timestamp_s)
+            cur = odometry.prepare(frame.rgb, frame_depth(frame, depth_fn), intrinsics, k, frame.timestamp_s,
+                                   frame.depth_timestamp_s)
             if frame_ids is not None:
                 frame_ids.append(frame.index)
             yield cur

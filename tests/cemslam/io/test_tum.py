@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -90,8 +91,17 @@ def test_frame_contents(seq_dir: Path) -> None:
         np.testing.assert_allclose(fr.depth_m, _depth_raw(i).astype(np.float64) / 5000.0, rtol=1e-6)
         assert fr.depth_m[0, 0] == 0.0
         assert fr.rgb_path == seq_dir / f"rgb/{T0 + 0.1 * i:.6f}.png"
+        assert fr.depth_timestamp_s == pytest.approx(T0 + 0.1 * i + 0.005, abs=1e-6)  # (depth.txt's, 5 ms later)
     frames = list(seq)
     assert [f.index for f in frames] == list(range(N_FRAMES))
+
+
+def test_depth_timestamp_none_when_captured_with_colour(copy_sample: Callable[[Path, int], Path], tmp_path: Path,
+                                                         seq_dir: Path) -> None:
+    """A frame whose depth has the colour's timestamp (and a colour-only frame) carries no depth capture time."""
+    root = copy_sample(tmp_path / "s", 3)
+    assert all(f.depth_timestamp_s is None for f in TumSequence(root).frames())
+    assert TumSequence(seq_dir, DatasetConfig(rgb_only=True)).frame(0).depth_timestamp_s is None
 
 
 def test_depth_scale_config(seq_dir: Path) -> None:
