@@ -25,6 +25,7 @@ from cemslam.frontend.flow_classical import ClassicalFlowConfig
 from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.frontend.odometry_open3d import Open3dOdometryConfig
 from cemslam.io.tum import DatasetConfig
+from cemslam.renamed_keys import both_given_error, move_renamed, renamed_keys, warn_renamed
 from cemslam.validation import Choice, FieldError, Range, Validated, field_types, validate
 
 T = TypeVar("T")
@@ -407,14 +408,32 @@ def load_dataclass(cls: type[T], path: Path | str | None = None, overrides: list
     The file and the overrides are combined first and validated once, so interdependent keys (e.g.
     ``range_unit`` and the ranges of a training config) may be given in any order.
 
+    A renamed key (`cemslam.renamed_keys`, the ``RENAMED_KEYS`` of ``cls`` and its sections) is read as its new key
+    and logs one warning; the file, or the overrides together, giving both its old and its new key is an error.
+
     Raises:
-        ConfigError: unreadable file, unknown key, wrong type or invalid value.
+        ConfigError: unreadable file, unknown key, wrong type or invalid value, a renamed key given twice.
     """
+    table = renamed_keys(cls)
     data: dict[str, Any] = {}
     if path is not None:
-        _update(data, _read_toml(Path(path)))
+        from_file = _read_toml(Path(path))
+        for old, new in move_renamed(table, from_file, str(path)):
+            warn_renamed(old, new, str(path))
+        _update(data, from_file)
+    by_old: dict[str, str] = {}  # new key -> its old key, for the keys the overrides give by their old name
+    given: set[str] = set()  # the keys the overrides give by their own name
     for item in overrides or []:
-        _update(data, parse_override(item))
+        one = parse_override(item)
+        moved = move_renamed(table, one, "--set")
+        by_old.update((new, old) for old, new in moved)
+        if not moved:
+            given.add(item.split("=", 1)[0].strip())
+        _update(data, one)
+    for new, old in by_old.items():
+        if new in given:
+            raise both_given_error(old, new, "--set")
+        warn_renamed(old, new, "--set")
     return _merge(base if base is not None else cls(), data, "")
 
 

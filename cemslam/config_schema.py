@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from cemslam.config import Config, _toml_value
+from cemslam.renamed_keys import renamed_keys
 
 USER_KEYS = (
     "dataset.format", "dataset.camera", "dataset.intrinsics", "dataset.depth_scale", "dataset.topics",
@@ -154,6 +155,12 @@ def reference_markdown() -> str:
         default = "unset" if value is None else f"`{_toml_value(value)}`"
         text = doc.replace("|", "\\|") or " "
         lines.append(f"| `{key}`{' **user**' if key in user else ''} | {default} | {text} |")
+    renamed = renamed_keys(Config)
+    if renamed:
+        lines += ["", "## Renamed settings", "",
+                  "An old key still works, in a file or with `--set`: it is read as its new key and logs a warning.",
+                  "Giving both the old and the new key is an error.", "", "| old key | new key |", "|---|---|"]
+        lines += [f"| `{old}` | `{new}` |" for old, new in renamed.items()]
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
