@@ -249,7 +249,7 @@ def main() -> None:
         kind = state["config"]["model"]
         if kind in ("cemnet", "cemnet2") and not args.no_frontend:
             label = f"{name}: front end"
-            rows[label] = frontend_row(args.sequences, {"flow_source": kind, "checkpoint": str(path)}, args.outlier_px)
+            rows[label] = frontend_row(args.sequences, {"method": kind, "checkpoint": str(path)}, args.outlier_px)
             print(f"{label}: {rows[label]}", flush=True)
     if not (args.no_frontend or args.no_classical):
         for label, ov in (("classical (DIS), Huber IRLS: front end", {}),

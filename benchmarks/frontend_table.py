@@ -85,7 +85,7 @@ def main() -> None:
                 label = f"{name}: front end, MF† IRLS" + (" + refinement" if refine else "")
                 rows[label] = pipeline_rpe(
                     args.sequence, args.start, args.frames,
-                    ["frontend.flow_source=cemnet", f"frontend.checkpoint={path}",
+                    ["frontend.method=cemnet", f"frontend.checkpoint={path}",
                      f"frontend.photometric_iterations={refine}"],
                     args.out / f"run_{len(rows)}")
     for refine in (0, 8):

@@ -108,7 +108,7 @@ def main() -> None:
     for fe in frontends:
         for k, (label, sets) in enumerate(variants):
             for mode in ("RGB-D", "RGB-only"):
-                extra = [f"frontend.flow_source={fe}", *sets]
+                extra = [f"frontend.method={fe}", *sets]
                 if mode == "RGB-only":
                     extra += ["dataset.rgb_only=true", f"mono_depth.checkpoint='{args.depth_checkpoint}'"]
                 name = f"{fe} {mode}" + (f", {label}" if label else "")

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from cemslam.errors import CemslamError
-from cemslam.frontend.registry import FLOW_SOURCES
+from cemslam.frontend.registry import FRONTEND_METHODS
 from cemslam.machine import core_speed, machine_info
 
 log = logging.getLogger(__name__)
@@ -354,7 +354,7 @@ def run_bench(
 
     Args:
         sequences: TUM RGB-D folders.
-        frontends: ``frontend.flow_source`` values (`cemslam.frontend.registry.FLOW_SOURCES`).
+        frontends: ``frontend.method`` values (`cemslam.frontend.registry.FRONTEND_METHODS`).
         max_frames: use only the first N frames of each sequence.
         overrides: ``key=value`` config overrides for every run.
         scaling: a long sequence for the scaling run (or None).
@@ -365,9 +365,9 @@ def run_bench(
     """
     from cemslam.config import load_config
 
-    bad = [f for f in [*frontends, *([scaling_frontend] if scaling else [])] if f not in FLOW_SOURCES]
+    bad = [f for f in [*frontends, *([scaling_frontend] if scaling else [])] if f not in FRONTEND_METHODS]
     if bad:
-        raise CemslamError(f"unknown front end(s) {', '.join(bad)}; choose from {', '.join(FLOW_SOURCES)}")
+        raise CemslamError(f"unknown front end(s) {', '.join(bad)}; choose from {', '.join(FRONTEND_METHODS)}")
     overrides = list(overrides or [])
     config = load_config(None, overrides)  # validate the overrides once, before any run
     for s in [*sequences, *([scaling] if scaling else [])]:
@@ -386,7 +386,7 @@ def run_bench(
         for fe in frontends:
             k += 1
             run_dir = out_dir / "runs" / f"{seq.name}_{fe}"
-            ov = [f"frontend.flow_source={fe}", *overrides]
+            ov = [f"frontend.method={fe}", *overrides]
             if max_frames:
                 ov.append(f"dataset.max_frames={max_frames}")
             if progress:
@@ -422,7 +422,7 @@ def run_scaling(seq: Path, out_dir: Path, frames: list[int], frontend: str, over
         if progress:
             print(f"scaling: {n} frames ...", file=sys.stderr, flush=True)
         run_dir = out_dir / "scaling" / f"{n}"
-        child = _run_child(Path(seq), run_dir, [f"frontend.flow_source={frontend}", *overrides,
+        child = _run_child(Path(seq), run_dir, [f"frontend.method={frontend}", *overrides,
                                                 f"dataset.max_frames={n}", "output.plot=false"])
         rows.append({"n_frames": child["n_frames"], "run_s": child["run_s"], "fps": child["timing"]["fps"],
                      "peak_rss_mb": child["peak_rss_mb"], "rss_after_imports_mb": child["rss_after_imports_mb"],

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from cemslam.errors import CemslamError
-from cemslam.frontend.registry import BENCH_DEFAULT, FLOW_SOURCES, FRONT_ENDS
+from cemslam.frontend.registry import BENCH_DEFAULT, FRONT_ENDS, FRONTEND_METHODS
 from cemslam.io.camera_presets import preset_names
 
 LAYOUT_NAMES = ["tum", "7scenes", "scannet", "replica", "bag"]
@@ -73,7 +73,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         after.append("dataset.rgb_only=true")
     if args.depth_checkpoint is not None:
         after.append(f"mono_depth.checkpoint={str(args.depth_checkpoint)!r}")
-    before = [f"frontend.flow_source={args.frontend}"] if args.frontend is not None else []
+    before = [f"frontend.method={args.frontend}"] if args.frontend is not None else []
     config = _config_from_args(Config, args, before, after)
     if not args.quiet:
         from cemslam.io.layouts import LAYOUTS, detect_format
@@ -315,7 +315,7 @@ def _cmd_viz(args: argparse.Namespace) -> int:
 
     frontend = args.frontend or ("cemnet2" if BUNDLED_CEMNET2.is_file() else "classical")
     after = [f"frontend.checkpoint={str(args.checkpoint)!r}"] if args.checkpoint is not None else []
-    config = _config_from_args(Config, args, [f"frontend.flow_source={frontend}"], after)
+    config = _config_from_args(Config, args, [f"frontend.method={frontend}"], after)
     view = compute_pair(args.sequence, args.frames[0], args.frames[1], config)
     write_pair(view, args.out)
     means = view.mean_errors
@@ -358,8 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--topics", nargs=2, metavar=("RGB", "DEPTH"), help="a bag's colour and depth image topics "
                    "(default: found by message type and name)")
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
-    p.add_argument("--frontend", choices=FLOW_SOURCES, default=None,
-                   help="front end (default: classical, or the config's frontend.flow_source): "
+    p.add_argument("--frontend", choices=FRONTEND_METHODS, default=None,
+                   help="front end (default: classical, or the config's frontend.method): "
                         + "; ".join(f"{k.name}: {k.summary}" for k in FRONT_ENDS))
     p.add_argument("--map", type=Path, help="also write a fused map (.ply; mesh or, with --set map.kind=points, points)")
     p.add_argument("--rgb-only", action="store_true",
@@ -451,12 +451,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("sequences", type=Path, nargs="*", help="TUM RGB-D folders")
     p.add_argument("--out", type=Path, required=True, help="output folder: bench.json, bench.md, plots, runs/")
     p.add_argument("--frontends", default=",".join(BENCH_DEFAULT),
-                   help=f"comma-separated front ends, of {', '.join(FLOW_SOURCES)} (default: {','.join(BENCH_DEFAULT)})")
+                   help=f"comma-separated front ends, of {', '.join(FRONTEND_METHODS)} (default: {','.join(BENCH_DEFAULT)})")
     p.add_argument("--max-frames", type=int, help="use only the first N frames of each sequence")
     p.add_argument("--scaling", type=Path, metavar="LONG_SEQ",
                    help="also run the scaling test on this long sequence (first 100, 1000, 10000 frames)")
     p.add_argument("--scaling-frames", help="frame counts of the scaling run (default 100,1000,10000)")
-    p.add_argument("--scaling-frontend", choices=FLOW_SOURCES, default="classical",
+    p.add_argument("--scaling-frontend", choices=FRONTEND_METHODS, default="classical",
                    help="front end of the scaling run (default classical)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     _add_config_args(p, config_file=False)  # the same overrides for every run

@@ -267,7 +267,7 @@ class Config:
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     frontend: OdometryConfig = field(default_factory=OdometryConfig)
     open3d: Open3dOdometryConfig = field(default_factory=Open3dOdometryConfig)
-    """Settings of the Open3D peers (``frontend.flow_source = "open3d_legacy"`` / ``"open3d_tensor"``)."""
+    """Settings of the Open3D peers (``frontend.method = "open3d_legacy"`` / ``"open3d_tensor"``)."""
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     tracking_loss: TrackingLossConfig = field(default_factory=TrackingLossConfig)
     gating: GatingConfig = field(default_factory=GatingConfig)

@@ -25,7 +25,7 @@ from cemslam.renamed_keys import renamed_keys
 USER_KEYS = (
     "dataset.format", "dataset.camera", "dataset.intrinsics", "dataset.depth_scale", "dataset.topics",
     "dataset.start", "dataset.max_frames", "dataset.stride", "dataset.rgb_only", "dataset.skip_bad_frames",
-    "frontend.flow_source", "frontend.max_width", "frontend.checkpoint",
+    "frontend.method", "frontend.max_width", "frontend.checkpoint",
     "keyframes.enabled", "keyframes.max_translation_m", "keyframes.max_rotation_deg", "keyframes.max_frames",
     "gating.enabled", "gating.calibrate",
     "backend.incremental", "backend.final_batch",

@@ -85,8 +85,8 @@ FlowFn = Callable[[PreparedFrame, PreparedFrame], np.ndarray]
 
 
 def make_flow(config: OdometryConfig) -> FlowFn:
-    """A new flow source of ``config.flow_source`` (one per thread: they hold per-instance buffers)."""
-    if config.flow_source == "cemnet2":
+    """A new flow source of ``config.method`` (one per thread: they hold per-instance buffers)."""
+    if config.method == "cemnet2":
         from cemslam.frontend.flow_learned import LearnedFlowSeg
 
         seg_net = LearnedFlowSeg(config.checkpoint or None)
@@ -101,7 +101,7 @@ def make_flow(config: OdometryConfig) -> FlowFn:
             return flow, dyn
 
         return learned_seg  # type: ignore[return-value]  (flow plus Net_SEG's dynamic mask of the reference frame)
-    if config.flow_source == "cemnet":
+    if config.method == "cemnet":
         from cemslam.frontend.flow_learned import LearnedFlow
 
         net = LearnedFlow(config.checkpoint or None)
@@ -146,7 +146,7 @@ class RgbdOdometry:
     """
 
     uses_flow = True
-    """`track` computes dense flow of ``config.flow_source`` (`make_flow`)."""
+    """`track` computes dense flow of ``config.method`` (`make_flow`)."""
 
     def __init__(self, config: OdometryConfig | None = None) -> None:
         self.config = config or OdometryConfig()

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 from cemslam.frontend.dynamic_gate import DynamicGateConfig
 from cemslam.frontend.flow_classical import ClassicalFlowConfig
-from cemslam.frontend.registry import FLOW_SOURCES
+from cemslam.frontend.registry import FRONTEND_METHODS
 from cemslam.validation import Choice, Range, validate
 
 __all__ = ["ROBUST_KERNELS", "OdometryConfig"]
@@ -20,20 +20,23 @@ ROBUST_KERNELS = ("huber", "cauchy", "none")
 class OdometryConfig:
     """Settings of the two-frame front end."""
 
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"flow_source": "method"}
+    """Old key -> new key (`cemslam.renamed_keys`): ``flow_source`` chose the whole front end, flow or none."""
+
     max_width: Annotated[int, Range(ge=32)] = 320
     """Working resolution: images wider than this are shrunk by the integer factor ``round(W / max_width)``
     (640x480 -> 320x240; 320x240 stays as it is)."""
-    flow_source: Annotated[str, Choice(*FLOW_SOURCES)] = "classical"
-    """Flow of the first stage: ``classical`` (OpenCV DIS), ``cemnet`` (the learned Net_OF) or ``cemnet2``
+    method: Annotated[str, Choice(*FRONTEND_METHODS)] = "classical"
+    """The front end: ``classical`` (OpenCV DIS flow), ``cemnet`` (the learned Net_OF's flow) or ``cemnet2``
     (CeMNet^2: Net_OF + the static/dynamic Net_SEG; pixels of the dynamic layer are left out of the
-    estimate and reported as `Odometry.dynamic_mask`). ``open3d_legacy`` / ``open3d_tensor`` replace this
-    whole front end by Open3D's hybrid RGB-D odometry (the peers of `cemslam bench`, no flow; see
-    `cemslam.frontend.odometry_open3d`)."""
+    estimate and reported as `Odometry.dynamic_mask`), each flow fed to the motion-field estimate and the
+    refinement; or ``open3d_legacy`` / ``open3d_tensor``, Open3D's hybrid RGB-D odometry, which computes no flow
+    (the peers of `cemslam bench`; see `cemslam.frontend.odometry_open3d`)."""
     cemnet2_flow: Annotated[str, Choice("classical", "network")] = "classical"
     """The flow the ``cemnet2`` estimate uses: ``classical`` (DIS, the ``flow`` settings) or ``network`` (Net_OF's,
     the paper's). Net_SEG segments on Net_OF's flow either way. Measured effect: docs/cemnet2.md."""
     checkpoint: str = ""
-    """Checkpoint for ``flow_source = "cemnet"`` / ``"cemnet2"`` (empty: the one bundled with the package)."""
+    """Checkpoint for ``method = "cemnet"`` / ``"cemnet2"`` (empty: the one bundled with the package)."""
     flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
     """Classical flow settings."""
     dynamic: DynamicGateConfig = field(default_factory=DynamicGateConfig)

@@ -1,6 +1,6 @@
 """Open3D's RGB-D odometry as a front end: the peers that `cemslam bench` compares against, in our pipeline.
 
-Two methods, selected by ``frontend.flow_source``:
+Two methods, selected by ``frontend.method``:
 
 * ``open3d_legacy``: ``o3d.pipelines.odometry.compute_rgbd_odometry`` with
   ``RGBDOdometryJacobianFromHybridTerm`` (photometric + depth, Steinbruecker/Park), the accurate one;
@@ -42,7 +42,7 @@ from cemslam.frontend.odometry import (
     shrink,
     working_resolution,
 )
-from cemslam.frontend.registry import OPEN3D_SOURCES
+from cemslam.frontend.registry import OPEN3D_METHODS
 from cemslam.geometry.lie import adjoint, se3_inv
 from cemslam.validation import Length, Range, validate
 
@@ -50,7 +50,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class Open3dOdometryConfig:
-    """Settings of the Open3D peers (``frontend.flow_source = "open3d_legacy"`` or ``"open3d_tensor"``).
+    """Settings of the Open3D peers (``frontend.method = "open3d_legacy"`` or ``"open3d_tensor"``).
 
     The defaults are Open3D's own, except the depth range (4 m for both, the legacy default).
     """
@@ -134,11 +134,11 @@ class Open3dOdometry:
     def __init__(self, config: OdometryConfig | None = None, o3d_config: Open3dOdometryConfig | None = None) -> None:
         import open3d as o3d
 
-        self.config = config or OdometryConfig(flow_source="open3d_tensor")
-        if self.config.flow_source not in OPEN3D_SOURCES:
-            raise ValueError(f"Open3dOdometry serves flow_source {OPEN3D_SOURCES}, got {self.config.flow_source!r}")
+        self.config = config or OdometryConfig(method="open3d_tensor")
+        if self.config.method not in OPEN3D_METHODS:
+            raise ValueError(f"Open3dOdometry serves frontend.method {OPEN3D_METHODS}, got {self.config.method!r}")
         self.o3d_config = o3d_config or Open3dOdometryConfig()
-        self.method = self.config.flow_source
+        self.method = self.config.method
         self._o3d = o3d
         oc = self.o3d_config
         if self.method == "open3d_legacy":

@@ -14,7 +14,7 @@ import numpy as np
 
 from cemslam.frontend.odometry import Odometry, OdometryConfig, PreparedFrame, RgbdOdometry
 from cemslam.frontend.odometry_open3d import Open3dOdometry, Open3dOdometryConfig
-from cemslam.frontend.registry import OPEN3D_SOURCES
+from cemslam.frontend.registry import OPEN3D_METHODS
 from cemslam.geometry.resolution import working_factor
 
 
@@ -23,7 +23,7 @@ class FrontEnd(Protocol):
     """A two-frame RGB-D front end: `prepare` each frame once, then `track` any pair of prepared frames."""
 
     config: OdometryConfig
-    """Its settings (``flow_source`` names it)."""
+    """Its settings (``method`` names it)."""
     uses_flow: bool
     """True: `track` computes dense flow, so a caller may compute it ahead (``make_flow(config)``) and call
     `track_with_flow`. False: a direct method; `track_with_flow` ignores the flow."""
@@ -59,13 +59,13 @@ class FrontEnd(Protocol):
 def working_factor_of(config: OdometryConfig, o3d_config: Open3dOdometryConfig | None, width: int) -> int:
     """The integer factor by which the `make_frontend` front end's `prepare` shrinks a frame ``width`` pixels wide
     (`cemslam.geometry.resolution.working_factor` of its ``max_width``)."""
-    if config.flow_source in OPEN3D_SOURCES:
+    if config.method in OPEN3D_METHODS:
         return working_factor(width, (o3d_config or Open3dOdometryConfig()).max_width)
     return working_factor(width, config.max_width)
 
 
 def make_frontend(config: OdometryConfig, o3d_config: Open3dOdometryConfig | None = None) -> FrontEnd:
-    """The front end named by ``config.flow_source``: `RgbdOdometry` or, for an Open3D peer, `Open3dOdometry`."""
-    if config.flow_source in OPEN3D_SOURCES:
+    """The front end named by ``config.method``: `RgbdOdometry` or, for an Open3D peer, `Open3dOdometry`."""
+    if config.method in OPEN3D_METHODS:
         return Open3dOdometry(config, o3d_config)
     return RgbdOdometry(config)

@@ -1,4 +1,4 @@
-"""The front ends a run can use, by name (``frontend.flow_source``): the one list behind the config check,
+"""The front ends a run can use, by name (``frontend.method``): the one list behind the config check,
 ``cemslam run --frontend``, ``cemslam bench --frontends`` and the run report.
 
 Names with ``uses_flow`` are flow sources of our two-frame front end (`cemslam.frontend.odometry.RgbdOdometry`);
@@ -20,7 +20,7 @@ class FrontEndKind:
     """One front end a run can use."""
 
     name: str
-    """Its ``frontend.flow_source`` value."""
+    """Its ``frontend.method`` value."""
     uses_flow: bool
     """Dense flow between the two frames feeds the estimate (the front end's ``uses_flow``)."""
     summary: str
@@ -38,11 +38,11 @@ FRONT_ENDS = (
 )
 """Every front end, in the order of ``--help`` and of the bench."""
 
-FLOW_SOURCES = tuple(k.name for k in FRONT_ENDS)
-"""Every ``frontend.flow_source`` value."""
+FRONTEND_METHODS = tuple(k.name for k in FRONT_ENDS)
+"""Every ``frontend.method`` value."""
 
-OPEN3D_SOURCES = tuple(k.name for k in FRONT_ENDS if not k.uses_flow)
-"""The ``frontend.flow_source`` values served by `Open3dOdometry` (no flow)."""
+OPEN3D_METHODS = tuple(k.name for k in FRONT_ENDS if not k.uses_flow)
+"""The ``frontend.method`` values served by `Open3dOdometry` (no flow)."""
 
 BENCH_DEFAULT = tuple(k.name for k in FRONT_ENDS if k.bench_default)
 """The front ends ``cemslam bench`` compares when none are named."""
@@ -50,16 +50,16 @@ BENCH_DEFAULT = tuple(k.name for k in FRONT_ENDS if k.bench_default)
 
 def describe(config: OdometryConfig) -> str:
     """One line naming the front end of ``config`` and its method (the ``frontend.name`` of a run report)."""
-    if config.flow_source == "open3d_legacy":
+    if config.method == "open3d_legacy":
         return "open3d_legacy: Open3D compute_rgbd_odometry, RGBDOdometryJacobianFromHybridTerm"
-    if config.flow_source == "open3d_tensor":
+    if config.method == "open3d_tensor":
         return "open3d_tensor: Open3D t.pipelines.odometry.rgbd_odometry_multi_scale, Method.Hybrid"
     checkpoint = config.checkpoint or "bundled"
-    if config.flow_source == "classical":
+    if config.method == "classical":
         flow = f"DIS {config.flow.preset}"
-    elif config.flow_source == "cemnet2":
+    elif config.method == "cemnet2":
         flow = f"CeMNet^2 Net_OF + Net_SEG static layer ({checkpoint})"
     else:
         flow = f"CeMNet Net_OF ({checkpoint})"
     refine = " + photometric/depth refinement" if config.photometric_iterations > 0 else ""
-    return f"{config.flow_source}: {flow} flow -> motion-field IRLS{refine}"
+    return f"{config.method}: {flow} flow -> motion-field IRLS{refine}"

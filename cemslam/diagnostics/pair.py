@@ -43,7 +43,7 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
     Args:
         sequence_dir: any input `cemslam.io.layouts.open_sequence` reads.
         i, j: frame positions in the (strided) sequence of ``config.dataset``.
-        config: the run config; ``frontend.flow_source`` must be one of `VIZ_FRONTENDS`.
+        config: the run config; ``frontend.method`` must be one of `VIZ_FRONTENDS`.
 
     Raises:
         ConfigError: a front end without flow, or a checkpoint that cannot be used.
@@ -56,9 +56,9 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
     from cemslam.slam.frontends import apply_runtime, make_odometry
 
     fcfg = config.frontend
-    if fcfg.flow_source not in VIZ_FRONTENDS:
+    if fcfg.method not in VIZ_FRONTENDS:
         raise ConfigError(f"cemslam viz shows flow front ends ({', '.join(VIZ_FRONTENDS)}); "
-                          f"frontend.flow_source={fcfg.flow_source} computes no flow")
+                          f"frontend.method={fcfg.method} computes no flow")
     seq = open_sequence(sequence_dir, config.dataset)
     for name, k in (("I", i), ("J", j)):
         if not 0 <= k < len(seq):
@@ -86,7 +86,7 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
     inlier_px = 3.0 * fcfg.robust_k_px
     fields, twists, dynamic = layer_fits(flow, ref.depth_m, valid, ref.intrinsics, learned, inlier_px)
     layers = ("CeMNet^2 Net_SEG split" if learned is not None else
-              f"no learned split with {fcfg.flow_source}: robust single fit, inliers (static) / outliers (dynamic, "
+              f"no learned split with {fcfg.method}: robust single fit, inliers (static) / outliers (dynamic, "
               f"flow residual >= {inlier_px:g} px)")
     if ref.rgb is None or cur.rgb is None:
         raise ValueError("the front end's prepared frames carry no RGB")
@@ -96,7 +96,7 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
     difference = np.abs(cur.rgb.astype(np.float32) - ref.rgb.astype(np.float32)).mean(axis=2) / 255.0
     static = ~dynamic
     odo = odometry.track_with_flow(ref, cur, flow, dynamic_mask=learned)
-    view = PairView((i, j), fcfg.flow_source, layers, ref.rgb, cur.rgb, valid, flow.astype(np.float32), fields, twists,
+    view = PairView((i, j), fcfg.method, layers, ref.rgb, cur.rgb, valid, flow.astype(np.float32), fields, twists,
                     static, dynamic, difference.astype(np.float32), errors, region_means(errors, valid, static),
                     float(np.linalg.norm(flow, axis=2).max()),
                     se3_log(se3_inv(odo.T_ref_cur)) if odo.quality.ok else None, odo.quality.reason,

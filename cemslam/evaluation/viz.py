@@ -30,7 +30,7 @@ class PairView:
     frames: tuple[int, int]
     """``(I, J)``, positions in the (strided) sequence."""
     frontend: str
-    """``frontend.flow_source``."""
+    """``frontend.method``."""
     layers: str
     """Where the static/dynamic split comes from, in words (for the caption)."""
     rgb_i: np.ndarray

@@ -10,13 +10,13 @@ import sys
 
 from cemslam.config import Config
 from cemslam.frontend.protocol import FrontEnd, make_frontend, working_factor_of
-from cemslam.frontend.registry import OPEN3D_SOURCES, describe
+from cemslam.frontend.registry import OPEN3D_METHODS, describe
 
 __all__ = ["FrontEnd", "apply_runtime", "colour_factor", "frontend_name", "make_odometry", "uses_torch"]
 
 
 def make_odometry(config: Config) -> FrontEnd:
-    """The front end of ``config.frontend.flow_source``: ours (classical, cemnet, ...) or an Open3D peer."""
+    """The front end of ``config.frontend.method``: ours (classical, cemnet, ...) or an Open3D peer."""
     return make_frontend(config.frontend, config.open3d)
 
 
@@ -34,7 +34,7 @@ def frontend_name(config: Config) -> str:
 
 def uses_torch(config: Config) -> bool:
     """Whether a run of ``config`` computes with torch: a learned flow source, or RGB-only (the depth network)."""
-    return config.frontend.flow_source not in ("classical", *OPEN3D_SOURCES) or config.dataset.rgb_only
+    return config.frontend.method not in ("classical", *OPEN3D_METHODS) or config.dataset.rgb_only
 
 
 def apply_runtime(config: Config) -> None:

@@ -169,15 +169,15 @@ def test_registry_is_the_single_list_of_front_ends(tmp_path: Path) -> None:
     from cemslam import bench
     from cemslam.errors import CemslamError
     from cemslam.frontend.odometry import OdometryConfig
-    from cemslam.frontend.registry import BENCH_DEFAULT, FLOW_SOURCES, FRONT_ENDS
+    from cemslam.frontend.registry import BENCH_DEFAULT, FRONT_ENDS, FRONTEND_METHODS
     from cemslam.validation import Choice, field_types
 
     names = tuple(k.name for k in FRONT_ENDS)
-    assert FLOW_SOURCES == names and len(set(names)) == len(names)
+    assert FRONTEND_METHODS == names and len(set(names)) == len(names)
     assert tuple(_option("run", "--frontend").choices) == names
     assert tuple(_option("bench", "--scaling-frontend").choices) == names
     assert _option("bench", "--frontends").default == ",".join(BENCH_DEFAULT)
-    (choice,) = field_types(OdometryConfig)["flow_source"][1]
+    (choice,) = field_types(OdometryConfig)["method"][1]
     assert isinstance(choice, Choice) and choice.options == names
     # bench accepts every registry name (it fails later, on the missing folder) and lists them all otherwise.
     with pytest.raises(CemslamError, match="sequence folder not found"):

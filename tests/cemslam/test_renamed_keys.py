@@ -113,3 +113,15 @@ def test_the_run_config_table_is_valid_and_documented() -> None:
     reference = (Path(__file__).resolve().parents[2] / "docs" / "configuration.md").read_text()
     for old, new in renamed_keys(Config).items():
         assert f"| `{old}` | `{new}` |" in reference
+
+
+def test_frontend_flow_source_is_read_as_frontend_method(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """``frontend.flow_source`` chose the whole front end (Open3D's compute no flow): it is ``frontend.method`` now."""
+    p = tmp_path / "old.toml"
+    p.write_text('[frontend]\nflow_source = "open3d_tensor"\n')
+    with caplog.at_level(logging.WARNING):
+        assert load_dataclass(Config, p).frontend.method == "open3d_tensor"
+        assert load_dataclass(Config, None, ["frontend.flow_source=cemnet"]).frontend.method == "cemnet"
+    assert len(_renames(caplog)) == 2
+    with pytest.raises(ConfigError, match="give only 'frontend.method'"):
+        load_dataclass(Config, None, ["frontend.flow_source=cemnet", "frontend.method=classical"])

@@ -52,7 +52,7 @@ def test_bad_checkpoints_are_config_errors(tmp_path: Path) -> None:
 
 
 def test_odometry_uses_the_learned_flow(tmp_path: Path) -> None:
-    odo = RgbdOdometry(OdometryConfig(flow_source="cemnet", checkpoint=str(_checkpoint(tmp_path / "c.pt"))))
+    odo = RgbdOdometry(OdometryConfig(method="cemnet", checkpoint=str(_checkpoint(tmp_path / "c.pt"))))
     rng = np.random.default_rng(1)
     noise = rng.random((96, 128, 3)).astype(np.float32)
     rgb = np.clip(cv2.GaussianBlur(noise, (0, 0), 3.0) * 255 * 4 - 300, 0, 255).astype(np.uint8)  # smooth texture

@@ -32,7 +32,7 @@ def _frames(odo: Open3dOdometry, seq: TumSequence, idx: tuple[int, ...]) -> list
 def test_recovers_known_motion_as_T_ref_cur(sample: tuple[TumSequence, np.ndarray], method: str) -> None:
     """Synthetic frames with exact ground truth: the estimate is T_ref_cur (not its inverse)."""
     seq, gt = sample
-    odo = Open3dOdometry(OdometryConfig(flow_source=method))
+    odo = Open3dOdometry(OdometryConfig(method=method))
     ref, cur = _frames(odo, seq, (10, 11))
     res = odo.track(ref, cur)
     T_true = se3_inv(gt[10]) @ gt[11]
@@ -58,7 +58,7 @@ def test_covariance_translation_block_is_the_point_to_point_one(sample: tuple[Tu
     """
     seq, _ = sample
     cfg = Open3dOdometryConfig(cov_scale=1.0)
-    odo = Open3dOdometry(OdometryConfig(flow_source=method), cfg)
+    odo = Open3dOdometry(OdometryConfig(method=method), cfg)
     ref, cur = _frames(odo, seq, (20, 21))
     res = odo.track(ref, cur)
     assert res.quality.ok
@@ -94,7 +94,7 @@ def test_covariance_moves_to_the_right_perturbation() -> None:
 
 def test_failure_on_blank_frames(sample: tuple[TumSequence, np.ndarray]) -> None:
     seq, _ = sample
-    odo = Open3dOdometry(OdometryConfig(flow_source="open3d_tensor"))
+    odo = Open3dOdometry(OdometryConfig(method="open3d_tensor"))
     f = seq.frame(0)
     blank = odo.prepare(f.rgb, np.zeros_like(f.depth_m), seq.intrinsics.as_array(), 1)
     ref = odo.prepare(f.rgb, f.depth_m, seq.intrinsics.as_array(), 0)
@@ -102,4 +102,4 @@ def test_failure_on_blank_frames(sample: tuple[TumSequence, np.ndarray]) -> None
     assert not res.quality.ok and res.quality.reason
     assert np.allclose(np.diag(res.cov_v_omega)[:3], 1.0)  # the large failure covariance
     with pytest.raises(ValueError):
-        Open3dOdometry(OdometryConfig(flow_source="classical"))
+        Open3dOdometry(OdometryConfig(method="classical"))

@@ -31,11 +31,11 @@ def test_make_frontend(kind) -> None:  # noqa: ANN001
     if kind.name.startswith("cemnet"):
         pytest.importorskip("torch")
     o3d_config = Open3dOdometryConfig(max_width=320)
-    fe = make_frontend(OdometryConfig(flow_source=kind.name), o3d_config)
+    fe = make_frontend(OdometryConfig(method=kind.name), o3d_config)
     assert isinstance(fe, FrontEnd)
     assert fe.uses_flow is kind.uses_flow
     assert isinstance(fe, RgbdOdometry if kind.uses_flow else Open3dOdometry)
-    assert fe.config.flow_source == kind.name
+    assert fe.config.method == kind.name
     if not kind.uses_flow:
         assert fe.o3d_config is o3d_config
 
@@ -48,7 +48,7 @@ def test_working_factor_of_is_the_factor_prepare_shrinks_by(source: str, max_wid
     from cemslam.frontend.protocol import working_factor_of
     from cemslam.geometry.resolution import shrink
 
-    cfg, o3d_cfg = OdometryConfig(flow_source=source, max_width=max_width), Open3dOdometryConfig(max_width=max_width)
+    cfg, o3d_cfg = OdometryConfig(method=source, max_width=max_width), Open3dOdometryConfig(max_width=max_width)
     fe = make_frontend(cfg, o3d_cfg)
     rng = np.random.default_rng(1)
     rgb = rng.integers(0, 256, (96, 128, 3), dtype=np.uint8)

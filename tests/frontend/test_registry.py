@@ -8,12 +8,12 @@ import pytest
 
 from cemslam.frontend.flow_classical import ClassicalFlowConfig
 from cemslam.frontend.odometry import OdometryConfig
-from cemslam.frontend.registry import BENCH_DEFAULT, FLOW_SOURCES, FRONT_ENDS, OPEN3D_SOURCES, describe
+from cemslam.frontend.registry import BENCH_DEFAULT, FRONT_ENDS, FRONTEND_METHODS, OPEN3D_METHODS, describe
 
 
 def test_names() -> None:
-    assert FLOW_SOURCES == ("classical", "cemnet", "cemnet2", "open3d_legacy", "open3d_tensor")
-    assert OPEN3D_SOURCES == ("open3d_legacy", "open3d_tensor")
+    assert FRONTEND_METHODS == ("classical", "cemnet", "cemnet2", "open3d_legacy", "open3d_tensor")
+    assert OPEN3D_METHODS == ("open3d_legacy", "open3d_tensor")
     assert BENCH_DEFAULT == ("classical", "cemnet", "open3d_legacy", "open3d_tensor")
     assert all(k.summary for k in FRONT_ENDS)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -21,23 +21,23 @@ def test_names() -> None:
 
 
 def test_config_accepts_exactly_the_registry() -> None:
-    for name in FLOW_SOURCES:
-        assert OdometryConfig(flow_source=name).flow_source == name
-    with pytest.raises(ValueError, match=r"^frontend\.flow_source must be one of 'classical', .*, got 'orb'$"):
-        OdometryConfig(flow_source="orb")
+    for name in FRONTEND_METHODS:
+        assert OdometryConfig(method=name).method == name
+    with pytest.raises(ValueError, match=r"^frontend\.method must be one of 'classical', .*, got 'orb'$"):
+        OdometryConfig(method="orb")
 
 
 @pytest.mark.parametrize(("kwargs", "expected"), [
     ({}, "classical: DIS fast flow -> motion-field IRLS + photometric/depth refinement"),
     ({"flow": ClassicalFlowConfig(preset="medium"), "photometric_iterations": 0},
      "classical: DIS medium flow -> motion-field IRLS"),
-    ({"flow_source": "cemnet"}, "cemnet: CeMNet Net_OF (bundled) flow -> motion-field IRLS + photometric/depth refinement"),
-    ({"flow_source": "cemnet", "checkpoint": "a.pt", "photometric_iterations": 0},
+    ({"method": "cemnet"}, "cemnet: CeMNet Net_OF (bundled) flow -> motion-field IRLS + photometric/depth refinement"),
+    ({"method": "cemnet", "checkpoint": "a.pt", "photometric_iterations": 0},
      "cemnet: CeMNet Net_OF (a.pt) flow -> motion-field IRLS"),
-    ({"flow_source": "cemnet2", "checkpoint": "b.pt"},
+    ({"method": "cemnet2", "checkpoint": "b.pt"},
      "cemnet2: CeMNet^2 Net_OF + Net_SEG static layer (b.pt) flow -> motion-field IRLS + photometric/depth refinement"),
-    ({"flow_source": "open3d_legacy"}, "open3d_legacy: Open3D compute_rgbd_odometry, RGBDOdometryJacobianFromHybridTerm"),
-    ({"flow_source": "open3d_tensor"},
+    ({"method": "open3d_legacy"}, "open3d_legacy: Open3D compute_rgbd_odometry, RGBDOdometryJacobianFromHybridTerm"),
+    ({"method": "open3d_tensor"},
      "open3d_tensor: Open3D t.pipelines.odometry.rgbd_odometry_multi_scale, Method.Hybrid"),
 ])
 def test_describe(kwargs: dict, expected: str) -> None:

@@ -51,12 +51,12 @@ def _untrained_cemnet(path: Path) -> Path:
     return path
 
 
-@pytest.mark.parametrize("flow_source", ["classical", "cemnet"])
-def test_revisit_gets_loop_closures(sample_dir: Path, tmp_path: Path, flow_source: str) -> None:
+@pytest.mark.parametrize("method", ["classical", "cemnet"])
+def test_revisit_gets_loop_closures(sample_dir: Path, tmp_path: Path, method: str) -> None:
     seq = _there_and_back(sample_dir, tmp_path / "seq")
     overrides = ["output.plot=false"]
-    if flow_source == "cemnet":  # loop verification must work whatever the flow source (stored keyframes have no rgb)
-        overrides += ["frontend.flow_source=cemnet", f"frontend.checkpoint={_untrained_cemnet(tmp_path / 'c.pt')}"]
+    if method == "cemnet":  # loop verification must work whatever the flow source (stored keyframes have no rgb)
+        overrides += ["frontend.method=cemnet", f"frontend.checkpoint={_untrained_cemnet(tmp_path / 'c.pt')}"]
     result = run_sequence(seq, tmp_path / "out", load_config(None, overrides))
     loops = result.report["loop_closures"]
     assert loops, "the camera comes back over its own path: expected loop closures"

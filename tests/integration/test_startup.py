@@ -127,10 +127,10 @@ def test_a_run_with_the_keyframe_model_loads_open3d_where_the_model_is_but_not_t
 @pytest.mark.parametrize(("overrides", "expected"), [
     ([], False),
     (["model.enabled=false"], False),
-    (["frontend.flow_source=open3d_legacy"], False),
-    (["frontend.flow_source=open3d_tensor"], False),
-    (["frontend.flow_source=cemnet"], True),
-    (["frontend.flow_source=cemnet2"], True),
+    (["frontend.method=open3d_legacy"], False),
+    (["frontend.method=open3d_tensor"], False),
+    (["frontend.method=cemnet"], True),
+    (["frontend.method=cemnet2"], True),
     (["dataset.rgb_only=true"], True),
 ])
 def test_uses_torch(overrides: list[str], expected: bool) -> None:

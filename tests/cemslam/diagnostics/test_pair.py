@@ -25,7 +25,7 @@ CopySample = Callable[[Path, int], Path]  # the conftest fixture `copy_sample`
 
 
 def _config(frontend: str = "classical") -> Config:
-    return load_dataclass(Config, None, [f"frontend.flow_source={frontend}"])
+    return load_dataclass(Config, None, [f"frontend.method={frontend}"])
 
 
 @pytest.fixture(scope="module")

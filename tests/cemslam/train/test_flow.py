@@ -199,7 +199,7 @@ def test_exported_checkpoint_drives_the_front_end(sample_dir: Path, tmp_path: Pa
     model = export_checkpoint(run / "checkpoint_last.pt", tmp_path / "cemnet.pt")
     flow = LearnedFlow(model)
     assert (flow.width, flow.height) == (64, 48)
-    cfg = load_config(None, ["frontend.flow_source=cemnet", f"frontend.checkpoint={model}", "dataset.max_frames=6",
+    cfg = load_config(None, ["frontend.method=cemnet", f"frontend.checkpoint={model}", "dataset.max_frames=6",
                              "output.plot=false"])
     res = run_sequence(sample_dir, tmp_path / "out", cfg)
     assert "cemnet" in res.report["frontend"]["name"] and len(res.raw) == 6
