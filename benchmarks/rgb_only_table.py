@@ -33,9 +33,9 @@ def depth_error(seq_dir: Path, start: int, frames: int, checkpoint: str) -> dict
     import cv2
     import torch
 
-    from cemslam.frontend.depth_losses import depth_metrics
     from cemslam.frontend.depth_predictor import DepthPredictor
     from cemslam.io.tum import DatasetConfig, TumSequence
+    from cemslam.train.depth_losses import depth_metrics
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)

@@ -2,7 +2,7 @@
 
 The paper's CeMNet(RGB) takes its depth from a pretrained monocular network (Laina et al.); hub weights cannot
 be downloaded here, so the project trains this small network on its own data (``cemslam train-depth``,
-supervised by sensor depth, `cemslam.frontend.depth_losses`).
+supervised by sensor depth, `cemslam.train.depth_losses`).
 
 Design (sized for CPU inference at >= 30 fps on one thread at 160x128):
 

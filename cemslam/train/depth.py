@@ -1,7 +1,7 @@
 """Training of the monocular depth network (`cemslam.frontend.depth_net.DepthNet`) on TUM folders.
 
 Supervised by the folders' sensor depth, masked where it is invalid, with the scale-invariant plus berHu loss
-of `cemslam.frontend.depth_losses`. The RGB-only mode (``cemslam run --rgb-only``) uses the result.
+of `cemslam.train.depth_losses`. The RGB-only mode (``cemslam run --rgb-only``) uses the result.
 
 * `DepthTrainConfig`: every setting, defaults in code, overridden by a TOML file and ``--set key=value``
   (`cemslam.train.flow.load_train_config` with this dataclass as base; keys such as ``batch_size=4``,
@@ -31,10 +31,10 @@ import torch
 from torch import Tensor
 
 from cemslam.errors import DatasetError
-from cemslam.frontend.depth_losses import DepthLossWeights, depth_losses, depth_metrics, valid_mask
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
 from cemslam.io.tum import DatasetConfig, TumSequence
 from cemslam.train.data import FrameRange, RangeUnit, check_ranges, resolve_range
+from cemslam.train.depth_losses import DepthLossWeights, depth_losses, depth_metrics, valid_mask
 from cemslam.train.loop import (
     CHECKPOINT_NAME,
     Device,

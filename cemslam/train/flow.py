@@ -38,12 +38,12 @@ from torch.utils.data import DataLoader
 
 from cemslam.errors import ConfigError
 from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
-from cemslam.frontend.losses import LossWeights, cemnet_losses, loss_rot, loss_trans, pose_warp_loss
 from cemslam.frontend.motion_field import fit_twist
 from cemslam.frontend.pose_net import PoseNet, PoseNetConfig
 from cemslam.frontend.se3_torch import se3_exp, se3_inv, so3_angle
-from cemslam.frontend.segmentation import CeMNet2, SegNetConfig, cemnet2_losses
+from cemslam.frontend.segmentation import CeMNet2, SegNetConfig
 from cemslam.io.tum import DatasetConfig
+from cemslam.train.cemnet2_losses import cemnet2_losses
 from cemslam.train.data import FrameRange, PairDataset, RangeUnit, check_ranges, resolve_range
 from cemslam.train.loop import (
     CHECKPOINT_NAME,
@@ -61,6 +61,7 @@ from cemslam.train.loop import (
     set_rng_states,
     write_metrics,
 )
+from cemslam.train.losses import LossWeights, cemnet_losses, loss_rot, loss_trans, pose_warp_loss
 from cemslam.validation import Choice, Length, Range, validate
 
 __all__ = [
@@ -139,7 +140,7 @@ class TrainConfig:
     """``cemnet2``: temperature of the straight-through Gumbel-softmax."""
     seg_bootstrap: _Weight = 1.0
     """``cemnet2``: initial weight of the segmentation bootstrap (pseudo-labels from the robust single-motion
-    fit's outliers, `cemslam.frontend.segmentation.cemnet2_losses`), decayed linearly to 0 over
+    fit's outliers, `cemslam.train.cemnet2_losses`), decayed linearly to 0 over
     ``seg_bootstrap_steps``; 0: off."""
     seg_bootstrap_steps: _Count = 300
     """``cemnet2``: steps over which ``seg_bootstrap`` decays to 0."""
@@ -150,7 +151,7 @@ class TrainConfig:
     then learns only from ``seg_area``, ``seg_bootstrap`` and ``seg_pose``); see `CeMNet2.forward`."""
     seg_pose: _Weight = 0.0
     """``cemnet2``: weight of the pose-label segmentation term on the supervised samples (pseudo-labels from
-    the rigid warp by the ground-truth pose, `cemslam.frontend.segmentation.pose_consistency_labels`); 0: off."""
+    the rigid warp by the ground-truth pose, `cemslam.train.cemnet2_losses.pose_consistency_labels`); 0: off."""
     init_checkpoint: str = ""
     """Initialise Net_OF (``cemnet``, ``cemnet2``) from this checkpoint's flow network before training
     (``bundled``: the CeMNet checkpoint shipped with the package); ignored when resuming. For ``cemnet2``, a CeMNet^2

@@ -13,14 +13,11 @@ import torch
 from cemslam.frontend import motion_field as mf
 from cemslam.frontend.flow_learned import BUNDLED_CEMNET2, LearnedFlowSeg
 from cemslam.frontend.flow_net import FlowNetConfig
-from cemslam.frontend.losses import LossWeights
 from cemslam.frontend.odometry import warp_mask_forward
 from cemslam.frontend.segmentation import (
     CeMNet2,
     SegNetConfig,
-    cemnet2_losses,
     gumbel_softmax_st,
-    pose_consistency_labels,
     robust_single_fit,
     two_layer_fit,
 )
@@ -85,25 +82,15 @@ def test_robust_single_fit_finds_the_background_and_flags_the_object() -> None:
     assert float(r[m].median()) > 10 * float(r[~m].median())
 
 
-def test_cemnet2_is_end_to_end_differentiable_and_splits_with_the_true_mask() -> None:
+def test_the_segmentation_gradient_reaches_the_logits_through_each_layers_fit() -> None:
+    """Net_SEG's logits get a gradient through MF† of each layer (not only from the area prior)."""
     torch.manual_seed(0)
     net = CeMNet2(FlowNetConfig(base_channels=4, levels=2), SegNetConfig(base_channels=4, levels=2))
     b, h, w = 2, 32, 40
-    rgb0, rgb1 = torch.rand(b, 3, h, w), torch.rand(b, 3, h, w)
-    inv = torch.full((b, 1, h, w), 0.5)
-    valid = torch.ones(b, 1, h, w)
-    K = torch.tensor([[40.0, 40.0, 19.5, 15.5]] * b)
-    out = net(rgb0, rgb1, inv, inv, valid, K)
+    out = net(torch.rand(b, 3, h, w), torch.rand(b, 3, h, w), torch.full((b, 1, h, w), 0.5),
+              torch.full((b, 1, h, w), 0.5), torch.ones(b, 1, h, w), torch.tensor([[40.0, 40.0, 19.5, 15.5]] * b))
     seg = out["seg"]
     assert seg.shape == (b, 2, h, w) and torch.equal(seg.detach().sum(1), torch.ones(b, h, w))
-    T_gt = torch.eye(4).repeat(b, 1, 1)
-    T_gt[:, 0, 3] = 0.01
-    terms = cemnet2_losses(rgb0, rgb1, out, valid, LossWeights(), seg_area=0.01, T_gt=T_gt)
-    terms["total"].backward()
-    for name, module in (("flownet", net.flownet), ("segnet", net.segnet)):
-        g = sum(float(p.grad.abs().sum()) for p in module.parameters() if p.grad is not None)
-        assert np.isfinite(g) and g > 0, name
-    # The segmentation's gradient reaches the logits through MF† of each layer (not only the area prior).
     logits = out["logits"].detach().requires_grad_(True)
     s = _two_motion_scene(b=1, h=h, w=w, dtype=torch.float32)
     hard = gumbel_softmax_st(logits[:1], noise=False)
@@ -167,30 +154,3 @@ def test_cli_run_cemnet2_on_a_dynamic_sequence(tmp_path: Path) -> None:
     assert report["frontend"]["failures"] == 0
     assert report["metrics"]["raw"]["rpe_per_frame"]["trans_m"]["rmse"] < 0.05  # sane, not a benchmark
     assert BUNDLED_CEMNET2.stat().st_size < 3 * 2**20
-
-
-def test_pose_consistency_labels_find_the_moving_object(tmp_path: Path) -> None:
-    """With the true camera motion, pixels the rigid warp cannot explain lie on the moving box."""
-    from cemslam.synth import SynthConfig, generate_sequence
-    from cemslam.train.flow import PairDataset
-
-    seq = tmp_path / "dyn"
-    generate_sequence(seq, SynthConfig(width=160, height=128, n_frames=3, seed=100, moving_objects=1,
-                                       moving_object_size_m=(0.3, 0.45), moving_object_speed_mps=0.8,
-                                       moving_object_freq_hz=(0.8, 1.6), mean_speed_mps=0.25))
-    item = PairDataset([seq], 160, 128, [0, 3], "frame")[0]
-    b = {k: v[None] for k, v in item.items() if isinstance(v, torch.Tensor)}
-    pos, neg = pose_consistency_labels(b["rgb0"], b["rgb1"], b["inv_depth0"], b["inv_depth1"], b["T_cur_ref"],
-                                       b["intrinsics"])
-    import cv2
-
-    name = (seq / "mask.txt").read_text().splitlines()[2].split()[1]
-    gt = cv2.imread(str(seq / name), cv2.IMREAD_UNCHANGED) > 0
-    p, n = pos[0, 0].numpy() > 0, neg[0, 0].numpy() > 0
-    assert gt.mean() > 0.05 and not np.any(p & n)
-    assert p[gt].mean() > 0.2 and p[~gt].mean() < 0.05  # positives on the object, few elsewhere
-    assert n[~gt].mean() > 0.5 and n[gt].mean() < 0.5
-    # The identity motion on the same frame pair explains nothing that moved: more positives.
-    pos_id, _ = pose_consistency_labels(b["rgb0"], b["rgb1"], b["inv_depth0"], b["inv_depth1"],
-                                        torch.eye(4)[None], b["intrinsics"])
-    assert float(pos_id.sum()) > float(pos.sum())

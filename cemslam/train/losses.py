@@ -32,11 +32,10 @@ from typing import Annotated
 import torch
 from torch import Tensor
 
+from cemslam.frontend.motion_field import fit_twist, motion_field
+from cemslam.frontend.se3_torch import se3_exp, se3_inv, so3_angle
+from cemslam.frontend.warp import backward_warp, rigid_flow
 from cemslam.validation import Range, validate
-
-from .motion_field import fit_twist, motion_field
-from .se3_torch import se3_exp, se3_inv, so3_angle
-from .warp import backward_warp, rigid_flow
 
 __all__ = [
     "LossWeights",

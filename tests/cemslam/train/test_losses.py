@@ -6,7 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from cemslam.frontend.losses import (
+from cemslam.frontend.motion_field import motion_field
+from cemslam.frontend.se3_torch import se3_exp
+from cemslam.frontend.warp import rigid_flow
+from cemslam.geometry import lie
+from cemslam.train.losses import (
     LossWeights,
     cemnet_losses,
     loss_mf,
@@ -17,10 +21,6 @@ from cemslam.frontend.losses import (
     loss_trans,
     pose_warp_loss,
 )
-from cemslam.frontend.motion_field import motion_field
-from cemslam.frontend.se3_torch import se3_exp
-from cemslam.frontend.warp import rigid_flow
-from cemslam.geometry import lie
 
 H, W = 24, 32
 K = torch.tensor([[30.0, 29.0, 15.7, 11.4]], dtype=torch.float64)
