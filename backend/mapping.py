@@ -99,7 +99,7 @@ def _scalable_tsdf_works() -> bool:
 
 
 def integrate_tsdf(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[float, ...] | list[float], width: int,
-                   height: int, voxel_m: float = 0.01, sdf_trunc_m: float = 0.04, depth_trunc_m: float = 4.0
+                   height: int, voxel_m: float = 0.01, sdf_trunc_m: float = 0.04, depth_max_m: float = 4.0
                    ) -> o3d.geometry.TriangleMesh:
     """Integrate posed RGB-D frames into a scalable TSDF volume and extract a coloured mesh.
 
@@ -115,7 +115,7 @@ def integrate_tsdf(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[
         height: image height, pixels.
         voxel_m: TSDF voxel size, metres.
         sdf_trunc_m: TSDF truncation distance, metres (typically 3-5 voxels).
-        depth_trunc_m: readings farther than this are ignored, metres.
+        depth_max_m: readings farther than this are ignored, metres.
 
     Returns:
         Mesh in the world frame (metres) with per-vertex RGB colours in [0, 1] and vertex normals; empty
@@ -127,13 +127,13 @@ def integrate_tsdf(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[
     K = _check_common(intrinsics, width, height, voxel_m)
     if not np.isfinite(sdf_trunc_m) or sdf_trunc_m <= 0:
         raise ValueError(f"sdf_trunc_m must be > 0, got {sdf_trunc_m}")
-    if not np.isfinite(depth_trunc_m) or depth_trunc_m <= 0:
-        raise ValueError(f"depth_trunc_m must be > 0, got {depth_trunc_m}")
+    if not np.isfinite(depth_max_m) or depth_max_m <= 0:
+        raise ValueError(f"depth_max_m must be > 0, got {depth_max_m}")
     width, height = int(width), int(height)
     if _scalable_tsdf_works():
-        mesh, n = _integrate_scalable(frames, K, width, height, voxel_m, sdf_trunc_m, depth_trunc_m)
+        mesh, n = _integrate_scalable(frames, K, width, height, voxel_m, sdf_trunc_m, depth_max_m)
     else:
-        mesh, n = _integrate_voxel_block_grid(frames, K, width, height, voxel_m, sdf_trunc_m, depth_trunc_m)
+        mesh, n = _integrate_voxel_block_grid(frames, K, width, height, voxel_m, sdf_trunc_m, depth_max_m)
     mesh.compute_vertex_normals()
     logger.info(
         "TSDF: integrated %d frames (voxel %.3f m): %d vertices, %d triangles",
@@ -146,7 +146,7 @@ def integrate_tsdf(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[
 
 
 def _integrate_scalable(frames: Iterable[FrameTuple], K: np.ndarray, width: int, height: int, voxel_m: float,
-                        sdf_trunc_m: float, depth_trunc_m: float) -> tuple[o3d.geometry.TriangleMesh, int]:
+                        sdf_trunc_m: float, depth_max_m: float) -> tuple[o3d.geometry.TriangleMesh, int]:
     """Legacy ``ScalableTSDFVolume`` integration; returns ``(mesh, number of frames)``."""
     intrinsic = o3d.camera.PinholeCameraIntrinsic(width, height, K[0], K[1], K[2], K[3])
     volume = o3d.pipelines.integration.ScalableTSDFVolume(
@@ -161,7 +161,7 @@ def _integrate_scalable(frames: Iterable[FrameTuple], K: np.ndarray, width: int,
             o3d.geometry.Image(rgb),
             o3d.geometry.Image(depth),
             depth_scale=1.0,
-            depth_trunc=float(depth_trunc_m),
+            depth_trunc=float(depth_max_m),
             convert_rgb_to_intensity=False,
         )
         # Open3D's extrinsic is world-to-camera.
@@ -172,7 +172,7 @@ def _integrate_scalable(frames: Iterable[FrameTuple], K: np.ndarray, width: int,
 
 
 def _integrate_voxel_block_grid(frames: Iterable[FrameTuple], K: np.ndarray, width: int, height: int, voxel_m: float,
-                                sdf_trunc_m: float, depth_trunc_m: float) -> tuple[o3d.geometry.TriangleMesh, int]:
+                                sdf_trunc_m: float, depth_max_m: float) -> tuple[o3d.geometry.TriangleMesh, int]:
     """Tensor ``VoxelBlockGrid`` integration (CPU), same conventions; returns ``(legacy mesh, frames)``."""
     o3c = o3d.core
     device = o3c.Device("CPU:0")
@@ -197,7 +197,7 @@ def _integrate_voxel_block_grid(frames: Iterable[FrameTuple], K: np.ndarray, wid
         T_cam_world = o3c.Tensor(se3_inv(T_world_cam), o3c.float64)
         if np.any(depth_u16):
             blocks = vbg.compute_unique_block_coordinates(
-                depth_t, intrinsic, T_cam_world, _VBG_DEPTH_SCALE, float(depth_trunc_m), trunc_voxel_multiplier=trunc_mult
+                depth_t, intrinsic, T_cam_world, _VBG_DEPTH_SCALE, float(depth_max_m), trunc_voxel_multiplier=trunc_mult
             )
             vbg.integrate(
                 blocks,
@@ -207,7 +207,7 @@ def _integrate_voxel_block_grid(frames: Iterable[FrameTuple], K: np.ndarray, wid
                 intrinsic,
                 T_cam_world,
                 _VBG_DEPTH_SCALE,
-                float(depth_trunc_m),
+                float(depth_max_m),
                 trunc_voxel_multiplier=trunc_mult,
             )
         n += 1
@@ -221,7 +221,7 @@ def _integrate_voxel_block_grid(frames: Iterable[FrameTuple], K: np.ndarray, wid
 
 
 def point_cloud(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[float, ...] | list[float], width: int,
-                height: int, voxel_m: float = 0.01, stride: int = 4, depth_trunc_m: float = 4.0) -> o3d.geometry.PointCloud:
+                height: int, voxel_m: float = 0.01, stride: int = 4, depth_max_m: float = 4.0) -> o3d.geometry.PointCloud:
     """Back-project posed RGB-D frames into one coloured world point cloud (the fast map option).
 
     Args:
@@ -231,7 +231,7 @@ def point_cloud(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[flo
         height: image height, pixels.
         voxel_m: voxel size of the final downsampling, metres.
         stride: use every ``stride``-th pixel along each image axis.
-        depth_trunc_m: readings farther than this are ignored, metres.
+        depth_max_m: readings farther than this are ignored, metres.
 
     Returns:
         Point cloud in the world frame (metres) with RGB colours in [0, 1]; empty when there are no
@@ -243,8 +243,8 @@ def point_cloud(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[flo
     K = _check_common(intrinsics, width, height, voxel_m)
     if int(stride) != stride or stride < 1:
         raise ValueError(f"stride must be an integer >= 1, got {stride}")
-    if not np.isfinite(depth_trunc_m) or depth_trunc_m <= 0:
-        raise ValueError(f"depth_trunc_m must be > 0, got {depth_trunc_m}")
+    if not np.isfinite(depth_max_m) or depth_max_m <= 0:
+        raise ValueError(f"depth_max_m must be > 0, got {depth_max_m}")
     width, height, stride = int(width), int(height), int(stride)
     fx, fy, cx, cy = K
     vv, uu = np.mgrid[0:height:stride, 0:width:stride]
@@ -256,7 +256,7 @@ def point_cloud(frames: Iterable[FrameTuple], intrinsics: np.ndarray | tuple[flo
     for i, frame in enumerate(frames):
         rgb, depth, T_world_cam = _check_frame(frame, i, width, height)
         z = depth[::stride, ::stride].astype(np.float64)
-        ok = (z > 0) & (z <= depth_trunc_m)
+        ok = (z > 0) & (z <= depth_max_m)
         zc = z[ok]
         p_cam = np.stack([rx[ok] * zc, ry[ok] * zc, zc], axis=1)  # (N, 3) camera frame
         points.append(p_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3])  # p_world = T_world_cam @ p_cam

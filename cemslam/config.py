@@ -206,6 +206,9 @@ class RuntimeConfig(Validated):
 class MapConfig(Validated):
     """The fused map written with ``cemslam run --map OUT.ply`` (optimized poses)."""
 
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"depth_trunc_m": "depth_max_m"}
+    """Old key -> new key (`cemslam.renamed_keys`): the depth limit of the fusion, spelt like the others."""
+
     SECTION: ClassVar[str] = "map"
 
     kind: Annotated[str, Choice("mesh", "points")] = "mesh"
@@ -214,7 +217,7 @@ class MapConfig(Validated):
     """Voxel size, metres."""
     frame_stride: Annotated[int, Range(ge=1)] = 5
     """Integrate every n-th frame."""
-    depth_trunc_m: Annotated[float, Range(gt=0)] = 4.0
+    depth_max_m: Annotated[float, Range(gt=0)] = 4.0
     """Depths beyond this are ignored, metres."""
 
 

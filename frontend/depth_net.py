@@ -11,7 +11,7 @@ Design (sized for CPU inference at >= 30 fps on one thread at 160x128):
   1/``2**levels`` of the input size, so height and width must be divisible by ``2**levels``.
 * **Decoder** (U-Net): bilinear upsampling, concatenation with the encoder skip, a 3x3 fusion convolution,
   up to half resolution; a 3x3 head predicts **log depth** (metres), bilinearly upsampled to the input size.
-* **Output**: ``depth = exp(clamp(log_depth, log(min_depth_m), log(max_depth_m)))`` in metres, (B, 1, H, W);
+* **Output**: ``depth = exp(clamp(log_depth, log(depth_min_m), log(depth_max_m)))`` in metres, (B, 1, H, W);
   `DepthNet.forward` returns log depth, `DepthNet.depth` metres.
 
 Input: (B, 3, H, W) RGB in [0, 1] (centred internally).
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -36,15 +36,18 @@ from cemslam.validation import Range, validate
 class DepthNetConfig:
     """DepthNet hyper-parameters."""
 
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"min_depth_m": "depth_min_m", "max_depth_m": "depth_max_m"}
+    """Old key -> new key (`cemslam.renamed_keys`; also read from checkpoints written before the rename)."""
+
     base_channels: Annotated[int, Range(ge=1)] = 16
     """Channels of the first (half-resolution) level."""
     max_channels: int = 96
     """Cap on the channels of the deeper levels."""
     levels: Annotated[int, Range(ge=2, le=7)] = 5
     """Number of stride-2 encoder levels (input sides must be divisible by ``2**levels``)."""
-    min_depth_m: Annotated[float, Range(gt=0)] = 0.1
+    depth_min_m: Annotated[float, Range(gt=0)] = 0.1
     """Smallest depth the network can output, metres."""
-    max_depth_m: float = 10.0
+    depth_max_m: float = 10.0
     """Largest depth the network can output, metres."""
     init_depth_m: float = 2.0
     """Depth the untrained network predicts everywhere (bias of the head), metres."""
@@ -53,9 +56,9 @@ class DepthNetConfig:
         validate(self)
         if self.max_channels < self.base_channels:
             raise ValueError(f"max_channels must be >= base_channels ({self.base_channels}), got {self.max_channels}")
-        if not self.min_depth_m < self.init_depth_m < self.max_depth_m:
-            raise ValueError("need 0 < min_depth_m < init_depth_m < max_depth_m, got "
-                             f"{self.min_depth_m}, {self.init_depth_m}, {self.max_depth_m}")
+        if not self.depth_min_m < self.init_depth_m < self.depth_max_m:
+            raise ValueError("need 0 < depth_min_m < init_depth_m < depth_max_m, got "
+                             f"{self.depth_min_m}, {self.init_depth_m}, {self.depth_max_m}")
 
 
 def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
@@ -107,7 +110,7 @@ class DepthNet(nn.Module):
             rgb: (B, 3, H, W) float in [0, 1]; H and W divisible by `multiple`.
 
         Returns:
-            (B, 1, H, W) natural log of the depth in metres, clamped to ``[log min_depth_m, log max_depth_m]``.
+            (B, 1, H, W) natural log of the depth in metres, clamped to ``[log depth_min_m, log depth_max_m]``.
         """
         if rgb.ndim != 4 or rgb.shape[1] != 3:
             raise ValueError(f"rgb must be (B, 3, H, W), got {tuple(rgb.shape)}")
@@ -125,7 +128,7 @@ class DepthNet(nn.Module):
             x = fuse(torch.cat([x, skips[k]], dim=1))
         log_d = F.interpolate(self.head(x), size=(h, w), mode="bilinear", align_corners=False)
         cfg = self.config
-        return log_d.clamp(math.log(cfg.min_depth_m), math.log(cfg.max_depth_m))
+        return log_d.clamp(math.log(cfg.depth_min_m), math.log(cfg.depth_max_m))
 
     def depth(self, rgb: Tensor) -> Tensor:
         """(B, 1, H, W) depth in metres for (B, 3, H, W) RGB in [0, 1] (see `forward`)."""

@@ -11,6 +11,7 @@ import torch
 
 from cemslam.frontend.checkpoints import load_inference_checkpoint
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
+from cemslam.renamed_keys import move_renamed, renamed_keys
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +37,9 @@ class DepthPredictor:
     def __init__(self, checkpoint: Path | str | None = None, device: str = "cpu") -> None:
         path = Path(checkpoint) if checkpoint else BUNDLED_DEPTH_CHECKPOINT
         state, cfg = load_inference_checkpoint(path, "depthnet", "depth network", device, made_by="cemslam train-depth")
-        self.net = DepthNet(DepthNetConfig(**cfg["net"]))
+        net_config = dict(cfg["net"])
+        move_renamed(renamed_keys(DepthNetConfig), net_config, str(path))  # (a checkpoint from before a rename)
+        self.net = DepthNet(DepthNetConfig(**net_config))
         self.net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["model"].items()})
         self.net.eval().to(device)
         self.width, self.height = int(cfg["width"]), int(cfg["height"])

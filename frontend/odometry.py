@@ -446,7 +446,7 @@ class RgbdOdometry:
         vs, us = np.mgrid[b: h - b: st, b: w - b: st]
         us, vs = us.ravel(), vs.ravel()
         Z = ref.depth_m[vs, us].astype(np.float64)
-        keep = (Z > cfg.min_depth_m) & (Z < cfg.max_depth_m)
+        keep = (Z > cfg.depth_min_m) & (Z < cfg.depth_max_m)
         return us[keep], vs[keep], Z[keep]
 
     def _covariance_from_information(self, H: np.ndarray) -> np.ndarray:
@@ -486,7 +486,7 @@ class RgbdOdometry:
         ``ref.cache``: a keyframe's are the same for every frame tracked against it (read-only)."""
         cfg = self.config
         measured = cfg.covariance == "measured"  # (only the measured covariance needs the neighbours)
-        key = ("reference_points", cfg.pixel_stride, cfg.border_px, cfg.min_depth_m, cfg.max_depth_m, measured)
+        key = ("reference_points", cfg.pixel_stride, cfg.border_px, cfg.depth_min_m, cfg.depth_max_m, measured)
         hit = ref.cache.get(key)
         if hit is None:
             fx, fy, cx, cy = ref.intrinsics

@@ -20,8 +20,10 @@ ROBUST_KERNELS = ("huber", "cauchy", "none")
 class OdometryConfig:
     """Settings of the two-frame front end."""
 
-    RENAMED_KEYS: ClassVar[dict[str, str]] = {"flow_source": "method"}
-    """Old key -> new key (`cemslam.renamed_keys`): ``flow_source`` chose the whole front end, flow or none."""
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"flow_source": "method", "min_depth_m": "depth_min_m",
+                                              "max_depth_m": "depth_max_m"}
+    """Old key -> new key (`cemslam.renamed_keys`): ``flow_source`` chose the whole front end, flow or none; the depth
+    limits have one spelling."""
 
     max_width: Annotated[int, Range(ge=32)] = 320
     """Working resolution: images wider than this are shrunk by the integer factor ``round(W / max_width)``
@@ -44,9 +46,9 @@ class OdometryConfig:
     pixel_stride: Annotated[int, Range(ge=1)] = 4
     """Use every n-th pixel (in x and y) of the working image in the WLS; the fit's cost is proportional to the
     number of points (stride 4: ~4,000 at 320x240). Measured effect: docs/tuning/frontend.md."""
-    min_depth_m: Annotated[float, Range(gt=0)] = 0.1
+    depth_min_m: Annotated[float, Range(gt=0)] = 0.1
     """Reference depths below this are ignored, metres."""
-    max_depth_m: Annotated[float, Range(gt=0)] = 6.0
+    depth_max_m: Annotated[float, Range(gt=0)] = 6.0
     """Reference depths above this are ignored, metres."""
     border_px: Annotated[int, Range(ge=0)] = 4
     """Pixels this close to the border (working resolution), or whose flow leaves it, are ignored."""
@@ -106,6 +108,6 @@ class OdometryConfig:
 
     def __post_init__(self) -> None:
         validate(self, "frontend")
-        if not self.min_depth_m < self.max_depth_m:
-            raise ValueError(f"need frontend.min_depth_m < frontend.max_depth_m, got {self.min_depth_m!r} and "
-                             f"{self.max_depth_m!r}")
+        if not self.depth_min_m < self.depth_max_m:
+            raise ValueError(f"need frontend.depth_min_m < frontend.depth_max_m, got {self.depth_min_m!r} and "
+                             f"{self.depth_max_m!r}")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 from cemslam.validation import Choice, Range, validate
 
@@ -44,8 +44,8 @@ class LoopClosureConfig:
             threshold after refinement.
         ransac_iterations: RANSAC iterations of ``cv2.solvePnPRansac``.
         ransac_confidence: RANSAC confidence of ``cv2.solvePnPRansac``, in (0, 1).
-        min_depth_m: Old-keyframe depths below this are ignored, metres.
-        max_depth_m: Old-keyframe depths above this are ignored, metres.
+        depth_min_m: Old-keyframe depths below this are ignored, metres.
+        depth_max_m: Old-keyframe depths above this are ignored, metres.
         max_depth_jump_rel: A keypoint is dropped when the depth range in its 3x3 neighbourhood exceeds this
             fraction of its depth (a depth edge: its back-projection is unreliable).
         max_translation_jump_m: Reject a verified closure whose translation differs from the estimated
@@ -90,6 +90,9 @@ class LoopClosureConfig:
             (which is a guess across a gap): the way back to the map. 0: no such search.
     """
 
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"min_depth_m": "depth_min_m", "max_depth_m": "depth_max_m"}
+    """Old key -> new key (`cemslam.renamed_keys`): one spelling of the depth limits."""
+
     enabled: bool = True
     n_features: Annotated[int, Range(ge=10)] = 1000
     min_frame_gap: Annotated[int, Range(ge=1)] = 30
@@ -103,8 +106,8 @@ class LoopClosureConfig:
     ransac_reproj_px: _Positive = 3.0
     ransac_iterations: Annotated[int, Range(ge=1)] = 200
     ransac_confidence: Annotated[float, Range(gt=0, lt=1)] = 0.999
-    min_depth_m: _Gate = 0.1
-    max_depth_m: _Positive = 8.0
+    depth_min_m: _Gate = 0.1
+    depth_max_m: _Positive = 8.0
     max_depth_jump_rel: _Gate = 0.05
     max_translation_jump_m: _Gate = 0.5
     max_rotation_jump_deg: _Gate = 20.0
@@ -122,5 +125,5 @@ class LoopClosureConfig:
 
     def __post_init__(self) -> None:
         validate(self, "loops")
-        if self.max_depth_m <= self.min_depth_m:
-            raise ValueError(f"loops.max_depth_m ({self.max_depth_m}) must exceed loops.min_depth_m ({self.min_depth_m})")
+        if self.depth_max_m <= self.depth_min_m:
+            raise ValueError(f"loops.depth_max_m ({self.depth_max_m}) must exceed loops.depth_min_m ({self.depth_min_m})")

@@ -173,7 +173,7 @@ def backproject(old: KeyframeRecord, uv: np.ndarray, config: LoopClosureConfig) 
     col = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
     row = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
     z = old.depth_m[row, col].astype(np.float64)
-    valid = (z >= config.min_depth_m) & (z <= config.max_depth_m) & (z > 0)
+    valid = (z >= config.depth_min_m) & (z <= config.depth_max_m) & (z > 0)
     # Depth edges: the 3x3 neighbourhood (invalid pixels count as a jump) must be consistent.
     kernel = np.ones((3, 3), np.uint8)
     d = old.depth_m

@@ -77,10 +77,10 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
         frame = seq.frame(k)
         prepared.append(odometry.prepare(frame.rgb, frame_depth(frame, depth_fn), K, k, frame.timestamp_s))
     ref, cur = prepared
-    valid = (ref.depth_m > fcfg.min_depth_m) & (ref.depth_m < fcfg.max_depth_m)
+    valid = (ref.depth_m > fcfg.depth_min_m) & (ref.depth_m < fcfg.depth_max_m)
     if int(valid.sum()) < 6:
         raise DatasetError(f"{seq.root}: frame I={i} has no usable depth ({int(valid.sum())} pixels between "
-                           f"{fcfg.min_depth_m} and {fcfg.max_depth_m} m at working resolution): the motion fields need it")
+                           f"{fcfg.depth_min_m} and {fcfg.depth_max_m} m at working resolution): the motion fields need it")
     out = make_flow(fcfg)(ref, cur)
     flow, learned = out if isinstance(out, tuple) else (out, None)
     inlier_px = 3.0 * fcfg.robust_k_px

@@ -43,8 +43,8 @@ def write_fused_map(seq: TumSequence, optimized: Trajectory, config: Config, pat
 
     if mc.kind == "mesh":
         geometry = integrate_tsdf(frames(), K.as_array(), K.width, K.height, voxel_m=mc.voxel_m,
-                                  sdf_trunc_m=4 * mc.voxel_m, depth_trunc_m=mc.depth_trunc_m)
+                                  sdf_trunc_m=4 * mc.voxel_m, depth_max_m=mc.depth_max_m)
     else:
         geometry = point_cloud(frames(), K.as_array(), K.width, K.height, voxel_m=mc.voxel_m,
-                               depth_trunc_m=mc.depth_trunc_m)
+                               depth_max_m=mc.depth_max_m)
     return write_map(path, geometry)

@@ -9,7 +9,7 @@ fine detail does not alias.
 
 Camera convention: pinhole, x right, y down, z forward; pixel ``(u, v)`` (column, row, integer centres)
 looks along ``[(u - cx) / fx, (v - cy) / fy, 1]``. Depth is z-depth (along the optical axis), written as
-``uint16 = round(z * 5000)``, 0 where there is no hit or ``z > max_depth_m``.
+``uint16 = round(z * 5000)``, 0 where there is no hit or ``z > depth_max_m``.
 
 Output (TUM layout): ``rgb.txt``, ``depth.txt``, ``groundtruth.txt``
 (``T_world_cam``), ``calibration.txt`` (``fx fy cx cy``), ``rgb/``, ``depth/``, ``README.txt``; with

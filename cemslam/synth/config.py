@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 from cemslam import validation
 from cemslam.validation import Choice, Range
@@ -49,7 +49,7 @@ class SynthConfig:
             same speed within a smaller path, so fast boxes still fit in the room).
         depth_noise_m: Kinect-like noise: Gaussian with std ``depth_noise_m * z**2`` (std at 1 m), metres;
             0 writes exact (quantised) depth. Ground truth is never noisy.
-        max_depth_m: depth beyond this is written as 0 (invalid), metres; at most 13.1 (uint16 range).
+        depth_max_m: depth beyond this is written as 0 (invalid), metres; at most 13.1 (uint16 range).
         supersample: colour samples per pixel along each axis (1 = one ray per pixel); depth always
             comes from the pixel-centre ray.
         start_time_s: timestamp of the first frame, seconds.
@@ -60,6 +60,9 @@ class SynthConfig:
             frame), then continues on its smooth path. ``None``: no whip pan.
         whip_pan_deg: peak angle of the whip pan, degrees.
     """
+
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"max_depth_m": "depth_max_m"}
+    """Old key -> new key (`cemslam.renamed_keys`): one spelling of the depth limits."""
 
     width: Annotated[int, Range(ge=8)] = 320
     height: Annotated[int, Range(ge=8)] = 240
@@ -82,7 +85,7 @@ class SynthConfig:
     moving_object_size_m: Annotated[tuple[float, float], Range(gt=0, le=1)] = (0.1, 0.22)
     moving_object_freq_hz: _FrequencyRange = (0.15, 0.4)
     depth_noise_m: _Speed = 0.0
-    max_depth_m: Annotated[float, Range(gt=0, le=65535 / DEPTH_SCALE)] = 6.5
+    depth_max_m: Annotated[float, Range(gt=0, le=65535 / DEPTH_SCALE)] = 6.5
     supersample: Annotated[int, Range(ge=1, le=4)] = 1
     start_time_s: Annotated[float, Range(ge=0, finite=True)] = 1000000000.0
     blackout: _FrameRange = None

@@ -121,7 +121,7 @@ class Renderer:
         bgr = np.clip(np.rint(colour[:, ::-1] * 255.0), 0, 255).astype(np.uint8).reshape(h, w, 3)
 
         z = z.astype(np.float64)
-        valid = np.isfinite(z) & (z <= cfg.max_depth_m) & (z > 0)
+        valid = np.isfinite(z) & (z <= cfg.depth_max_m) & (z > 0)
         z_out = np.where(valid, z, 0.0)
         if cfg.depth_noise_m > 0:
             z_out = z_out + rng.normal(size=z_out.shape) * (cfg.depth_noise_m * z_out**2)

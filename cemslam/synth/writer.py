@@ -76,7 +76,7 @@ def _readme(config: SynthConfig, n_objects: int) -> str:
         "Ground truth is exact: groundtruth.txt holds the poses the frames were rendered from",
         "(T_world_cam, camera x right, y down, z forward).",
         "Depth: 16-bit PNG, z-depth along the optical axis, metres = value / 5000, 0 = no hit/too far",
-        f"(> {config.max_depth_m} m)."
+        f"(> {config.depth_max_m} m)."
         + (f" Gaussian noise std {config.depth_noise_m} * z^2 m added." if config.depth_noise_m > 0 else ""),
         "Pixel (u, v) (integer centres) looks along [(u - cx) / fx, (v - cy) / fy, 1]; calibration.txt = fx fy cx cy.",
     ]

@@ -292,7 +292,7 @@ def train_depth(
         for g in optimizer.param_groups:
             g["lr"] = lr
         log_pred = model(rgb)
-        valid = valid_mask(depth, config.net.min_depth_m, config.net.max_depth_m)
+        valid = valid_mask(depth, config.net.depth_min_m, config.net.depth_max_m)
         terms = depth_losses(log_pred, depth, valid, config.loss)
         losses = optimisation_step(optimizer, terms)
         step += 1

@@ -51,9 +51,9 @@ def _check_shapes(pred: Tensor, gt: Tensor, valid: Tensor | None) -> None:
         raise ValueError(f"valid must be {tuple(pred.shape)}, got {tuple(valid.shape)}")
 
 
-def valid_mask(depth_gt: Tensor, min_depth_m: float = 0.0, max_depth_m: float = float("inf")) -> Tensor:
-    """(B, 1, H, W) bool: finite sensor depth in ``(min_depth_m, max_depth_m]`` (metres; 0 = no reading)."""
-    return torch.isfinite(depth_gt) & (depth_gt > max(min_depth_m, 0.0)) & (depth_gt <= max_depth_m)
+def valid_mask(depth_gt: Tensor, depth_min_m: float = 0.0, depth_max_m: float = float("inf")) -> Tensor:
+    """(B, 1, H, W) bool: finite sensor depth in ``(depth_min_m, depth_max_m]`` (metres; 0 = no reading)."""
+    return torch.isfinite(depth_gt) & (depth_gt > max(depth_min_m, 0.0)) & (depth_gt <= depth_max_m)
 
 
 def scale_invariant_loss(log_pred: Tensor, depth_gt: Tensor, valid: Tensor | None = None, lam: float = 1.0) -> Tensor:

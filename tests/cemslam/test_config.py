@@ -324,11 +324,11 @@ def test_invalid_value_names_the_full_key(item: str, message: str) -> None:
 
 def test_cross_field_rule_is_checked_after_all_overrides(tmp_path: Path) -> None:
     """File and overrides are combined before validation: interdependent keys may come in any order."""
-    cfg = load_config(overrides=["frontend.min_depth_m=7", "frontend.max_depth_m=8"])
-    assert (cfg.frontend.min_depth_m, cfg.frontend.max_depth_m) == (7.0, 8.0)
+    cfg = load_config(overrides=["frontend.depth_min_m=7", "frontend.depth_max_m=8"])
+    assert (cfg.frontend.depth_min_m, cfg.frontend.depth_max_m) == (7.0, 8.0)
     p = _write(tmp_path / "c.toml", "[frontend]\nmin_depth_m = 7.0\n")
-    assert load_config(p, ["frontend.max_depth_m=8"]).frontend.max_depth_m == 8.0
-    with pytest.raises(ConfigError, match=r"invalid configuration: need frontend\.min_depth_m < frontend\.max_depth_m"):
+    assert load_config(p, ["frontend.depth_max_m=8"]).frontend.depth_max_m == 8.0
+    with pytest.raises(ConfigError, match=r"invalid configuration: need frontend\.depth_min_m < frontend\.depth_max_m"):
         load_config(p)
 
 

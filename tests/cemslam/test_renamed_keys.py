@@ -125,3 +125,10 @@ def test_frontend_flow_source_is_read_as_frontend_method(tmp_path: Path, caplog:
     assert len(_renames(caplog)) == 2
     with pytest.raises(ConfigError, match="give only 'frontend.method'"):
         load_dataclass(Config, None, ["frontend.flow_source=cemnet", "frontend.method=classical"])
+
+
+def test_the_depth_limits_old_spellings_are_read_as_depth_min_m_and_depth_max_m() -> None:
+    cfg = load_dataclass(Config, None, ["frontend.min_depth_m=0.2", "frontend.max_depth_m=5", "loops.max_depth_m=7",
+                                        "map.depth_trunc_m=3"])
+    assert (cfg.frontend.depth_min_m, cfg.frontend.depth_max_m) == (0.2, 5.0)
+    assert (cfg.loops.depth_max_m, cfg.map.depth_max_m) == (7.0, 3.0)

@@ -26,7 +26,7 @@ def test_net_shapes_range_and_initial_depth() -> None:
     assert torch.allclose(net.depth(x), torch.full_like(log_d, SMALL.init_depth_m), atol=1e-5)
     with torch.no_grad():
         net.head.bias.fill_(100.0)
-    assert torch.allclose(net.depth(x), torch.full_like(log_d, SMALL.max_depth_m), rtol=1e-5)
+    assert torch.allclose(net.depth(x), torch.full_like(log_d, SMALL.depth_max_m), rtol=1e-5)
     with pytest.raises(ValueError, match="divisible by 8"):
         net(torch.rand(1, 3, 12, 24))
     with pytest.raises(ValueError, match="init_depth_m"):

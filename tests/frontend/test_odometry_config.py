@@ -18,11 +18,11 @@ def test_defaults_are_valid_and_reexported() -> None:
     ({"robust": "l3"}, r"^frontend\.robust must be one of 'huber', 'cauchy', 'none', got 'l3'$"),
     ({"max_width": 16}, r"^frontend\.max_width must be >= 32, got 16$"),
     ({"pixel_stride": 0}, r"^frontend\.pixel_stride must be >= 1, got 0$"),
-    ({"min_depth_m": 0.0}, r"^frontend\.min_depth_m must be > 0, got 0\.0$"),
+    ({"depth_min_m": 0.0}, r"^frontend\.depth_min_m must be > 0, got 0\.0$"),
     ({"depth_check_abs_m": -0.01}, r"^frontend\.depth_check_abs_m must be >= 0, got -0\.01$"),
     ({"min_points": -1}, r"^frontend\.min_points must be >= 0, got -1$"),
     ({"min_inlier_ratio": 1.5}, r"^frontend\.min_inlier_ratio must be in \[0, 1\], got 1\.5$"),
-    ({"min_depth_m": 2.0, "max_depth_m": 1.0}, r"^need frontend\.min_depth_m < frontend\.max_depth_m"),
+    ({"depth_min_m": 2.0, "depth_max_m": 1.0}, r"^need frontend\.depth_min_m < frontend\.depth_max_m"),
 ])
 def test_invalid_values_are_rejected(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):

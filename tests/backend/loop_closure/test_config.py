@@ -22,7 +22,7 @@ def test_defaults_and_boundaries_are_valid() -> None:
     [{"enabled": 1}, {"n_features": 9}, {"min_frame_gap": 0}, {"min_inliers": 5}, {"min_inliers": 40.0},
      {"max_candidates": True}, {"ratio_test": 0.0}, {"ratio_test": 1.01}, {"min_appearance_score": -0.1},
      {"min_inlier_ratio": float("nan")}, {"ransac_reproj_px": 0.0}, {"ransac_confidence": 1.0},
-     {"ransac_confidence": 0.0}, {"max_depth_m": 0.1}, {"min_depth_m": float("inf")}, {"cov_inflation": 0.5},
+     {"ransac_confidence": 0.0}, {"depth_max_m": 0.1}, {"depth_min_m": float("inf")}, {"cov_inflation": 0.5},
      {"covariance": "bow"}, {"max_distance_m": -1.0}, {"max_keyframes": -1}, {"cov_sigma_rot_rad": "0.1"}],
 )
 def test_bad_values_raise(kwargs: dict) -> None:
@@ -36,7 +36,7 @@ def test_bad_values_raise(kwargs: dict) -> None:
     ({"cov_inflation": 0.5}, r"^loops\.cov_inflation must be a finite number >= 1, got 0\.5$"),
     ({"max_distance_m": float("inf")}, r"^loops\.max_distance_m must be a finite number >= 0, got inf$"),
     ({"covariance": "bow"}, r"^loops\.covariance must be one of 'pnp', 'fixed', got 'bow'$"),
-    ({"max_depth_m": 0.1}, r"^loops\.max_depth_m \(0\.1\) must exceed loops\.min_depth_m \(0\.1\)$"),
+    ({"depth_max_m": 0.1}, r"^loops\.depth_max_m \(0\.1\) must exceed loops\.depth_min_m \(0\.1\)$"),
 ])
 def test_messages_name_the_dotted_key(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):

@@ -55,7 +55,7 @@ def test_mutual_matches_pairs_old_with_cur() -> None:
 def test_backproject_known_points_and_depth_edges() -> None:
     depth = np.full((24, 32), 2.0, np.float32)
     depth[:, 20:] = 3.0  # a depth edge between columns 19 and 20
-    depth[2:5, 2:5] = 9.0  # beyond max_depth_m
+    depth[2:5, 2:5] = 9.0  # beyond depth_max_m
     rec = KeyframeRecord(0, None, depth, K)
     uv = np.array([[10.0, 10.0], [19.6, 10.0], [3.0, 3.0], [25.2, 14.8]])
     pts, valid = backproject(rec, uv, LoopClosureConfig())

@@ -34,7 +34,7 @@ def test_normalises_tuples() -> None:
         {"motion_freq_hz": (0.3, 0.1)},
         {"motion_freq_hz": (0.1, 15.0)},  # not below fps / 2
         {"moving_object_size_m": (0.3, 0.2)},
-        {"max_depth_m": 13.2},  # beyond the uint16 range at 5000 per metre
+        {"depth_max_m": 13.2},  # beyond the uint16 range at 5000 per metre
         {"supersample": 5},
         {"blackout": (3, 3)},
         {"whip_pan_deg": 0.0},
@@ -60,7 +60,7 @@ def test_validate_after_change() -> None:
     ({"width": 4}, r"^width must be >= 8, got 4$"),
     ({"width": 320.5}, r"^width must be an integer, got 320\.5$"),
     ({"fps": float("inf")}, r"^fps must be a finite number > 0, got inf$"),
-    ({"max_depth_m": 13.2}, r"^max_depth_m must be in \(0, 13\.107\], got 13\.2$"),
+    ({"depth_max_m": 13.2}, r"^depth_max_m must be in \(0, 13\.107\], got 13\.2$"),
     ({"motion_freq_hz": (0.0, 0.1)}, r"^motion_freq_hz items must be > 0, got \(0\.0, 0\.1\)$"),
     ({"motion_freq_hz": (0.1, 15.0)}, r"^motion_freq_hz must satisfy 0 < low <= high < fps/2, got \(0\.1, 15\.0\)$"),
     ({"moving_object_size_m": (0.3, 0.2)}, r"^moving_object_size_m must satisfy 0 < low <= high <= 1"),

@@ -61,7 +61,7 @@ def test_slanted_wall_depth_follows_the_plane() -> None:
 
 
 def test_far_and_missed_pixels_are_zero() -> None:
-    _, depth, _, _ = _render([_wall(2.0)], SynthConfig(width=32, height=24, max_depth_m=1.5))
+    _, depth, _, _ = _render([_wall(2.0)], SynthConfig(width=32, height=24, depth_max_m=1.5))
     assert np.all(depth == 0)
     bgr, depth, _, _ = _render([_wall(2.0, half=0.5)])  # covers |u - cx| < 0.25 fx = 7.3 px
     assert depth[12, 16] == 10000 and depth[12, 0] == 0 and np.all(bgr[12, 0] == 0)

@@ -188,7 +188,7 @@ def test_moving_objects_and_noise(tmp_path: Path) -> None:
         {"jpeg_quality": 101},
         {"moving_objects": -1},
         {"depth_noise_m": -0.1},
-        {"max_depth_m": 20.0},
+        {"depth_max_m": 20.0},
         {"fx": -5.0},
         {"blackout": (5, 5)},
         {"blackout": (-1, 3)},
