@@ -2,18 +2,18 @@
 
     python benchmarks/dynamic_table.py data/synth_dyn/test_300 data/synth_dyn/test_301 \
         data/synth_dyn/test_304 data/synth_dyn/test_305 \
-        --model "Net_POSE=runs/posenet_self/checkpoint_last.pt" \
-        --model "CeMNet^1 (shipped)=bundled" \
-        --model "CeMNet^1 (fine-tuned on dynamic)=runs/dyn_cemnet1/checkpoint_last.pt" \
-        --model "CeMNet^2 (self-sup.)=runs/dyn_cemnet2_self/checkpoint_last.pt" \
-        --model "CeMNet^2 (semi-sup. 10%)=runs/dyn_cemnet2_semi/checkpoint_last.pt" --out out/dynamic_table
+        --network "Net_POSE=runs/posenet_self/checkpoint_last.pt" \
+        --network "CeMNet^1 (shipped)=bundled" \
+        --network "CeMNet^1 (fine-tuned on dynamic)=runs/dyn_cemnet1/checkpoint_last.pt" \
+        --network "CeMNet^2 (self-sup.)=runs/dyn_cemnet2_self/checkpoint_last.pt" \
+        --network "CeMNet^2 (semi-sup. 10%)=runs/dyn_cemnet2_semi/checkpoint_last.pt" --out out/dynamic_table
 
 The sequences must be TUM folders written by ``cemslam synth --moving-objects K`` (``mask.txt`` + ``mask/``:
 the per-pixel ground truth of the moving objects) with seeds not used for training.
 
 Rows, all on every consecutive pair ``(i, i+1)`` of every sequence (errors pooled over the sequences):
 
-* ``network alone``: each ``--model`` at its training resolution (Net_POSE: the regressed twist; CeMNet^1:
+* ``network alone``: each ``--network`` at its training resolution (Net_POSE: the regressed twist; CeMNet^1:
   ``MF†`` of its flow with valid-depth weights; CeMNet^2: the static layer's twist, ``MF†`` with the static
   mask times the depth validity); mask IoU for CeMNet^2 (dynamic layer of frame ``i`` against the ground-truth
   mask, resized to the network resolution, nearest);
@@ -106,7 +106,7 @@ def _load(ckpt: str, out_dir: Path, k: int) -> tuple[Path, dict[str, Any]]:
     from cemslam.frontend.flow_learned import BUNDLED_CHECKPOINT
     from cemslam.train.flow import export_checkpoint
 
-    path = BUNDLED_CHECKPOINT if ckpt == "bundled" else export_checkpoint(ckpt, out_dir / f"model_{k}.pt")
+    path = BUNDLED_CHECKPOINT if ckpt == "bundled" else export_checkpoint(ckpt, out_dir / f"network_{k}.pt")
     state = torch.load(path, map_location="cpu", weights_only=True)
     return Path(path), state
 
@@ -115,12 +115,12 @@ def network_rows(path: Path, state: dict[str, Any], seqs: list[Path]) -> dict[st
     """The network alone at its training resolution on every consecutive pair of ``seqs``."""
     import torch
 
-    from cemslam.config import _merge
+    from cemslam.config import config_from_record
     from cemslam.frontend.se3_torch import se3_exp
     from cemslam.geometry.lie import se3_inv
     from cemslam.train.flow import PairDataset, TrainConfig, _forward_twist, build_model
 
-    cfg = _merge(TrainConfig(), state["config"], "")
+    cfg = config_from_record(TrainConfig(), state["config"])
     model = build_model(cfg)
     model.load_state_dict(state["model"])
     model.eval()
@@ -128,12 +128,12 @@ def network_rows(path: Path, state: dict[str, Any], seqs: list[Path]) -> dict[st
     for seq_dir in seqs:
         n_seq = len(PairDataset([seq_dir], cfg.width, cfg.height, [0.0, 1.0], "fraction", [1]).sequences[0])
         ds = PairDataset([seq_dir], cfg.width, cfg.height, [0, _n_frames(n_seq)], "frame", [1], cfg.dataset)
-        gt_masks = _gt_masks(seq_dir, len(ds.sequences[0])) if cfg.model == "cemnet2" else []
+        gt_masks = _gt_masks(seq_dir, len(ds.sequences[0])) if cfg.network == "cemnet2" else []
         for k0 in range(0, len(ds), 8):
             items = [ds[t] for t in range(k0, min(k0 + 8, len(ds)))]
             batch = torch.utils.data.default_collate(items)
             with torch.no_grad():
-                if cfg.model == "cemnet2":
+                if cfg.network == "cemnet2":
                     out = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"],
                                 batch["depth_valid0"], batch["intrinsics"], noise=False)
                     twist, seg = out["twist_static"], out["seg"][:, 1].numpy() > 0.5
@@ -148,8 +148,8 @@ def network_rows(path: Path, state: dict[str, Any], seqs: list[Path]) -> dict[st
                     gt = cv2.resize(gt_masks[item["i"]].astype(np.uint8), (cfg.width, cfg.height),
                                     interpolation=cv2.INTER_NEAREST) > 0
                     st.add_mask(seg[b], gt)
-    row = st.row(f"{cfg.width}x{cfg.height}", iou=cfg.model == "cemnet2")
-    row.update(model=cfg.model, step=int(state.get("step", -1)))
+    row = st.row(f"{cfg.width}x{cfg.height}", iou=cfg.network == "cemnet2")
+    row.update(network=cfg.network, step=int(state.get("step", -1)))
     return row
 
 
@@ -218,10 +218,13 @@ def frontend_row(seqs: list[Path], overrides: dict[str, Any], outlier_px: float)
 def main() -> None:
     import torch
 
+    from cemslam.cli import add_renamed_option
+    from cemslam.frontend.checkpoints import checkpoint_network
     ap = argparse.ArgumentParser(description="camera motion and mask IoU of every front end on dynamic sequences")
     ap.add_argument("sequences", type=Path, nargs="+")
-    ap.add_argument("--model", action="append", default=[], metavar="NAME=CHECKPOINT",
+    ap.add_argument("--network", action="append", default=[], metavar="NAME=CHECKPOINT",
                     help="a training checkpoint (or 'bundled' for the shipped CeMNet^1)")
+    add_renamed_option(ap, "--model", "--network", append=True)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--outlier-px", type=float, default=3.0, help="IRLS outlier threshold of the mask IoU, pixels")
     ap.add_argument("--no-frontend", action="store_true", help="only the networks alone")
@@ -241,12 +244,12 @@ def main() -> None:
         rows.update(json.loads(path.read_text()))
     global _MAX_FRAMES
     _MAX_FRAMES = args.frames
-    for k, item in enumerate(args.model):
+    for k, item in enumerate(args.network):
         name, src = item.split("=", 1)
         path, state = _load(src, args.out, k)
         rows[f"{name}: network alone"] = network_rows(path, state, args.sequences)
         print(f"{name}: network alone: {rows[f'{name}: network alone']}", flush=True)
-        kind = state["config"]["model"]
+        kind = checkpoint_network(state["config"])
         if kind in ("cemnet", "cemnet2") and not args.no_frontend:
             label = f"{name}: front end"
             rows[label] = frontend_row(args.sequences, {"method": kind, "checkpoint": str(path)}, args.outlier_px)

@@ -1,15 +1,15 @@
 """Comparison table: per-frame RPE of every front end on held-out frames.
 
     python benchmarks/frontend_table.py path/to/7scenes_seq_a --start 450 --frames 150 \
-        --model "Net_POSE (self-sup.)=runs/posenet_self/inference.pt" \
-        --model "CeMNet (self-sup.)=runs/cemnet_self/inference.pt" \
-        --model "CeMNet (semi-sup. 10%)=runs/cemnet_semi/inference.pt" --out out/frontend_table
+        --network "Net_POSE (self-sup.)=runs/posenet_self/inference.pt" \
+        --network "CeMNet (self-sup.)=runs/cemnet_self/inference.pt" \
+        --network "CeMNet (semi-sup. 10%)=runs/cemnet_semi/inference.pt" --out out/frontend_table
 
 Checkpoints: inference checkpoints, e.g. exported from a run's ``checkpoint_last.pt`` with
 `cemslam.train.flow.export_checkpoint`.
 
 Rows:
-* each ``--model``: the network alone at its training resolution (Net_POSE: its regressed twist; CeMNet:
+* each ``--network``: the network alone at its training resolution (Net_POSE: its regressed twist; CeMNet:
   ``MF†`` of its flow with valid-depth weights), scored on the consecutive pairs of the frame range;
 * each CeMNet checkpoint through the product front end too (``--frontend cemnet`` at 320x240: network flow ->
   motion-field IRLS + Gauss-Newton), without and with the photometric/depth refinement;
@@ -32,18 +32,18 @@ def network_rpe(ckpt_path: Path, seq_dir: Path, start: int, frames: int) -> dict
     """Per-frame RPE of a checkpoint's network on the pairs (i, i+1) of ``[start, start+frames)``."""
     import torch
 
-    from cemslam.config import _merge
+    from cemslam.config import config_from_record
     from cemslam.train.flow import PairDataset, TrainConfig, build_model, evaluate_rpe
 
     state = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-    cfg = _merge(TrainConfig(), state["config"], "")
+    cfg = config_from_record(TrainConfig(), state["config"])
     model = build_model(cfg)
     model.load_state_dict(state["model"])
     ds = PairDataset([seq_dir], cfg.width, cfg.height, [start, start + frames], "frame", [1], cfg.dataset)
-    cfg = _merge(cfg, {"val_max_pairs": 0}, "")
+    cfg = config_from_record(cfg, {"val_max_pairs": 0})
     res = evaluate_rpe(model, cfg, ds, torch.device("cpu"))
     res["resolution"] = f"{cfg.width}x{cfg.height}"
-    res["model"] = cfg.model
+    res["network"] = cfg.network
     res["step"] = int(state.get("step", -1))
     return res
 
@@ -63,11 +63,14 @@ def pipeline_rpe(seq_dir: Path, start: int, frames: int, overrides: list[str], o
 
 
 def main() -> None:
+    from cemslam.cli import add_renamed_option
+
     ap = argparse.ArgumentParser(description="per-frame RPE of every front end on held-out frames")
     ap.add_argument("sequence", type=Path)
     ap.add_argument("--start", type=int, default=450)
     ap.add_argument("--frames", type=int, default=150)
-    ap.add_argument("--model", action="append", default=[], metavar="NAME=CHECKPOINT")
+    ap.add_argument("--network", action="append", default=[], metavar="NAME=CHECKPOINT")
+    add_renamed_option(ap, "--model", "--network", append=True)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--no-open3d", action="store_true")
     args = ap.parse_args()
@@ -75,12 +78,12 @@ def main() -> None:
     rows: dict[str, dict[str, Any]] = {}
     from cemslam.train.flow import export_checkpoint
 
-    for n_model, item in enumerate(args.model):
+    for n_network, item in enumerate(args.network):
         name, src = item.split("=", 1)
-        path = str(export_checkpoint(src, args.out / f"model_{n_model}.pt"))
+        path = str(export_checkpoint(src, args.out / f"network_{n_network}.pt"))
         net_row = network_rpe(Path(path), args.sequence, args.start, args.frames)
         rows[f"{name}: network alone"] = net_row
-        if net_row["model"] == "cemnet":
+        if net_row["network"] == "cemnet":
             for refine in (0, 8):
                 label = f"{name}: front end, MF† IRLS" + (" + refinement" if refine else "")
                 rows[label] = pipeline_rpe(

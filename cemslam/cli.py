@@ -248,11 +248,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     from cemslam.train.flow import TrainConfig, train
 
-    after = _option_overrides(args, "model", "steps", "supervised_fraction")
+    after = _option_overrides(args, "network", "steps", "supervised_fraction")
     config = _config_from_args(TrainConfig, args, after=after)
     result = train(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
     if int(os.environ.get("RANK", "0")) == 0:
-        _print_trained(config.model, result, "RPE/frame {trans_rmse_m:.4f} m {rot_rmse_deg:.3f} deg over {n_pairs} pairs",
+        _print_trained(config.network, result, "RPE/frame {trans_rmse_m:.4f} m {rot_rmse_deg:.3f} deg over {n_pairs} pairs",
                        f"outputs in {result['out_dir']}")
     return 0
 
@@ -265,6 +265,30 @@ def _cmd_train_depth(args: argparse.Namespace) -> int:
     _print_trained("depthnet", result, "AbsRel {abs_rel:.4f}, RMSE {rmse_m:.4f} m, delta<1.25 {delta1:.3f}",
                    f"inference checkpoint {result['exported']}")
     return 0
+
+
+class _RenamedOption(argparse.Action):
+    """An option's old spelling: stores into the new option's destination and logs a warning naming both."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, new: str = "", **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, **kwargs)
+        self.new = new
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        logging.getLogger(__name__).warning("%s is renamed %s; read as %s (the old name will go)", option_string,
+                                            self.new, self.new)
+        if isinstance(values, list) and isinstance(getattr(namespace, self.dest, None), list):  # (an append option)
+            values = [*getattr(namespace, self.dest), *values]
+        setattr(namespace, self.dest, values)
+
+
+def add_renamed_option(p: argparse.ArgumentParser, old: str, new: str, append: bool = False, **kwargs: Any) -> None:
+    """Accept ``old`` as a hidden, deprecated spelling of the option ``new`` (added before): it fills ``new``'s
+    destination and warns. ``append``: ``new`` is an ``action="append"`` option (each use adds one value)."""
+    dest = new.lstrip("-").replace("-", "_")
+    p.add_argument(old, dest=dest, action=_RenamedOption, new=new, help=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                   nargs=1 if append else None, **kwargs)
 
 
 def _option_overrides(args: argparse.Namespace, *names: str) -> list[str]:
@@ -436,8 +460,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train Net_OF (cemnet), CeMNet^2 (cemnet2) or Net_POSE (posenet) on TUM folders")
     _add_training_args(p, "run folder: checkpoint, metrics.csv, curves.png")
-    p.add_argument("--model", choices=["cemnet", "cemnet2", "posenet"],
+    p.add_argument("--network", choices=["cemnet", "cemnet2", "posenet"],
                    help="network to train (default: cemnet; cemnet2: two-layer static/dynamic CeMNet^2)")
+    add_renamed_option(p, "--model", "--network", choices=["cemnet", "cemnet2", "posenet"])
     p.add_argument("--supervised-fraction", type=float, help="fraction of training frames with pose supervision")
     _add_config_args(p, "TrainConfig", "batch_size=4 --set loss.mf=0.2")
     p.set_defaults(func=_cmd_train)

@@ -9,6 +9,7 @@ the constraints each dataclass declares (`cemslam.validation`).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import tomllib
 import types
@@ -438,6 +439,18 @@ def load_dataclass(cls: type[T], path: Path | str | None = None, overrides: list
             raise both_given_error(old, new, "--set")
         warn_renamed(old, new, "--set")
     return _merge(base if base is not None else cls(), data, "")
+
+
+def config_from_record(base: T, recorded: dict[str, Any]) -> T:
+    """``base`` with the nested settings ``recorded`` merged in: a config written down earlier (a checkpoint's),
+    its renamed keys read as their new ones without a warning (a record, not a user's setting).
+
+    Raises:
+        ConfigError: an unknown key, a wrong type or an invalid value.
+    """
+    data = copy.deepcopy(recorded)
+    move_renamed(renamed_keys(type(base)), data, "the recorded config")
+    return _merge(base, data, "")
 
 
 def load_config(path: Path | str | None = None, overrides: list[str] | None = None, base: Config | None = None) -> Config:

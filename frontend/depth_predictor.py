@@ -15,7 +15,7 @@ from cemslam.renamed_keys import move_renamed, renamed_keys
 
 log = logging.getLogger(__name__)
 
-BUNDLED_DEPTH_CHECKPOINT = Path(__file__).resolve().parent / "models" / "depth_net.pt"
+BUNDLED_DEPTH_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "depth_net.pt"
 """The depth checkpoint shipped inside the package (how it was trained: docs/rgb_only.md)."""
 
 

@@ -15,7 +15,7 @@ from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
 
 log = logging.getLogger(__name__)
 
-BUNDLED_CHECKPOINT = Path(__file__).resolve().parent / "models" / "cemnet_flow.pt"
+BUNDLED_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "cemnet_flow.pt"
 """The checkpoint shipped inside the package (how it was trained: docs/training.md)."""
 
 
@@ -83,7 +83,7 @@ class LearnedFlow(_CheckpointNet):
         return flow.astype(np.float32)
 
 
-BUNDLED_CEMNET2 = Path(__file__).resolve().parent / "models" / "cemnet2.pt"
+BUNDLED_CEMNET2 = Path(__file__).resolve().parent / "weights" / "cemnet2.pt"
 """The CeMNet^2 (Net_OF + Net_SEG) checkpoint shipped inside the package (how it was trained: docs/cemnet2.md)."""
 
 
@@ -95,7 +95,7 @@ class LearnedFlowSeg(_CheckpointNet):
     assignment is the deterministic argmax of Net_SEG's logits (no Gumbel noise).
 
     Args:
-        checkpoint: a ``cemslam train --model cemnet2`` checkpoint (or one exported from it); None means
+        checkpoint: a ``cemslam train --network cemnet2`` checkpoint (or one exported from it); None means
             the bundled one.
         device: torch device.
 

@@ -29,7 +29,7 @@ def test_the_wheel_ships_the_subpackages_checkpoints_and_licence(tmp_path: Path)
     expected = set()
     for tree, pkg in (("cemslam", "cemslam"), ("frontend", "cemslam/frontend"), ("backend", "cemslam/backend")):
         expected |= {f"{pkg}/{p.relative_to(REPO / tree).as_posix()}" for p in (REPO / tree).rglob("*.py")}
-    expected |= {f"cemslam/frontend/models/{p.name}" for p in (REPO / "frontend" / "models").glob("*.pt")}
+    expected |= {f"cemslam/frontend/weights/{p.name}" for p in (REPO / "frontend" / "weights").glob("*.pt")}
     assert len([n for n in expected if n.endswith(".pt")]) >= 3  # (cemnet, cemnet2, depth_net)
     assert expected - names == set()
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)

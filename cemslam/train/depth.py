@@ -23,7 +23,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 import cv2
 import numpy as np
@@ -31,6 +31,7 @@ import torch
 from torch import Tensor
 
 from cemslam.errors import DatasetError
+from cemslam.frontend.checkpoints import checkpoint_network
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
 from cemslam.io.tum import DatasetConfig, TumSequence
 from cemslam.train.data import FrameRange, RangeUnit, check_ranges, resolve_range
@@ -64,7 +65,10 @@ METRIC_COLUMNS = ("step", "lr", "total", "si", "metric", "val_abs_rel", "val_rms
 class DepthTrainConfig:
     """Everything a depth training run needs (keys of ``--set`` and of the TOML file)."""
 
-    model: Annotated[str, Choice(MODEL_NAME)] = MODEL_NAME
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"model": "network"}
+    """Old key -> new key (`cemslam.renamed_keys`): "model" is the back end's TSDF model; this names a network."""
+
+    network: Annotated[str, Choice(MODEL_NAME)] = MODEL_NAME
     """Always ``depthnet`` (recorded in checkpoints)."""
     width: int = 160
     """Training (and inference) width, pixels; divisible by ``2**net.levels``."""
@@ -327,5 +331,5 @@ def export_depth_checkpoint(src: Path | str, dst: Path | str, half: bool = True)
     """
     state = read_training_checkpoint(src, "depth network", (MODEL_NAME,))
     weights = {k: (v.half() if half and v.is_floating_point() else v) for k, v in state["model"].items()}
-    cfg = {k: state["config"][k] for k in ("model", "width", "height", "net")}
+    cfg = {"network": checkpoint_network(state["config"]), **{k: state["config"][k] for k in ("width", "height", "net")}}
     return save_inference_checkpoint(dst, weights, cfg, int(state.get("step", -1)))

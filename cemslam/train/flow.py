@@ -29,7 +29,7 @@ import os
 import random
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
 import torch
@@ -37,6 +37,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
 from cemslam.errors import ConfigError
+from cemslam.frontend.checkpoints import checkpoint_network
 from cemslam.frontend.flow_net import FlowNet, FlowNetConfig
 from cemslam.frontend.motion_field import fit_twist
 from cemslam.frontend.pose_net import PoseNet, PoseNetConfig
@@ -86,7 +87,10 @@ METRIC_COLUMNS = ("step", "epoch", "total", "of", "mf", "op", "warp", "trans", "
 class TrainConfig:
     """Everything a training run needs (keys of ``--set`` and of the TOML file)."""
 
-    model: Annotated[str, Choice("cemnet", "cemnet2", "posenet")] = "cemnet"
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"model": "network"}
+    """Old key -> new key (`cemslam.renamed_keys`): "model" is the back end's TSDF model; this chooses a network."""
+
+    network: Annotated[str, Choice("cemnet", "cemnet2", "posenet")] = "cemnet"
     """``cemnet`` (Net_OF flow network + ``MF†``, losses ``L_OF, L_MF, L_OP`` (+ supervised)) or ``posenet``
     (Net_POSE direct twist regression, loss ``L_3DWARP`` (+ supervised)) or ``cemnet2`` (CeMNet^2: Net_OF +
     Net_SEG static/dynamic layers, `cemslam.frontend.segmentation`; supervised losses on the static layer)."""
@@ -129,11 +133,11 @@ class TrainConfig:
     loss: LossWeights = field(default_factory=LossWeights)
     """Loss weights (``of, mf, op`` for cemnet; ``trans, rot`` supervised; posenet's ``L_3DWARP`` has weight 1)."""
     flownet: FlowNetConfig = field(default_factory=FlowNetConfig)
-    """Net_OF hyper-parameters (``model = "cemnet"``)."""
+    """Net_OF hyper-parameters (``network = "cemnet"``)."""
     posenet: PoseNetConfig = field(default_factory=PoseNetConfig)
-    """Net_POSE hyper-parameters (``model = "posenet"``)."""
+    """Net_POSE hyper-parameters (``network = "posenet"``)."""
     segnet: SegNetConfig = field(default_factory=SegNetConfig)
-    """Net_SEG hyper-parameters (``model = "cemnet2"``)."""
+    """Net_SEG hyper-parameters (``network = "cemnet2"``)."""
     seg_area: _Weight = 0.01
     """``cemnet2``: weight of the area prior on the dynamic layer (keeps it the smaller layer; 0: off)."""
     gumbel_tau: Annotated[float, Range(gt=0)] = 1.0
@@ -171,9 +175,9 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         validate(self)
-        if self.model in ("cemnet", "cemnet2"):
+        if self.network in ("cemnet", "cemnet2"):
             m = 2**self.flownet.levels
-            if self.model == "cemnet2":
+            if self.network == "cemnet2":
                 m = max(m, 2 ** (self.segnet.levels + 1))
             if self.width % m or self.height % m:
                 raise ValueError(
@@ -205,10 +209,10 @@ def _dist_info() -> tuple[int, int]:
 
 
 def build_model(config: TrainConfig) -> nn.Module:
-    """The network of ``config.model`` (initialised from the current torch RNG state)."""
-    if config.model == "cemnet2":
+    """The network of ``config.network`` (initialised from the current torch RNG state)."""
+    if config.network == "cemnet2":
         return CeMNet2(config.flownet, config.segnet)
-    return FlowNet(config.flownet) if config.model == "cemnet" else PoseNet(config.posenet)
+    return FlowNet(config.flownet) if config.network == "cemnet" else PoseNet(config.posenet)
 
 
 def init_flow_from_checkpoint(model: nn.Module, path: str) -> None:
@@ -224,9 +228,9 @@ def init_flow_from_checkpoint(model: nn.Module, path: str) -> None:
     if not p.is_file():
         raise ConfigError(f"{p}: init_checkpoint not found")
     state = torch.load(p, map_location="cpu", weights_only=False)
-    kind = state.get("config", {}).get("model") if isinstance(state, dict) else None
+    kind = checkpoint_network(state.get("config")) if isinstance(state, dict) else None
     if kind not in ("cemnet", "cemnet2"):
-        raise ConfigError(f"{p}: not a CeMNet checkpoint (model {kind!r})")
+        raise ConfigError(f"{p}: not a CeMNet checkpoint (network {kind!r})")
     weights = state["model"]
     whole = kind == "cemnet2" and isinstance(model, CeMNet2)
     if kind == "cemnet2" and not whole:
@@ -254,11 +258,11 @@ def _augment(batch: dict[str, Any], config: TrainConfig, gen: torch.Generator) -
 
 def _forward_twist(model: nn.Module, config: TrainConfig, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
     """``(twist (B, 6), flow0 (B, 2, H, W) or None)`` predicted for a batch (twist: ``exp ≈ T_cur_ref``)."""
-    if config.model == "cemnet":
+    if config.network == "cemnet":
         flows = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"])
         flow = flows[0]
         return fit_twist(batch["inv_depth0"], flow, batch["depth_valid0"], batch["intrinsics"]), flow
-    if config.model == "cemnet2":
+    if config.network == "cemnet2":
         out = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"], batch["depth_valid0"],
                     batch["intrinsics"], tau=config.gumbel_tau)
         return out["twist_static"], out["flow"]
@@ -269,14 +273,14 @@ def _losses(model: nn.Module, config: TrainConfig, batch: dict[str, Tensor], ste
     """Loss terms (scalars) and ``"total"`` for a batch (``step``: the optimisation step, for schedules)."""
     sup = batch["supervised"].bool()
     T_gt = batch["T_cur_ref"]
-    if config.model == "cemnet":
+    if config.network == "cemnet":
         flows = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"])
         out = cemnet_losses(batch["rgb0"], batch["rgb1"], flows[0], batch["inv_depth0"], batch["depth_valid0"],
                             batch["intrinsics"], config.loss, T_gt=T_gt if bool(sup.any()) else None,
                             supervised_mask=sup)
         out.pop("twist", None)
         return out
-    if config.model == "cemnet2":
+    if config.network == "cemnet2":
         res = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"], batch["depth_valid0"],
                     batch["intrinsics"], tau=config.gumbel_tau, detach_seg=config.seg_detach)
         boot = config.seg_bootstrap * max(0.0, 1.0 - step / max(config.seg_bootstrap_steps, 1))
@@ -356,7 +360,7 @@ def train(
     data_dirs: list[Path | str], out_dir: Path | str, config: TrainConfig | None = None, resume: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Train ``config.model`` on the training pairs of ``data_dirs``; write checkpoints, metrics and plots.
+    """Train ``config.network`` on the training pairs of ``data_dirs``; write checkpoints, metrics and plots.
 
     Outputs in ``out_dir`` (rank 0 only): ``checkpoint_last.pt`` (model, optimizer, step, config, rng
     states), ``metrics.csv`` (one row per step: losses; validation rows add the RPE), ``curves.png``,
@@ -419,12 +423,12 @@ def train(
     if resume:
         step, rng = run.resume(device)
         set_rng_states(rng)
-    elif config.init_checkpoint and config.model in ("cemnet", "cemnet2"):
+    elif config.init_checkpoint and config.network in ("cemnet", "cemnet2"):
         init_flow_from_checkpoint(model, config.init_checkpoint)
     # Net_OF's confidence head takes no part in the losses: DDP must tolerate unused parameters.
     net: nn.Module = model
     if distributed:
-        net = DistributedDataParallel(model, find_unused_parameters=config.model in ("cemnet", "cemnet2"))
+        net = DistributedDataParallel(model, find_unused_parameters=config.network in ("cemnet", "cemnet2"))
     run.begin(step if resume else None)
 
     sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=config.seed)
@@ -434,7 +438,7 @@ def train(
 
     losses: dict[str, float] = {}
     val: dict[str, float] = {}
-    bar = tqdm(total=config.steps, initial=step, desc=f"train {config.model}", unit="step",
+    bar = tqdm(total=config.steps, initial=step, desc=f"train {config.network}", unit="step",
                disable=not (progress and is_main))
     net.train()
     while step < config.steps:

@@ -32,6 +32,7 @@ from torch import nn
 
 from cemslam.errors import ConfigError
 from cemslam.evaluation.plots import pyplot
+from cemslam.frontend.checkpoints import checkpoint_network
 from cemslam.io.atomic import write_atomic
 from cemslam.validation import Choice
 
@@ -177,7 +178,7 @@ def read_training_checkpoint(src: Path | str, what: str, model_names: Sequence[s
     Args:
         src: the checkpoint file.
         what: its kind for the error message (``"cemslam"``: "not a cemslam training checkpoint").
-        model_names: accepted values of ``config["model"]``; ``None``: any.
+        model_names: the networks accepted (`checkpoint_network` of its config); ``None``: any.
 
     Raises:
         ConfigError: ``src`` is missing, not a training checkpoint, or of another model.
@@ -187,7 +188,7 @@ def read_training_checkpoint(src: Path | str, what: str, model_names: Sequence[s
         raise ConfigError(f"{src}: checkpoint not found")
     state = torch.load(src, map_location="cpu", weights_only=False)
     if (not isinstance(state, dict) or "model" not in state or not isinstance(state.get("config"), dict)
-            or (model_names is not None and state["config"].get("model") not in model_names)):
+            or (model_names is not None and checkpoint_network(state["config"]) not in model_names)):
         raise ConfigError(f"{src}: not a {what} training checkpoint")
     return state
 
@@ -261,15 +262,15 @@ class TrainingRun:
         """Load weights and optimizer state from the checkpoint; return ``(step, saved rng state)``.
 
         Raises:
-            ConfigError: there is no checkpoint, or it is of another model than ``config.model``.
+            ConfigError: there is no checkpoint, or it is of another network than ``config.network``.
         """
         path = self.checkpoint_path
         if not path.is_file():
             raise ConfigError(f"{path}: no checkpoint to resume from")
         ckpt = torch.load(path, map_location=device, weights_only=False)
-        found = ckpt.get("config", {}).get("model") if isinstance(ckpt, dict) else None
-        if found != self.config.model:
-            raise ConfigError(f"{path}: checkpoint is of model {found!r}, not {self.config.model!r}")
+        found = checkpoint_network(ckpt.get("config")) if isinstance(ckpt, dict) else None
+        if found != self.config.network:
+            raise ConfigError(f"{path}: checkpoint is of network {found!r}, not {self.config.network!r}")
         self.model.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         step = int(ckpt["step"])

@@ -184,3 +184,24 @@ def test_registry_is_the_single_list_of_front_ends(tmp_path: Path) -> None:
         bench.run_bench([tmp_path / "none"], tmp_path / "b", list(names))
     with pytest.raises(CemslamError, match="choose from " + ", ".join(names)):
         bench.run_bench([tmp_path / "none"], tmp_path / "b", ["orbslam"])
+
+
+def test_train_model_is_a_hidden_deprecated_spelling_of_network(caplog: pytest.LogCaptureFixture) -> None:
+    """``cemslam train --model`` still chooses the network, with a warning; ``--help`` shows only ``--network``."""
+    import logging
+
+    from cemslam.cli import add_renamed_option, build_parser
+
+    parser = build_parser()
+    with caplog.at_level(logging.WARNING):
+        args = parser.parse_args(["train", "d", "--out", "o", "--model", "posenet"])
+    assert args.network == "posenet"
+    assert any("--model is renamed --network" in r.getMessage() for r in caplog.records)
+    assert parser.parse_args(["train", "d", "--out", "o"]).network is None
+    train = next(a for a in parser._subparsers._group_actions[0].choices.values() if a.prog.endswith(" train"))
+    assert "--network" in train.format_help() and "--model" not in train.format_help()
+    # An append option (the benchmarks' --network NAME=CHECKPOINT): old and new spellings add up.
+    p = argparse.ArgumentParser()
+    p.add_argument("--network", action="append", default=[])
+    add_renamed_option(p, "--model", "--network", append=True)
+    assert p.parse_args(["--network", "a=x", "--model", "b=y"]).network == ["a=x", "b=y"]

@@ -118,7 +118,7 @@ def test_cli_train_depth(sample_dir: Path, tmp_path: Path, capsys: pytest.Captur
 
 
 @pytest.mark.parametrize(("extra", "message"), [
-    ("model=\"unet\"", r"model must be one of 'depthnet', got 'unet'$"),
+    ("network=\"unet\"", r"network must be one of 'depthnet', got 'unet'$"),
     ("lr_final_fraction=0", r"lr_final_fraction must be in \(0, 1\], got 0\.0$"),
     ("weight_decay=-1e-3", r"weight_decay must be >= 0, got -0\.001$"),
     ("contrast=1.0", r"contrast must be in \[0, 1\), got 1\.0$"),

@@ -119,7 +119,7 @@ class _OraclePose(torch.nn.Module):
 
 
 def test_evaluate_rpe_is_zero_for_exact_twist_and_motion_for_identity(sample_dir: Path) -> None:
-    cfg = TrainConfig(model="posenet", width=64, height=48, batch_size=4)
+    cfg = TrainConfig(network="posenet", width=64, height=48, batch_size=4)
     d = PairDataset([sample_dir], 64, 48, [0, 5], "frame", [1])
     gt = [d[k]["T_cur_ref"].double().numpy() for k in range(len(d))]
     oracle = _OraclePose()
@@ -132,7 +132,7 @@ def test_evaluate_rpe_is_zero_for_exact_twist_and_motion_for_identity(sample_dir
 
 
 def test_posenet_trains_with_supervision(sample_dir: Path, tmp_path: Path) -> None:
-    res = train([sample_dir], tmp_path / "pose", _cfg("steps=2", 'model="posenet"', "supervised_fraction=1.0"),
+    res = train([sample_dir], tmp_path / "pose", _cfg("steps=2", 'network="posenet"', "supervised_fraction=1.0"),
                 progress=False)
     rows = _rows(tmp_path / "pose")
     assert res["step"] == 2 and rows[0]["warp"] and float(rows[0]["trans"]) > 0
@@ -206,7 +206,7 @@ def test_exported_checkpoint_drives_the_front_end(sample_dir: Path, tmp_path: Pa
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
-    ({"model": "raft"}, r"^model must be one of 'cemnet', 'cemnet2', 'posenet', got 'raft'$"),
+    ({"network": "raft"}, r"^network must be one of 'cemnet', 'cemnet2', 'posenet', got 'raft'$"),
     ({"width": 60}, r"^width and height must be divisible by 16 \(flownet/segnet levels\), got 60x128$"),
     ({"gaps": []}, r"^gaps must not be empty, got \[\]$"),
     ({"gaps": [1, 0]}, r"^gaps items must be >= 1, got \[1, 0\]$"),
@@ -240,7 +240,7 @@ def test_init_from_a_cemnet2_checkpoint_loads_both_networks() -> None:
     from cemslam.frontend.flow_learned import BUNDLED_CEMNET2
     from cemslam.train.flow import build_model, init_flow_from_checkpoint
 
-    cfg = _cfg('model="cemnet2"')
+    cfg = _cfg('network="cemnet2"')
     shipped = torch.load(BUNDLED_CEMNET2, map_location="cpu", weights_only=False)["model"]
     model = build_model(cfg)
     seg_key = next(k for k in shipped if k.startswith("segnet."))

@@ -33,7 +33,7 @@ COLUMNS = ("step", "loss", "val")
 
 @dataclass
 class TinyConfig:
-    model: str = "tiny"
+    network: str = "tiny"
     steps: int = 6
     ckpt_every: int = 3
     lr: float = 0.1
@@ -120,7 +120,7 @@ def test_checkpoint_round_trip(tmp_path: Path) -> None:
     run = TrainingRun(tmp_path, config, model, optimizer, COLUMNS, _no_plot, lambda: {"marker": 7})
     run.save_checkpoint(5)
     ckpt = torch.load(tmp_path / CHECKPOINT_NAME, weights_only=False)
-    assert ckpt["step"] == 5 and ckpt["config"] == {"model": "tiny", "steps": 6, "ckpt_every": 3, "lr": 0.1}
+    assert ckpt["step"] == 5 and ckpt["config"] == {"network": "tiny", "steps": 6, "ckpt_every": 3, "lr": 0.1}
     assert ckpt["rng"] == {"marker": 7}
 
     other, other_opt = _model(seed=4)
@@ -136,8 +136,8 @@ def test_resume_checks(tmp_path: Path) -> None:
     model, optimizer = _model()
     with pytest.raises(ConfigError, match="no checkpoint"):
         TrainingRun(tmp_path, TinyConfig(), model, optimizer, COLUMNS, _no_plot, rng_states).resume(torch.device("cpu"))
-    TrainingRun(tmp_path, TinyConfig(model="other"), model, optimizer, COLUMNS, _no_plot, rng_states).save_checkpoint(1)
-    with pytest.raises(ConfigError, match="checkpoint is of model 'other', not 'tiny'"):
+    TrainingRun(tmp_path, TinyConfig(network="other"), model, optimizer, COLUMNS, _no_plot, rng_states).save_checkpoint(1)
+    with pytest.raises(ConfigError, match="checkpoint is of network 'other', not 'tiny'"):
         TrainingRun(tmp_path, TinyConfig(), model, optimizer, COLUMNS, _no_plot, rng_states).resume(torch.device("cpu"))
 
 
@@ -152,7 +152,7 @@ def test_resume_equals_uninterrupted_run(tmp_path: Path) -> None:
         assert torch.equal(part.model.state_dict()[k], v), k
     a, b = read_metrics(tmp_path / "full" / "metrics.csv"), read_metrics(tmp_path / "part" / "metrics.csv")
     assert [r["step"] for r in b] == ["1", "2", "3", "4", "5", "6"] and a == b and b[-1]["val"] == "12"
-    assert (tmp_path / "part" / "config.toml").read_text() == 'model = "tiny"\nsteps = 6\nckpt_every = 3\nlr = 0.1\n'
+    assert (tmp_path / "part" / "config.toml").read_text() == 'network = "tiny"\nsteps = 6\nckpt_every = 3\nlr = 0.1\n'
 
 
 def test_finish_writes_when_nothing_was_trained(tmp_path: Path) -> None:
