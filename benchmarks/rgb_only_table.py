@@ -33,9 +33,9 @@ def depth_error(seq_dir: Path, start: int, frames: int, checkpoint: str) -> dict
     import cv2
     import torch
 
-    from cemslam.frontend.depth_losses import depth_metrics
     from cemslam.frontend.depth_predictor import DepthPredictor
     from cemslam.io.tum import DatasetConfig, TumSequence
+    from cemslam.train.depth_losses import depth_metrics
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -108,7 +108,7 @@ def main() -> None:
     for fe in frontends:
         for k, (label, sets) in enumerate(variants):
             for mode in ("RGB-D", "RGB-only"):
-                extra = [f"frontend.flow_source={fe}", *sets]
+                extra = [f"frontend.method={fe}", *sets]
                 if mode == "RGB-only":
                     extra += ["dataset.rgb_only=true", f"mono_depth.checkpoint='{args.depth_checkpoint}'"]
                 name = f"{fe} {mode}" + (f", {label}" if label else "")

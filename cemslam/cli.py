@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from cemslam.errors import CemslamError
-from cemslam.frontend.registry import BENCH_DEFAULT, FLOW_SOURCES, FRONT_ENDS
+from cemslam.frontend.registry import BENCH_DEFAULT, FRONT_ENDS, FRONTEND_METHODS
 from cemslam.io.camera_presets import preset_names
 
 LAYOUT_NAMES = ["tum", "7scenes", "scannet", "replica", "bag"]
@@ -73,7 +73,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         after.append("dataset.rgb_only=true")
     if args.depth_checkpoint is not None:
         after.append(f"mono_depth.checkpoint={str(args.depth_checkpoint)!r}")
-    before = [f"frontend.flow_source={args.frontend}"] if args.frontend is not None else []
+    before = [f"frontend.method={args.frontend}"] if args.frontend is not None else []
     config = _config_from_args(Config, args, before, after)
     if not args.quiet:
         from cemslam.io.layouts import LAYOUTS, detect_format
@@ -248,11 +248,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     from cemslam.train.flow import TrainConfig, train
 
-    after = _option_overrides(args, "model", "steps", "supervised_fraction")
+    after = _option_overrides(args, "network", "steps", "supervised_fraction")
     config = _config_from_args(TrainConfig, args, after=after)
     result = train(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
     if int(os.environ.get("RANK", "0")) == 0:
-        _print_trained(config.model, result, "RPE/frame {trans_rmse_m:.4f} m {rot_rmse_deg:.3f} deg over {n_pairs} pairs",
+        _print_trained(config.network, result, "RPE/frame {trans_rmse_m:.4f} m {rot_rmse_deg:.3f} deg over {n_pairs} pairs",
                        f"outputs in {result['out_dir']}")
     return 0
 
@@ -265,6 +265,30 @@ def _cmd_train_depth(args: argparse.Namespace) -> int:
     _print_trained("depthnet", result, "AbsRel {abs_rel:.4f}, RMSE {rmse_m:.4f} m, delta<1.25 {delta1:.3f}",
                    f"inference checkpoint {result['exported']}")
     return 0
+
+
+class _RenamedOption(argparse.Action):
+    """An option's old spelling: stores into the new option's destination and logs a warning naming both."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, new: str = "", **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, **kwargs)
+        self.new = new
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        logging.getLogger(__name__).warning("%s is renamed %s; read as %s (the old name will go)", option_string,
+                                            self.new, self.new)
+        if isinstance(values, list) and isinstance(getattr(namespace, self.dest, None), list):  # (an append option)
+            values = [*getattr(namespace, self.dest), *values]
+        setattr(namespace, self.dest, values)
+
+
+def add_renamed_option(p: argparse.ArgumentParser, old: str, new: str, append: bool = False, **kwargs: Any) -> None:
+    """Accept ``old`` as a hidden, deprecated spelling of the option ``new`` (added before): it fills ``new``'s
+    destination and warns. ``append``: ``new`` is an ``action="append"`` option (each use adds one value)."""
+    dest = new.lstrip("-").replace("-", "_")
+    p.add_argument(old, dest=dest, action=_RenamedOption, new=new, help=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                   nargs=1 if append else None, **kwargs)
 
 
 def _option_overrides(args: argparse.Namespace, *names: str) -> list[str]:
@@ -315,7 +339,7 @@ def _cmd_viz(args: argparse.Namespace) -> int:
 
     frontend = args.frontend or ("cemnet2" if BUNDLED_CEMNET2.is_file() else "classical")
     after = [f"frontend.checkpoint={str(args.checkpoint)!r}"] if args.checkpoint is not None else []
-    config = _config_from_args(Config, args, [f"frontend.flow_source={frontend}"], after)
+    config = _config_from_args(Config, args, [f"frontend.method={frontend}"], after)
     view = compute_pair(args.sequence, args.frames[0], args.frames[1], config)
     write_pair(view, args.out)
     means = view.mean_errors
@@ -358,8 +382,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--topics", nargs=2, metavar=("RGB", "DEPTH"), help="a bag's colour and depth image topics "
                    "(default: found by message type and name)")
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
-    p.add_argument("--frontend", choices=FLOW_SOURCES, default=None,
-                   help="front end (default: classical, or the config's frontend.flow_source): "
+    p.add_argument("--frontend", choices=FRONTEND_METHODS, default=None,
+                   help="front end (default: classical, or the config's frontend.method): "
                         + "; ".join(f"{k.name}: {k.summary}" for k in FRONT_ENDS))
     p.add_argument("--map", type=Path, help="also write a fused map (.ply; mesh or, with --set map.kind=points, points)")
     p.add_argument("--rgb-only", action="store_true",
@@ -436,8 +460,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train Net_OF (cemnet), CeMNet^2 (cemnet2) or Net_POSE (posenet) on TUM folders")
     _add_training_args(p, "run folder: checkpoint, metrics.csv, curves.png")
-    p.add_argument("--model", choices=["cemnet", "cemnet2", "posenet"],
+    p.add_argument("--network", choices=["cemnet", "cemnet2", "posenet"],
                    help="network to train (default: cemnet; cemnet2: two-layer static/dynamic CeMNet^2)")
+    add_renamed_option(p, "--model", "--network", choices=["cemnet", "cemnet2", "posenet"])
     p.add_argument("--supervised-fraction", type=float, help="fraction of training frames with pose supervision")
     _add_config_args(p, "TrainConfig", "batch_size=4 --set loss.mf=0.2")
     p.set_defaults(func=_cmd_train)
@@ -451,12 +476,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("sequences", type=Path, nargs="*", help="TUM RGB-D folders")
     p.add_argument("--out", type=Path, required=True, help="output folder: bench.json, bench.md, plots, runs/")
     p.add_argument("--frontends", default=",".join(BENCH_DEFAULT),
-                   help=f"comma-separated front ends, of {', '.join(FLOW_SOURCES)} (default: {','.join(BENCH_DEFAULT)})")
+                   help=f"comma-separated front ends, of {', '.join(FRONTEND_METHODS)} (default: {','.join(BENCH_DEFAULT)})")
     p.add_argument("--max-frames", type=int, help="use only the first N frames of each sequence")
     p.add_argument("--scaling", type=Path, metavar="LONG_SEQ",
                    help="also run the scaling test on this long sequence (first 100, 1000, 10000 frames)")
     p.add_argument("--scaling-frames", help="frame counts of the scaling run (default 100,1000,10000)")
-    p.add_argument("--scaling-frontend", choices=FLOW_SOURCES, default="classical",
+    p.add_argument("--scaling-frontend", choices=FRONTEND_METHODS, default="classical",
                    help="front end of the scaling run (default classical)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     _add_config_args(p, config_file=False)  # the same overrides for every run

@@ -9,6 +9,7 @@ the constraints each dataclass declares (`cemslam.validation`).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import tomllib
 import types
@@ -25,6 +26,7 @@ from cemslam.frontend.flow_classical import ClassicalFlowConfig
 from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.frontend.odometry_open3d import Open3dOdometryConfig
 from cemslam.io.tum import DatasetConfig
+from cemslam.renamed_keys import both_given_error, move_renamed, renamed_keys, warn_renamed
 from cemslam.validation import Choice, FieldError, Range, Validated, field_types, validate
 
 T = TypeVar("T")
@@ -205,6 +207,9 @@ class RuntimeConfig(Validated):
 class MapConfig(Validated):
     """The fused map written with ``cemslam run --map OUT.ply`` (optimized poses)."""
 
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"depth_trunc_m": "depth_max_m"}
+    """Old key -> new key (`cemslam.renamed_keys`): the depth limit of the fusion, spelt like the others."""
+
     SECTION: ClassVar[str] = "map"
 
     kind: Annotated[str, Choice("mesh", "points")] = "mesh"
@@ -213,7 +218,7 @@ class MapConfig(Validated):
     """Voxel size, metres."""
     frame_stride: Annotated[int, Range(ge=1)] = 5
     """Integrate every n-th frame."""
-    depth_trunc_m: Annotated[float, Range(gt=0)] = 4.0
+    depth_max_m: Annotated[float, Range(gt=0)] = 4.0
     """Depths beyond this are ignored, metres."""
 
 
@@ -266,7 +271,7 @@ class Config:
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     frontend: OdometryConfig = field(default_factory=OdometryConfig)
     open3d: Open3dOdometryConfig = field(default_factory=Open3dOdometryConfig)
-    """Settings of the Open3D peers (``frontend.flow_source = "open3d_legacy"`` / ``"open3d_tensor"``)."""
+    """Settings of the Open3D peers (``frontend.method = "open3d_legacy"`` / ``"open3d_tensor"``)."""
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     tracking_loss: TrackingLossConfig = field(default_factory=TrackingLossConfig)
     gating: GatingConfig = field(default_factory=GatingConfig)
@@ -407,15 +412,45 @@ def load_dataclass(cls: type[T], path: Path | str | None = None, overrides: list
     The file and the overrides are combined first and validated once, so interdependent keys (e.g.
     ``range_unit`` and the ranges of a training config) may be given in any order.
 
+    A renamed key (`cemslam.renamed_keys`, the ``RENAMED_KEYS`` of ``cls`` and its sections) is read as its new key
+    and logs one warning; the file, or the overrides together, giving both its old and its new key is an error.
+
     Raises:
-        ConfigError: unreadable file, unknown key, wrong type or invalid value.
+        ConfigError: unreadable file, unknown key, wrong type or invalid value, a renamed key given twice.
     """
+    table = renamed_keys(cls)
     data: dict[str, Any] = {}
     if path is not None:
-        _update(data, _read_toml(Path(path)))
+        from_file = _read_toml(Path(path))
+        for old, new in move_renamed(table, from_file, str(path)):
+            warn_renamed(old, new, str(path))
+        _update(data, from_file)
+    by_old: dict[str, str] = {}  # new key -> its old key, for the keys the overrides give by their old name
+    given: set[str] = set()  # the keys the overrides give by their own name
     for item in overrides or []:
-        _update(data, parse_override(item))
+        one = parse_override(item)
+        moved = move_renamed(table, one, "--set")
+        by_old.update((new, old) for old, new in moved)
+        if not moved:
+            given.add(item.split("=", 1)[0].strip())
+        _update(data, one)
+    for new, old in by_old.items():
+        if new in given:
+            raise both_given_error(old, new, "--set")
+        warn_renamed(old, new, "--set")
     return _merge(base if base is not None else cls(), data, "")
+
+
+def config_from_record(base: T, recorded: dict[str, Any]) -> T:
+    """``base`` with the nested settings ``recorded`` merged in: a config written down earlier (a checkpoint's),
+    its renamed keys read as their new ones without a warning (a record, not a user's setting).
+
+    Raises:
+        ConfigError: an unknown key, a wrong type or an invalid value.
+    """
+    data = copy.deepcopy(recorded)
+    move_renamed(renamed_keys(type(base)), data, "the recorded config")
+    return _merge(base, data, "")
 
 
 def load_config(path: Path | str | None = None, overrides: list[str] | None = None, base: Config | None = None) -> Config:

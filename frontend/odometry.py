@@ -85,8 +85,8 @@ FlowFn = Callable[[PreparedFrame, PreparedFrame], np.ndarray]
 
 
 def make_flow(config: OdometryConfig) -> FlowFn:
-    """A new flow source of ``config.flow_source`` (one per thread: they hold per-instance buffers)."""
-    if config.flow_source == "cemnet2":
+    """A new flow source of ``config.method`` (one per thread: they hold per-instance buffers)."""
+    if config.method == "cemnet2":
         from cemslam.frontend.flow_learned import LearnedFlowSeg
 
         seg_net = LearnedFlowSeg(config.checkpoint or None)
@@ -101,7 +101,7 @@ def make_flow(config: OdometryConfig) -> FlowFn:
             return flow, dyn
 
         return learned_seg  # type: ignore[return-value]  (flow plus Net_SEG's dynamic mask of the reference frame)
-    if config.flow_source == "cemnet":
+    if config.method == "cemnet":
         from cemslam.frontend.flow_learned import LearnedFlow
 
         net = LearnedFlow(config.checkpoint or None)
@@ -146,7 +146,7 @@ class RgbdOdometry:
     """
 
     uses_flow = True
-    """`track` computes dense flow of ``config.flow_source`` (`make_flow`)."""
+    """`track` computes dense flow of ``config.method`` (`make_flow`)."""
 
     def __init__(self, config: OdometryConfig | None = None) -> None:
         self.config = config or OdometryConfig()
@@ -448,7 +448,7 @@ class RgbdOdometry:
         vs, us = np.mgrid[b: h - b: st, b: w - b: st]
         us, vs = us.ravel(), vs.ravel()
         Z = ref.depth_m[vs, us].astype(np.float64)
-        keep = (Z > cfg.min_depth_m) & (Z < cfg.max_depth_m)
+        keep = (Z > cfg.depth_min_m) & (Z < cfg.depth_max_m)
         return us[keep], vs[keep], Z[keep]
 
     def _covariance_from_information(self, H: np.ndarray) -> np.ndarray:
@@ -488,7 +488,7 @@ class RgbdOdometry:
         ``ref.cache``: a keyframe's are the same for every frame tracked against it (read-only)."""
         cfg = self.config
         measured = cfg.covariance == "measured"  # (only the measured covariance needs the neighbours)
-        key = ("reference_points", cfg.pixel_stride, cfg.border_px, cfg.min_depth_m, cfg.max_depth_m, measured)
+        key = ("reference_points", cfg.pixel_stride, cfg.border_px, cfg.depth_min_m, cfg.depth_max_m, measured)
         hit = ref.cache.get(key)
         if hit is None:
             fx, fy, cx, cy = ref.intrinsics

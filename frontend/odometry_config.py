@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 from cemslam.frontend.dynamic_gate import DynamicGateConfig
 from cemslam.frontend.flow_classical import ClassicalFlowConfig
-from cemslam.frontend.registry import FLOW_SOURCES
+from cemslam.frontend.registry import FRONTEND_METHODS
 from cemslam.validation import Choice, Range, validate
 
 __all__ = ["ROBUST_KERNELS", "OdometryConfig"]
@@ -20,20 +20,25 @@ ROBUST_KERNELS = ("huber", "cauchy", "none")
 class OdometryConfig:
     """Settings of the two-frame front end."""
 
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"flow_source": "method", "min_depth_m": "depth_min_m",
+                                              "max_depth_m": "depth_max_m"}
+    """Old key -> new key (`cemslam.renamed_keys`): ``flow_source`` chose the whole front end, flow or none; the depth
+    limits have one spelling."""
+
     max_width: Annotated[int, Range(ge=32)] = 320
     """Working resolution: images wider than this are shrunk by the integer factor ``round(W / max_width)``
     (640x480 -> 320x240; 320x240 stays as it is)."""
-    flow_source: Annotated[str, Choice(*FLOW_SOURCES)] = "classical"
-    """Flow of the first stage: ``classical`` (OpenCV DIS), ``cemnet`` (the learned Net_OF) or ``cemnet2``
+    method: Annotated[str, Choice(*FRONTEND_METHODS)] = "classical"
+    """The front end: ``classical`` (OpenCV DIS flow), ``cemnet`` (the learned Net_OF's flow) or ``cemnet2``
     (CeMNet^2: Net_OF + the static/dynamic Net_SEG; pixels of the dynamic layer are left out of the
-    estimate and reported as `Odometry.dynamic_mask`). ``open3d_legacy`` / ``open3d_tensor`` replace this
-    whole front end by Open3D's hybrid RGB-D odometry (the peers of `cemslam bench`, no flow; see
-    `cemslam.frontend.odometry_open3d`)."""
+    estimate and reported as `Odometry.dynamic_mask`), each flow fed to the motion-field estimate and the
+    refinement; or ``open3d_legacy`` / ``open3d_tensor``, Open3D's hybrid RGB-D odometry, which computes no flow
+    (the peers of `cemslam bench`; see `cemslam.frontend.odometry_open3d`)."""
     cemnet2_flow: Annotated[str, Choice("classical", "network")] = "classical"
     """The flow the ``cemnet2`` estimate uses: ``classical`` (DIS, the ``flow`` settings) or ``network`` (Net_OF's,
     the paper's). Net_SEG segments on Net_OF's flow either way. Measured effect: docs/cemnet2.md."""
     checkpoint: str = ""
-    """Checkpoint for ``flow_source = "cemnet"`` / ``"cemnet2"`` (empty: the one bundled with the package)."""
+    """Checkpoint for ``method = "cemnet"`` / ``"cemnet2"`` (empty: the one bundled with the package)."""
     flow: ClassicalFlowConfig = field(default_factory=ClassicalFlowConfig)
     """Classical flow settings."""
     dynamic: DynamicGateConfig = field(default_factory=DynamicGateConfig)
@@ -41,9 +46,9 @@ class OdometryConfig:
     pixel_stride: Annotated[int, Range(ge=1)] = 4
     """Use every n-th pixel (in x and y) of the working image in the WLS; the fit's cost is proportional to the
     number of points (stride 4: ~4,000 at 320x240). Measured effect: docs/tuning/frontend.md."""
-    min_depth_m: Annotated[float, Range(gt=0)] = 0.1
+    depth_min_m: Annotated[float, Range(gt=0)] = 0.1
     """Reference depths below this are ignored, metres."""
-    max_depth_m: Annotated[float, Range(gt=0)] = 6.0
+    depth_max_m: Annotated[float, Range(gt=0)] = 6.0
     """Reference depths above this are ignored, metres."""
     border_px: Annotated[int, Range(ge=0)] = 4
     """Pixels this close to the border (working resolution), or whose flow leaves it, are ignored."""
@@ -103,6 +108,6 @@ class OdometryConfig:
 
     def __post_init__(self) -> None:
         validate(self, "frontend")
-        if not self.min_depth_m < self.max_depth_m:
-            raise ValueError(f"need frontend.min_depth_m < frontend.max_depth_m, got {self.min_depth_m!r} and "
-                             f"{self.max_depth_m!r}")
+        if not self.depth_min_m < self.depth_max_m:
+            raise ValueError(f"need frontend.depth_min_m < frontend.depth_max_m, got {self.depth_min_m!r} and "
+                             f"{self.depth_max_m!r}")

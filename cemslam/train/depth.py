@@ -1,7 +1,7 @@
 """Training of the monocular depth network (`cemslam.frontend.depth_net.DepthNet`) on TUM folders.
 
 Supervised by the folders' sensor depth, masked where it is invalid, with the scale-invariant plus berHu loss
-of `cemslam.frontend.depth_losses`. The RGB-only mode (``cemslam run --rgb-only``) uses the result.
+of `cemslam.train.depth_losses`. The RGB-only mode (``cemslam run --rgb-only``) uses the result.
 
 * `DepthTrainConfig`: every setting, defaults in code, overridden by a TOML file and ``--set key=value``
   (`cemslam.train.flow.load_train_config` with this dataclass as base; keys such as ``batch_size=4``,
@@ -23,7 +23,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 import cv2
 import numpy as np
@@ -31,10 +31,11 @@ import torch
 from torch import Tensor
 
 from cemslam.errors import DatasetError
-from cemslam.frontend.depth_losses import DepthLossWeights, depth_losses, depth_metrics, valid_mask
+from cemslam.frontend.checkpoints import checkpoint_network
 from cemslam.frontend.depth_net import DepthNet, DepthNetConfig
 from cemslam.io.tum import DatasetConfig, TumSequence
 from cemslam.train.data import FrameRange, RangeUnit, check_ranges, resolve_range
+from cemslam.train.depth_losses import DepthLossWeights, depth_losses, depth_metrics, valid_mask
 from cemslam.train.loop import (
     CHECKPOINT_NAME,
     Device,
@@ -64,7 +65,10 @@ METRIC_COLUMNS = ("step", "lr", "total", "si", "metric", "val_abs_rel", "val_rms
 class DepthTrainConfig:
     """Everything a depth training run needs (keys of ``--set`` and of the TOML file)."""
 
-    model: Annotated[str, Choice(MODEL_NAME)] = MODEL_NAME
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"model": "network"}
+    """Old key -> new key (`cemslam.renamed_keys`): "model" is the back end's TSDF model; this names a network."""
+
+    network: Annotated[str, Choice(MODEL_NAME)] = MODEL_NAME
     """Always ``depthnet`` (recorded in checkpoints)."""
     width: int = 160
     """Training (and inference) width, pixels; divisible by ``2**net.levels``."""
@@ -292,7 +296,7 @@ def train_depth(
         for g in optimizer.param_groups:
             g["lr"] = lr
         log_pred = model(rgb)
-        valid = valid_mask(depth, config.net.min_depth_m, config.net.max_depth_m)
+        valid = valid_mask(depth, config.net.depth_min_m, config.net.depth_max_m)
         terms = depth_losses(log_pred, depth, valid, config.loss)
         losses = optimisation_step(optimizer, terms)
         step += 1
@@ -327,5 +331,5 @@ def export_depth_checkpoint(src: Path | str, dst: Path | str, half: bool = True)
     """
     state = read_training_checkpoint(src, "depth network", (MODEL_NAME,))
     weights = {k: (v.half() if half and v.is_floating_point() else v) for k, v in state["model"].items()}
-    cfg = {k: state["config"][k] for k in ("model", "width", "height", "net")}
+    cfg = {"network": checkpoint_network(state["config"]), **{k: state["config"][k] for k in ("width", "height", "net")}}
     return save_inference_checkpoint(dst, weights, cfg, int(state.get("step", -1)))
