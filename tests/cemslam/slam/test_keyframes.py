@@ -37,13 +37,14 @@ def test_every_frame_is_a_keyframe_when_disabled() -> None:
 class _Prepare:
     """Stands in for the front end's ``prepare_working``: records the depth it is given."""
 
-    def prepare_working(self, gray, depth_m, intrinsics, index, timestamp_s=0.0, rgb=None):  # noqa: ANN001, ANN201
-        return PreparedFrame(gray, depth_m, intrinsics, index, timestamp_s, rgb)
+    def prepare_working(self, gray, depth_m, intrinsics, index, timestamp_s=0.0, rgb=None,  # noqa: ANN001, ANN201
+                        depth_timestamp_s=None):  # noqa: ANN001
+        return PreparedFrame(gray, depth_m, intrinsics, index, timestamp_s, rgb, depth_timestamp_s=depth_timestamp_s)
 
 
 def _frame(mask: np.ndarray | None = None) -> PreparedFrame:
     f = PreparedFrame(np.zeros((4, 5), np.uint8), np.full((4, 5), 2.0, np.float32), np.array([5.0, 5, 2.5, 2]),
-                      index=7, timestamp_s=1.0)
+                      index=7, timestamp_s=1.0, depth_timestamp_s=1.01)
     f.dynamic_mask = mask
     return f
 
@@ -58,5 +59,5 @@ def test_static_keyframe() -> None:
     expected = np.full((4, 5), 2.0, np.float32)
     expected[1, 2] = 0.0  # moving pixels take no part in keyframe tracking
     np.testing.assert_array_equal(kf.depth_m, expected)
-    assert kf is not masked and kf.dynamic_mask is mask and kf.index == 7
+    assert kf is not masked and kf.dynamic_mask is mask and kf.index == 7 and kf.depth_timestamp_s == 1.01
     np.testing.assert_array_equal(masked.depth_m, 2.0)  # the frame's own depth is left alone
