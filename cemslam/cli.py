@@ -229,6 +229,12 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         extra["mean_speed_mps"] = args.camera_speed
     if args.depth_noise is not None:
         extra["depth_noise_m"] = args.depth_noise
+    if args.motion_freq is not None:
+        extra["motion_freq_hz"] = tuple(args.motion_freq)
+    if args.rot_speed is not None:
+        extra["mean_rot_speed_dps"] = args.rot_speed
+    if args.motion_blur is not None:
+        extra["exposure"] = args.motion_blur
     if args.blackout is not None:
         extra["blackout"] = tuple(args.blackout)
     if args.whip_pan is not None:
@@ -449,6 +455,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--moving-object-freq", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
                    help="frequency range of the moving boxes' paths, Hz (default 0.15 0.4)")
     p.add_argument("--camera-speed", type=float, default=None, help="mean camera speed, m/s (default 0.45)")
+    p.add_argument("--motion-freq", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
+                   help="frequency range of the camera path's sinusoids, Hz (default 0.08 0.3; a shaken camera ~1)")
+    p.add_argument("--rot-speed", type=float, default=None, metavar="DPS",
+                   help="mean camera rotation speed, deg/s (default 20; hand-held: 50-100)")
+    p.add_argument("--motion-blur", type=float, default=None, metavar="F",
+                   help="shutter open for this fraction of the frame interval (0-1): colour motion-blurred over it "
+                        "(default 0: sharp)")
     p.add_argument("--depth-noise", type=float, default=None, metavar="M",
                    help="Kinect-like depth noise: Gaussian, std M * z^2 metres (e.g. 0.003; default 0: exact depth)")
     p.add_argument("--blackout", type=int, nargs=2, metavar=("START", "END"), default=None,

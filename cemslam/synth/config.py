@@ -59,6 +59,9 @@ class SynthConfig:
             vertical axis away by up to ``whip_pan_deg`` and back (``sin^2`` profile; tens of degrees per
             frame), then continues on its smooth path. ``None``: no whip pan.
         whip_pan_deg: peak angle of the whip pan, degrees.
+        exposure: fraction of the frame interval the shutter is open (0-1): above 0 each colour image is the mean
+            of ``BLUR_SAMPLES`` renders at poses spread evenly over that time, centred on the frame's (motion blur
+            as a hand-held camera's); depth and ground truth stay those of the frame's own time. 0: sharp images.
     """
 
     RENAMED_KEYS: ClassVar[dict[str, str]] = {"max_depth_m": "depth_max_m"}
@@ -91,6 +94,7 @@ class SynthConfig:
     blackout: _FrameRange = None
     whip_pan: _FrameRange = None
     whip_pan_deg: Annotated[float, Range(gt=0, le=180)] = 90.0
+    exposure: Annotated[float, Range(ge=0, le=1)] = 0.0
 
     def __post_init__(self) -> None:
         if self.fx is None:

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from cemslam.errors import SynthError
-from cemslam.geometry.lie import R_to_quat_xyzw
+from cemslam.geometry.lie import R_to_quat_xyzw, se3_inv
 from cemslam.synth.config import SynthConfig
 from cemslam.synth.render import Renderer
 from cemslam.synth.scene import CameraTrajectory, build_scene, check_camera_in_room
@@ -56,6 +56,29 @@ def apply_whip_pan(poses: np.ndarray, config: SynthConfig) -> np.ndarray:
         R_y = np.array([[c, 0.0, sn], [0.0, 1.0, 0.0], [-sn, 0.0, c]])
         out[i, :3, :3] = poses[i, :3, :3] @ R_y
     return out
+
+
+BLUR_SAMPLES = 5
+"""Renders averaged into one motion-blurred colour image (`SynthConfig.exposure`); odd, so one is the frame's own."""
+
+
+def _blurred(renderer: Renderer, traj: CameraTrajectory, T_world_cam: np.ndarray, t_s: float, sharp: np.ndarray,
+             config: SynthConfig) -> np.ndarray:
+    """The (H, W, 3) uint8 colour image ``sharp`` (rendered at ``t_s`` from ``T_world_cam``) motion-blurred: the mean
+    of `BLUR_SAMPLES` renders over ``config.exposure`` of the frame interval, each from the frame's pose moved as
+    the smooth trajectory moves from ``t_s`` (a whip pan's extra rotation is held over the exposure)."""
+    offsets = (np.arange(BLUR_SAMPLES) / (BLUR_SAMPLES - 1) - 0.5) * config.exposure / float(config.fps)
+    smooth = traj.poses(np.concatenate([[t_s], t_s + offsets]))
+    T_smooth_inv = se3_inv(smooth[0])
+    acc = np.zeros(sharp.shape, np.float64)
+    unused = np.random.default_rng(0)  # (the renders' depth noise is not used)
+    for k, dt in enumerate(offsets):
+        if dt == 0.0:
+            acc += sharp
+            continue
+        T_k = T_world_cam @ T_smooth_inv @ smooth[k + 1]
+        acc += renderer.render(T_k, t_s + float(dt), unused)[0]
+    return np.clip(np.rint(acc / BLUR_SAMPLES), 0, 255).astype(np.uint8)
 
 
 def _check_target(out_dir: Path, overwrite: bool) -> None:
@@ -170,6 +193,8 @@ def generate_sequence(out_dir: Path, config: SynthConfig, progress: bool = False
             # Frames are independent (own noise generator), so threads do not change the output.
             noise_rng = np.random.default_rng([int(config.seed), 3, i])
             bgr, depth, mask, obj_poses = renderer.render(poses[i], float(times[i]), noise_rng)
+            if config.exposure > 0:
+                bgr = _blurred(renderer, traj, poses[i], float(times[i]), bgr, config)
             if config.blackout is not None and config.blackout[0] <= i < config.blackout[1]:
                 bgr, depth = np.zeros_like(bgr), np.zeros_like(depth)  # covered lens: nothing seen, no depth
             if not cv2.imwrite(str(tmp / "rgb" / f"{names[i]}.{ext}"), bgr, rgb_params):

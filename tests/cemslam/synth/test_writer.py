@@ -74,3 +74,23 @@ def test_readme_records_the_config(tmp_path: Path) -> None:
 def test_rejects_a_non_config(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="SynthConfig"):
         generate_sequence(tmp_path / "seq", {"width": 32})  # type: ignore[arg-type]
+
+
+def test_motion_blur_changes_colour_only(tmp_path: Path) -> None:
+    """``exposure`` blurs the colour images (less high-frequency energy than the sharp ones) and leaves depth and
+    ground truth as they are; 0 renders exactly the sharp images."""
+    import cv2
+
+    base = {"width": 128, "height": 96, "n_frames": 3, "seed": 3, "rgb_format": "png", "mean_rot_speed_dps": 90.0,
+            "motion_freq_hz": (0.3, 1.0)}
+    sharp = generate_sequence(tmp_path / "sharp", SynthConfig(**base))
+    blurred = generate_sequence(tmp_path / "blur", SynthConfig(**base, exposure=1.0))
+    for name in ("groundtruth.txt", "rgb.txt", "depth.txt"):
+        assert (sharp / name).read_text() == (blurred / name).read_text()
+    for d0, d1 in zip(sorted((sharp / "depth").iterdir()), sorted((blurred / "depth").iterdir()), strict=True):
+        np.testing.assert_array_equal(cv2.imread(str(d0), cv2.IMREAD_UNCHANGED), cv2.imread(str(d1), cv2.IMREAD_UNCHANGED))
+    energy = []
+    for folder in (sharp, blurred):
+        img = cv2.imread(str(sorted((folder / "rgb").iterdir())[1]), cv2.IMREAD_GRAYSCALE).astype(np.float64)
+        energy.append(float(np.mean(np.abs(cv2.Laplacian(img, cv2.CV_64F)))))
+    assert energy[1] < 0.9 * energy[0], energy  # (measured: 0.79x)
