@@ -98,7 +98,8 @@ def _is_colour_like(image: np.ndarray | None) -> bool:
 
 
 def check_depth_unit(seq: TumSequence) -> CheckResult:
-    """Median valid depth of a few frames against `PLAUSIBLE_DEPTH_M` for ``dataset.depth_scale``.
+    """Median valid depth of a few frames against `PLAUSIBLE_DEPTH_M` for ``dataset.depth_scale``. A TUM folder
+    only: the other layouts say their unit, and ``dataset.depth_scale`` does not apply to them.
 
     Raises:
         DepthUnitError: the depth is implausible and no scale in `DEPTH_SCALES` makes it plausible.
@@ -106,6 +107,8 @@ def check_depth_unit(seq: TumSequence) -> CheckResult:
     name, scale = "depth_unit", float(seq.config.depth_scale)
     if seq.config.rgb_only:
         return CheckResult(name, True, "colour only: depth not read")
+    if type(seq) is not TumSequence:
+        return CheckResult(name, True, "the depth unit is the layout's")
     values = []
     undistorter = seq.undistorter
     for i in _sample_indices(len(seq)):

@@ -151,3 +151,18 @@ def test_convert_writes_the_same_frames_as_a_tum_folder(pair: tuple[Path, Path],
                                   TumSequence(tum, DatasetConfig(depth_scale=1000.0)).frame(5).depth_m)
     with pytest.raises(DatasetError, match="not empty"):
         convert_to_tum(tum, again)
+
+
+def test_near_depth_is_not_taken_for_a_wrong_unit(pair: tuple[Path, Path], tmp_path: Path) -> None:
+    """7-Scenes depth is millimetres whatever ``dataset.depth_scale`` says: a close-up sequence (median depth under
+    a metre) is no depth-unit error, as it would be if its millimetres were read at TUM's 5000 units per metre."""
+    from cemslam.io.input_checks import check_depth_unit
+
+    near = shutil.copytree(pair[0], tmp_path / "near")
+    for f in near.glob("frame-*.depth.png"):
+        mm = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(f), np.where(mm == NO_DEPTH_MM, mm, mm // 4).astype(np.uint16))
+    seq = SevenScenesSequence(near, DatasetConfig())
+    depth = seq.frame(0).depth_m
+    assert float(np.median(depth[depth > 0])) < 1.0  # (at 5000 units per metre: under 0.2 m, implausible)
+    assert check_depth_unit(seq).ok
