@@ -34,7 +34,7 @@ import numpy as np
 
 from cemslam.frontend.edge_covariance import inverse_equilibrated
 from cemslam.frontend.odometry import (
-    _FAIL_COV,
+    FAIL_COV,
     Odometry,
     OdometryConfig,
     PreparedFrame,
@@ -228,15 +228,15 @@ class Open3dOdometry:
                             rms_residual_px=rmse, iterations=int(sum(self._iterations())), converged=ok)
         if not ok or not np.all(np.isfinite(T)):
             q.reason = "Open3D odometry reported no solution"
-            return Odometry(T_init, _FAIL_COV.copy(), q)
+            return Odometry(T_init, FAIL_COV.copy(), q)
         if q.inlier_ratio < self.o3d_config.min_fitness:
             q.reason = f"fitness {q.inlier_ratio:.2f} < {self.o3d_config.min_fitness}"
-            return Odometry(T, _FAIL_COV.copy(), q)
+            return Odometry(T, FAIL_COV.copy(), q)
         try:
             cov = covariance_from_open3d_information(info, T, self.o3d_config.cov_scale)
         except ValueError as e:
             q.reason = f"degenerate geometry ({e})"
-            return Odometry(T, _FAIL_COV.copy(), q)
+            return Odometry(T, FAIL_COV.copy(), q)
         q.condition_number = float(np.linalg.cond(info))
         q.ok = True
         return Odometry(T, cov, q)

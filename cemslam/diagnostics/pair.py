@@ -2,7 +2,7 @@
 
 `compute_pair` reproduces the panels of the CeMNet paper's Fig. 3/4 for frames ``I`` and ``J`` of a sequence, at the
 front end's working resolution, with the front end's own pieces: frames prepared by the front end of the config
-(`cemslam.slam.frontends.make_odometry`), the flow of its flow source (`cemslam.frontend.odometry.make_flow`), the
+(`cemslam.slam.frontends.make_odometry`), the flow of its flow source (`cemslam.frontend.flow_sources.make_flow`), the
 fits of `cemslam.evaluation.viz.layer_fits` and the warp errors of `photometric_error`.
 
 * global: one rigid fit (plain least squares) to every pixel with depth;
@@ -50,7 +50,7 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
         DatasetError: a frame out of range, unreadable, or without any usable depth (FrameReadError for a missing
             depth image).
     """
-    from cemslam.frontend.odometry import make_flow
+    from cemslam.frontend.flow_sources import make_flow
     from cemslam.io.layouts import open_sequence
     from cemslam.slam.depth import frame_depth
     from cemslam.slam.frontends import apply_runtime, make_odometry

@@ -9,7 +9,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from cemslam.frontend.odometry import PreparedFrame, make_flow
+from cemslam.frontend.flow_sources import make_flow
+from cemslam.frontend.frames import PreparedFrame
 from cemslam.io.tum import TumSequence
 from cemslam.slam.depth import DepthFn, frame_depth
 from cemslam.slam.frontends import FrontEnd
