@@ -13,7 +13,6 @@ import torch
 from cemslam.frontend import motion_field as mf
 from cemslam.frontend.flow_learned import BUNDLED_CEMNET2, LearnedFlowSeg
 from cemslam.frontend.flow_net import FlowNetConfig
-from cemslam.frontend.odometry import warp_mask_forward
 from cemslam.frontend.segmentation import (
     CeMNet2,
     SegNetConfig,
@@ -97,19 +96,6 @@ def test_the_segmentation_gradient_reaches_the_logits_through_each_layers_fit() 
     _, _, comp = two_layer_fit(s["inv"], s["flow"], hard, s["valid"], s["K"])
     (g_logits,) = torch.autograd.grad((comp - s["flow"]).abs().mean(), logits)
     assert float(g_logits.abs().sum()) > 0
-
-
-def test_warp_mask_forward_moves_the_mask_along_the_flow() -> None:
-    mask = np.zeros((40, 50), bool)
-    mask[10:20, 10:20] = True
-    flow = np.zeros((40, 50, 2), np.float32)
-    flow[..., 0], flow[..., 1] = 5.0, -3.0
-    out = warp_mask_forward(mask, flow)
-    expected = np.zeros_like(mask)
-    expected[7:17, 15:25] = True
-    assert np.array_equal(out, expected)
-    with pytest.raises(ValueError, match="flow"):
-        warp_mask_forward(mask, flow[:10])
 
 
 def _tiny_checkpoint(path: Path, width: int = 64, height: int = 48) -> Path:

@@ -1,0 +1,109 @@
+"""Moving objects: the gate step, the refit around missed movers, and carrying a mask along the flow."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cemslam.frontend.flow_stage import FlowSamples, flow_samples
+from cemslam.frontend.frame_preparation import prepare_working_frame
+from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
+from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, warp_mask_forward
+from cemslam.frontend.odometry_config import OdometryConfig
+
+K = np.array([100.0, 100.0, 39.5, 29.5])
+
+
+def _pair(h: int = 60, w: int = 80) -> tuple[PreparedFrame, PreparedFrame, np.ndarray]:
+    """Two frames of a tilted plane and a zero flow (no motion)."""
+    v, u = np.mgrid[0:h, 0:w]
+    depth = (1.5 + 0.01 * u + 0.004 * v).astype(np.float32)
+    gray = np.zeros((h, w), np.uint8)
+    return prepare_working_frame(gray, depth, K), prepare_working_frame(gray, depth, K), np.zeros((h, w, 2), np.float32)
+
+
+def test_warp_mask_forward_moves_the_mask_along_the_flow() -> None:
+    mask = np.zeros((40, 50), bool)
+    mask[10:20, 10:20] = True
+    flow = np.zeros((40, 50, 2), np.float32)
+    flow[..., 0], flow[..., 1] = 5.0, -3.0
+    out = warp_mask_forward(mask, flow)
+    expected = np.zeros_like(mask)
+    expected[7:17, 15:25] = True
+    assert np.array_equal(out, expected)
+    with pytest.raises(ValueError, match="flow"):
+        warp_mask_forward(mask, flow[:10])
+
+
+def test_without_evidence_the_proposal_stands_and_its_samples_leave() -> None:
+    cfg = OdometryConfig(pixel_stride=2, border_px=2)
+    cfg = dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, evidence=False))
+    ref, cur, flow = _pair()
+    samples = flow_samples(cfg, ref, cur, flow)
+    proposal = np.zeros(flow.shape[:2], bool)
+    proposal[:, :40] = True  # the nearer half of the plane
+    T0 = np.eye(4)
+    gated = gate_moving_objects(cfg, ref, samples, proposal, T0)
+    np.testing.assert_array_equal(gated.gate.mask, proposal)
+    assert gated.T_cur_ref is T0  # (no static fit without evidence)
+    assert np.all(gated.samples.us >= 40) and gated.samples.us.size == int((samples.us >= 40).sum())
+    np.testing.assert_allclose(gated.movers_depth_m, np.median(samples.P[samples.us < 40, 2]))
+    assert 0 < gated.gate.kept_fraction == gated.gate.proposed_fraction < 1
+
+
+def test_the_carried_mask_of_the_reference_is_a_second_proposal() -> None:
+    cfg = OdometryConfig(pixel_stride=2, border_px=2)
+    cfg = dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, evidence=False))
+    ref, cur, flow = _pair()
+    samples = flow_samples(cfg, ref, cur, flow)
+    left, right = np.zeros(flow.shape[:2], bool), np.zeros(flow.shape[:2], bool)
+    left[:, :20], right[:, 60:] = True, True
+    ref.dynamic_mask = right
+    np.testing.assert_array_equal(gate_moving_objects(cfg, ref, samples, left, np.eye(4)).gate.mask, left | right)
+    no_carry = dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, carry=False))
+    np.testing.assert_array_equal(gate_moving_objects(no_carry, ref, samples, left, np.eye(4)).gate.mask, left)
+
+
+def _ok(rms_px: float, T_ref_cur: np.ndarray | None = None) -> Odometry:
+    return Odometry(np.eye(4) if T_ref_cur is None else T_ref_cur, np.eye(6),
+                    TrackingQuality(n_points=100, rms_residual_px=rms_px, ok=True))
+
+
+def test_no_refit_below_the_rms_threshold_or_with_the_movers_behind() -> None:
+    cfg = OdometryConfig(pixel_stride=2, border_px=2)
+    ref, cur, flow = _pair()
+    samples = flow_samples(cfg, ref, cur, flow)
+
+    def fit(subset: FlowSamples) -> Odometry:
+        raise AssertionError("no refit expected")
+
+    low = _ok(0.5 * cfg.dynamic.far_rms_px)
+    assert background_fit(cfg, samples, low, 0.1, K, fit) is low
+    high = _ok(2.0 * cfg.dynamic.far_rms_px)
+    assert background_fit(cfg, samples, high, 100.0, K, fit) is high  # movers behind the rest
+
+
+def test_the_refit_of_the_far_samples_replaces_the_fit_when_the_near_ones_disagree_with_it() -> None:
+    """The nearer samples follow the first fit and not the refit: they move on their own, the refit stays."""
+    cfg = OdometryConfig(pixel_stride=2, border_px=2)
+    ref, cur, flow = _pair()
+    samples = flow_samples(cfg, ref, cur, flow)  # zero flow: the identity explains every sample
+    fitted: list[FlowSamples] = []
+    off = np.eye(4)
+    off[0, 3] = 0.05  # 5 cm sideways: several pixels of flow residual on every sample
+
+    def fit(subset: FlowSamples) -> Odometry:
+        fitted.append(subset)
+        return _ok(0.1, off)
+
+    first = _ok(2.0 * cfg.dynamic.far_rms_px)
+    out = background_fit(cfg, samples, first, 0.1, K, fit)
+    assert out is not first and out.quality.background_fit
+    (far,) = fitted
+    assert 0 < far.us.size < samples.us.size
+    assert far.P[:, 2].min() >= np.quantile(samples.P[:, 2], cfg.dynamic.far_quantile)
+    same = _ok(2.0 * cfg.dynamic.far_rms_px, off)  # the near samples disagree with both fits alike: the first stays
+    assert background_fit(cfg, samples, same, 0.1, K, fit) is same
+    assert not same.quality.background_fit
