@@ -224,7 +224,8 @@ def write_tum(path: str | os.PathLike[str], traj: Trajectory, header: str | None
     """Write a trajectory as a TUM file.
 
     Timestamps are written with ``%.6f`` (microseconds), translations (metres) and quaternions with
-    ``%.9f``; quaternions are ``quat_xyzw`` with ``w >= 0``.
+    ``%.9f``; quaternions are ``quat_xyzw`` with ``w >= 0``. A value that rounds to zero is written unsigned, so the
+    last bits of a computed zero (``-1e-17`` or ``1e-17``) do not change the file.
 
     Args:
         path: file to write (parent folders are created).
@@ -239,10 +240,16 @@ def write_tum(path: str | os.PathLike[str], traj: Trajectory, header: str | None
         for t, T in zip(traj.timestamps_s, traj.T_world_cam, strict=True):
             q = R_to_quat_xyzw(T[:3, :3])
             x, y, z = T[:3, 3]
-            f.write(f"{t:.6f} {x:.9f} {y:.9f} {z:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+            f.write(f"{t:.6f} " + " ".join(_f9(v) for v in (x, y, z, q[0], q[1], q[2], q[3])) + "\n")
         if not header and len(traj) == 0:
             f.write("\n")
     logger.debug("wrote %d poses to %s", len(traj), p)
+
+
+def _f9(value: float) -> str:
+    """``value`` with 9 decimals, without the sign of a value that rounds to zero."""
+    s = f"{value:.9f}"
+    return "0.000000000" if s == "-0.000000000" else s
 
 
 def _data_lines(p: Path) -> Iterator[tuple[int, list[str]]]:

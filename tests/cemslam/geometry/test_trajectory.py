@@ -247,3 +247,16 @@ def test_pose_buffer_spills_old_chunks_and_reads_them_back() -> None:
     np.testing.assert_array_equal(np.stack(buf[:5]), np.stack(poses[:5]))
     np.testing.assert_array_equal(buf[1:9:3], np.stack(poses[1:9:3]))
     assert [float(T[0, 0]) for T in buf] == [float(T[0, 0]) for T in poses]
+
+
+def test_write_tum_writes_a_computed_zero_unsigned(tmp_path: Path) -> None:
+    """Two runs whose poses differ only in the last bits of a zero (-1e-17 against 1e-17) write the same file."""
+    files = []
+    for k, tiny in enumerate((-1e-17, 1e-17)):
+        T = np.eye(4)
+        T[:3, 3] = [tiny, 0.5, -2e-10]
+        write_tum(tmp_path / f"{k}.tum", Trajectory(np.array([1.0]), T[None]))
+        files.append((tmp_path / f"{k}.tum").read_text())
+    assert files[0] == files[1]
+    assert files[0].split()[1:4] == ["0.000000000", "0.500000000", "0.000000000"]
+    np.testing.assert_allclose(read_tum(tmp_path / "0.tum").T_world_cam[0, :3, 3], [0.0, 0.5, 0.0])
