@@ -43,11 +43,21 @@ class _CheckpointNet:
         return torch.from_numpy(small).permute(2, 0, 1)[None].float().div_(255.0).to(self.device)
 
 
+HOMOGRAPHY_GRID_PX = 8
+"""Spacing of the flow samples the coarse pass's homography is fitted to, pixels of the input."""
+HOMOGRAPHY_RANSAC_PX = 2.0
+"""RANSAC inlier distance of that fit, pixels of the input."""
+
+
 class LearnedFlow(_CheckpointNet):
-    """Dense flow from a trained Net_OF.
+    """Dense flow from a trained Net_OF, coarse to fine.
 
     The network runs at its training resolution (stored in the checkpoint); inputs are resized to it and
-    the flow is resized back and rescaled to pixels of the input.
+    the flow is resized back and rescaled to pixels of the input. It predicts small displacements well and
+    large ones short (fast rotation: a flow of 20 px at 320 px width comes out near half that), so it runs twice:
+    first at half its resolution, where the same motion is half as many pixels; a homography fitted to that coarse
+    flow (the motion of a rotating camera, and of the dominant plane otherwise) warps the second image towards the
+    first, the network at its own resolution measures what is left, and the flow is the homography composed with it.
 
     Args:
         checkpoint: a file written by ``cemslam train`` (``checkpoint_last.pt``) or exported from one;
@@ -76,11 +86,51 @@ class LearnedFlow(_CheckpointNet):
         if rgb0.ndim != 3 or rgb0.shape[2] != 3 or rgb0.shape != rgb1.shape or rgb0.dtype != np.uint8:
             raise ValueError(f"expected two (H, W, 3) uint8 images of one size, got {rgb0.shape}, {rgb1.shape}")
         h, w = rgb0.shape[:2]
-        flow = self.net(self._tensor(rgb0), self._tensor(rgb1))[0][0].permute(1, 2, 0).cpu().numpy()
+        m = 2 ** self.net.config.levels
+        coarse = (max(m, self.width // 2 // m * m), max(m, self.height // 2 // m * m))
+        if coarse == (self.width, self.height):  # (too small to halve)
+            return self._flow(rgb0, rgb1, (self.width, self.height))
+        H = _homography(self._flow(rgb0, rgb1, coarse))
+        if H is None:
+            return self._flow(rgb0, rgb1, (self.width, self.height))
+        warped = cv2.warpPerspective(rgb1, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                     borderMode=cv2.BORDER_REPLICATE)
+        return compose_homography(H, self._flow(rgb0, warped, (self.width, self.height)))
+
+    @torch.no_grad()
+    def _flow(self, rgb0: np.ndarray, rgb1: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        """One pass of the network at ``size`` (width, height): (H, W, 2) float32 flow in pixels of the input."""
+        h, w = rgb0.shape[:2]
+        t0, t1 = (torch.from_numpy(cv2.resize(im, size, interpolation=cv2.INTER_AREA)).permute(2, 0, 1)[None].float()
+                  .div_(255.0).to(self.device) for im in (rgb0, rgb1))
+        flow = self.net(t0, t1)[0][0].permute(1, 2, 0).cpu().numpy()
         flow = cv2.resize(flow, (w, h), interpolation=cv2.INTER_LINEAR)
-        flow[..., 0] *= w / self.width
-        flow[..., 1] *= h / self.height
+        flow[..., 0] *= w / size[0]
+        flow[..., 1] *= h / size[1]
         return flow.astype(np.float32)
+
+
+def _homography(flow: np.ndarray) -> np.ndarray | None:
+    """(3, 3) homography (pixel of the first image -> pixel of the second) fitted by RANSAC to ``flow`` (H, W, 2)
+    pixels on a `HOMOGRAPHY_GRID_PX` grid; None when the fit fails."""
+    h, w = flow.shape[:2]
+    g = HOMOGRAPHY_GRID_PX
+    vs, us = np.mgrid[g // 2: h: g, g // 2: w: g]
+    src = np.stack([us.ravel(), vs.ravel()], axis=1).astype(np.float32)
+    dst = src + flow[vs.ravel(), us.ravel()]
+    if src.shape[0] < 8:
+        return None
+    H, _ = cv2.findHomography(src, dst, cv2.RANSAC, HOMOGRAPHY_RANSAC_PX)
+    return None if H is None or not np.all(np.isfinite(H)) else H
+
+
+def compose_homography(H: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """The flow (H, W, 2) float32 pixels of ``x -> H(x + residual(x))``: ``residual`` (H, W, 2) pixels is the flow
+    from the first image to the second warped back by the (3, 3) homography ``H`` (first -> second image)."""
+    h, w = residual.shape[:2]
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    X = np.stack([xs + residual[..., 0], ys + residual[..., 1], np.ones_like(xs)], axis=-1) @ H.T
+    return np.stack([X[..., 0] / X[..., 2] - xs, X[..., 1] / X[..., 2] - ys], axis=-1).astype(np.float32)
 
 
 BUNDLED_CEMNET2 = Path(__file__).resolve().parent / "weights" / "cemnet2.pt"
