@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
+from cemslam.cli_synth import add_synth_parser
 from cemslam.errors import CemslamError
 from cemslam.frontend.registry import BENCH_DEFAULT, FRONT_ENDS, FRONTEND_METHODS
 from cemslam.io.camera_presets import preset_names
@@ -214,41 +215,6 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_synth(args: argparse.Namespace) -> int:
-    from cemslam.errors import SynthError
-    from cemslam.synth import SynthConfig, generate_sequence
-
-    extra: dict = {}
-    if args.moving_object_size is not None:
-        extra["moving_object_size_m"] = tuple(args.moving_object_size)
-    if args.moving_object_speed is not None:
-        extra["moving_object_speed_mps"] = args.moving_object_speed
-    if args.moving_object_freq is not None:
-        extra["moving_object_freq_hz"] = tuple(args.moving_object_freq)
-    if args.camera_speed is not None:
-        extra["mean_speed_mps"] = args.camera_speed
-    if args.depth_noise is not None:
-        extra["depth_noise_m"] = args.depth_noise
-    if args.motion_freq is not None:
-        extra["motion_freq_hz"] = tuple(args.motion_freq)
-    if args.rot_speed is not None:
-        extra["mean_rot_speed_dps"] = args.rot_speed
-    if args.motion_blur is not None:
-        extra["exposure"] = args.motion_blur
-    if args.blackout is not None:
-        extra["blackout"] = tuple(args.blackout)
-    if args.whip_pan is not None:
-        extra["whip_pan"] = tuple(args.whip_pan)
-    try:
-        cfg = SynthConfig(n_frames=args.frames, width=args.width, height=args.height, seed=args.seed,
-                          moving_objects=args.moving_objects, **extra)
-    except ValueError as e:  # a bad option value: one line, exit 1
-        raise SynthError(str(e)) from None
-    out = generate_sequence(args.out, cfg, overwrite=args.overwrite)
-    print(f"wrote {args.frames} synthetic frames to {out}")
-    return 0
-
-
 def _cmd_train(args: argparse.Namespace) -> int:
     import os
 
@@ -442,34 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_convert)
 
-    p = sub.add_parser("synth", help="render a synthetic RGB-D sequence with exact ground truth (TUM layout)")
-    p.add_argument("out", type=Path)
-    p.add_argument("--frames", type=int, default=60)
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=240)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--moving-objects", type=int, default=0)
-    p.add_argument("--moving-object-size", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
-                   help="half-extent range of the moving boxes, metres (default 0.1 0.22)")
-    p.add_argument("--moving-object-speed", type=float, default=None, help="mean speed of the moving boxes, m/s")
-    p.add_argument("--moving-object-freq", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
-                   help="frequency range of the moving boxes' paths, Hz (default 0.15 0.4)")
-    p.add_argument("--camera-speed", type=float, default=None, help="mean camera speed, m/s (default 0.45)")
-    p.add_argument("--motion-freq", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
-                   help="frequency range of the camera path's sinusoids, Hz (default 0.08 0.3; a shaken camera ~1)")
-    p.add_argument("--rot-speed", type=float, default=None, metavar="DPS",
-                   help="mean camera rotation speed, deg/s (default 20; hand-held: 50-100)")
-    p.add_argument("--motion-blur", type=float, default=None, metavar="F",
-                   help="shutter open for this fraction of the frame interval (0-1): colour motion-blurred over it "
-                        "(default 0: sharp)")
-    p.add_argument("--depth-noise", type=float, default=None, metavar="M",
-                   help="Kinect-like depth noise: Gaussian, std M * z^2 metres (e.g. 0.003; default 0: exact depth)")
-    p.add_argument("--blackout", type=int, nargs=2, metavar=("START", "END"), default=None,
-                   help="frames START..END-1 all black with zero depth (tracking-loss test)")
-    p.add_argument("--whip-pan", type=int, nargs=2, metavar=("START", "END"), default=None,
-                   help="frames START..END-1: a fast pan of up to 90 deg and back (tracking-loss test)")
-    p.add_argument("--overwrite", action="store_true")
-    p.set_defaults(func=_cmd_synth)
+    add_synth_parser(sub)
 
     p = sub.add_parser("train", help="train Net_OF (cemnet), CeMNet^2 (cemnet2) or Net_POSE (posenet) on TUM folders")
     _add_training_args(p, "run folder: checkpoint, metrics.csv, curves.png")
