@@ -54,7 +54,7 @@ class LearnedFlow(_CheckpointNet):
 
     The network runs at its training resolution (stored in the checkpoint); inputs are resized to it and
     the flow is resized back and rescaled to pixels of the input. It predicts small displacements well and
-    large ones short (fast rotation: a flow of 20 px at 320 px width comes out near half that), so it runs twice:
+    large ones short (fast rotation; measured in docs/training.md), so it runs twice:
     first at half its resolution, where the same motion is half as many pixels; a homography fitted to that coarse
     flow (the motion of a rotating camera, and of the dominant plane otherwise) warps the second image towards the
     first, the network at its own resolution measures what is left, and the flow is the homography composed with it.

@@ -49,8 +49,8 @@ def depth_time_ratio(ref: PreparedFrame, cur: PreparedFrame) -> float:
     """How much of the colour motion ``ref -> cur`` lies between the two depth captures: ``(t_d,cur - t_d,ref) /
     (t_c,cur - t_c,ref)``, clipped to [0, 2]; 1 when either frame's depth capture time is unknown.
 
-    A sensor that captures depth and colour apart (TUM's Kinect: up to 30 ms, the offset changing from frame to frame,
-    so that the interval between two depth images differs from that between their colour images) sees the camera
+    A sensor that captures depth and colour apart (TUM's Kinect, by an offset that changes from frame to frame, so
+    that the interval between two depth images differs from that between their colour images) sees the camera
     move by a different amount between the two depth images; at constant velocity over the pair, the motion between
     them is the colour motion's twist times this ratio. Only differences of each stream's own timestamps enter, so a
     constant offset between the two streams' clocks changes nothing.
