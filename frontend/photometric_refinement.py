@@ -62,6 +62,25 @@ def depth_time_ratio(ref: PreparedFrame, cur: PreparedFrame) -> float:
     return float(np.clip((td1 - td0) / dt, 0.0, 2.0))
 
 
+def _warp(T: np.ndarray, Pt: np.ndarray, intrinsics: np.ndarray, shape: tuple[int, int], border: float,
+          uv: np.ndarray, Qt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Warp the points ``Pt`` (3, N) metres by ``T`` (4, 4): write their pixels into ``uv`` (1, N, 2) float32 (an
+    OpenCV map) and the motion-field rows there into ``Qt`` (2, 6, N); return ``(T @ P (3, N) metres, inside (N,)
+    bool: in front of the camera and ``border`` pixels inside the ``shape`` (h, w) image)``."""
+    fx, fy, cx, cy = intrinsics
+    h, w = shape
+    P1 = T[:3, :3] @ Pt + T[:3, 3:4]
+    z1 = P1[2]
+    front = z1 > 1e-3
+    rho = 1.0 / np.where(front, z1, 1.0)
+    x1, y1 = fx * P1[0] * rho, fy * P1[1] * rho
+    uv[0, :, 0] = x1 + cx
+    uv[0, :, 1] = y1 + cy
+    mu, mv = uv[0, :, 0], uv[0, :, 1]
+    motion_field_rows_np(x1, y1, rho, fx, fy, out=Qt)
+    return P1, front & (mu >= border) & (mu <= w - 1 - border) & (mv >= border) & (mv <= h - 1 - border)
+
+
 def refine_photometric(cfg: OdometryConfig, ref: PreparedFrame, cur: PreparedFrame, P: np.ndarray, us: np.ndarray,
                        vs: np.ndarray, T: np.ndarray, iterations: int | None = None,
                        neighbours: tuple[np.ndarray, np.ndarray] | None = None,
@@ -80,7 +99,6 @@ def refine_photometric(cfg: OdometryConfig, ref: PreparedFrame, cur: PreparedFra
         ``(T_cur_ref, H (6, 6) information in [v, omega] order, iterations, fraction of the points inside the
         current image at the last iteration)``, or None when too few points stay inside it.
     """
-    fx, fy, cx, cy = ref.intrinsics
     h, w = ref.gray.shape
     if ref.gray_f32 is None or cur.interp is None:
         raise ValueError("frames must come from RgbdOdometry.prepare / prepare_working")
@@ -104,16 +122,8 @@ def refine_photometric(cfg: OdometryConfig, ref: PreparedFrame, cur: PreparedFra
     it = 0
     inside_ratio = 0.0
     for it in range(1, n_iter + 1):  # noqa: B007 (reported after the loop)
-        P1 = T[:3, :3] @ Pt + T[:3, 3:4]
+        P1, inside = _warp(T, Pt, ref.intrinsics, (h, w), b, uv, Qt)
         z1 = P1[2]
-        front = z1 > 1e-3
-        z1s = np.where(front, z1, 1.0)
-        rho = 1.0 / z1s
-        x1, y1 = fx * P1[0] * rho, fy * P1[1] * rho
-        uv[0, :, 0] = x1 + cx
-        uv[0, :, 1] = y1 + cy
-        mu, mv = uv[0, :, 0], uv[0, :, 1]
-        inside = front & (mu >= b) & (mu <= w - 1 - b) & (mv >= b) & (mv <= h - 1 - b)
         n_inside = int(np.count_nonzero(inside))
         if n_inside < cfg.min_points:
             return None
@@ -127,7 +137,6 @@ def refine_photometric(cfg: OdometryConfig, ref: PreparedFrame, cur: PreparedFra
         sigma = robust_scale(r[inside])
         z = r / sigma  # (whitened)
         wts = robust_weights(np.abs(z), "huber", cfg.photometric_huber_k) * inside / sigma**2
-        motion_field_rows_np(x1, y1, rho, fx, fy, out=Qt)
         np.multiply(Qt[0], gx, out=Jt)  # (6, N): d I_cur(warp) / d delta = Qt[0] gx + Qt[1] gy
         Jt += np.multiply(Qt[1], gy, out=tmp)
         np.multiply(Jt, wts, out=Jw)
@@ -140,18 +149,10 @@ def refine_photometric(cfg: OdometryConfig, ref: PreparedFrame, cur: PreparedFra
                 P1d, z1d, okd, dsamp = P1, z1, inside, cv2.remap(cur.interp_depth, uv, None, cv2.INTER_LINEAR)[0].T
                 depth_cur, Qd = samples[3], Qt
             else:  # the motion between the depth captures: its own warp and lookups
-                Td = se3_exp(k_depth * se3_log(T))
-                P1d = Td[:3, :3] @ Pt + Td[:3, 3:4]
-                z1d = P1d[2]
-                rho_d = 1.0 / np.where(z1d > 1e-3, z1d, 1.0)
-                x1d, y1d = fx * P1d[0] * rho_d, fy * P1d[1] * rho_d
-                uvd[0, :, 0] = x1d + cx
-                uvd[0, :, 1] = y1d + cy
-                okd = ((z1d > 1e-3) & (uvd[0, :, 0] >= b) & (uvd[0, :, 0] <= w - 1 - b) & (uvd[0, :, 1] >= b)
-                       & (uvd[0, :, 1] <= h - 1 - b))
+                P1d, okd = _warp(se3_exp(k_depth * se3_log(T)), Pt, ref.intrinsics, (h, w), b, uvd, Qdt)
+                z1d, Qd = P1d[2], Qdt
                 dsamp = cv2.remap(cur.interp_depth, uvd, None, cv2.INTER_LINEAR)[0].T
                 depth_cur = cv2.remap(cur.interp, uvd, None, cv2.INTER_LINEAR)[0, :, 3]
-                Qd = motion_field_rows_np(x1d, y1d, rho_d, fx, fy, out=Qdt)
             # Valid only where every bilinear neighbour is (the validity map is eroded, so depth is clean).
             ok = okd & (dsamp[2] > 0.999)
             if int(np.count_nonzero(ok)) >= cfg.min_points:
