@@ -22,7 +22,8 @@ from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.frontend.photometric_refinement import robust_weights
 from cemslam.geometry.lie import se3_exp
 
-__all__ = ["FlowSamples", "flow_irls", "flow_residual", "flow_samples", "reference_points", "sample_points"]
+__all__ = ["FlowSamples", "backproject", "flow_irls", "flow_residual", "flow_samples", "reference_points",
+           "sample_points"]
 
 
 class FlowSamples(NamedTuple):
@@ -44,6 +45,13 @@ class FlowSamples(NamedTuple):
     def take(self, keep: np.ndarray) -> FlowSamples:
         """The samples where ``keep`` ((N,) bool) is True."""
         return FlowSamples(*(a[keep] for a in self))
+
+
+def backproject(us: np.ndarray, vs: np.ndarray, Z: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """(N, 3) points, metres, in the camera frame, of the pixels ``(us, vs)`` (N,) at depths ``Z`` (N,) metres;
+    ``intrinsics`` (4,) ``fx, fy, cx, cy``, pixels."""
+    fx, fy, cx, cy = intrinsics
+    return np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
 
 
 def sample_points(config: OdometryConfig, ref: PreparedFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -69,14 +77,13 @@ def flow_samples(config: OdometryConfig, ref: PreparedFrame, cur: PreparedFrame,
         flow targets (pixels) and ``Zcur`` (N,) the current depth there (nearest pixel, metres, 0: none).
     """
     h, w = ref.gray.shape
-    fx, fy, cx, cy = ref.intrinsics
     b = config.border_px
     us, vs, Z = sample_points(config, ref)
     fl = flow[vs, us].astype(np.float64)
     u_obs, v_obs = us + fl[:, 0], vs + fl[:, 1]
     keep = (u_obs >= b) & (u_obs <= w - 1 - b) & (v_obs >= b) & (v_obs <= h - 1 - b)
     us, vs, Z, u_obs, v_obs = us[keep], vs[keep], Z[keep], u_obs[keep], v_obs[keep]
-    P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
+    P = backproject(us, vs, Z, ref.intrinsics)
     Zcur = cur.depth_m[np.rint(v_obs).astype(np.int64), np.rint(u_obs).astype(np.int64)].astype(np.float64)
     return FlowSamples(us, vs, P, u_obs, v_obs, Zcur)
 
@@ -155,9 +162,8 @@ def reference_points(config: OdometryConfig, ref: PreparedFrame
     key = ("reference_points", config.pixel_stride, config.border_px, config.depth_min_m, config.depth_max_m, measured)
     hit = ref.cache.get(key)
     if hit is None:
-        fx, fy, cx, cy = ref.intrinsics
         us, vs, Z = sample_points(config, ref)
-        P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
+        P = backproject(us, vs, Z, ref.intrinsics)
         neighbours = grid_neighbours(us, vs, config.pixel_stride) if measured and us.size else None
         hit = ref.cache[key] = (us, vs, P, neighbours)
     return hit

@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cemslam.frontend.flow_stage import FlowSamples, flow_irls, flow_residual, flow_samples, reference_points, sample_points
+from cemslam.frontend.flow_stage import (
+    FlowSamples,
+    backproject,
+    flow_irls,
+    flow_residual,
+    flow_samples,
+    reference_points,
+    sample_points,
+)
 from cemslam.frontend.frame_preparation import prepare_working_frame
 from cemslam.frontend.frames import PreparedFrame
 from cemslam.frontend.odometry_config import OdometryConfig
@@ -35,8 +43,7 @@ def _exact_targets(P: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def test_irls_recovers_a_known_motion_from_exact_flow() -> None:
     cfg = OdometryConfig(depth_check=False, tol=1e-12, max_iterations=30)
     us, vs, Z = sample_points(cfg, _frame(_slanted_depth()))
-    fx, fy, cx, cy = K
-    P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
+    P = backproject(us, vs, Z, K)
     T_true = se3_exp(TWIST)
     u_obs, v_obs = _exact_targets(P, T_true)
     T, w, H, it, converged = flow_irls(cfg, P, u_obs, v_obs, np.zeros(us.size), np.eye(4), K)
@@ -53,8 +60,7 @@ def test_irls_with_one_iteration_is_the_first_order_step() -> None:
     """One linearised step leaves a second-order error that the iterations remove."""
     cfg = OdometryConfig(depth_check=False, tol=1e-12, max_iterations=30)
     us, vs, Z = sample_points(cfg, _frame(_slanted_depth()))
-    fx, fy, cx, cy = K
-    P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
+    P = backproject(us, vs, Z, K)
     T_true = se3_exp(TWIST)
     u_obs, v_obs = _exact_targets(P, T_true)
     one = OdometryConfig(depth_check=False, max_iterations=1)
@@ -66,8 +72,7 @@ def test_irls_with_one_iteration_is_the_first_order_step() -> None:
 def test_the_depth_check_zeroes_the_weights_of_disagreeing_depths() -> None:
     cfg = OdometryConfig(depth_check=True, tol=1e-12, max_iterations=30)
     us, vs, Z = sample_points(cfg, _frame(_slanted_depth()))
-    fx, fy, cx, cy = K
-    P = np.stack([(us - cx) * Z / fx, (vs - cy) * Z / fy, Z], axis=1)
+    P = backproject(us, vs, Z, K)
     u_obs, v_obs = _exact_targets(P, np.eye(4))
     Zcur = Z.copy()
     Zcur[::2] += 1.0  # every other target's current depth is a metre off
