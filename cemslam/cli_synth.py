@@ -42,32 +42,23 @@ def add_synth_parser(sub: Any) -> None:
     p.set_defaults(func=run_synth)
 
 
+_OPTION_FIELDS = {
+    "moving_object_size": "moving_object_size_m", "moving_object_speed": "moving_object_speed_mps",
+    "moving_object_freq": "moving_object_freq_hz", "camera_speed": "mean_speed_mps", "depth_noise": "depth_noise_m",
+    "motion_freq": "motion_freq_hz", "rot_speed": "mean_rot_speed_dps", "motion_blur": "exposure",
+    "blackout": "blackout", "whip_pan": "whip_pan",
+}
+"""The optional ``synth`` options (``args`` names) and the `SynthConfig` field each sets (its default when not given;
+two-number options as tuples)."""
+
+
 def run_synth(args: argparse.Namespace) -> int:
     """``cemslam synth``: render the sequence the options describe (a bad value is one `SynthError` line)."""
     from cemslam.errors import SynthError
     from cemslam.synth import SynthConfig, generate_sequence
 
-    extra: dict[str, Any] = {}
-    if args.moving_object_size is not None:
-        extra["moving_object_size_m"] = tuple(args.moving_object_size)
-    if args.moving_object_speed is not None:
-        extra["moving_object_speed_mps"] = args.moving_object_speed
-    if args.moving_object_freq is not None:
-        extra["moving_object_freq_hz"] = tuple(args.moving_object_freq)
-    if args.camera_speed is not None:
-        extra["mean_speed_mps"] = args.camera_speed
-    if args.depth_noise is not None:
-        extra["depth_noise_m"] = args.depth_noise
-    if args.motion_freq is not None:
-        extra["motion_freq_hz"] = tuple(args.motion_freq)
-    if args.rot_speed is not None:
-        extra["mean_rot_speed_dps"] = args.rot_speed
-    if args.motion_blur is not None:
-        extra["exposure"] = args.motion_blur
-    if args.blackout is not None:
-        extra["blackout"] = tuple(args.blackout)
-    if args.whip_pan is not None:
-        extra["whip_pan"] = tuple(args.whip_pan)
+    extra = {field: tuple(v) if isinstance(v, list) else v
+             for option, field in _OPTION_FIELDS.items() if (v := getattr(args, option)) is not None}
     try:
         cfg = SynthConfig(n_frames=args.frames, width=args.width, height=args.height, seed=args.seed,
                           moving_objects=args.moving_objects, **extra)
