@@ -201,6 +201,7 @@ def frontend_row(seqs: list[Path], overrides: dict[str, Any], outlier_px: float)
                 st.fps.append(1.0 / (time.perf_counter() - t0))
                 motion = res.T_ref_cur
                 cur.dynamic_mask = res.dynamic_mask  # carried to the next pair, as in the pipeline
+                cur.mover_pull = res.mover_pull
                 if res.reference_dynamic_mask is not None:
                     dyn = res.reference_dynamic_mask  # what the estimate left out (after the evidence gate)
                 T_gt = se3_inv(gt.T_world_cam[i - 1]) @ gt.T_world_cam[i]

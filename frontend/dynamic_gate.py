@@ -23,6 +23,10 @@ share of it is tested on the flow residuals ``r`` of its samples under the stati
 The temporal signal (the previous pair's gated mask carried along the flow to the reference frame,
 `DynamicGateConfig.carry`) is a second proposal, tested on its own: a region the network misses for a frame is
 still tested, and one that has stopped moving is given back.
+
+What the gate keeps must also matter to the estimate (``min_shift_sigma``, applied by the front end with
+`cemslam.frontend.moving_objects.mask_matters`): static structure that the cell test takes (rolling shutter, blur and
+depth misregistration leave coherent residuals too) barely moves the estimate when it is left in; a mover pulls it.
 """
 
 from __future__ import annotations
@@ -81,6 +85,14 @@ class DynamicGateConfig:
     """See ``far_rms_px``: the refit is kept when the nearer samples disagree with it, their median flow residual this
     many times what it is under the first fit (they move on their own); otherwise one motion explains near and far
     alike, and the first fit, of all the samples, is the better one."""
+    min_shift_sigma: Annotated[float, Range(ge=0)] = 1.0
+    """The kept mask stands only when leaving its samples out moves the estimate by at least this many of its
+    standard deviations, in this pair or on average over the pairs the mask was carried through (``shift_decay``);
+    otherwise the estimate of all samples stands and the mask is dropped (where no mask matters, the front end tracks
+    as ``classical`` does). 0: the mask always stands (one estimate fewer per pair)."""
+    shift_decay: Annotated[float, Range(ge=0, le=1)] = 0.65
+    """See ``min_shift_sigma``: the weight of each earlier pair's shift in the average falls by this factor per pair
+    (a mover that pulls the estimate a little, the same way pair after pair, adds up; 0: this pair alone)."""
 
     def __post_init__(self) -> None:
         validate(self, "frontend.dynamic")

@@ -3,11 +3,23 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-__all__ = ["Odometry", "PreparedFrame", "TrackingQuality"]
+__all__ = ["MoverPull", "Odometry", "PreparedFrame", "TrackingQuality"]
+
+
+class MoverPull(NamedTuple):
+    """How far the samples of a moving-object mask pull the estimates, over the pairs it was carried through
+    (`cemslam.frontend.moving_objects.mask_matters`), in information form: each pair's shift ``d`` (the twist from
+    the estimate without the masked samples to the estimate of all samples) and covariance ``C`` (the former's) as
+    ``C^-1 d`` and ``C^-1``, summed with decay."""
+
+    information_shift: np.ndarray
+    """(6,) ``sum C^-1 d``, ``d`` ``[v, omega]`` metres, radians."""
+    information: np.ndarray
+    """(6, 6) ``sum C^-1``."""
 
 
 @dataclass
@@ -38,6 +50,9 @@ class PreparedFrame:
     dynamic_mask: np.ndarray | None = field(default=None, repr=False)
     """(h, w) bool, True on pixels of independently moving objects (set by the pipeline from the
     ``cemnet2`` front end); None when unknown."""
+    mover_pull: MoverPull | None = field(default=None, repr=False)
+    """What the mask carried to this frame (``dynamic_mask``) pulled the estimates so far (set by the pipeline with
+    the mask); None: no mask carried."""
     depth_timestamp_s: float | None = None
     """Depth capture time, seconds, where the input says it (a TUM folder's ``depth.txt``, a bag's depth messages);
     None: captured with the colour. The refinement's depth term uses it (`depth_time_ratio`)."""
@@ -62,6 +77,9 @@ class TrackingQuality:
     """Fraction of the samples the flow source proposed as moving (``cemnet2``; 0 otherwise)."""
     dynamic_kept: float = 0.0
     """Fraction of the samples left out as moving after the evidence gate (`cemslam.frontend.dynamic_gate`)."""
+    mover_shift_sigma: float = float("nan")
+    """How far leaving the kept mask out moved the estimate, in its standard deviations (the larger of this pair's
+    and the carried sum's; `cemslam.frontend.moving_objects.mask_matters`); nan: not tested."""
     background_fit: bool = False
     """The estimate is the refit on the farther samples (``frontend.dynamic.far_rms_px``): after the gated mask, more
     than one motion was left."""
@@ -83,3 +101,6 @@ class Odometry:
     reference_dynamic_mask: np.ndarray | None = None
     """(h, w) bool at working resolution, True on the *reference* frame's pixels left out of the estimate as moving
     (after the evidence gate, `cemslam.frontend.dynamic_gate`); None when the flow source does not segment."""
+    mover_pull: MoverPull | None = None
+    """The pull of the mask's samples summed up to this pair (to carry with ``dynamic_mask``); None: the gate kept no
+    mask, or the flow source does not segment."""

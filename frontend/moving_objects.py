@@ -4,8 +4,9 @@ missed, and carrying a reference mask to the current frame.
 A proposal is a (h, w) bool mask of pixels of the reference frame that may move on their own (e.g. CeMNet^2's
 dynamic layer, or the previous pair's mask carried along its flow). `gate_moving_objects` keeps the parts of the
 proposals that the geometry says move (`cemslam.frontend.dynamic_gate`) and drops their samples; `background_fit`
-refits on the farther samples when nearer ones still disagree with the fit; `warp_mask_forward` carries the kept
-mask to the current frame. Poses are ``T_cur_ref`` (4, 4) unless named ``T_ref_cur``.
+refits on the farther samples when nearer ones still disagree with the fit; `mask_matters` tells whether leaving the
+kept mask out moves the estimate at all; `warp_mask_forward` carries the kept mask to the current frame. Poses are
+``T_cur_ref`` (4, 4) unless named ``T_ref_cur``.
 """
 
 from __future__ import annotations
@@ -16,13 +17,13 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from cemslam.frontend.dynamic_gate import GateResult, depth_disagrees, gate_dynamic_mask
+from cemslam.frontend.dynamic_gate import DynamicGateConfig, GateResult, depth_disagrees, gate_dynamic_mask
 from cemslam.frontend.flow_stage import FlowSamples, flow_irls, flow_residual
-from cemslam.frontend.frames import Odometry, PreparedFrame
+from cemslam.frontend.frames import MoverPull, Odometry, PreparedFrame
 from cemslam.frontend.odometry_config import OdometryConfig
-from cemslam.geometry.lie import se3_inv
+from cemslam.geometry.lie import se3_inv, se3_log
 
-__all__ = ["GatedSamples", "background_fit", "gate_dynamic", "gate_moving_objects", "warp_mask_forward"]
+__all__ = ["GatedSamples", "background_fit", "gate_dynamic", "gate_moving_objects", "mask_matters", "warp_mask_forward"]
 
 
 class GatedSamples(NamedTuple):
@@ -125,6 +126,44 @@ def background_fit(config: OdometryConfig, samples: FlowSamples, odo: Odometry, 
         return odo
     refit.quality.background_fit = True
     return refit
+
+
+def mask_matters(without: Odometry, whole: Odometry, pull: MoverPull | None, config: DynamicGateConfig
+                 ) -> tuple[bool, float, MoverPull]:
+    """Whether leaving a mask's samples out moves the estimate: by ``min_shift_sigma`` standard deviations or more.
+
+    The shift ``d`` is the twist from the estimate without the masked samples (``without``) to the estimate of all
+    samples (``whole``), weighed by the former's covariance ``C`` (Mahalanobis distance). It is tested alone and
+    together with the shifts of the earlier pairs the mask was carried through (``pull``): their information-weighted
+    mean, as if the mask pulled every estimate the same way, weighed by its own covariance (with ``g = sum C_k^-1
+    d_k`` and ``L = sum C_k^-1``, each earlier pair's terms times ``shift_decay`` per pair: ``sqrt(g^T L^-1 g)``). A
+    mover far from the camera, or a small one, pulls each estimate by less than its uncertainty but the same way pair
+    after pair; static structure taken for a mover pulls as much one way as the other. Weighing by information keeps a
+    pair whose estimate is uncertain (a mover filling the view) from hiding the pull the certain ones measured.
+
+    Args:
+        without, whole: the two estimates of one pair (``T_ref_cur`` and ``cov_v_omega`` ``[v, omega]``).
+        pull: the pull carried to the reference frame with its mask (None: none).
+        config: ``min_shift_sigma`` and ``shift_decay``.
+
+    Returns:
+        ``(matters, sigma, pull)``: the decision, the larger of the two distances (standard deviations), and the
+        pull summed up to this pair (to carry on with the mask).
+    """
+    d = se3_log(se3_inv(without.T_ref_cur) @ whole.T_ref_cur)
+    this_pair = MoverPull(np.linalg.solve(without.cov_v_omega, d), np.linalg.inv(without.cov_v_omega))
+    summed = this_pair
+    if pull is not None:
+        k = config.shift_decay
+        summed = MoverPull(k * pull.information_shift + this_pair.information_shift,
+                           k * pull.information + this_pair.information)
+
+    def distance(p: MoverPull) -> float:  # sqrt(g^T L^-1 g): d^T C^-1 d for one pair
+        g = p.information_shift
+        return float(np.sqrt(max(float(g @ np.linalg.solve(p.information, g)), 0.0)))
+
+    sigma = max(distance(this_pair), distance(summed))
+    return sigma >= config.min_shift_sigma, sigma, summed
 
 
 def warp_mask_forward(mask: np.ndarray, flow: np.ndarray, close_px: int = 5) -> np.ndarray:

@@ -34,7 +34,7 @@ from cemslam.frontend.flow_sources import FlowFn, make_flow
 from cemslam.frontend.flow_stage import FlowSamples, flow_irls, flow_samples, reference_points
 from cemslam.frontend.frame_preparation import prepare_frame, prepare_working_frame
 from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
-from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, warp_mask_forward
+from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, mask_matters, warp_mask_forward
 from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.frontend.photometric_refinement import refine_photometric
 from cemslam.geometry.lie import se3_inv
@@ -114,7 +114,9 @@ class RgbdOdometry:
                 and the area prior applies either way (`cemslam.frontend.dynamic_gate`); ``ref.dynamic_mask`` (the
                 previous pair's, carried) is a second proposal (``config.dynamic.carry``). The kept pixels take no part
                 in the estimate (flow stage and refinement); they are the result's ``reference_dynamic_mask``, and its
-                ``dynamic_mask`` is that mask carried to ``cur`` along the flow (`warp_mask_forward`).
+                ``dynamic_mask`` is that mask carried to ``cur`` along the flow (`warp_mask_forward`). A kept mask that
+                does not move the estimate (`mask_matters`, ``config.dynamic.min_shift_sigma``; with the pull carried
+                in ``ref.mover_pull``) is dropped, and the estimate is that of all samples.
         """
         h, w = ref.gray.shape
         if flow.shape != (h, w, 2):
@@ -128,16 +130,29 @@ class RgbdOdometry:
         T_start = se3_inv(T_init)  # T_cur_ref: the scene motion in the camera frame
         if dynamic_mask is None:
             return self._estimate(ref, cur, samples, T_init, T_start)
+        every = samples
         gated = gate_moving_objects(self.config, ref, samples, dynamic_mask, T_start)
-        gate, samples, T_start = gated.gate, gated.samples, gated.T_cur_ref
-        odo = self._estimate(ref, cur, samples, T_init, T_start)
-        if gate.kept_fraction > 0 and odo.quality.ok:
-            odo = background_fit(self.config, samples, odo, gated.movers_depth_m, ref.intrinsics,
-                                 lambda subset: self._estimate(ref, cur, subset, T_init, T_start))
+        gate, samples = gated.gate, gated.samples
+        odo = self._estimate(ref, cur, samples, T_init, gated.T_cur_ref)
+        mask, kept, pull, sigma = gate.mask, gate.kept_fraction, None, float("nan")
+        if kept > 0:
+            pull = ref.mover_pull
+            if odo.quality.ok:
+                odo = background_fit(self.config, samples, odo, gated.movers_depth_m, ref.intrinsics,
+                                     lambda subset: self._estimate(ref, cur, subset, T_init, gated.T_cur_ref))
+            if odo.quality.ok and self.config.dynamic.min_shift_sigma > 0:
+                # Does the mask matter? The estimate of every sample, as without a mask.
+                whole = self._estimate(ref, cur, every, T_init, T_start)
+                if whole.quality.ok:
+                    matters, sigma, pull = mask_matters(odo, whole, pull, self.config.dynamic)
+                    if not matters:
+                        odo, mask, kept = whole, np.zeros_like(mask), 0.0
         odo.quality.dynamic_proposed = gate.proposed_fraction
-        odo.quality.dynamic_kept = gate.kept_fraction
-        odo.reference_dynamic_mask = gate.mask
-        odo.dynamic_mask = warp_mask_forward(gate.mask, flow)
+        odo.quality.dynamic_kept = kept
+        odo.quality.mover_shift_sigma = sigma
+        odo.reference_dynamic_mask = mask
+        odo.dynamic_mask = warp_mask_forward(mask, flow)
+        odo.mover_pull = pull
         return odo
 
     def _estimate(self, ref: PreparedFrame, cur: PreparedFrame, samples: FlowSamples, T_init: np.ndarray,

@@ -44,12 +44,12 @@ def static_keyframe(cur: PreparedFrame, odometry: FrontEnd) -> PreparedFrame:
     """``cur`` as a keyframe: its moving pixels (``cur.dynamic_mask``, if known) removed from its depth.
 
     Returns ``cur`` itself when it has no dynamic mask, else a frame prepared again at working resolution with the
-    static depth, carrying ``cur``'s dynamic mask (moving objects take no part in keyframe tracking).
+    static depth, carrying ``cur``'s dynamic mask and its pull (moving objects take no part in keyframe tracking).
     """
     dyn = cur.dynamic_mask
     if dyn is None:
         return cur
     kf = odometry.prepare_working(cur.gray, static_depth(cur.depth_m, dyn), cur.intrinsics, cur.index,
                                   cur.timestamp_s, cur.rgb, cur.depth_timestamp_s)
-    kf.dynamic_mask = dyn
+    kf.dynamic_mask, kf.mover_pull = dyn, cur.mover_pull
     return kf

@@ -145,6 +145,7 @@ class Tracker:
         self.gate.advance(odo.T_ref_cur, odo.cov_v_omega)
         if odo.dynamic_mask is not None:
             cur.dynamic_mask = odo.dynamic_mask
+            cur.mover_pull = odo.mover_pull
             if i % self.config.map.frame_stride == 0:  # only the frames the map fuses need it later
                 self.dynamic_masks[i] = (odo.dynamic_mask.shape, np.packbits(odo.dynamic_mask))
         self.T_world_cam_raw.append(self.T_world_cam_raw[-1] @ odo.T_ref_cur)

@@ -7,11 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
+from cemslam.frontend.dynamic_gate import DynamicGateConfig
 from cemslam.frontend.flow_stage import FlowSamples, flow_samples
 from cemslam.frontend.frame_preparation import prepare_working_frame
-from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
-from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, warp_mask_forward
+from cemslam.frontend.frames import MoverPull, Odometry, PreparedFrame, TrackingQuality
+from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, mask_matters, warp_mask_forward
 from cemslam.frontend.odometry_config import OdometryConfig
+from cemslam.geometry.lie import se3_exp
 
 K = np.array([100.0, 100.0, 39.5, 29.5])
 
@@ -107,3 +109,44 @@ def test_the_refit_of_the_far_samples_replaces_the_fit_when_the_near_ones_disagr
     same = _ok(2.0 * cfg.dynamic.far_rms_px, off)  # the near samples disagree with both fits alike: the first stays
     assert background_fit(cfg, samples, same, 0.1, K, fit) is same
     assert not same.quality.background_fit
+
+
+_COV = np.diag([4e-6, 1e-6, 9e-6, 1e-6, 4e-6, 1e-6])
+"""(6, 6) ``[v, omega]`` covariance of the estimate without the mask: standard deviations 2, 1, 3 mm, 1, 2, 1 mrad."""
+
+
+def _estimates(shift: np.ndarray) -> tuple[Odometry, Odometry]:
+    """An estimate without the masked samples (identity, `_COV`) and one of all samples ``shift`` (6,) away."""
+    without = Odometry(np.eye(4), _COV.copy(), TrackingQuality(ok=True))
+    return without, Odometry(se3_exp(shift), _COV.copy(), TrackingQuality(ok=True))
+
+
+@pytest.mark.parametrize(("sigmas", "matters"), [(0.5, False), (0.99, False), (1.01, True), (3.0, True)])
+def test_a_mask_matters_when_leaving_it_out_moves_the_estimate_by_a_standard_deviation(sigmas: float, matters: bool
+                                                                                        ) -> None:
+    config = DynamicGateConfig(min_shift_sigma=1.0)
+    for axis in (0, 2, 4):  # (in units of each axis's own standard deviation: the covariance weighs the shift)
+        shift = np.zeros(6)
+        shift[axis] = sigmas * np.sqrt(_COV[axis, axis])
+        decided, sigma, pull = mask_matters(*_estimates(shift), None, config)
+        assert decided is matters
+        assert sigma == pytest.approx(sigmas, rel=1e-6)
+        np.testing.assert_allclose(pull.information, np.linalg.inv(_COV), rtol=1e-12)
+        np.testing.assert_allclose(pull.information_shift, np.linalg.solve(_COV, shift), rtol=1e-12)
+
+
+def test_a_small_pull_the_same_way_every_pair_adds_up() -> None:
+    """0.45 standard deviations per pair, carried without decay: 0.45 sqrt(n) after n pairs, so it matters from the
+    fifth pair on; the same pull alternating in sign never does, and with decay 0 each pair stands alone."""
+    half = np.zeros(6)
+    half[1] = 0.45 * np.sqrt(_COV[1, 1])
+    steady, alternating, alone = DynamicGateConfig(shift_decay=1.0), DynamicGateConfig(shift_decay=1.0), \
+        DynamicGateConfig(shift_decay=0.0)
+    pulls: list[MoverPull | None] = [None, None, None]
+    for n in range(1, 9):
+        decided, sigma, pulls[0] = mask_matters(*_estimates(half), pulls[0], steady)
+        assert sigma == pytest.approx(0.45 * np.sqrt(n), rel=1e-6) and decided is (n >= 5)
+        decided, sigma, pulls[1] = mask_matters(*_estimates(half * (-1) ** n), pulls[1], alternating)
+        assert not decided and sigma == pytest.approx(0.45, rel=1e-6)
+        decided, sigma, pulls[2] = mask_matters(*_estimates(half), pulls[2], alone)
+        assert not decided and sigma == pytest.approx(0.45, rel=1e-6)

@@ -178,6 +178,38 @@ def test_the_carried_mask_is_a_second_proposal(sample: tuple[TumSequence, np.nda
     assert _errors(no_carry.track_with_flow(ref, cur, flow, dynamic_mask=false_static).T_ref_cur, T_true)[0] > 1e-3
 
 
+def test_a_kept_mask_that_does_not_move_the_estimate_is_dropped(sample: tuple[TumSequence, np.ndarray]) -> None:
+    """``frontend.dynamic.min_shift_sigma``: the gate keeps the mover, and leaving it out moves the estimate by
+    ``mover_shift_sigma`` standard deviations. Asked for more, the mask is dropped and the estimate is exactly the one
+    without a proposal; a pull carried the same way with the mask makes it stand again."""
+    base = OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30)
+    cfg = dataclasses.replace(base, dynamic=dataclasses.replace(base.dynamic, min_shift_sigma=1e-9))
+    odo = RgbdOdometry(cfg)
+    ref, cur, flow, T_true, mover, _ = _mover_pair(sample, odo)
+    rng = np.random.default_rng(0)  # (flow noise, so that the covariance is not ~0)
+    flow += rng.normal(0.0, 0.3, size=flow.shape).astype(np.float32)
+    kept = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    sigma = kept.quality.mover_shift_sigma
+    assert kept.quality.dynamic_kept > 0 and sigma > 0 and kept.mover_pull is not None
+    no_mask = odo.track_with_flow(ref, cur, flow)
+    strict = dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, min_shift_sigma=2 * sigma, shift_decay=1))
+    dropped = RgbdOdometry(strict).track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    np.testing.assert_array_equal(dropped.T_ref_cur, no_mask.T_ref_cur)
+    assert dropped.quality.dynamic_kept == 0 and dropped.reference_dynamic_mask is not None
+    assert not dropped.reference_dynamic_mask.any() and not dropped.dynamic_mask.any()
+    assert dropped.quality.mover_shift_sigma == pytest.approx(sigma)
+    assert dropped.mover_pull is not None  # (the pull goes on with the track, dropped or not)
+    pull = kept.mover_pull
+    ref.dynamic_mask, ref.mover_pull = np.zeros_like(mover), pull._replace(information_shift=3 * pull.information_shift)
+    carried = RgbdOdometry(strict).track_with_flow(ref, cur, flow, dynamic_mask=mover)  # 4 shifts, twice the information
+    assert carried.quality.dynamic_kept > 0 and carried.quality.mover_shift_sigma == pytest.approx(2 ** 1.5 * sigma)
+    np.testing.assert_array_equal(carried.T_ref_cur, kept.T_ref_cur)
+    always = dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, min_shift_sigma=0.0))
+    untested = RgbdOdometry(always).track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    assert np.isnan(untested.quality.mover_shift_sigma) and untested.quality.dynamic_kept > 0
+    assert _errors(untested.T_ref_cur, T_true)[0] < _errors(no_mask.T_ref_cur, T_true)[0]
+
+
 def test_a_mover_left_in_front_of_the_background_is_fitted_around(sample: tuple[TumSequence, np.ndarray]) -> None:
     """``frontend.dynamic.far_rms_px``: the gate keeps one mover near the camera, but a second one, the next nearest
     structure, is left in the rest (the network missed it). The rest's rms flow residual gives it away, and the refit
@@ -205,8 +237,10 @@ def test_a_mover_left_in_front_of_the_background_is_fitted_around(sample: tuple[
 
 def test_flow_noise_alone_keeps_the_fit_of_all_samples(sample: tuple[TumSequence, np.ndarray]) -> None:
     """``frontend.dynamic.far_near_ratio``: noisy flow of a single motion leaves the same rms residual as a missed
-    mover, but near and far agree with the refit alike, so the fit of all the samples stays."""
-    odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
+    mover, but near and far agree with the refit alike, so the fit of all the samples stays. (Under this much noise
+    the mover does not matter to the estimate, ``min_shift_sigma``; the mask is made to stand to test the refit.)"""
+    cfg = OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30)
+    odo = RgbdOdometry(dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, min_shift_sigma=0.0)))
     ref, cur, flow, T_true, mover, _ = _mover_pair(sample, odo)
     rng = np.random.default_rng(1)  # (fixed: with far_near_ratio 1 this refit would be kept)
     static = ~mover
@@ -219,8 +253,10 @@ def test_flow_noise_alone_keeps_the_fit_of_all_samples(sample: tuple[TumSequence
 
 def test_no_refit_when_the_movers_found_are_behind_the_rest(sample: tuple[TumSequence, np.ndarray]) -> None:
     """The depth order is only a prior when the movers the gate keeps are in front of what is left: with the kept
-    mover and a missed one both at the back of the scene, a refit on the deeper samples would follow the missed one."""
-    odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
+    mover and a missed one both at the back of the scene, a refit on the deeper samples would follow the missed one.
+    (The mask is made to stand, ``min_shift_sigma`` 0: beside the missed mover it barely moves the estimate.)"""
+    cfg = OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30)
+    odo = RgbdOdometry(dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, min_shift_sigma=0.0)))
     ref, cur, flow, T_true = _exact_pair(sample, odo)
     depth = ref.depth_m
     q75, q90 = np.quantile(depth[depth > 0], [0.75, 0.9])

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from cemslam.config import KeyframeConfig
+from cemslam.frontend.frames import MoverPull
 from cemslam.frontend.odometry import PreparedFrame
 from cemslam.geometry.lie import se3_exp
 from cemslam.slam.keyframes import needs_new_keyframe, static_keyframe
@@ -55,9 +56,11 @@ def test_static_keyframe() -> None:
     mask = np.zeros((4, 5), bool)
     mask[1, 2] = True
     masked = _frame(mask)
+    masked.mover_pull = MoverPull(np.ones(6), np.eye(6))
     kf = static_keyframe(masked, _Prepare())
     expected = np.full((4, 5), 2.0, np.float32)
     expected[1, 2] = 0.0  # moving pixels take no part in keyframe tracking
     np.testing.assert_array_equal(kf.depth_m, expected)
     assert kf is not masked and kf.dynamic_mask is mask and kf.index == 7 and kf.depth_timestamp_s == 1.01
+    assert kf.mover_pull is masked.mover_pull  # (the mask's pull goes on with it)
     np.testing.assert_array_equal(masked.depth_m, 2.0)  # the frame's own depth is left alone
