@@ -147,6 +147,7 @@ class RgbdOdometry:
                     matters, sigma, pull = mask_matters(odo, whole, pull, self.config.dynamic)
                     if not matters:
                         odo, mask, kept = whole, np.zeros_like(mask), 0.0
+                        odo.quality.mover_mask_dropped = True
         odo.quality.dynamic_proposed = gate.proposed_fraction
         odo.quality.dynamic_kept = kept
         odo.quality.mover_shift_sigma = sigma

@@ -11,6 +11,8 @@ fits of `cemslam.evaluation.viz.layer_fits` and the warp errors of `photometric_
   fit (flow residual below ``3 frontend.robust_k_px``, the front end's inlier rule). Each layer gets its own
   ``MF†`` fit (`two_layer_fit`).
 * photometric error of a warp ``U``: ``|I_J(x + U(x)) - I_I(x)|``, RGB in [0, 1], averaged over the channels.
+* the moving-object evidence of ``cemnet2``: the mask the pair before (``I-1 -> I``) carries to frame I, as a run
+  carries it, and what the front end's estimate leaves out after the evidence gate and the shift test.
 
 This room sits above `cemslam.slam` (it builds the run's front end) and below the CLI; `cemslam.evaluation` only
 computes on arrays and draws.
@@ -81,8 +83,18 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
     if int(valid.sum()) < 6:
         raise DatasetError(f"{seq.root}: frame I={i} has no usable depth ({int(valid.sum())} pixels between "
                            f"{fcfg.depth_min_m} and {fcfg.depth_max_m} m at working resolution): the motion fields need it")
-    out = make_flow(fcfg)(ref, cur)
+    flow_fn = make_flow(fcfg)
+    out = flow_fn(ref, cur)
     flow, learned = out if isinstance(out, tuple) else (out, None)
+    carried = None
+    if learned is not None and i > 0 and fcfg.dynamic.carry:
+        # As in a run: the pair before (I-1 -> I) leaves its mask, and its pull, on frame I.
+        before = seq.frame(i - 1)
+        prev = odometry.prepare(before.rgb, frame_depth(before, depth_fn), K, i - 1, before.timestamp_s)
+        flow_prev, learned_prev = flow_fn(prev, ref)
+        odo_prev = odometry.track_with_flow(prev, ref, flow_prev, dynamic_mask=learned_prev)
+        ref.dynamic_mask, ref.mover_pull = odo_prev.dynamic_mask, odo_prev.mover_pull
+        carried = odo_prev.dynamic_mask
     inlier_px = 3.0 * fcfg.robust_k_px
     fields, twists, dynamic = layer_fits(flow, ref.depth_m, valid, ref.intrinsics, learned, inlier_px)
     layers = ("CeMNet^2 Net_SEG split" if learned is not None else
@@ -100,6 +112,7 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
                     static, dynamic, difference.astype(np.float32), errors, region_means(errors, valid, static),
                     float(np.linalg.norm(flow, axis=2).max()),
                     se3_log(se3_inv(odo.T_ref_cur)) if odo.quality.ok else None, odo.quality.reason,
-                    odo.reference_dynamic_mask, odo.quality.background_fit)
+                    odo.reference_dynamic_mask, odo.quality.background_fit, carried, odo.quality.mover_shift_sigma,
+                    odo.quality.mover_mask_dropped)
     log.info("viz %s frames %d, %d: mean photometric error %s", seq.root, i, j, view.mean_errors["all"])
     return view

@@ -70,6 +70,14 @@ class PairView:
     frontend_background_fit: bool = False
     """The front end's estimate is its refit on the deeper samples (`TrackingQuality.background_fit`): after the
     left-out pixels, what was left still held more than one motion."""
+    carried: np.ndarray | None = None
+    """(h, w) bool mask of frame I carried from the pair before (frames I-1 -> I through the front end, as a run
+    carries it): the second proposal of the evidence gate; None: nothing carried (no learned split, or I = 0)."""
+    frontend_shift_sigma: float = float("nan")
+    """How far leaving the gated mask out moved the front end's estimate, its standard deviations
+    (`TrackingQuality.mover_shift_sigma`); NaN: not tested (nothing gated)."""
+    frontend_mask_dropped: bool = False
+    """The gate kept a mask, but it did not move the estimate enough to stand (`TrackingQuality.mover_mask_dropped`)."""
 
     def summary(self) -> dict[str, Any]:
         """The numbers of this pair (JSON-ready; a NaN mean is null)."""
@@ -77,7 +85,10 @@ class PairView:
             return float(x) if np.isfinite(x) else None
 
         dynamic_fraction = float(self.dynamic[self.valid].mean()) if self.valid.any() else 0.0
-        left_out = 0.0 if self.left_out is None or not self.valid.any() else float(self.left_out[self.valid].mean())
+        def fraction(mask: np.ndarray | None) -> float:  # of the pixels with depth
+            return 0.0 if mask is None or not self.valid.any() else float(mask[self.valid].mean())
+
+        left_out = fraction(self.left_out)
         return {
             "frames": list(self.frames), "frontend": self.frontend, "layers": self.layers,
             "size": [int(self.flow.shape[1]), int(self.flow.shape[0])], "max_flow_px": float(self.max_flow_px),
@@ -87,6 +98,9 @@ class PairView:
             "frontend_twist": None if self.frontend_twist is None else [float(x) for x in self.frontend_twist],
             "frontend_failure": self.frontend_reason,
             "frontend_background_fit": self.frontend_background_fit,
+            "carried_fraction": fraction(self.carried),
+            "frontend_shift_sigma": number(self.frontend_shift_sigma),
+            "frontend_mask_dropped": self.frontend_mask_dropped,
             "mean_photometric_error": {r: {k: number(v) for k, v in d.items()} for r, d in self.mean_errors.items()},
         }
 

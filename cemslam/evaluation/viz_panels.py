@@ -25,7 +25,8 @@ __all__ = ["OVERVIEW", "PANEL_NAMES", "SUMMARY", "color_wheel", "flow_to_rgb", "
 
 log = logging.getLogger(__name__)
 
-PANEL_NAMES = ("rgb_i", "rgb_j", "difference", "flow", "depth_valid", "seg_static", "seg_dynamic", "seg_left_out",
+PANEL_NAMES = ("rgb_i", "rgb_j", "difference", "flow", "depth_valid", "seg_static", "seg_dynamic", "seg_carried",
+               "seg_left_out",
                *(f"mf_{k}" for k in FIELDS), *(f"error_{k}" for k in WARPS))
 """Every panel file, ``NAME.png``."""
 OVERVIEW = "overview.png"
@@ -107,6 +108,8 @@ def make_panels(view: PairView) -> dict[str, np.ndarray]:
               "difference": _error_panel(view.difference, vmax), "flow": _flow_panel(view.flow, m),
               "depth_valid": _mask_panel(view.rgb_i, view.valid), "seg_static": _mask_panel(view.rgb_i, view.static),
               "seg_dynamic": _mask_panel(view.rgb_i, view.dynamic),
+              "seg_carried": _mask_panel(view.rgb_i, view.carried if view.carried is not None
+                                         else np.zeros_like(view.dynamic)),
               "seg_left_out": _mask_panel(view.rgb_i, view.left_out if view.left_out is not None
                                           else np.zeros_like(view.dynamic))}
     panels.update({f"mf_{k}": _flow_panel(view.fields[k], m, view.valid) for k in FIELDS})
@@ -121,8 +124,11 @@ _LAYOUT = (
     ("mf_static", "(k) $MF_{static}$"), ("mf_dynamic", "(n) $MF_{dynamic}$"),
     ("difference", "(c) $|I_I - I_J|$"), (None, "(f) flow colour code"), ("error_global", "(i) $|I_I - I_J^{W_{global}}|$"),
     ("error_static", "(l) $|I_I - I_J^{W_{static}}|$"), ("error_dynamic", "(o) $|I_I - I_J^{W_{dynamic}}|$"),
+    ("", ""), ("", ""), ("", ""), ("seg_carried", "(p) mask carried from $I_{I-1}$"),
+    ("seg_left_out", "(q) left out of the estimate"),
 )
-"""The overview's panels, row by row (5 columns: inputs, flow, global, static, dynamic); None: the colour wheel."""
+"""The overview's panels, row by row (5 columns: inputs, flow, global, static, dynamic; the last row: the moving-object
+evidence beside Net_SEG's split above it); None: the colour wheel; "": an empty cell."""
 
 
 def _caption(view: PairView, vmax: float) -> str:
@@ -139,18 +145,32 @@ def _caption(view: PairView, vmax: float) -> str:
                                            view.frontend_background_fit else "") + ").",
         f"Flow and motion fields: hue = direction, saturation up to {view.max_flow_px:.2f} px (the largest optical "
         f"flow), grey = no depth. Errors: |RGB| in [0, 1], mean of the channels, colour scale 0-{vmax:.2f}.",
-        *rows])
+        _evidence(view), *rows])
+
+
+def _evidence(view: PairView) -> str:
+    """The caption's line on the moving-object evidence: what was proposed, carried, gated and left out."""
+    summary = view.summary()
+    line = (f"Moving objects: Net_SEG's dynamic layer {100 * summary['dynamic_fraction']:.1f}%, carried from I-1 "
+            f"{100 * summary['carried_fraction']:.1f}%, left out of the estimate {100 * summary['left_out_fraction']:.1f}%")
+    if np.isfinite(view.frontend_shift_sigma):
+        line += (f"; leaving the gated mask out moves the estimate {view.frontend_shift_sigma:.2f} sd"
+                 + (" (too little: dropped)" if view.frontend_mask_dropped else " (it stands)"))
+    return line + "."
 
 
 def _write_overview(view: PairView, panels: dict[str, np.ndarray], path: Path) -> None:
     plt = pyplot()
     h, w = view.flow.shape[:2]
     cols = 5
-    fig, axes = plt.subplots(3, cols, figsize=(cols * 3.0, 3 * 3.0 * h / w + 1.6))
+    rows = len(_LAYOUT) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(cols * 3.0, rows * 3.0 * h / w + 1.8))
     for ax, (name, title) in zip(axes.ravel(), _LAYOUT, strict=True):
+        ax.axis("off")
+        if name == "":
+            continue
         ax.imshow(color_wheel(min(h, w)) if name is None else panels[name])
         ax.set_title(title, fontsize=9)
-        ax.axis("off")
     vmax = error_scale(view)
     fig.suptitle(f"frames {view.frames[0]} -> {view.frames[1]}, front end {view.frontend}", fontsize=11)
     fig.text(0.01, 0.01, _caption(view, vmax), fontsize=7.5, va="bottom", ha="left", family="monospace")

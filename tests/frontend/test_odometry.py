@@ -196,6 +196,7 @@ def test_a_kept_mask_that_does_not_move_the_estimate_is_dropped(sample: tuple[Tu
     dropped = RgbdOdometry(strict).track_with_flow(ref, cur, flow, dynamic_mask=mover)
     np.testing.assert_array_equal(dropped.T_ref_cur, no_mask.T_ref_cur)
     assert dropped.quality.dynamic_kept == 0 and dropped.reference_dynamic_mask is not None
+    assert dropped.quality.mover_mask_dropped and not kept.quality.mover_mask_dropped
     assert not dropped.reference_dynamic_mask.any() and not dropped.dynamic_mask.any()
     assert dropped.quality.mover_shift_sigma == pytest.approx(sigma)
     assert dropped.mover_pull is not None  # (the pull goes on with the track, dropped or not)

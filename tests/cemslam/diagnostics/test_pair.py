@@ -85,6 +85,24 @@ def test_static_layer_beats_the_global_fit_with_a_mover(mover_dir: Path) -> None
     assert not np.allclose(view.twists["static"], view.twists["global"])
 
 
+def test_cemnet2_shows_the_mask_carried_from_the_pair_before(mover_dir: Path) -> None:
+    """Frames 2 -> 3: the pair 1 -> 2 carries its mask of the box to frame 2, as a run does; frame 0 has no pair
+    before it. The caption's numbers are in the summary."""
+    config = _config("cemnet2")
+    first = compute_pair(mover_dir, 0, 1, config)
+    assert first.carried is None and first.summary()["carried_fraction"] == 0.0
+    view = compute_pair(mover_dir, 2, 3, config)
+    assert view.carried is not None and view.carried.shape == view.flow.shape[:2]
+    truth = cv2.imread(str(sorted((mover_dir / "mask").glob("*.png"))[2]), cv2.IMREAD_GRAYSCALE) > 0
+    assert (view.carried & truth).sum() > 0.9 * truth.sum()  # the box, carried along the flow
+    summary = view.summary()
+    assert summary["carried_fraction"] > 0 and summary["left_out_fraction"] > 0
+    assert summary["frontend_shift_sigma"] >= config.frontend.dynamic.min_shift_sigma  # so the mask stands
+    assert summary["frontend_mask_dropped"] is False
+    no_carry = load_dataclass(Config, None, ["frontend.method=cemnet2", "frontend.dynamic.carry=false"])
+    assert compute_pair(mover_dir, 2, 3, no_carry).carried is None
+
+
 def test_photometric_error_of_a_known_shift() -> None:
     rng = np.random.default_rng(0)
     rgb_i = rng.integers(0, 256, (20, 30, 3), dtype=np.uint8)
