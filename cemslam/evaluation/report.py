@@ -45,7 +45,8 @@ def markdown_report(report: dict[str, Any]) -> str:
         f"- front end: {report['frontend']['name']}, tracking failures {report['frontend']['failures']}, "
         f"mean inlier ratio {report['frontend']['mean_inlier_ratio']:.3f}"
         + (f", {n} pairs fitted on the background behind moving objects"
-           if (n := report["frontend"].get("background_fits", 0)) else ""),
+           if (n := report["frontend"].get("background_fits", 0)) else "")
+        + _moving_objects(report["frontend"]),
         f"- pose graph: {report['backend']['n_poses']} poses, factors {report['backend']['n_factors']}, "
         f"error {report['backend']['initial_error']:.4g} -> {report['backend']['final_error']:.4g} "
         f"in {report['backend']['iterations']} iterations"
@@ -181,3 +182,11 @@ def plot_top_view(
         series.append(("ground truth", g, "black", 1.4))
     draw_top_view(path, [*series, *estimates], axes,
                   "Top view" + (" (estimates aligned to ground truth)" if T_gt_est is not None else ""))
+
+
+def _moving_objects(frontend: dict[str, Any]) -> str:
+    """The front-end line's note on moving-object masks (``cemnet2``): how many pairs left one out, how many dropped."""
+    kept, dropped = frontend.get("moving_masks", 0), frontend.get("moving_masks_dropped", 0)
+    if not kept and not dropped:
+        return ""
+    return f", moving objects left out of {kept} pairs ({dropped} gated masks dropped: they did not move the estimate)"

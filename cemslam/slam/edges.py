@@ -43,16 +43,18 @@ class EdgeLog:
     def __init__(self, window: int = 1000) -> None:
         self._recent: collections.deque[Edge] = collections.deque(maxlen=max(2, window))
         self._counts: collections.Counter[str] = collections.Counter()
-        self._sums: dict[str, np.ndarray] = {}  # kind -> [n, inlier sum, iteration sum, rms sum, rms n, refits]
+        self._sums: dict[str, np.ndarray] = {}  # kind -> [n, inlier sum, iteration sum, rms sum, rms n, refits,
+        #   masks that stood, masks dropped]
 
     def append(self, edge: Edge) -> None:
         self._recent.append(edge)
         self._counts[edge.kind] += 1
         q = edge.odometry.quality
-        acc = self._sums.setdefault(edge.kind, np.zeros(6))
+        acc = self._sums.setdefault(edge.kind, np.zeros(8))
         rms_ok = bool(np.isfinite(q.rms_residual_px))
         acc += (1.0, q.inlier_ratio if np.isfinite(q.inlier_ratio) else 0.0, q.iterations,
-                q.rms_residual_px if rms_ok else 0.0, float(rms_ok), float(q.background_fit))
+                q.rms_residual_px if rms_ok else 0.0, float(rms_ok), float(q.background_fit), float(q.dynamic_kept > 0),
+                float(q.mover_mask_dropped))
 
     def __iter__(self) -> Iterator[Edge]:
         return iter(self._recent)
@@ -73,11 +75,14 @@ class EdgeLog:
 
     def summary(self, kind: str = "odometry") -> dict[str, float]:
         """Means over every edge of ``kind``: ``mean_inlier_ratio``, ``mean_iterations``, ``mean_rms_residual_px``;
-        ``background_fits``: how many are the refit on the background (`TrackingQuality.background_fit`)."""
-        n, inl, its, rms, n_rms, refits = self._sums.get(kind, np.zeros(6))
+        ``background_fits``: how many are the refit on the background (`TrackingQuality.background_fit`);
+        ``moving_masks``: how many left a moving-object mask out (``cemnet2``), ``moving_masks_dropped``: how many had
+        one kept by the gate that did not move the estimate (`TrackingQuality.mover_mask_dropped`)."""
+        n, inl, its, rms, n_rms, refits, masks, dropped = self._sums.get(kind, np.zeros(8))
         nan = float("nan")
         return {"mean_inlier_ratio": inl / n if n else nan, "mean_iterations": its / n if n else nan,
-                "mean_rms_residual_px": rms / n_rms if n_rms else nan, "background_fits": int(refits)}
+                "mean_rms_residual_px": rms / n_rms if n_rms else nan, "background_fits": int(refits),
+                "moving_masks": int(masks), "moving_masks_dropped": int(dropped)}
 
 
 def motion_size(T_a_b: np.ndarray) -> tuple[float, float]:

@@ -46,9 +46,10 @@ def test_summary_means_over_every_edge_of_a_kind() -> None:
     assert s["mean_rms_residual_px"] == pytest.approx(2.0)
     assert s["background_fits"] == 0
     assert log.summary("keyframe") == {"mean_inlier_ratio": 1.0, "mean_iterations": 10.0, "mean_rms_residual_px": 9.0,
-                                       "background_fits": 0}
+                                       "background_fits": 0, "moving_masks": 0, "moving_masks_dropped": 0}
     bridge = log.summary("bridge")
-    assert bridge.pop("background_fits") == 0 and all(np.isnan(v) for v in bridge.values())
+    counts = [bridge.pop(k) for k in ("background_fits", "moving_masks", "moving_masks_dropped")]
+    assert counts == [0, 0, 0] and all(np.isnan(v) for v in bridge.values())
 
 
 def test_summary_counts_the_background_fits() -> None:
@@ -58,6 +59,16 @@ def test_summary_counts_the_background_fits() -> None:
         e.odometry.quality.background_fit = refit
         log.append(e)
     assert log.summary("odometry")["background_fits"] == 2
+
+
+def test_summary_counts_the_moving_object_masks_kept_and_dropped() -> None:
+    log = EdgeLog(window=1)
+    for j, (kept, dropped) in enumerate([(0.2, False), (0.0, True), (0.0, False), (0.4, False), (0.0, True)], start=1):
+        e = _edge(j)
+        e.odometry.quality.dynamic_kept, e.odometry.quality.mover_mask_dropped = kept, dropped
+        log.append(e)
+    s = log.summary("odometry")
+    assert (s["moving_masks"], s["moving_masks_dropped"]) == (2, 2)
 
 
 def test_drop_recent_keeps_the_statistics() -> None:
