@@ -129,7 +129,7 @@ def background_fit(config: OdometryConfig, samples: FlowSamples, odo: Odometry, 
 
 
 def mask_matters(without: Odometry, whole: Odometry, pull: MoverPull | None, config: DynamicGateConfig
-                 ) -> tuple[bool, float, MoverPull]:
+                 ) -> tuple[bool, float, MoverPull | None]:
     """Whether leaving a mask's samples out moves the estimate: by ``min_shift_sigma`` standard deviations or more.
 
     The shift ``d`` is the twist from the estimate without the masked samples (``without``) to the estimate of all
@@ -148,10 +148,17 @@ def mask_matters(without: Odometry, whole: Odometry, pull: MoverPull | None, con
 
     Returns:
         ``(matters, sigma, pull)``: the decision, the larger of the two distances (standard deviations), and the
-        pull summed up to this pair (to carry on with the mask).
+        pull summed up to this pair (to carry on with the mask). A covariance that cannot be inverted weighs nothing:
+        the mask stands (``sigma`` inf) and ``pull`` goes on as it came.
     """
     d = se3_log(se3_inv(without.T_ref_cur) @ whole.T_ref_cur)
-    this_pair = MoverPull(np.linalg.solve(without.cov_v_omega, d), np.linalg.inv(without.cov_v_omega))
+    try:
+        information = np.linalg.inv(without.cov_v_omega)
+    except np.linalg.LinAlgError:
+        information = np.full((6, 6), np.nan)
+    if not np.all(np.isfinite(information)) or not np.all(np.isfinite(d)):
+        return True, float("inf"), pull  # (nothing to weigh the shift by: the mask stands, as without the test)
+    this_pair = MoverPull(information @ d, information)
     summed = this_pair
     if pull is not None:
         k = config.shift_decay

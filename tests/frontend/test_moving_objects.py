@@ -150,3 +150,11 @@ def test_a_small_pull_the_same_way_every_pair_adds_up() -> None:
         assert not decided and sigma == pytest.approx(0.45, rel=1e-6)
         decided, sigma, pulls[2] = mask_matters(*_estimates(half), pulls[2], alone)
         assert not decided and sigma == pytest.approx(0.45, rel=1e-6)
+
+
+def test_a_covariance_that_cannot_be_inverted_leaves_the_mask_standing() -> None:
+    without, whole = _estimates(np.full(6, 1e-3))
+    without.cov_v_omega = np.zeros((6, 6))
+    pull = MoverPull(np.ones(6), np.eye(6))
+    decided, sigma, carried = mask_matters(without, whole, pull, DynamicGateConfig())
+    assert decided and sigma == float("inf") and carried is pull
