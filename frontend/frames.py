@@ -80,6 +80,9 @@ class TrackingQuality:
     mover_shift_sigma: float = float("nan")
     """How far leaving the kept mask out moved the estimate, in its standard deviations (the larger of this pair's
     and the carried sum's; `cemslam.frontend.moving_objects.mask_matters`); nan: not tested."""
+    from_prior: bool = False
+    """The refinement from the pair's initial guess left the lower photometric residual and was kept
+    (``frontend.prior_start``)."""
     mover_mask_dropped: bool = False
     """The gate kept a mask, but leaving it out did not move the estimate (``frontend.dynamic.min_shift_sigma``): the
     mask was dropped and the estimate is that of all samples."""

@@ -36,7 +36,7 @@ from cemslam.frontend.frame_preparation import prepare_frame, prepare_working_fr
 from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
 from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, mask_matters, warp_mask_forward
 from cemslam.frontend.odometry_config import OdometryConfig
-from cemslam.frontend.photometric_refinement import refine_photometric
+from cemslam.frontend.photometric_refinement import photometric_misfit, refine_photometric
 from cemslam.geometry.lie import se3_inv
 from cemslam.geometry.resolution import downsample_depth, shrink, working_factor, working_resolution
 
@@ -63,6 +63,9 @@ class RgbdOdometry:
     def __init__(self, config: OdometryConfig | None = None) -> None:
         self.config = config or OdometryConfig()
         self.flow = make_flow(self.config)
+        cfg = self.config
+        learned = cfg.method == "cemnet" or (cfg.method == "cemnet2" and cfg.cemnet2_flow == "network")
+        self._prior_start = cfg.prior_start == "always" or (cfg.prior_start == "learned" and learned)
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
                 timestamp_s: float = 0.0, depth_timestamp_s: float | None = None) -> PreparedFrame:
@@ -159,7 +162,8 @@ class RgbdOdometry:
     def _estimate(self, ref: PreparedFrame, cur: PreparedFrame, samples: FlowSamples, T_init: np.ndarray,
                   T_start: np.ndarray) -> Odometry:
         """The flow stage (`flow_irls`) from ``T_start`` (``T_cur_ref``) on ``samples`` (`flow_samples`), then the
-        photometric refinement from its result (``photometric_iterations`` > 0).
+        photometric refinement from its result (``photometric_iterations`` > 0) and, with ``prior_start``, from
+        ``T_start`` too (the one with the lower `photometric_misfit` is kept).
 
         A failed estimate (fewer than ``min_points`` samples, a degenerate fit) returns ``T_init`` (``T_ref_cur``)
         with `FAIL_COV`; one with too low an inlier ratio returns the flow stage's pose with `FAIL_COV`.
@@ -204,6 +208,14 @@ class RgbdOdometry:
                 if int(sel.sum()) >= cfg.min_points:
                     P, us, vs = P[sel], us[sel], vs[sel]
             refined = refine_photometric(self.config, ref, cur, P, us, vs, T)
+            if refined is not None and self._prior_start:
+                # The flow stage's estimate may lie outside the refinement's basin (aliased or blurred flow); the
+                # prediction, refined too, may not: the lower photometric residual decides.
+                other = refine_photometric(self.config, ref, cur, P, us, vs, T_start)
+                if other is not None and (photometric_misfit(ref, cur, P, us, vs, other[0], cfg.border_px)
+                                          < photometric_misfit(ref, cur, P, us, vs, refined[0], cfg.border_px)):
+                    refined = other
+                    q.from_prior = True
             if refined is not None:
                 T, H_ref, n_it, _ = refined
                 q.iterations += n_it

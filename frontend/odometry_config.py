@@ -90,6 +90,12 @@ class OdometryConfig:
     """Run the photometric/depth refinement on the flow stage's IRLS inliers only (flow residual below
     ``3 robust_k_px`` and passing the depth check) instead of on every point: moving objects, which the flow
     stage flags as outliers, then take no part in the refinement either (measured in docs/cemnet2.md)."""
+    prior_start: Annotated[str, Choice("learned", "always", "never")] = "learned"
+    """Also refine from the pair's initial guess (the motion model's prediction) and keep whichever result leaves the
+    lower median photometric residual (`photometric_misfit`): a flow that aliases on periodic texture or fails in
+    strong blur puts the flow stage's estimate outside the refinement's basin, where the prediction may still be
+    inside it. ``learned``: for the learned flows (``cemnet``, and ``cemnet2`` with ``cemnet2_flow = "network"``);
+    ``always``; ``never``. It costs one more refinement per pair. Measured effect: docs/tuning/frontend.md."""
     covariance: Annotated[str, Choice("measured", "inflated")] = "measured"
     """How the refined estimate's covariance is made. ``"measured"``: the refinement's information ``J^T W J``
     divided by two factors measured on each pair (the correlation of neighbouring samples' residuals, and how much

@@ -23,7 +23,7 @@ from cemslam.frontend.motion_field_np import motion_field_rows_np
 from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.geometry.lie import se3_exp, se3_log
 
-__all__ = ["depth_time_ratio", "refine_photometric", "robust_scale", "robust_weights"]
+__all__ = ["depth_time_ratio", "photometric_misfit", "refine_photometric", "robust_scale", "robust_weights"]
 
 
 def robust_scale(r: np.ndarray) -> float:
@@ -187,3 +187,20 @@ def refine_photometric(cfg: OdometryConfig, ref: PreparedFrame, cur: PreparedFra
             split = split_inflation(H_p, g_p, H_d, g_d, cfg.depth_weight)
             H = H * (cfg.measured_cov_scale / systematic_inflation(split, cfg.measured_cov_scale))
     return T, H, it, inside_ratio
+
+
+def photometric_misfit(ref: PreparedFrame, cur: PreparedFrame, P: np.ndarray, us: np.ndarray, vs: np.ndarray,
+                       T: np.ndarray, border_px: float) -> float:
+    """Median ``|I_cur(warp(x)) - I_ref(x)|`` (grey levels) of the points ``P`` (N, 3) metres at pixels ``us, vs``
+    (N,) under ``T`` (4, 4) ``T_cur_ref``, over those that land ``border_px`` inside the current image: one number
+    to compare two refinements of a pair by (each refinement weighs its residuals by its own robust scale). inf
+    when fewer than a tenth of the points land inside."""
+    if ref.gray_f32 is None or cur.interp is None:
+        raise ValueError("frames must come from RgbdOdometry.prepare / prepare_working")
+    n = P.shape[0]
+    uv, Qt = np.empty((1, n, 2), np.float32), np.empty((2, 6, n))
+    _, inside = _warp(T, np.ascontiguousarray(P.T), ref.intrinsics, ref.gray.shape, border_px, uv, Qt)
+    if int(np.count_nonzero(inside)) < max(1, n // 10):
+        return float("inf")
+    grey = cv2.remap(cur.interp, uv, None, cv2.INTER_LINEAR)[0, :, 0]
+    return float(np.median(np.abs(grey - ref.gray_f32[vs, us])[inside]))

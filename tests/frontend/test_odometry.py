@@ -211,6 +211,25 @@ def test_a_kept_mask_that_does_not_move_the_estimate_is_dropped(sample: tuple[Tu
     assert _errors(untested.T_ref_cur, T_true)[0] < _errors(no_mask.T_ref_cur, T_true)[0]
 
 
+def test_a_refinement_from_the_prediction_rescues_a_wrong_flow(sample: tuple[TumSequence, np.ndarray]) -> None:
+    """``frontend.prior_start``: a flow 15 px off everywhere (as an aliased flow on periodic texture) puts the flow
+    stage's estimate outside the refinement's basin; refined from the pair's prediction too, the lower photometric
+    residual picks the right one. ``learned`` does it for the learned flows only, so not for this classical one."""
+    errors = {}
+    for mode in ("never", "learned", "always"):
+        odo = RgbdOdometry(OdometryConfig(prior_start=mode))
+        ref, cur, flow, T_true = _exact_pair(sample, odo)
+        res = odo.track_with_flow(ref, cur, flow + np.array([15.0, -7.5], np.float32), T_true)
+        assert res.quality.ok
+        errors[mode] = _errors(res.T_ref_cur, T_true)[0]
+        assert res.quality.from_prior is (mode == "always")
+    assert errors["never"] > 0.01 and errors["learned"] == errors["never"] and errors["always"] < 5e-4, errors
+    good = RgbdOdometry(OdometryConfig(prior_start="always"))
+    ref, cur, flow, T_true = _exact_pair(sample, good)
+    assert _errors(good.track_with_flow(ref, cur, flow, np.eye(4)).T_ref_cur, T_true)[0] < 1e-3  # (a poor guess, a
+    # good flow: the flow's refinement stands)
+
+
 def test_a_mover_left_in_front_of_the_background_is_fitted_around(sample: tuple[TumSequence, np.ndarray]) -> None:
     """``frontend.dynamic.far_rms_px``: the gate keeps one mover near the camera, but a second one, the next nearest
     structure, is left in the rest (the network missed it). The rest's rms flow residual gives it away, and the refit

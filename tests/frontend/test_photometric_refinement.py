@@ -1,4 +1,5 @@
-"""The refinement's depth term under depth images captured apart from their colour images (bundled sample)."""
+"""The refinement: its depth term under depth images captured apart from their colour images, and the photometric misfit
+that compares two refinements (bundled sample)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cemslam.frontend.flow_stage import reference_points
 from cemslam.frontend.odometry import PreparedFrame, RgbdOdometry
-from cemslam.frontend.photometric_refinement import depth_time_ratio
-from cemslam.geometry.lie import rotation_angle_deg, se3_inv
+from cemslam.frontend.photometric_refinement import depth_time_ratio, photometric_misfit
+from cemslam.geometry.lie import rotation_angle_deg, se3_exp, se3_inv
 from cemslam.geometry.trajectory import read_tum
 from cemslam.io.tum import TumSequence
 
@@ -54,3 +56,19 @@ def test_depth_captured_later_is_compensated(sample_dir: Path, i: int, j: int, j
     moved = float(np.linalg.norm(T_true[:3, 3]))
     assert errors[True][0] < 0.1 * moved, (errors, moved)
     assert errors[True][0] < 0.2 * errors[False][0], errors
+
+
+def test_photometric_misfit_is_least_at_the_true_motion(sample_dir: Path) -> None:
+    """The median grey-level residual under the true motion is below that under motions 5 mm or 0.5 deg off, and
+    inf when the points leave the image."""
+    seq = TumSequence(sample_dir)
+    T_world_cam = read_tum(sample_dir / "groundtruth.txt").T_world_cam
+    odo = RgbdOdometry()
+    ref, cur = _frame(odo, seq, 5, 5, False), _frame(odo, seq, 7, 7, False)
+    us, vs, P, _ = reference_points(odo.config, ref)
+    T_cur_ref = se3_inv(T_world_cam[7]) @ T_world_cam[5]
+    at_truth = photometric_misfit(ref, cur, P, us, vs, T_cur_ref, 4)
+    for off in ([0.005, 0, 0, 0, 0, 0], [0, 0, 0.005, 0, 0, 0], [0, 0, 0, 0, np.radians(0.5), 0]):
+        assert at_truth < photometric_misfit(ref, cur, P, us, vs, se3_exp(np.array(off)) @ T_cur_ref, 4), off
+    away = se3_exp(np.array([5.0, 0, 0, 0, 0, 0])) @ T_cur_ref  # 5 m to the side: nothing lands inside
+    assert photometric_misfit(ref, cur, P, us, vs, away, 4) == float("inf")
