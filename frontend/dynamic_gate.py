@@ -93,6 +93,16 @@ class DynamicGateConfig:
     shift_decay: Annotated[float, Range(ge=0, le=1)] = 0.65
     """See ``min_shift_sigma``: the weight of each earlier pair's shift in the average falls by this factor per pair
     (a mover that pulls the estimate a little, the same way pair after pair, adds up; 0: this pair alone)."""
+    min_own_motion_gain: Annotated[float, Range(ge=0)] = 1.0
+    """A mask that matters (``min_shift_sigma``) stands only when the camera motion leaves its pixels a photometric
+    misfit more than this many times what a rigid motion of their own (fitted to their flow) leaves: static structure
+    the gate takes for a mover (flow gone wrong at occlusion boundaries or in blur) is explained by the camera at least
+    as well as by a motion of its own, a mover is not. 0: no test. Only masks that move the estimate by less than
+    ``own_motion_max_sigma`` are tested."""
+    own_motion_max_sigma: Annotated[float, Range(gt=0)] = 3.0
+    """See ``min_own_motion_gain``: a mask that moves the estimate by this many standard deviations or more stands on
+    that alone (a static object pulls the estimate by a standard deviation or two when it is left out; a mover that
+    fills the view, or has no texture, pulls it further but its own motion is hard to fit)."""
 
     def __post_init__(self) -> None:
         validate(self, "frontend.dynamic")

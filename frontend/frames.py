@@ -80,12 +80,17 @@ class TrackingQuality:
     mover_shift_sigma: float = float("nan")
     """How far leaving the kept mask out moved the estimate, in its standard deviations (the larger of this pair's
     and the carried sum's; `cemslam.frontend.moving_objects.mask_matters`); nan: not tested."""
+    mover_motion_gain: float = float("nan")
+    """The kept mask's photometric misfit under the camera motion over that under its own rigid motion
+    (`cemslam.frontend.moving_objects.mask_moves`; above ``frontend.dynamic.min_own_motion_gain`` it moves); nan:
+    not tested."""
     from_prior: bool = False
     """The refinement from the pair's initial guess left the lower photometric residual and was kept
     (``frontend.prior_start``)."""
     mover_mask_dropped: bool = False
-    """The gate kept a mask, but leaving it out did not move the estimate (``frontend.dynamic.min_shift_sigma``): the
-    mask was dropped and the estimate is that of all samples."""
+    """The gate kept a mask, but leaving it out did not move the estimate (``frontend.dynamic.min_shift_sigma``) or
+    the camera motion explains its pixels as well as a motion of their own (``min_own_motion_gain``): the mask was
+    dropped and the estimate is that of all samples."""
     background_fit: bool = False
     """The estimate is the refit on the farther samples (``frontend.dynamic.far_rms_px``): after the gated mask, more
     than one motion was left."""

@@ -5,8 +5,8 @@ A proposal is a (h, w) bool mask of pixels of the reference frame that may move 
 dynamic layer, or the previous pair's mask carried along its flow). `gate_moving_objects` keeps the parts of the
 proposals that the geometry says move (`cemslam.frontend.dynamic_gate`) and drops their samples; `background_fit`
 refits on the farther samples when nearer ones still disagree with the fit; `mask_matters` tells whether leaving the
-kept mask out moves the estimate at all; `warp_mask_forward` carries the kept mask to the current frame. Poses are
-``T_cur_ref`` (4, 4) unless named ``T_ref_cur``.
+kept mask out moves the estimate at all, `mask_moves` whether its pixels move on their own; `warp_mask_forward`
+carries the kept mask to the current frame. Poses are ``T_cur_ref`` (4, 4) unless named ``T_ref_cur``.
 """
 
 from __future__ import annotations
@@ -21,9 +21,11 @@ from cemslam.frontend.dynamic_gate import DynamicGateConfig, GateResult, depth_d
 from cemslam.frontend.flow_stage import FlowSamples, flow_irls, flow_residual
 from cemslam.frontend.frames import MoverPull, Odometry, PreparedFrame
 from cemslam.frontend.odometry_config import OdometryConfig
+from cemslam.frontend.photometric_refinement import photometric_misfit
 from cemslam.geometry.lie import se3_inv, se3_log
 
-__all__ = ["GatedSamples", "background_fit", "gate_dynamic", "gate_moving_objects", "mask_matters", "warp_mask_forward"]
+__all__ = ["GatedSamples", "background_fit", "gate_dynamic", "gate_moving_objects", "mask_matters", "mask_moves",
+           "warp_mask_forward"]
 
 
 class GatedSamples(NamedTuple):
@@ -171,6 +173,38 @@ def mask_matters(without: Odometry, whole: Odometry, pull: MoverPull | None, con
 
     sigma = max(distance(this_pair), distance(summed))
     return sigma >= config.min_shift_sigma, sigma, summed
+
+
+def mask_moves(config: OdometryConfig, ref: PreparedFrame, cur: PreparedFrame, masked: FlowSamples,
+               T_cur_ref: np.ndarray) -> tuple[bool, float]:
+    """Whether the masked samples move on their own: the camera motion explains their pixels photometrically worse
+    than a rigid motion of their own, by more than ``config.dynamic.min_own_motion_gain``.
+
+    Their own motion is the flow stage's robust fit of their flow alone, started from the camera motion, without its
+    depth check (a mover's depth disagrees with the camera's prediction everywhere). The two are compared on the
+    images, not on the flow: where a static object's flow went wrong (occlusion boundaries, blur) its own motion
+    follows the wrong flow and the camera's explains the intensities better; a mover's own motion explains them
+    better.
+
+    Args:
+        ref, cur: the pair's frames (from `RgbdOdometry.prepare`); masked: the samples of the kept mask;
+        T_cur_ref: (4, 4) the camera motion (the estimate without the mask).
+
+    Returns:
+        ``(moves, gain)``: the decision and the misfit under the camera motion over that under their own. Too few
+        samples, or a misfit that cannot be measured: the mask stands (``gain`` nan).
+    """
+    if masked.us.size < config.min_points:
+        return True, float("nan")
+    P, us, vs = masked.P, masked.us, masked.vs
+    T_own, *_ = flow_irls(config, P, masked.u_obs, masked.v_obs, np.zeros_like(masked.Zcur), T_cur_ref,
+                          ref.intrinsics)
+    camera = photometric_misfit(ref, cur, P, us, vs, T_cur_ref, config.border_px)
+    own = photometric_misfit(ref, cur, P, us, vs, T_own, config.border_px)
+    if not (np.isfinite(camera) and np.isfinite(own) and own > 0):
+        return True, float("nan")
+    gain = camera / own
+    return gain > config.dynamic.min_own_motion_gain, gain
 
 
 def warp_mask_forward(mask: np.ndarray, flow: np.ndarray, close_px: int = 5) -> np.ndarray:

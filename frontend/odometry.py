@@ -34,7 +34,7 @@ from cemslam.frontend.flow_sources import FlowFn, make_flow
 from cemslam.frontend.flow_stage import FlowSamples, flow_irls, flow_samples, reference_points
 from cemslam.frontend.frame_preparation import prepare_frame, prepare_working_frame
 from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
-from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, mask_matters, warp_mask_forward
+from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, mask_matters, mask_moves, warp_mask_forward
 from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.frontend.photometric_refinement import photometric_misfit, refine_photometric
 from cemslam.geometry.lie import se3_inv
@@ -137,7 +137,7 @@ class RgbdOdometry:
         gated = gate_moving_objects(self.config, ref, samples, dynamic_mask, T_start)
         gate, samples = gated.gate, gated.samples
         odo = self._estimate(ref, cur, samples, T_init, gated.T_cur_ref)
-        mask, kept, pull, sigma = gate.mask, gate.kept_fraction, None, float("nan")
+        mask, kept, pull, sigma, gain = gate.mask, gate.kept_fraction, None, float("nan"), float("nan")
         if kept > 0:
             pull = ref.mover_pull
             if odo.quality.ok:
@@ -148,12 +148,20 @@ class RgbdOdometry:
                 whole = self._estimate(ref, cur, every, T_init, T_start)
                 if whole.quality.ok:
                     matters, sigma, pull = mask_matters(odo, whole, pull, self.config.dynamic)
+                    dyn = self.config.dynamic
+                    carried = ref.dynamic_mask is not None and bool(ref.dynamic_mask.any())
+                    if matters and not carried and dyn.min_own_motion_gain > 0 and sigma < dyn.own_motion_max_sigma:
+                        # A new mask that pulls the estimate a little: does it move? Its own motion against the
+                        # camera's, on the images.
+                        matters, gain = mask_moves(self.config, ref, cur, every.take(mask[every.vs, every.us]),
+                                                   se3_inv(odo.T_ref_cur))
                     if not matters:
                         odo, mask, kept = whole, np.zeros_like(mask), 0.0
                         odo.quality.mover_mask_dropped = True
         odo.quality.dynamic_proposed = gate.proposed_fraction
         odo.quality.dynamic_kept = kept
         odo.quality.mover_shift_sigma = sigma
+        odo.quality.mover_motion_gain = gain
         odo.reference_dynamic_mask = mask
         odo.dynamic_mask = warp_mask_forward(mask, flow)
         odo.mover_pull = pull

@@ -113,6 +113,6 @@ def compute_pair(sequence_dir: Path | str, i: int, j: int, config: Config) -> Pa
                     float(np.linalg.norm(flow, axis=2).max()),
                     se3_log(se3_inv(odo.T_ref_cur)) if odo.quality.ok else None, odo.quality.reason,
                     odo.reference_dynamic_mask, odo.quality.background_fit, carried, odo.quality.mover_shift_sigma,
-                    odo.quality.mover_mask_dropped)
+                    odo.quality.mover_mask_dropped, odo.quality.mover_motion_gain)
     log.info("viz %s frames %d, %d: mean photometric error %s", seq.root, i, j, view.mean_errors["all"])
     return view

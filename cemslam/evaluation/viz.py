@@ -77,7 +77,11 @@ class PairView:
     """How far leaving the gated mask out moved the front end's estimate, its standard deviations
     (`TrackingQuality.mover_shift_sigma`); NaN: not tested (nothing gated)."""
     frontend_mask_dropped: bool = False
-    """The gate kept a mask, but it did not move the estimate enough to stand (`TrackingQuality.mover_mask_dropped`)."""
+    """The gate kept a mask, but it did not move the estimate enough to stand, or the camera motion explained its
+    pixels as well as their own motion (`TrackingQuality.mover_mask_dropped`)."""
+    frontend_motion_gain: float = float("nan")
+    """The gated mask's photometric misfit under the camera motion over that under its own rigid motion
+    (`TrackingQuality.mover_motion_gain`); NaN: not tested."""
 
     def summary(self) -> dict[str, Any]:
         """The numbers of this pair (JSON-ready; a NaN mean is null)."""
@@ -101,6 +105,7 @@ class PairView:
             "carried_fraction": fraction(self.carried),
             "frontend_shift_sigma": number(self.frontend_shift_sigma),
             "frontend_mask_dropped": self.frontend_mask_dropped,
+            "frontend_motion_gain": number(self.frontend_motion_gain),
             "mean_photometric_error": {r: {k: number(v) for k, v in d.items()} for r, d in self.mean_errors.items()},
         }
 

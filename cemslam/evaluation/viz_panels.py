@@ -154,8 +154,11 @@ def _evidence(view: PairView) -> str:
     line = (f"Moving objects: Net_SEG's dynamic layer {100 * summary['dynamic_fraction']:.1f}%, carried from I-1 "
             f"{100 * summary['carried_fraction']:.1f}%, left out of the estimate {100 * summary['left_out_fraction']:.1f}%")
     if np.isfinite(view.frontend_shift_sigma):
-        line += (f"; leaving the gated mask out moves the estimate {view.frontend_shift_sigma:.2f} sd"
-                 + (" (too little: dropped)" if view.frontend_mask_dropped else " (it stands)"))
+        line += f"; leaving the gated mask out moves the estimate {view.frontend_shift_sigma:.2f} sd"
+        if np.isfinite(view.frontend_motion_gain):
+            line += (f", the camera motion leaves its pixels {view.frontend_motion_gain:.2f}x the photometric misfit "
+                     "of their own motion")
+        line += " (dropped)" if view.frontend_mask_dropped else " (it stands)"
     return line + "."
 
 

@@ -11,7 +11,13 @@ from cemslam.frontend.dynamic_gate import DynamicGateConfig
 from cemslam.frontend.flow_stage import FlowSamples, flow_samples
 from cemslam.frontend.frame_preparation import prepare_working_frame
 from cemslam.frontend.frames import MoverPull, Odometry, PreparedFrame, TrackingQuality
-from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, mask_matters, warp_mask_forward
+from cemslam.frontend.moving_objects import (
+    background_fit,
+    gate_moving_objects,
+    mask_matters,
+    mask_moves,
+    warp_mask_forward,
+)
 from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.geometry.lie import se3_exp
 
@@ -158,3 +164,58 @@ def test_a_covariance_that_cannot_be_inverted_leaves_the_mask_standing() -> None
     pull = MoverPull(np.ones(6), np.eye(6))
     decided, sigma, carried = mask_matters(without, whole, pull, DynamicGateConfig())
     assert decided and sigma == float("inf") and carried is pull
+
+
+def _textured(h: int = 60, w: int = 80, shift_px: int = 0) -> tuple[PreparedFrame, PreparedFrame, np.ndarray]:
+    """A still camera over a textured tilted plane; the patch ``u`` in [20, 40) of the reference moves ``shift_px``
+    to the right in the current frame (the texture, not the depth). Returns the frames and the patch mask."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    depth = (1.5 + 0.01 * u + 0.004 * v).astype(np.float32)
+
+    def texture(uu: np.ndarray) -> np.ndarray:
+        return 128 + 60 * np.sin(2 * np.pi * uu / 11.0) * np.cos(2 * np.pi * v / 13.0)
+
+    ref_gray = texture(u)
+    cur_gray = ref_gray.copy()
+    moved = (u >= 20) & (u < 40 + shift_px)
+    cur_gray[moved] = texture(u - shift_px)[moved]
+    patch = (u >= 20) & (u < 40)
+    frames = [prepare_working_frame(np.clip(g, 0, 255).astype(np.uint8), depth, K) for g in (ref_gray, cur_gray)]
+    return frames[0], frames[1], patch
+
+
+def _patch_samples(cfg: OdometryConfig, ref: PreparedFrame, cur: PreparedFrame, patch: np.ndarray,
+                   patch_flow_px: float) -> FlowSamples:
+    flow = np.zeros((*patch.shape, 2), np.float32)
+    flow[patch, 0] = patch_flow_px
+    samples = flow_samples(cfg, ref, cur, flow)
+    return samples.take(patch[samples.vs, samples.us])
+
+
+def test_a_patch_that_moves_explains_its_pixels_better_by_its_own_motion() -> None:
+    cfg = OdometryConfig(pixel_stride=1, border_px=2, min_points=50)
+    ref, cur, patch = _textured(shift_px=3)
+    masked = _patch_samples(cfg, ref, cur, patch, 3.0)
+    moves, gain = mask_moves(cfg, ref, cur, masked, np.eye(4))
+    assert moves and gain > 3.0
+    # The threshold decides: asked for twice that gain, the patch does not move.
+    high = dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, min_own_motion_gain=2 * gain))
+    assert not mask_moves(high, ref, cur, masked, np.eye(4))[0]
+
+
+def test_static_structure_with_wrong_flow_is_explained_better_by_the_camera() -> None:
+    # Nothing moves, but the flow says the patch moved 3 px (flow gone wrong at an occlusion boundary, say): its
+    # own motion follows the wrong flow and leaves the larger photometric misfit.
+    cfg = OdometryConfig(pixel_stride=1, border_px=2, min_points=50)
+    ref, cur, patch = _textured(shift_px=0)
+    moves, gain = mask_moves(cfg, ref, cur, _patch_samples(cfg, ref, cur, patch, 3.0), np.eye(4))
+    assert not moves and gain < 0.5
+
+
+def test_too_few_masked_samples_leave_the_mask_standing() -> None:
+    cfg = OdometryConfig(pixel_stride=1, border_px=2, min_points=50)
+    ref, cur, patch = _textured(shift_px=0)
+    masked = _patch_samples(cfg, ref, cur, patch, 3.0)
+    few = masked.take(np.arange(masked.us.size) < 10)
+    moves, gain = mask_moves(cfg, ref, cur, few, np.eye(4))
+    assert moves and np.isnan(gain)

@@ -181,9 +181,11 @@ def test_the_carried_mask_is_a_second_proposal(sample: tuple[TumSequence, np.nda
 def test_a_kept_mask_that_does_not_move_the_estimate_is_dropped(sample: tuple[TumSequence, np.ndarray]) -> None:
     """``frontend.dynamic.min_shift_sigma``: the gate keeps the mover, and leaving it out moves the estimate by
     ``mover_shift_sigma`` standard deviations. Asked for more, the mask is dropped and the estimate is exactly the one
-    without a proposal; a pull carried the same way with the mask makes it stand again."""
+    without a proposal; a pull carried the same way with the mask makes it stand again. (The box moves in the flow
+    only, so the test on the images, ``min_own_motion_gain``, is off here.)"""
     base = OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30)
-    cfg = dataclasses.replace(base, dynamic=dataclasses.replace(base.dynamic, min_shift_sigma=1e-9))
+    cfg = dataclasses.replace(base, dynamic=dataclasses.replace(base.dynamic, min_shift_sigma=1e-9,
+                                                                min_own_motion_gain=0.0))
     odo = RgbdOdometry(cfg)
     ref, cur, flow, T_true, mover, _ = _mover_pair(sample, odo)
     rng = np.random.default_rng(0)  # (flow noise, so that the covariance is not ~0)
@@ -209,6 +211,40 @@ def test_a_kept_mask_that_does_not_move_the_estimate_is_dropped(sample: tuple[Tu
     untested = RgbdOdometry(always).track_with_flow(ref, cur, flow, dynamic_mask=mover)
     assert np.isnan(untested.quality.mover_shift_sigma) and untested.quality.dynamic_kept > 0
     assert _errors(untested.T_ref_cur, T_true)[0] < _errors(no_mask.T_ref_cur, T_true)[0]
+
+
+def test_a_new_mask_whose_pixels_the_camera_explains_is_dropped(sample: tuple[TumSequence, np.ndarray]) -> None:
+    """``frontend.dynamic.min_own_motion_gain``: the box of `_mover_pair` moves in the flow only; the images say it
+    is static (flow gone wrong), so the camera motion explains its pixels better than its own motion does, and its
+    mask is dropped: the estimate is the one without a proposal. Asked for less gain than that, or with the test off,
+    the mask stands; a mask carried from the pair before, or one that moves the estimate by ``own_motion_max_sigma``
+    or more, is not tested."""
+    base = OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30)
+    cfg = dataclasses.replace(base, dynamic=dataclasses.replace(base.dynamic, min_shift_sigma=1e-9,
+                                                                own_motion_max_sigma=1e12))
+    odo = RgbdOdometry(cfg)
+    ref, cur, flow, _, mover, _ = _mover_pair(sample, odo)
+    rng = np.random.default_rng(0)
+    flow += rng.normal(0.0, 0.3, size=flow.shape).astype(np.float32)
+    dropped = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    gain = dropped.quality.mover_motion_gain
+    assert 0 < gain < 0.5 and dropped.quality.mover_mask_dropped and dropped.quality.dynamic_kept == 0
+    np.testing.assert_array_equal(dropped.T_ref_cur, odo.track_with_flow(ref, cur, flow).T_ref_cur)
+
+    def with_dynamic(**changes: float) -> RgbdOdometry:
+        return RgbdOdometry(dataclasses.replace(cfg, dynamic=dataclasses.replace(cfg.dynamic, **changes)))
+
+    for lenient in (with_dynamic(min_own_motion_gain=gain / 2), with_dynamic(min_own_motion_gain=0.0)):
+        stands = lenient.track_with_flow(ref, cur, flow, dynamic_mask=mover)
+        assert stands.quality.dynamic_kept > 0 and not stands.quality.mover_mask_dropped
+    sigma = with_dynamic(min_own_motion_gain=0.0).track_with_flow(ref, cur, flow, dynamic_mask=mover
+                                                                  ).quality.mover_shift_sigma
+    untested = with_dynamic(own_motion_max_sigma=sigma / 2).track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    assert untested.quality.dynamic_kept > 0 and np.isnan(untested.quality.mover_motion_gain)
+    ref.dynamic_mask = np.zeros_like(mover)
+    ref.dynamic_mask[0, 0] = True  # (something carried from the pair before)
+    carried = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    assert carried.quality.dynamic_kept > 0 and np.isnan(carried.quality.mover_motion_gain)
 
 
 def test_a_refinement_from_the_prediction_rescues_a_wrong_flow(sample: tuple[TumSequence, np.ndarray]) -> None:

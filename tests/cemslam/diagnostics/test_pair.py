@@ -99,6 +99,7 @@ def test_cemnet2_shows_the_mask_carried_from_the_pair_before(mover_dir: Path) ->
     assert summary["carried_fraction"] > 0 and summary["left_out_fraction"] > 0
     assert summary["frontend_shift_sigma"] >= config.frontend.dynamic.min_shift_sigma  # so the mask stands
     assert summary["frontend_mask_dropped"] is False
+    assert summary["frontend_motion_gain"] is None  # (a carried mask is not tested on the images again)
     no_carry = load_dataclass(Config, None, ["frontend.method=cemnet2", "frontend.dynamic.carry=false"])
     assert compute_pair(mover_dir, 2, 3, no_carry).carried is None
 
