@@ -99,7 +99,7 @@ class DynamicGateConfig:
     the gate takes for a mover (flow gone wrong at occlusion boundaries or in blur) is explained by the camera at least
     as well as by a motion of its own, a mover is not. 0: no test. Only masks that move the estimate by less than
     ``own_motion_max_sigma`` are tested."""
-    own_motion_max_sigma: Annotated[float, Range(gt=0)] = 3.0
+    own_motion_max_sigma: Annotated[float, Range(gt=0)] = 5.0
     """See ``min_own_motion_gain``: a mask that moves the estimate by this many standard deviations or more stands on
     that alone (a static object pulls the estimate by a standard deviation or two when it is left out; a mover that
     fills the view, or has no texture, pulls it further but its own motion is hard to fit)."""

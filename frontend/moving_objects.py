@@ -24,8 +24,12 @@ from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.frontend.photometric_refinement import photometric_misfit
 from cemslam.geometry.lie import se3_inv, se3_log
 
-__all__ = ["GatedSamples", "background_fit", "gate_dynamic", "gate_moving_objects", "mask_matters", "mask_moves",
-           "warp_mask_forward"]
+__all__ = ["MIN_OWN_MOTION_SAMPLES", "GatedSamples", "background_fit", "gate_dynamic", "gate_moving_objects",
+           "mask_matters", "mask_moves", "warp_mask_forward"]
+
+
+MIN_OWN_MOTION_SAMPLES = 30
+"""`mask_moves` fits a mask's own motion (6 DoF) and takes a median misfit from at least this many samples."""
 
 
 class GatedSamples(NamedTuple):
@@ -191,10 +195,10 @@ def mask_moves(config: OdometryConfig, ref: PreparedFrame, cur: PreparedFrame, m
         T_cur_ref: (4, 4) the camera motion (the estimate without the mask).
 
     Returns:
-        ``(moves, gain)``: the decision and the misfit under the camera motion over that under their own. Too few
-        samples, or a misfit that cannot be measured: the mask stands (``gain`` nan).
+        ``(moves, gain)``: the decision and the misfit under the camera motion over that under their own. Fewer than
+        `MIN_OWN_MOTION_SAMPLES` samples, or a misfit that cannot be measured: the mask stands (``gain`` nan).
     """
-    if masked.us.size < config.min_points:
+    if masked.us.size < MIN_OWN_MOTION_SAMPLES:
         return True, float("nan")
     P, us, vs = masked.P, masked.us, masked.vs
     T_own, *_ = flow_irls(config, P, masked.u_obs, masked.v_obs, np.zeros_like(masked.Zcur), T_cur_ref,

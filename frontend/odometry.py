@@ -151,7 +151,7 @@ class RgbdOdometry:
                     dyn = self.config.dynamic
                     carried = ref.dynamic_mask is not None and bool(ref.dynamic_mask.any())
                     if matters and not carried and dyn.min_own_motion_gain > 0 and sigma < dyn.own_motion_max_sigma:
-                        # A new mask that pulls the estimate a little: does it move? Its own motion against the
+                        # A new mask that pulls the estimate by a few sd: does it move? Its own motion against the
                         # camera's, on the images.
                         matters, gain = mask_moves(self.config, ref, cur, every.take(mask[every.vs, every.us]),
                                                    se3_inv(odo.T_ref_cur))

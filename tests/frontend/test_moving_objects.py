@@ -12,6 +12,7 @@ from cemslam.frontend.flow_stage import FlowSamples, flow_samples
 from cemslam.frontend.frame_preparation import prepare_working_frame
 from cemslam.frontend.frames import MoverPull, Odometry, PreparedFrame, TrackingQuality
 from cemslam.frontend.moving_objects import (
+    MIN_OWN_MOTION_SAMPLES,
     background_fit,
     gate_moving_objects,
     mask_matters,
@@ -216,6 +217,6 @@ def test_too_few_masked_samples_leave_the_mask_standing() -> None:
     cfg = OdometryConfig(pixel_stride=1, border_px=2, min_points=50)
     ref, cur, patch = _textured(shift_px=0)
     masked = _patch_samples(cfg, ref, cur, patch, 3.0)
-    few = masked.take(np.arange(masked.us.size) < 10)
+    few = masked.take(np.arange(masked.us.size) < MIN_OWN_MOTION_SAMPLES - 1)
     moves, gain = mask_moves(cfg, ref, cur, few, np.eye(4))
     assert moves and np.isnan(gain)

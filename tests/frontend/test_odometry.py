@@ -269,8 +269,10 @@ def test_a_refinement_from_the_prediction_rescues_a_wrong_flow(sample: tuple[Tum
 def test_a_mover_left_in_front_of_the_background_is_fitted_around(sample: tuple[TumSequence, np.ndarray]) -> None:
     """``frontend.dynamic.far_rms_px``: the gate keeps one mover near the camera, but a second one, the next nearest
     structure, is left in the rest (the network missed it). The rest's rms flow residual gives it away, and the refit
-    on the farther samples recovers the camera motion; with the refit off the estimate follows the missed mover."""
-    odo = RgbdOdometry(OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30))
+    on the farther samples recovers the camera motion; with the refit off the estimate follows the missed mover.
+    (The movers move in the flow only, so the test on the images, ``min_own_motion_gain``, is off.)"""
+    base = OdometryConfig(photometric_iterations=0, depth_check=False, tol=1e-12, max_iterations=30)
+    odo = RgbdOdometry(dataclasses.replace(base, dynamic=dataclasses.replace(base.dynamic, min_own_motion_gain=0.0)))
     ref, cur, flow, T_true = _exact_pair(sample, odo)
     depth = ref.depth_m
     q10, q35 = np.quantile(depth[depth > 0], [0.1, 0.35])
