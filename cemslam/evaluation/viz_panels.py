@@ -156,8 +156,7 @@ def _evidence(view: PairView) -> str:
     if np.isfinite(view.frontend_shift_sigma):
         line += f"; leaving the gated mask out moves the estimate {view.frontend_shift_sigma:.2f} sd"
         if np.isfinite(view.frontend_motion_gain):
-            line += (f", the camera motion leaves its pixels {view.frontend_motion_gain:.2f}x the photometric misfit "
-                     "of their own motion")
+            line += f", photometric misfit camera / own motion {view.frontend_motion_gain:.2f}"
         line += " (dropped)" if view.frontend_mask_dropped else " (it stands)"
     return line + "."
 
