@@ -67,19 +67,16 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="JSON file to write")
     args = ap.parse_args()
     gt = read_tum(args.sequence / "groundtruth.txt")
-    first = read_tum(args.trajectories[0])
-    times = first.timestamps_s
-    gt_at = np.asarray(gt.interpolate(times))
-    rows: dict[str, Any] = {}
-    for path in args.trajectories:
-        est = read_tum(path)
+    estimates = {str(path): read_tum(path) for path in args.trajectories}
+    times = estimates[str(args.trajectories[0])].timestamps_s
+    for name, est in estimates.items():
         if len(est.timestamps_s) != len(times) or not np.allclose(est.timestamps_s, times):
-            raise SystemExit(f"{path}: the trajectories must share their timestamps")
+            raise SystemExit(f"{name}: the trajectories must share their timestamps")
+    gt_at = np.asarray(gt.interpolate(times))
     # Frames without a ground-truth pose break the pairs and triples they belong to, in every trajectory alike.
     keep = np.isfinite(gt_at.reshape(len(times), -1)).all(axis=1)
-    named = {"ground truth": gt_at}
-    for path in args.trajectories:
-        named[str(path)] = read_tum(path).T_world_cam
+    named = {"ground truth": gt_at, **{name: est.T_world_cam for name, est in estimates.items()}}
+    rows: dict[str, Any] = {}
     for name, T in named.items():
         rot, trans, d2r, d2t = second_differences(T, keep)
         rows[name] = {"rot_rms_deg": rms(rot), "trans_rms_mm": rms(trans), "rot_second_diff_rms_deg": rms(d2r),

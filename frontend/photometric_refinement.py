@@ -63,10 +63,10 @@ def depth_time_ratio(ref: PreparedFrame, cur: PreparedFrame) -> float:
 
 
 def _warp(T: np.ndarray, Pt: np.ndarray, intrinsics: np.ndarray, shape: tuple[int, int], border: float,
-          uv: np.ndarray, Qt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+          uv: np.ndarray, Qt: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """Warp the points ``Pt`` (3, N) metres by ``T`` (4, 4): write their pixels into ``uv`` (1, N, 2) float32 (an
-    OpenCV map) and the motion-field rows there into ``Qt`` (2, 6, N); return ``(T @ P (3, N) metres, inside (N,)
-    bool: in front of the camera and ``border`` pixels inside the ``shape`` (h, w) image)``."""
+    OpenCV map) and, unless ``Qt`` is None, the motion-field rows there into ``Qt`` (2, 6, N); return ``(T @ P (3, N)
+    metres, inside (N,) bool: in front of the camera and ``border`` pixels inside the ``shape`` (h, w) image)``."""
     fx, fy, cx, cy = intrinsics
     h, w = shape
     P1 = T[:3, :3] @ Pt + T[:3, 3:4]
@@ -77,7 +77,8 @@ def _warp(T: np.ndarray, Pt: np.ndarray, intrinsics: np.ndarray, shape: tuple[in
     uv[0, :, 0] = x1 + cx
     uv[0, :, 1] = y1 + cy
     mu, mv = uv[0, :, 0], uv[0, :, 1]
-    motion_field_rows_np(x1, y1, rho, fx, fy, out=Qt)
+    if Qt is not None:
+        motion_field_rows_np(x1, y1, rho, fx, fy, out=Qt)
     return P1, front & (mu >= border) & (mu <= w - 1 - border) & (mv >= border) & (mv <= h - 1 - border)
 
 
@@ -198,8 +199,8 @@ def photometric_misfit(ref: PreparedFrame, cur: PreparedFrame, P: np.ndarray, us
     if ref.gray_f32 is None or cur.interp is None:
         raise ValueError("frames must come from RgbdOdometry.prepare / prepare_working")
     n = P.shape[0]
-    uv, Qt = np.empty((1, n, 2), np.float32), np.empty((2, 6, n))
-    _, inside = _warp(T, np.ascontiguousarray(P.T), ref.intrinsics, ref.gray.shape, border_px, uv, Qt)
+    uv = np.empty((1, n, 2), np.float32)
+    _, inside = _warp(T, np.ascontiguousarray(P.T), ref.intrinsics, ref.gray.shape, border_px, uv, None)
     if int(np.count_nonzero(inside)) < max(1, n // 10):
         return float("inf")
     grey = cv2.remap(cur.interp, uv, None, cv2.INTER_LINEAR)[0, :, 0]
