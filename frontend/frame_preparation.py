@@ -12,7 +12,7 @@ import numpy as np
 
 from cemslam.frontend.frames import PreparedFrame
 from cemslam.frontend.odometry_config import OdometryConfig
-from cemslam.geometry.resolution import shrink, working_resolution
+from cemslam.geometry.resolution import downsample_depth, shrink, working_resolution
 
 __all__ = ["prepare_frame", "prepare_working_frame", "sobel"]
 
@@ -64,3 +64,17 @@ def prepare_working_frame(gray: np.ndarray, depth_m: np.ndarray, intrinsics: np.
     interp_depth = cv2.merge([du, dv, valid_f, np.zeros_like(valid_f)])
     return PreparedFrame(gray, depth, np.asarray(intrinsics, dtype=np.float64), index, timestamp_s, rgb, gray_f32,
                          interp[..., 1:3], interp, interp_depth, depth_timestamp_s=depth_timestamp_s)
+
+
+def half_resolution(frame: PreparedFrame) -> PreparedFrame:
+    """``frame`` at half its size (grey area-averaged, depth block-averaged, intrinsics scaled about pixel centres),
+    for the refinement's coarse level; kept in ``frame.cache``."""
+    hit = frame.cache.get(("half_resolution",))
+    if hit is None:
+        h, w = frame.gray.shape[0] // 2, frame.gray.shape[1] // 2
+        fx, fy, cx, cy = frame.intrinsics
+        Ks = np.array([fx / 2, fy / 2, (cx + 0.5) / 2 - 0.5, (cy + 0.5) / 2 - 0.5])
+        hit = frame.cache[("half_resolution",)] = prepare_working_frame(
+            shrink(frame.gray, 2, (h, w)), downsample_depth(frame.depth_m, 2), Ks, frame.index, frame.timestamp_s,
+            None, frame.depth_timestamp_s)
+    return hit

@@ -25,14 +25,15 @@ all are importable from here too, as are `FlowFn`, `make_flow`, `FlowSamples` an
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import numpy as np
 
 from cemslam.frontend.edge_covariance import inverse_equilibrated, twist_covariance
 from cemslam.frontend.flow_sources import FlowFn, make_flow
-from cemslam.frontend.flow_stage import FlowSamples, flow_irls, flow_samples, reference_points
-from cemslam.frontend.frame_preparation import prepare_frame, prepare_working_frame
+from cemslam.frontend.flow_stage import FlowSamples, backproject, flow_irls, flow_samples, reference_points
+from cemslam.frontend.frame_preparation import half_resolution, prepare_frame, prepare_working_frame
 from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
 from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, mask_matters, mask_moves, warp_mask_forward
 from cemslam.frontend.odometry_config import OdometryConfig
@@ -66,6 +67,7 @@ class RgbdOdometry:
         cfg = self.config
         learned = cfg.method == "cemnet" or (cfg.method == "cemnet2" and cfg.cemnet2_flow == "network")
         self._prior_start = cfg.prior_start == "always" or (cfg.prior_start == "learned" and learned)
+        self._coarse_config = dataclasses.replace(cfg, border_px=cfg.border_px // 2, covariance="inflated")
 
     def prepare(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: np.ndarray, index: int = -1,
                 timestamp_s: float = 0.0, depth_timestamp_s: float | None = None) -> PreparedFrame:
@@ -182,7 +184,7 @@ class RgbdOdometry:
         n = us.size
         if n < cfg.min_points:
             q = TrackingQuality(n_points=n, reason=f"only {n} points with valid depth and flow")
-            return Odometry(T_init, FAIL_COV.copy(), q)
+            return self._rescue(ref, cur, T_start, Odometry(T_init, FAIL_COV.copy(), q))
         obs = np.stack([u_obs, v_obs], axis=1)
         T, w_all, H, it, converged = flow_irls(cfg, P, u_obs, v_obs, Zcur, T_start, ref.intrinsics)
         # Statistics at the final estimate (one more residual evaluation).
@@ -205,21 +207,21 @@ class RgbdOdometry:
         )
         if wsum < 6 or not np.isfinite(cond) or cond > cfg.max_condition:
             q.reason = f"degenerate geometry (condition number {cond:.3g})"
-            return Odometry(T_init, FAIL_COV.copy(), q)
+            return self._rescue(ref, cur, T_start, Odometry(T_init, FAIL_COV.copy(), q))
         if inlier_ratio < cfg.min_inlier_ratio:
             q.reason = f"inlier ratio {inlier_ratio:.2f} < {cfg.min_inlier_ratio}"
-            return Odometry(se3_inv(T), FAIL_COV.copy(), q)
+            return self._rescue(ref, cur, T_start, Odometry(se3_inv(T), FAIL_COV.copy(), q))
         q.ok = True
         if cfg.photometric_iterations > 0:
             if cfg.refine_flow_inliers:
                 sel = (err < 3 * cfg.robust_k_px) & (w_all > 0)
                 if int(sel.sum()) >= cfg.min_points:
                     P, us, vs = P[sel], us[sel], vs[sel]
-            refined = refine_photometric(self.config, ref, cur, P, us, vs, T)
+            refined = self._refine(ref, cur, P, us, vs, T)
             if refined is not None and self._prior_start:
                 # The flow stage's estimate may lie outside the refinement's basin (aliased or blurred flow); the
                 # prediction, refined too, may not: the lower photometric residual decides.
-                other = refine_photometric(self.config, ref, cur, P, us, vs, T_start)
+                other = self._refine(ref, cur, P, us, vs, T_start, coarse=True)
                 if other is not None and (photometric_misfit(ref, cur, P, us, vs, other[0], cfg.border_px)
                                           < photometric_misfit(ref, cur, P, us, vs, refined[0], cfg.border_px)):
                     refined = other
@@ -234,6 +236,55 @@ class RgbdOdometry:
         # The covariance is of the left perturbation of T_cur_ref; for T_ref_cur = inv(T_cur_ref) that is
         # the right perturbation with the opposite sign, so the same matrix.
         return Odometry(se3_inv(T), cov, q)
+
+    def _refine(self, ref: PreparedFrame, cur: PreparedFrame, P: np.ndarray, us: np.ndarray, vs: np.ndarray,
+                T: np.ndarray, neighbours: tuple[np.ndarray, np.ndarray] | None = None, coarse: bool = False,
+                ) -> tuple[np.ndarray, np.ndarray, int, float] | None:
+        """`refine_photometric` of ``T`` (``T_cur_ref``) on the points ``P`` (N, 3) metres at pixels ``us, vs`` (N,);
+        with ``coarse`` (a start from the prediction, which may be pixels off) first ``photometric_coarse_iterations``
+        on the half-resolution images, on the half-resolution pixels of those points. The flow stage's estimate is
+        refined at working resolution only: started that near, the coarse level moves it towards the photometric
+        optimum's bias (rolling shutter, blur) rather than into a basin."""
+        cfg = self.config
+        if cfg.photometric_coarse_iterations > 0 and min(ref.gray.shape) >= 32 and coarse:
+            ref_c, cur_c = half_resolution(ref), half_resolution(cur)
+            h, w = ref_c.gray.shape
+            key = np.unique((vs // 2).clip(0, h - 1) * w + (us // 2).clip(0, w - 1))
+            vs_c, us_c = key // w, key % w
+            Z = ref_c.depth_m[vs_c, us_c].astype(np.float64)
+            good = (Z > cfg.depth_min_m) & (Z < cfg.depth_max_m)
+            us_c, vs_c = us_c[good], vs_c[good]
+            if us_c.size >= cfg.min_points:
+                coarse = refine_photometric(self._coarse_config, ref_c, cur_c,
+                                            backproject(us_c, vs_c, Z[good], ref_c.intrinsics), us_c, vs_c, T,
+                                            cfg.photometric_coarse_iterations)
+                if coarse is not None:
+                    T = coarse[0]
+        return refine_photometric(cfg, ref, cur, P, us, vs, T, None, neighbours)
+
+    def _rescue(self, ref: PreparedFrame, cur: PreparedFrame, T_start: np.ndarray, failed: Odometry) -> Odometry:
+        """A pair whose flow stage failed (``failed``), refined from the initial guess ``T_start`` (``T_cur_ref``)
+        alone when ``prior_start`` applies (a learned flow, which fails under strong blur where the images still
+        align): kept when enough points stay in view and it leaves a lower `photometric_misfit` than the guess;
+        ``failed`` otherwise."""
+        cfg = self.config
+        if not self._prior_start or cfg.photometric_iterations == 0:
+            return failed
+        us, vs, P, neighbours = reference_points(cfg, ref)
+        if us.size < cfg.min_points:
+            return failed
+        refined = self._refine(ref, cur, P, us, vs, T_start, neighbours, coarse=True)
+        if refined is None or refined[3] < cfg.min_inlier_ratio:
+            return failed
+        T, H, n_it, inside = refined
+        if not (photometric_misfit(ref, cur, P, us, vs, T, cfg.border_px)
+                < photometric_misfit(ref, cur, P, us, vs, T_start, cfg.border_px)):
+            return failed
+        q = failed.quality
+        log.debug("flow stage failed (%s); kept the refinement from the initial guess", q.reason)
+        q.ok, q.from_prior, q.reason, q.iterations = True, True, "", q.iterations + n_it
+        q.inlier_ratio = inside
+        return Odometry(se3_inv(T), self._covariance_from_information(H), q)
 
     def _covariance_from_information(self, H: np.ndarray) -> np.ndarray:
         """``H^-1`` (whitened normal matrix -> covariance), symmetrised, times ``measured_cov_scale`` or ``cov_inflation``

@@ -76,6 +76,10 @@ class OdometryConfig:
     with the flow-based estimate the remaining flow is sub-pixel, where the optical-flow constraint
     ``grad(I1) . u = -(I1(warp) - I0)`` measures it better than a dense matcher. Each iteration fits a twist
     to that constraint with the same motion-field matrix ``Q``."""
+    photometric_coarse_iterations: Annotated[int, Range(ge=0)] = 4
+    """Refinement iterations on the half-resolution images before those at working resolution, for the refinement
+    from the prediction (``prior_start``; 0: none): the coarser images widen its basin, for a prediction a few
+    pixels off (fast hand-held rotation). Measured effect: docs/tuning/frontend.md."""
     photometric_huber_k: Annotated[float, Range(gt=0)] = 1.345
     """Huber width on the intensity (and depth) residuals, in robust standard deviations (MAD scale)."""
     depth_term: bool = True

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cemslam.frontend.frame_preparation import prepare_frame, prepare_working_frame, sobel
+from cemslam.frontend.frame_preparation import half_resolution, prepare_frame, prepare_working_frame, sobel
 from cemslam.frontend.odometry_config import OdometryConfig
 
 K = np.array([100.0, 100.0, 39.5, 29.5])
@@ -49,3 +49,21 @@ def test_prepare_frame_shrinks_to_max_width() -> None:
     assert f.gray.shape == (48, 64) and f.rgb is not None and f.rgb.shape == (48, 64, 3)
     assert f.depth_m.shape == (48, 64) and f.index == 7 and f.timestamp_s == 2.0
     np.testing.assert_allclose(f.intrinsics[:2], [60.0, 60.0])
+
+
+def test_half_resolution_halves_images_and_intrinsics_about_pixel_centres() -> None:
+    """A point's half-resolution pixel is ``(u + 0.5) / 2 - 0.5`` of its working pixel; the frame is kept."""
+    rng = np.random.default_rng(1)
+    gray = rng.integers(0, 256, (60, 80), dtype=np.uint8)
+    depth = np.full((60, 80), 2.0, np.float32)
+    f = prepare_working_frame(gray, depth, K, index=7, timestamp_s=2.0, depth_timestamp_s=2.01)
+    half = half_resolution(f)
+    assert half.gray.shape == (30, 40) and half.depth_m.shape == (30, 40)
+    assert (half.index, half.timestamp_s, half.depth_timestamp_s) == (7, 2.0, 2.01)
+    np.testing.assert_allclose(half.gray[3, 5], gray[6:8, 10:12].mean(), atol=0.5)
+    np.testing.assert_allclose(half.depth_m, 2.0)
+    P = np.array([0.3, -0.2, 2.5])
+    u, v = K[0] * P[0] / P[2] + K[2], K[1] * P[1] / P[2] + K[3]
+    fx, fy, cx, cy = half.intrinsics
+    np.testing.assert_allclose([fx * P[0] / P[2] + cx, fy * P[1] / P[2] + cy], [(u + 0.5) / 2 - 0.5, (v + 0.5) / 2 - 0.5])
+    assert half_resolution(f) is half

@@ -266,6 +266,51 @@ def test_a_refinement_from_the_prediction_rescues_a_wrong_flow(sample: tuple[Tum
     # good flow: the flow's refinement stands)
 
 
+def _garbage_flow(shape: tuple[int, int]) -> np.ndarray:
+    """(h, w, 2) pixels of a flow that has failed: tens of pixels, changing from pixel to pixel."""
+    h, w = shape
+    flow = np.empty((h, w, 2), np.float32)
+    flow[..., 0] = 40 * np.sin(np.arange(w) * 1.7)[None]
+    flow[..., 1] = 30 * np.cos(np.arange(h) * 2.3)[:, None]
+    return flow
+
+
+@pytest.mark.parametrize("offset", [0.0, 1000.0])
+def test_a_failed_flow_stage_is_refined_from_the_prediction(sample: tuple[TumSequence, np.ndarray],
+                                                              offset: float) -> None:
+    """A flow that fails outright (too few inliers; every target outside the image) leaves the pair to the
+    refinement from its prediction where ``prior_start`` applies; without it the pair fails."""
+    guess_error = np.array([0.004, 0.0, 0.0, 0.0, np.radians(1.0), 0.0])
+    for mode in ("never", "always"):
+        odo = RgbdOdometry(OdometryConfig(prior_start=mode))
+        ref, cur, _, T_true = _exact_pair(sample, odo)
+        guess = T_true @ se3_exp(guess_error)
+        res = odo.track_with_flow(ref, cur, _garbage_flow(ref.gray.shape) + np.float32(offset), guess)
+        if mode == "never":
+            assert not res.quality.ok and res.quality.reason
+            assert np.all(np.diag(res.cov_v_omega) >= 0.09)
+        else:
+            assert res.quality.ok and res.quality.from_prior, res.quality
+            dt, dr = _errors(res.T_ref_cur, T_true)
+            assert dt < 1e-3 and dr < 0.05, (dt, dr)
+            assert np.all(np.linalg.eigvalsh(res.cov_v_omega) > 0) and np.max(np.diag(res.cov_v_omega)) < 1e-3
+
+
+def test_the_coarse_level_widens_the_refinements_basin(sample: tuple[TumSequence, np.ndarray]) -> None:
+    """``photometric_coarse_iterations``: a prediction 3 degrees off (about 15 px at this size) is outside the
+    working-resolution refinement's basin and inside that of half resolution first."""
+    errors = {}
+    for iterations in (0, 4):
+        odo = RgbdOdometry(OdometryConfig(prior_start="always", photometric_coarse_iterations=iterations))
+        ref, cur, _, T_true = _exact_pair(sample, odo)
+        a = np.radians(3.0)
+        guess = T_true @ se3_exp(np.array([0.0, 0.0, 0.0, 0.6 * a, 0.8 * a, 0.0]))
+        res = odo.track_with_flow(ref, cur, _garbage_flow(ref.gray.shape), guess)
+        assert res.quality.ok and res.quality.from_prior
+        errors[iterations] = _errors(res.T_ref_cur, T_true)
+    assert errors[0][1] > 0.3 and errors[4][1] < 0.01 and errors[4][0] < 1e-4, errors
+
+
 def test_a_mover_left_in_front_of_the_background_is_fitted_around(sample: tuple[TumSequence, np.ndarray]) -> None:
     """``frontend.dynamic.far_rms_px``: the gate keeps one mover near the camera, but a second one, the next nearest
     structure, is left in the rest (the network missed it). The rest's rms flow residual gives it away, and the refit
