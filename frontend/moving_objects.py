@@ -24,7 +24,7 @@ from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.frontend.photometric_refinement import photometric_misfit
 from cemslam.geometry.lie import se3_inv, se3_log
 
-__all__ = ["MIN_OWN_MOTION_SAMPLES", "GatedSamples", "background_fit", "gate_dynamic", "gate_moving_objects",
+__all__ = ["MIN_OWN_MOTION_SAMPLES", "GatedSamples", "background_fit", "carried_mask", "gate_dynamic", "gate_moving_objects",
            "mask_matters", "mask_moves", "warp_mask_forward"]
 
 
@@ -70,6 +70,13 @@ def gate_dynamic(config: OdometryConfig, proposals: list[np.ndarray], samples: F
     return gate_dynamic_mask(proposals, us, vs, None, None, config.dynamic), T
 
 
+def carried_mask(config: OdometryConfig, ref: PreparedFrame) -> np.ndarray | None:
+    """``ref.dynamic_mask`` ((h, w) bool: the previous pair's mask carried along its flow, or a keyframe's) when the
+    gate takes it as a proposal (``config.dynamic.carry``, the frame's size); None otherwise."""
+    mask = ref.dynamic_mask
+    return mask if config.dynamic.carry and mask is not None and mask.shape == ref.gray.shape else None
+
+
 def gate_moving_objects(config: OdometryConfig, ref: PreparedFrame, samples: FlowSamples, dynamic_mask: np.ndarray,
                         T_cur_ref: np.ndarray) -> GatedSamples:
     """Gate the proposals of a pair and drop the samples of what the gate keeps.
@@ -81,10 +88,9 @@ def gate_moving_objects(config: OdometryConfig, ref: PreparedFrame, samples: Flo
         ref: the reference frame; samples: its `FlowSamples`; dynamic_mask: (h, w) bool proposal on ``ref``;
         T_cur_ref: (4, 4) start of the static fit.
     """
-    h, w = ref.gray.shape
     proposals = [dynamic_mask.astype(bool)]
-    carried = ref.dynamic_mask
-    if config.dynamic.carry and carried is not None and carried.shape == (h, w):
+    carried = carried_mask(config, ref)
+    if carried is not None:
         proposals.append(carried)
     gate, T_start = gate_dynamic(config, proposals, samples, T_cur_ref, ref.intrinsics)
     static = ~gate.mask[samples.vs, samples.us]

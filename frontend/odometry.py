@@ -35,7 +35,14 @@ from cemslam.frontend.flow_sources import FlowFn, make_flow
 from cemslam.frontend.flow_stage import FlowSamples, backproject, flow_irls, flow_samples, reference_points
 from cemslam.frontend.frame_preparation import half_resolution, prepare_frame, prepare_working_frame
 from cemslam.frontend.frames import Odometry, PreparedFrame, TrackingQuality
-from cemslam.frontend.moving_objects import background_fit, gate_moving_objects, mask_matters, mask_moves, warp_mask_forward
+from cemslam.frontend.moving_objects import (
+    background_fit,
+    carried_mask,
+    gate_moving_objects,
+    mask_matters,
+    mask_moves,
+    warp_mask_forward,
+)
 from cemslam.frontend.odometry_config import OdometryConfig
 from cemslam.frontend.photometric_refinement import photometric_misfit, refine_photometric
 from cemslam.geometry.lie import se3_inv
@@ -151,7 +158,7 @@ class RgbdOdometry:
                 if whole.quality.ok:
                     matters, sigma, pull = mask_matters(odo, whole, pull, self.config.dynamic)
                     dyn = self.config.dynamic
-                    carried = ref.dynamic_mask is not None and bool(ref.dynamic_mask.any())
+                    carried = (carried := carried_mask(self.config, ref)) is not None and bool(carried.any())
                     if matters and not carried and dyn.min_own_motion_gain > 0 and sigma < dyn.own_motion_max_sigma:
                         # A new mask that pulls the estimate by a few sd: does it move? Its own motion against the
                         # camera's, on the images.

@@ -245,6 +245,9 @@ def test_a_new_mask_whose_pixels_the_camera_explains_is_dropped(sample: tuple[Tu
     ref.dynamic_mask[0, 0] = True  # (something carried from the pair before)
     carried = odo.track_with_flow(ref, cur, flow, dynamic_mask=mover)
     assert carried.quality.dynamic_kept > 0 and np.isnan(carried.quality.mover_motion_gain)
+    # Without ``carry`` the gate ignores the reference's mask, and so does this test: the new mask is tested.
+    uncarried = with_dynamic(carry=False).track_with_flow(ref, cur, flow, dynamic_mask=mover)
+    assert uncarried.quality.mover_mask_dropped and uncarried.quality.mover_motion_gain == pytest.approx(gain)
 
 
 def test_a_refinement_from_the_prediction_rescues_a_wrong_flow(sample: tuple[TumSequence, np.ndarray]) -> None:
