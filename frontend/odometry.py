@@ -256,8 +256,10 @@ class RgbdOdometry:
         if cfg.photometric_coarse_iterations > 0 and min(ref.gray.shape) >= 32 and coarse:
             ref_c, cur_c = half_resolution(ref), half_resolution(cur)
             h, w = ref_c.gray.shape
-            key = np.unique((vs // 2).clip(0, h - 1) * w + (us // 2).clip(0, w - 1))
-            vs_c, us_c = key // w, key % w
+            # Every other point each way: a start for the working resolution needs no more.
+            step = 2 * cfg.pixel_stride
+            pick = ((us - us.min()) % step == 0) & ((vs - vs.min()) % step == 0)
+            us_c, vs_c = (us[pick] // 2).clip(0, w - 1), (vs[pick] // 2).clip(0, h - 1)
             Z = ref_c.depth_m[vs_c, us_c].astype(np.float64)
             good = (Z > cfg.depth_min_m) & (Z < cfg.depth_max_m)
             us_c, vs_c = us_c[good], vs_c[good]
