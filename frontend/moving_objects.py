@@ -186,9 +186,14 @@ def mask_matters(without: Odometry, whole: Odometry, pull: MoverPull | None, con
 
 
 def mask_moves(config: OdometryConfig, ref: PreparedFrame, cur: PreparedFrame, masked: FlowSamples,
-               T_cur_ref: np.ndarray) -> tuple[bool, float]:
+               T_cur_ref: np.ndarray, T_whole: np.ndarray | None = None) -> tuple[bool, float]:
     """Whether the masked samples move on their own: the camera motion explains their pixels photometrically worse
     than a rigid motion of their own, by more than ``config.dynamic.min_own_motion_gain``.
+
+    The camera motion is the estimate without the mask (``T_cur_ref``) or, where it explains the pixels better, the
+    one with it (``T_whole``): when the mask covers much of the view, what is left fits the camera motion poorly
+    (blur, little texture), and against that estimate alone the mask's own motion, fitted to more samples, would
+    win for a static mask too.
 
     Their own motion is the flow stage's robust fit of their flow alone, started from the camera motion, without its
     depth check (a mover's depth disagrees with the camera's prediction everywhere). The two are compared on the
@@ -198,7 +203,8 @@ def mask_moves(config: OdometryConfig, ref: PreparedFrame, cur: PreparedFrame, m
 
     Args:
         ref, cur: the pair's frames (from `RgbdOdometry.prepare`); masked: the samples of the kept mask;
-        T_cur_ref: (4, 4) the camera motion (the estimate without the mask).
+        T_cur_ref: (4, 4) the camera motion (the estimate without the mask); T_whole: (4, 4) the estimate of all
+            samples, mask included (None: ``T_cur_ref`` alone).
 
     Returns:
         ``(moves, gain)``: the decision and the misfit under the camera motion over that under their own. Fewer than
@@ -210,6 +216,8 @@ def mask_moves(config: OdometryConfig, ref: PreparedFrame, cur: PreparedFrame, m
     T_own, *_ = flow_irls(config, P, masked.u_obs, masked.v_obs, np.zeros_like(masked.Zcur), T_cur_ref,
                           ref.intrinsics)
     camera = photometric_misfit(ref, cur, P, us, vs, T_cur_ref, config.border_px)
+    if T_whole is not None:
+        camera = min(camera, photometric_misfit(ref, cur, P, us, vs, T_whole, config.border_px))
     own = photometric_misfit(ref, cur, P, us, vs, T_own, config.border_px)
     if not (np.isfinite(camera) and np.isfinite(own) and own > 0):
         return True, float("nan")

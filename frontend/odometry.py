@@ -163,7 +163,7 @@ class RgbdOdometry:
                         # A new mask that pulls the estimate by a few sd: does it move? Its own motion against the
                         # camera's, on the images.
                         matters, gain = mask_moves(self.config, ref, cur, every.take(mask[every.vs, every.us]),
-                                                   se3_inv(odo.T_ref_cur))
+                                                   se3_inv(odo.T_ref_cur), se3_inv(whole.T_ref_cur))
                     if not matters:
                         odo, mask, kept = whole, np.zeros_like(mask), 0.0
                         odo.quality.mover_mask_dropped = True

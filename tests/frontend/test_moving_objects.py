@@ -213,6 +213,22 @@ def test_static_structure_with_wrong_flow_is_explained_better_by_the_camera() ->
     assert not moves and gain < 0.5
 
 
+def test_the_camera_motion_is_the_better_of_the_estimates_without_and_with_the_mask() -> None:
+    # A static patch with the right (zero) flow; the estimate without the mask is 2 px off (as when too little is
+    # left to fit the camera motion to). Against it alone the patch's own motion explains the patch better; against
+    # the estimate with the mask (right here) it does not.
+    cfg = OdometryConfig(pixel_stride=1, border_px=2, min_points=50)
+    ref, cur, patch = _textured(shift_px=0)
+    noise = np.random.default_rng(3).normal(0.0, 2.0, cur.gray.shape)  # (so that no misfit is zero)
+    cur = prepare_working_frame(np.clip(cur.gray + noise, 0, 255).astype(np.uint8), cur.depth_m, K)
+    masked = _patch_samples(cfg, ref, cur, patch, 0.0)
+    off = se3_exp(np.array([0.034, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    moves, gain = mask_moves(cfg, ref, cur, masked, off)
+    assert moves and gain > 2.0
+    moves, gain = mask_moves(cfg, ref, cur, masked, off, np.eye(4))
+    assert not moves and gain <= 1.0 + 1e-6
+
+
 def test_too_few_masked_samples_leave_the_mask_standing() -> None:
     cfg = OdometryConfig(pixel_stride=1, border_px=2, min_points=50)
     ref, cur, patch = _textured(shift_px=0)
