@@ -44,17 +44,17 @@ class EdgeLog:
         self._recent: collections.deque[Edge] = collections.deque(maxlen=max(2, window))
         self._counts: collections.Counter[str] = collections.Counter()
         self._sums: dict[str, np.ndarray] = {}  # kind -> [n, inlier sum, iteration sum, rms sum, rms n, refits,
-        #   masks that stood, masks dropped]
+        #   masks that stood, masks dropped, refined from the prediction]
 
     def append(self, edge: Edge) -> None:
         self._recent.append(edge)
         self._counts[edge.kind] += 1
         q = edge.odometry.quality
-        acc = self._sums.setdefault(edge.kind, np.zeros(8))
+        acc = self._sums.setdefault(edge.kind, np.zeros(9))
         rms_ok = bool(np.isfinite(q.rms_residual_px))
         acc += (1.0, q.inlier_ratio if np.isfinite(q.inlier_ratio) else 0.0, q.iterations,
                 q.rms_residual_px if rms_ok else 0.0, float(rms_ok), float(q.background_fit), float(q.dynamic_kept > 0),
-                float(q.mover_mask_dropped))
+                float(q.mover_mask_dropped), float(q.from_prior))
 
     def __iter__(self) -> Iterator[Edge]:
         return iter(self._recent)
@@ -77,12 +77,14 @@ class EdgeLog:
         """Means over every edge of ``kind``: ``mean_inlier_ratio``, ``mean_iterations``, ``mean_rms_residual_px``;
         ``background_fits``: how many are the refit on the background (`TrackingQuality.background_fit`);
         ``moving_masks``: how many left a moving-object mask out (``cemnet2``), ``moving_masks_dropped``: how many had
-        one kept by the gate that did not move the estimate (`TrackingQuality.mover_mask_dropped`)."""
-        n, inl, its, rms, n_rms, refits, masks, dropped = self._sums.get(kind, np.zeros(8))
+        one kept by the gate that did not move the estimate (`TrackingQuality.mover_mask_dropped`);
+        ``from_prediction``: how many are the refinement from the pair's prediction (`TrackingQuality.from_prior`:
+        it fitted the images better, or the flow stage failed)."""
+        n, inl, its, rms, n_rms, refits, masks, dropped, prior = self._sums.get(kind, np.zeros(9))
         nan = float("nan")
         return {"mean_inlier_ratio": inl / n if n else nan, "mean_iterations": its / n if n else nan,
                 "mean_rms_residual_px": rms / n_rms if n_rms else nan, "background_fits": int(refits),
-                "moving_masks": int(masks), "moving_masks_dropped": int(dropped)}
+                "moving_masks": int(masks), "moving_masks_dropped": int(dropped), "from_prediction": int(prior)}
 
 
 def motion_size(T_a_b: np.ndarray) -> tuple[float, float]:

@@ -46,10 +46,11 @@ def test_summary_means_over_every_edge_of_a_kind() -> None:
     assert s["mean_rms_residual_px"] == pytest.approx(2.0)
     assert s["background_fits"] == 0
     assert log.summary("keyframe") == {"mean_inlier_ratio": 1.0, "mean_iterations": 10.0, "mean_rms_residual_px": 9.0,
-                                       "background_fits": 0, "moving_masks": 0, "moving_masks_dropped": 0}
+                                       "background_fits": 0, "moving_masks": 0, "moving_masks_dropped": 0,
+                                       "from_prediction": 0}
     bridge = log.summary("bridge")
-    counts = [bridge.pop(k) for k in ("background_fits", "moving_masks", "moving_masks_dropped")]
-    assert counts == [0, 0, 0] and all(np.isnan(v) for v in bridge.values())
+    counts = [bridge.pop(k) for k in ("background_fits", "moving_masks", "moving_masks_dropped", "from_prediction")]
+    assert counts == [0, 0, 0, 0] and all(np.isnan(v) for v in bridge.values())
 
 
 def test_summary_counts_the_background_fits() -> None:
@@ -69,6 +70,15 @@ def test_summary_counts_the_moving_object_masks_kept_and_dropped() -> None:
         log.append(e)
     s = log.summary("odometry")
     assert (s["moving_masks"], s["moving_masks_dropped"]) == (2, 2)
+
+
+def test_summary_counts_the_estimates_refined_from_the_prediction() -> None:
+    log = EdgeLog(window=1)
+    for j, prior in enumerate([True, False, True, True], start=1):
+        e = _edge(j)
+        e.odometry.quality.from_prior = prior
+        log.append(e)
+    assert log.summary("odometry")["from_prediction"] == 3
 
 
 def test_drop_recent_keeps_the_statistics() -> None:
