@@ -70,6 +70,7 @@ def cemnet2_losses(
     seg_area: float = 0.01, tau: float = 1.0, T_gt: Tensor | None = None, supervised_mask: Tensor | None = None,
     bootstrap: float = 0.0, bootstrap_px: float = 1.0, pose_seg: float = 0.0,
     inv_depth0: Tensor | None = None, inv_depth1: Tensor | None = None, intrinsics: Tensor | None = None,
+    static_scene: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """The CeMNet^2 training loss.
 
@@ -97,6 +98,9 @@ def cemnet2_losses(
             dynamic-layer logit gets a class-balanced binary cross-entropy towards these labels. It uses nothing but the
             pose labels of semi-supervision (no masks) and is an addition to the paper.
         inv_depth0, inv_depth1: (B, 1, H, W) inverse depths, 1/metres; intrinsics: (B, 4) pixels.
+        static_scene: optional (B,) bool, samples of a recording in which nothing moves: the pose-label term labels
+            every pixel with depth static there, whatever the colours say (blur and lighting change them from frame
+            to frame, which the rigid warp would call dynamic).
 
     Returns:
         Scalars ``of, mf, op, area, boot, pose_seg, trans, rot, smooth, total`` and ``dyn_fraction`` (hard, for logging).
@@ -134,6 +138,10 @@ def cemnet2_losses(
             if pose_seg > 0 and inv_depth0 is not None and inv_depth1 is not None and intrinsics is not None:
                 pos, neg = pose_consistency_labels(img0[sel], img1[sel], inv_depth0[sel], inv_depth1[sel], T_sel,
                                                    intrinsics[sel])
+                if static_scene is not None:
+                    still = static_scene.to(device=flow.device, dtype=torch.bool)[sel].view(-1, 1, 1, 1)
+                    pos = torch.where(still, torch.zeros_like(pos), pos)
+                    neg = torch.where(still, valid[sel], neg)
                 margin = (logits[:, DYNAMIC:DYNAMIC + 1] - logits[:, STATIC:STATIC + 1])[sel]
                 bce = F.binary_cross_entropy_with_logits(margin, pos, reduction="none")
                 # Class balance: the few dynamic labels weigh as much as the many static ones (up to 10x).

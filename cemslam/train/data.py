@@ -81,6 +81,7 @@ class PairDataset(Dataset):
     * ``intrinsics``: (4,) float32 ``fx, fy, cx, cy`` of the resized image, pixels;
     * ``T_cur_ref``: (4, 4) float32 ground truth ``T_1_0 = T_world_cam1^-1 T_world_cam0`` (identity when unknown);
     * ``has_gt``: bool; ``supervised``: bool (ground truth used by the supervised losses);
+    * ``static_scene``: bool, the pair's folder is one of ``static_dirs`` (nothing in it moves);
     * ``seq``, ``i``, ``j``: int, the sequence and frame indices of the pair.
 
     Frames are decoded lazily; the most recent ``cache_size`` decoded frames of each sequence are kept (LRU).
@@ -96,6 +97,7 @@ class PairDataset(Dataset):
         seed: seed of the supervised subset.
         gt_max_diff_s: frame/ground-truth association tolerance, seconds.
         cache_size: decoded frames kept per sequence.
+        static_dirs: the folders of ``data_dirs`` in which nothing moves (compared as resolved paths).
 
     Raises:
         DatasetError: unreadable folders, or no pair at all in the range.
@@ -114,12 +116,15 @@ class PairDataset(Dataset):
         seed: int = 0,
         gt_max_diff_s: float = 0.02,
         cache_size: int = 64,
+        static_dirs: list[Path | str] | None = None,
     ) -> None:
         if not data_dirs:
             raise DatasetError("no training data folders given")
         self.width, self.height = int(width), int(height)
         self.cache_size = int(cache_size)
         self.sequences: list[TumSequence] = []
+        static = {Path(d).resolve() for d in static_dirs or []}
+        self.static_scene: list[bool] = [Path(d).resolve() in static for d in data_dirs]
         self._gt: list[np.ndarray | None] = []  # per sequence: (N, 4, 4) T_world_cam, NaN where unknown
         pairs: list[tuple[int, int, int]] = []
         self.ranges: list[tuple[int, int]] = []
@@ -199,6 +204,7 @@ class PairDataset(Dataset):
             "T_cur_ref": torch.from_numpy((T if T is not None else np.eye(4)).astype(np.float32)),
             "has_gt": T is not None,
             "supervised": T is not None and (s, i) in self.supervised_frames,
+            "static_scene": self.static_scene[s],
             "seq": s,
             "i": i,
             "j": j,

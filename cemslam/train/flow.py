@@ -156,6 +156,9 @@ class TrainConfig:
     seg_pose: _Weight = 0.0
     """``cemnet2``: weight of the pose-label segmentation term on the supervised samples (pseudo-labels from
     the rigid warp by the ground-truth pose, `cemslam.train.cemnet2_losses.pose_consistency_labels`); 0: off."""
+    static_data: list[str] = field(default_factory=list)
+    """``cemnet2``: training folders (as given) in which nothing moves; on their supervised pairs ``seg_pose`` labels
+    every pixel static (a label of the whole recording, not of its pixels)."""
     init_checkpoint: str = ""
     """Initialise Net_OF (``cemnet``, ``cemnet2``) from this checkpoint's flow network before training
     (``bundled``: the CeMNet checkpoint shipped with the package); ignored when resuming. For ``cemnet2``, a CeMNet^2
@@ -289,7 +292,7 @@ def _losses(model: nn.Module, config: TrainConfig, batch: dict[str, Tensor], ste
                               T_gt=T_gt if bool(sup.any()) else None, supervised_mask=sup,
                               bootstrap=boot, bootstrap_px=config.seg_bootstrap_px, pose_seg=config.seg_pose,
                               inv_depth0=batch["inv_depth0"], inv_depth1=batch["inv_depth1"],
-                              intrinsics=batch["intrinsics"])
+                              intrinsics=batch["intrinsics"], static_scene=batch.get("static_scene"))
     twist = model(batch["rgb0"], batch["rgb1"], batch["inv_depth0"], batch["inv_depth1"])
     T_pred = se3_exp(twist)
     zero = twist.new_zeros(())
@@ -407,7 +410,7 @@ def train(
         out.mkdir(parents=True, exist_ok=True)
     train_set = PairDataset(data_dirs, config.width, config.height, config.train_range, config.range_unit,
                             config.gaps, config.dataset, config.supervised_fraction, config.seed,
-                            config.gt_max_diff_s, config.frame_cache)
+                            config.gt_max_diff_s, config.frame_cache, config.static_data)
     val_set = PairDataset(data_dirs, config.width, config.height, config.val_range, config.range_unit, [1],
                           config.dataset, 0.0, config.seed, config.gt_max_diff_s, config.frame_cache)
     log.info("%d training pairs, %d validation pairs, %d supervised frames", len(train_set), len(val_set),

@@ -59,3 +59,31 @@ def test_pose_consistency_labels_find_the_moving_object(tmp_path: Path) -> None:
     pos_id, _ = pose_consistency_labels(b["rgb0"], b["rgb1"], b["inv_depth0"], b["inv_depth1"],
                                         torch.eye(4)[None], b["intrinsics"])
     assert float(pos_id.sum()) > float(pos.sum())
+
+
+def test_a_static_recording_labels_every_pixel_static() -> None:
+    """``static_scene``: where nothing moves, the pose-label term pulls every pixel with depth towards static, even
+    where the colours disagree (here: unrelated random images, which the rigid warp would call dynamic)."""
+    torch.manual_seed(1)
+    net = CeMNet2(FlowNetConfig(base_channels=4, levels=2), SegNetConfig(base_channels=4, levels=2))
+    b, h, w = 2, 32, 40
+    rgb0, rgb1 = torch.rand(b, 3, h, w), torch.rand(b, 3, h, w)
+    inv = torch.full((b, 1, h, w), 0.5)
+    valid = torch.ones(b, 1, h, w)
+    valid[:, :, :4] = 0.0  # (no depth there: not labelled)
+    K = torch.tensor([[40.0, 40.0, 19.5, 15.5]] * b)
+    out = net(rgb0, rgb1, inv, inv, valid, K)
+    T_gt = torch.eye(4).repeat(b, 1, 1)
+
+    def pose_seg(static_scene: torch.Tensor | None) -> float:
+        terms = cemnet2_losses(rgb0, rgb1, out, valid, LossWeights(), T_gt=T_gt, pose_seg=1.0, inv_depth0=inv,
+                               inv_depth1=inv, intrinsics=K, static_scene=static_scene)
+        return float(terms["pose_seg"].detach())
+
+    logits = out["logits"]
+    assert isinstance(logits, torch.Tensor)
+    margin = (logits[:, 1:2] - logits[:, 0:1]).detach()  # dynamic minus static
+    expected = float((torch.nn.functional.softplus(margin) * valid).sum() / valid.sum())
+    assert abs(pose_seg(torch.ones(b, dtype=torch.bool)) - expected) < 1e-5
+    assert abs(pose_seg(torch.zeros(b, dtype=torch.bool)) - expected) > 1e-3
+    assert pose_seg(None) == pose_seg(torch.zeros(b, dtype=torch.bool))

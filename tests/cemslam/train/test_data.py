@@ -64,3 +64,13 @@ def test_check_ranges() -> None:
         check_ranges("fraction", [0.0, 0.75], [0.8, 1.5])
     with pytest.raises(ValueError, match=r"^train_range \[0, 20\] and val_range \[10, 30\] overlap$"):
         check_ranges("frame", [0, 20], [10, 30])
+
+
+def test_pairs_of_a_static_folder_say_so(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d, seed in ((a, 0), (b, 1)):
+        generate_sequence(d, SynthConfig(n_frames=3, width=64, height=48, seed=seed))
+    ds = PairDataset([a, str(b)], 32, 24, [0.0, 1.0], static_dirs=[tmp_path / "x" / ".." / "b"])
+    assert ds.static_scene == [False, True]
+    assert {bool(ds[k]["static_scene"]) for k in range(len(ds)) if ds.pairs[k][0] == 1} == {True}
+    assert {bool(ds[k]["static_scene"]) for k in range(len(ds)) if ds.pairs[k][0] == 0} == {False}
