@@ -13,15 +13,20 @@ from cemslam.train.cemnet2_losses import cemnet2_losses, pose_consistency_labels
 from cemslam.train.losses import LossWeights
 
 
+def _tiny(seed: int, b: int = 2, h: int = 32, w: int = 40
+          ) -> tuple[CeMNet2, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A small CeMNet^2 and a batch of ``b`` unrelated random image pairs: ``(net, rgb0, rgb1, inverse depth (0.5
+    /m everywhere), depth validity (all ones), intrinsics)``."""
+    torch.manual_seed(seed)
+    net = CeMNet2(FlowNetConfig(base_channels=4, levels=2), SegNetConfig(base_channels=4, levels=2))
+    return (net, torch.rand(b, 3, h, w), torch.rand(b, 3, h, w), torch.full((b, 1, h, w), 0.5), torch.ones(b, 1, h, w),
+            torch.tensor([[40.0, 40.0, 19.5, 15.5]] * b))
+
+
 def test_cemnet2_losses_train_both_networks() -> None:
     """The CeMNet^2 loss back-propagates into Net_OF and Net_SEG."""
-    torch.manual_seed(0)
-    net = CeMNet2(FlowNetConfig(base_channels=4, levels=2), SegNetConfig(base_channels=4, levels=2))
-    b, h, w = 2, 32, 40
-    rgb0, rgb1 = torch.rand(b, 3, h, w), torch.rand(b, 3, h, w)
-    inv = torch.full((b, 1, h, w), 0.5)
-    valid = torch.ones(b, 1, h, w)
-    K = torch.tensor([[40.0, 40.0, 19.5, 15.5]] * b)
+    net, rgb0, rgb1, inv, valid, K = _tiny(0)
+    b, h, w = rgb0.shape[0], rgb0.shape[2], rgb0.shape[3]
     out = net(rgb0, rgb1, inv, inv, valid, K)
     seg = out["seg"]
     assert seg.shape == (b, 2, h, w) and torch.equal(seg.detach().sum(1), torch.ones(b, h, w))
@@ -64,14 +69,9 @@ def test_pose_consistency_labels_find_the_moving_object(tmp_path: Path) -> None:
 def test_a_static_recording_labels_every_pixel_static() -> None:
     """``static_scene``: where nothing moves, the pose-label term pulls every pixel with depth towards static, even
     where the colours disagree (here: unrelated random images, which the rigid warp would call dynamic)."""
-    torch.manual_seed(1)
-    net = CeMNet2(FlowNetConfig(base_channels=4, levels=2), SegNetConfig(base_channels=4, levels=2))
-    b, h, w = 2, 32, 40
-    rgb0, rgb1 = torch.rand(b, 3, h, w), torch.rand(b, 3, h, w)
-    inv = torch.full((b, 1, h, w), 0.5)
-    valid = torch.ones(b, 1, h, w)
+    net, rgb0, rgb1, inv, valid, K = _tiny(1)
+    b = rgb0.shape[0]
     valid[:, :, :4] = 0.0  # (no depth there: not labelled)
-    K = torch.tensor([[40.0, 40.0, 19.5, 15.5]] * b)
     out = net(rgb0, rgb1, inv, inv, valid, K)
     T_gt = torch.eye(4).repeat(b, 1, 1)
 
