@@ -158,7 +158,8 @@ class RgbdOdometry:
                 if whole.quality.ok:
                     matters, sigma, pull = mask_matters(odo, whole, pull, self.config.dynamic)
                     dyn = self.config.dynamic
-                    carried = (carried := carried_mask(self.config, ref)) is not None and bool(carried.any())
+                    held = carried_mask(self.config, ref)
+                    carried = held is not None and bool(held.any())
                     if matters and not carried and dyn.min_own_motion_gain > 0 and sigma < dyn.own_motion_max_sigma:
                         # A new mask that pulls the estimate by a few sd: does it move? Its own motion against the
                         # camera's, on the images.
@@ -264,11 +265,11 @@ class RgbdOdometry:
             good = (Z > cfg.depth_min_m) & (Z < cfg.depth_max_m)
             us_c, vs_c = us_c[good], vs_c[good]
             if us_c.size >= cfg.min_points:
-                coarse = refine_photometric(self._coarse_config, ref_c, cur_c,
-                                            backproject(us_c, vs_c, Z[good], ref_c.intrinsics), us_c, vs_c, T,
-                                            cfg.photometric_coarse_iterations)
-                if coarse is not None:
-                    T = coarse[0]
+                start = refine_photometric(self._coarse_config, ref_c, cur_c,
+                                           backproject(us_c, vs_c, Z[good], ref_c.intrinsics), us_c, vs_c, T,
+                                           cfg.photometric_coarse_iterations)
+                if start is not None:
+                    T = start[0]
         return refine_photometric(cfg, ref, cur, P, us, vs, T, None, neighbours)
 
     def _rescue(self, ref: PreparedFrame, cur: PreparedFrame, T_start: np.ndarray, failed: Odometry) -> Odometry:
